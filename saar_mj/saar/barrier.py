@@ -1,0 +1,232 @@
+"""CBF safety filter: the pairwise QP and the paper's sequential backward scheme.
+
+For a pair (i, j), j > i, the CBF h_ij = d_s^2 - ||x_i - x_j||^2 (eq: CBF) must satisfy
+dh_ij/dt <= -delta_ij h_ij (eq: the safety constraints).  With d = x_i - x_j this is linear in u_i:
+
+    -2 d^T B_i u_i  <=  -delta_ij h_ij + 2 d^T A_i x_i - 2 d^T (A_j x_j + B_j u_j)
+
+Agent i solves  min ||u_i - ubar_i||^2  subject to these constraints for all j > i
+(eq: optimization problem to get u_i), using the already filtered u_j.  The highest-index agent
+keeps u_N = ubar_N, then N-1, ..., 1 follow.
+
+Two solvers answer the same projection QP:
+
+* ``exact``: zero or one violated constraint in closed form; otherwise the least-distance
+  programme solved through NNLS (Lawson and Hanson, "Solving Least Squares Problems", ch. 23),
+  which is an exact active-set method.
+* ``osqp``: OSQP with tight tolerances and polishing, one persistent solver per agent, updated
+  in place.
+
+When the constraints are infeasible, both solve the relaxation ``G u - s <= h, s >= 0`` with the
+cost ``||u - ubar||^2 + w s^2`` (one shared slack, heavy weight ``w``) and the event is counted.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse as sp
+
+SLACK_WEIGHT = 1e4  # weight w of the infeasibility slack (cost w s^2)
+FEAS_TOL = 1e-10  # relative tolerance on constraint satisfaction
+
+
+class Constraints(NamedTuple):
+    """Linear constraints ``G u <= h`` on one agent's input (G [k, m], h [k])."""
+
+    G: np.ndarray
+    h: np.ndarray
+
+
+class Projection(NamedTuple):
+    """Answer of ``min ||u - ubar||^2 s.t. G u <= h``."""
+
+    u: np.ndarray  # [m]
+    lam: np.ndarray  # [k] Lagrange multipliers (>= 0); positive where a constraint is active
+    infeasible: bool  # the relaxation with a slack was needed
+    slack: float  # value of the slack s (0 when feasible)
+
+
+def pair_constraints(i: int, js: np.ndarray, x: np.ndarray, Ax: np.ndarray, B: np.ndarray,
+                     xdot_j: np.ndarray, d_s: float, delta_i: np.ndarray) -> Constraints:
+    """Constraints of agent i against agents ``js`` (eq: the safety constraints).
+
+    x, Ax [N, n]: states and drift A_k x_k; B [N, n, m]; xdot_j [len(js), n] = A_j x_j + B_j u_j
+    with the already filtered u_j; delta_i [N] the gains delta_ij.
+    """
+    d = x[i] - x[js]  # [k, n]
+    h_ij = d_s * d_s - np.einsum("kn,kn->k", d, d)
+    G = -2.0 * d @ B[i]
+    h = -delta_i[js] * h_ij + 2.0 * d @ Ax[i] - 2.0 * np.einsum("kn,kn->k", d, xdot_j)
+    return Constraints(G, h)
+
+
+def _ldp(E: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Least-distance programme min ||z|| s.t. E z >= f, via NNLS; None when infeasible.
+
+    Returns z and the multipliers mu >= 0 of the KKT condition z = E^T mu.
+    """
+    k, m = E.shape
+    Ebig = np.vstack([E.T, f[None, :]])  # [m+1, k]
+    rhs = np.zeros(m + 1)
+    rhs[m] = 1.0
+    y, _ = scipy.optimize.nnls(Ebig, rhs, maxiter=50 * (k + m + 1))
+    r = Ebig @ y - rhs
+    if np.linalg.norm(r) <= 1e-12 or r[m] >= -1e-12:
+        return None
+    z = -r[:m] / r[m]
+    mu = y / (-r[m])
+    return z, mu
+
+
+def _violation(G: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
+    scale = 1.0 + np.abs(h) + np.abs(G).sum(axis=1) * (1.0 + np.abs(u).max())
+    return (G @ u - h) / scale
+
+
+def project_exact(ubar: np.ndarray, G: np.ndarray, h: np.ndarray) -> Projection:
+    """Exact projection of ubar onto {u : G u <= h}, with the slack relaxation if empty."""
+    k = len(h)
+    lam = np.zeros(k)
+    if k == 0:
+        return Projection(ubar.copy(), lam, False, 0.0)
+    viol = G @ ubar - h
+    if np.all(_violation(G, h, ubar) <= FEAS_TOL):
+        return Projection(ubar.copy(), lam, False, 0.0)
+    # One constraint active: closed-form projection onto its half-space, accepted if feasible.
+    for j in np.argsort(-viol):
+        if viol[j] <= 0:
+            break
+        gg = G[j] @ G[j]
+        if gg <= 0.0:
+            continue
+        u = ubar - (viol[j] / gg) * G[j]
+        if np.all(_violation(G, h, u) <= FEAS_TOL):
+            lam[j] = viol[j] / gg * 2.0  # stationarity of ||u-ubar||^2: 2(u-ubar) + lam G_j = 0
+            return Projection(u, lam, False, 0.0)
+    # General case: z = u - ubar solves min ||z|| s.t. -G z >= G ubar - h.
+    sol = _ldp(-G, viol)
+    if sol is not None:
+        z, mu = sol
+        return Projection(ubar + z, 2.0 * mu, False, 0.0)
+    # Infeasible: variables (z, s~) with s = s~ / sqrt(w), constraints -G z + s~/sqrt(w) >= viol, s~ >= 0.
+    sw = np.sqrt(SLACK_WEIGHT)
+    m = G.shape[1]
+    E = np.zeros((k + 1, m + 1))
+    E[:k, :m] = -G
+    E[:k, m] = 1.0 / sw
+    E[k, m] = 1.0
+    f = np.concatenate([viol, [0.0]])
+    sol = _ldp(E, f)
+    if sol is None:  # cannot happen: the relaxation is always feasible
+        raise RuntimeError("slack relaxation of the CBF QP reported infeasible")
+    z, mu = sol
+    return Projection(ubar + z[:m], 2.0 * mu[:k], True, float(z[m] / sw))
+
+
+class OsqpProjector:
+    """Persistent OSQP solvers for one agent's projection QP with k constraints.
+
+    The hard problem has variable u, cost ||u - ubar||^2 and constraints G u <= h.  When OSQP
+    reports it primal infeasible, the relaxation with variable [u, s], cost ||u - ubar||^2 + w s^2
+    and constraints G u - s <= h, s >= 0 is solved instead.  Sparsity patterns are fixed, so every
+    call only updates q, the values of A and the upper bounds.
+    """
+
+    def __init__(self, k: int, m: int, eps: float = 1e-9):
+        import osqp
+
+        self.k, self.m = k, m
+        settings = dict(eps_abs=eps, eps_rel=eps, polish=True, polish_refine_iter=10, verbose=False,
+                        max_iter=100000)
+        self._hard_pattern = sp.csc_matrix(np.ones((k, m)))
+        self.hard = osqp.OSQP()
+        self.hard.setup(sp.diags(np.full(m, 2.0)).tocsc(), np.zeros(m), self._hard_pattern,
+                        np.full(k, -np.inf), np.zeros(k), **settings)
+        soft = np.zeros((k + 1, m + 1))
+        soft[:k, :m] = 1.0
+        soft[:k, m] = -1.0
+        soft[k, m] = 1.0
+        self._soft_pattern = sp.csc_matrix(soft)
+        self.soft = osqp.OSQP()
+        self.soft.setup(sp.diags(np.r_[np.full(m, 2.0), 2.0 * SLACK_WEIGHT]).tocsc(), np.zeros(m + 1),
+                        self._soft_pattern, np.r_[np.full(k, -np.inf), 0.0], np.r_[np.zeros(k), np.inf],
+                        **settings)
+
+    def __call__(self, ubar: np.ndarray, G: np.ndarray, h: np.ndarray) -> Projection:
+        k, m = self.k, self.m
+        if np.all(_violation(G, h, ubar) <= FEAS_TOL):  # nothing to filter (and OSQP stays quiet)
+            return Projection(ubar.copy(), np.zeros(k), False, 0.0)
+        self.hard.update(q=-2.0 * ubar, Ax=_csc_values(G, self._hard_pattern), u=h)
+        res = self.hard.solve()
+        status = str(res.info.status).lower()
+        if "infeasible" not in status:
+            if "solved" not in status:
+                raise RuntimeError(f"OSQP failed on a CBF QP: {res.info.status}")
+            return Projection(res.x.copy(), np.maximum(res.y, 0.0), False, 0.0)
+        soft = np.zeros((k + 1, m + 1))
+        soft[:k, :m] = G
+        soft[:k, m] = -1.0
+        soft[k, m] = 1.0
+        self.soft.update(q=np.r_[-2.0 * ubar, 0.0], Ax=_csc_values(soft, self._soft_pattern), u=np.r_[h, np.inf])
+        res = self.soft.solve()
+        if "solved" not in str(res.info.status).lower():
+            raise RuntimeError(f"OSQP failed on a relaxed CBF QP: {res.info.status}")
+        return Projection(res.x[:m].copy(), np.maximum(res.y[:k], 0.0), True, max(float(res.x[m]), 0.0))
+
+
+def _csc_values(dense: np.ndarray, pattern: sp.csc_matrix) -> np.ndarray:
+    """Values of ``dense`` in the column-major order of the sparsity pattern."""
+    rows = pattern.indices
+    cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
+    return dense[rows, cols]
+
+
+class SafetyFilter:
+    """The paper's sequential backward scheme over all pairs (i, j), j > i.
+
+    ``solver`` is "exact" or "osqp".  Calls return the filtered inputs, the active-constraint
+    matrix ``active[i, j]`` (pair (i, j) active in agent i's QP) and the number of infeasible QPs.
+    """
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, d_s: float, delta: np.ndarray, solver: str = "exact"):
+        if solver not in ("exact", "osqp"):
+            raise ValueError(f"unknown QP solver {solver!r}; choose exact or osqp")
+        self.A, self.B, self.d_s = A, B, float(d_s)
+        self.delta = np.broadcast_to(np.asarray(delta, dtype=float), (A.shape[0], A.shape[0]))
+        self.solver = solver
+        N, m = A.shape[0], B.shape[2]
+        self._osqp = [OsqpProjector(N - 1 - i, m) for i in range(N - 1)] if solver == "osqp" else None
+
+    def __call__(self, x: np.ndarray, ubar: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        A, B = self.A, self.B
+        N = x.shape[0]
+        Ax = np.einsum("nij,nj->ni", A, x)
+        u = ubar.copy()
+        xdot = Ax + np.einsum("nij,nj->ni", B, u)
+        active = np.zeros((N, N), dtype=bool)
+        infeasible = 0
+        for i in range(N - 2, -1, -1):  # u_N = ubar_N; then N-1, ..., 1
+            js = np.arange(i + 1, N)
+            con = pair_constraints(i, js, x, Ax, B, xdot[js], self.d_s, self.delta[i])
+            if self._osqp is None:
+                res = project_exact(ubar[i], con.G, con.h)
+            else:
+                res = self._osqp[i](ubar[i], con.G, con.h)
+            u[i] = res.u
+            xdot[i] = Ax[i] + B[i] @ res.u
+            active[i, js] = res.lam > 1e-9
+            infeasible += int(res.infeasible)
+        return u, active, infeasible
+
+
+def safety_filter(x: np.ndarray, ubar: np.ndarray, A: np.ndarray, B: np.ndarray, d_s: float,
+                  delta: float | np.ndarray, solver: str = "exact") -> tuple[np.ndarray, np.ndarray, int]:
+    """Filter nominal inputs ``ubar`` [N, m] at positions ``x`` [N, n] (public one-shot form).
+
+    Returns ``(u, active, n_infeasible)``; see :class:`SafetyFilter`.
+    """
+    return SafetyFilter(np.asarray(A, float), np.asarray(B, float), d_s, delta, solver)(
+        np.asarray(x, float), np.asarray(ubar, float))

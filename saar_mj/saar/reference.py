@@ -1,0 +1,282 @@
+"""The SAAR reference layer: the paper's closed loop as one ODE, and its converged integration.
+
+State y = [x (N n), zeta (N n), theta (N), rhohat (N)].  Leaders are exact: x_r(t) = e^{S t} x_r(0)
+(eq: leader dynamics).  Followers obey dx_i = A_i x_i + B_i u_i (eq: follower dynamics), where
+u_i is the CBF-filtered version of the corrupted input ubar_i = u^r_i + gamma^a_i, and
+u^r_i = u^c_i - gammahat_i (eq: control input) with u^c_i = K_i x_i + H_i zeta_i
+(eq: conventional control input).
+
+The system is stiff (the compensator's boundary layer has a gain of order 1e4 1/s by t = 20 s),
+so it is integrated with an implicit scipy solver, the QP evaluated inside the right-hand side,
+restarted at the attack onset, and sampled through the solver's dense output.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import scipy.integrate
+import scipy.linalg
+
+from ..design import Design
+from ..errors import InputError
+from ..scenario import Scenario
+from .attacks import EXP_CAP, Attacks
+from .barrier import SafetyFilter
+from .compensator import compensation
+from .observer import containment_information, observer_rates
+
+CONTROLLERS = ("saar", "standard")
+OBSERVERS = ("resilient", "fixed")
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    """Which parts of the SAAR controller are on (each switch is one ablation)."""
+
+    controller: str = "saar"
+    cbf: bool = True
+    observer: str = "resilient"
+    compensation: bool = True
+
+    @classmethod
+    def from_flags(cls, controller: str = "saar", no_cbf: bool = False, observer: str | None = None,
+                   no_compensation: bool = False) -> "ControllerOptions":
+        """Options from command-line style flags; ``standard`` fixes the other three parts."""
+        if controller not in CONTROLLERS:
+            raise InputError(f"--controller: must be one of {', '.join(CONTROLLERS)}; got {controller!r}")
+        if observer is not None and observer not in OBSERVERS:
+            raise InputError(f"--observer: must be one of {', '.join(OBSERVERS)}; got {observer!r}")
+        if controller == "standard":
+            if observer == "resilient":
+                raise InputError("--observer resilient: the standard controller uses the fixed-gain observer")
+            return cls("standard", cbf=False, observer="fixed", compensation=False)
+        return cls("saar", cbf=not no_cbf, observer=observer or "resilient", compensation=not no_compensation)
+
+
+class LeaderGenerator:
+    """x_r(t) = e^{S t} x_r(0), through an eigendecomposition when S is well diagonalisable."""
+
+    def __init__(self, S: np.ndarray, x0: np.ndarray):
+        self.S, self.x0 = S, x0
+        lam, V = np.linalg.eig(S)
+        self._eig = None
+        if np.linalg.cond(V) < 1e6:
+            self._eig = (lam, V, np.linalg.solve(V, x0.T))
+
+    def __call__(self, t: float) -> np.ndarray:
+        if self._eig is not None:
+            lam, V, c = self._eig
+            return (V @ (np.exp(lam * t)[:, None] * c)).real.T
+        return (scipy.linalg.expm(self.S * t) @ self.x0.T).T
+
+
+@dataclass
+class Signals:
+    """Everything the closed loop computes at one instant."""
+
+    leaders: np.ndarray  # [M, n]
+    xi: np.ndarray  # [N, n]
+    u: np.ndarray  # [N, m] applied input
+    ubar: np.ndarray  # [N, m] corrupted input u^r + gamma^a
+    gammahat: np.ndarray  # [N, m]
+    gamma_a: np.ndarray  # [N, m]
+    gamma_ol: np.ndarray  # [N, n]
+    active: np.ndarray  # [N, N] bool
+    infeasible: int
+    dx: np.ndarray  # [N, n] follower velocity A x + B u
+    dzeta: np.ndarray
+    dtheta: np.ndarray
+    drhohat: np.ndarray
+
+
+class ReferenceSystem:
+    """The closed-loop ODE for one scenario, controller choice and reference safety distance."""
+
+    def __init__(self, sc: Scenario, dz: Design, options: ControllerOptions, d_s_reference: float | None = None):
+        self.sc, self.dz, self.options = sc, dz, options
+        self.d_s_reference = sc.d_s if d_s_reference is None else float(d_s_reference)
+        self.N, self.n, self.m = sc.N, sc.n, sc.m
+        self.leaders = LeaderGenerator(sc.S, sc.leaders_x0)
+        self.attacks = Attacks(sc.attacks)
+        self.filter = SafetyFilter(sc.A, sc.B, self.d_s_reference, sc.delta, sc.integration.qp_solver) \
+            if options.cbf else None
+        self.n_rhs = 0
+
+    # state packing ------------------------------------------------------------------------
+    def pack(self, x, zeta, theta, rhohat) -> np.ndarray:
+        return np.concatenate([x.ravel(), zeta.ravel(), theta, rhohat])
+
+    def unpack(self, y: np.ndarray):
+        N, n = self.N, self.n
+        x = y[: N * n].reshape(N, n)
+        zeta = y[N * n: 2 * N * n].reshape(N, n)
+        return x, zeta, y[2 * N * n: 2 * N * n + N], y[2 * N * n + N:]
+
+    def initial_state(self) -> np.ndarray:
+        sc = self.sc
+        return self.pack(sc.x0, sc.zeta0, sc.theta0, sc.rhohat0)
+
+    # closed loop --------------------------------------------------------------------------
+    def signals(self, t: float, y: np.ndarray) -> Signals:
+        sc, dz, opt = self.sc, self.dz, self.options
+        x, zeta, theta, rhohat = self.unpack(y)
+        leaders = self.leaders(t)
+        gamma_a, gamma_ol = self.attacks(t)
+        xi = containment_information(zeta, leaders, sc.adjacency, sc.pinning)
+        dzeta, dtheta = observer_rates(zeta, theta, xi, sc.S, sc.q, gamma_ol, opt.observer == "resilient", sc.c0)
+        u_c = np.einsum("nij,nj->ni", dz.K, x) + np.einsum("nij,nj->ni", dz.H, zeta)
+        if opt.compensation:
+            gammahat, drhohat = compensation(t, x - zeta, rhohat, dz.BtP, sc.c, sc.alpha)
+        else:
+            gammahat, drhohat = np.zeros_like(u_c), np.zeros(self.N)
+        ubar = u_c - gammahat + gamma_a
+        if self.filter is not None:
+            u, active, infeasible = self.filter(x, ubar)
+        else:
+            u, active, infeasible = ubar, np.zeros((self.N, self.N), bool), 0
+        dx = np.einsum("nij,nj->ni", sc.A, x) + np.einsum("nij,nj->ni", sc.B, u)
+        return Signals(leaders, xi, u, ubar, gammahat, gamma_a, gamma_ol, active, infeasible, dx, dzeta, dtheta,
+                       drhohat)
+
+    def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
+        self.n_rhs += 1
+        s = self.signals(t, y)
+        return np.concatenate([s.dx.ravel(), s.dzeta.ravel(), s.dtheta, s.drhohat])
+
+
+# ------------------------------------------------------------------------------------------
+# Integration
+
+
+@dataclass
+class ReferenceRun:
+    """Samples of the reference layer at the times ``t`` (uniform, period ``dt``)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    v: np.ndarray  # dx/dt of the reference, used as velocity feed-forward
+    leaders: np.ndarray
+    zeta: np.ndarray
+    theta: np.ndarray
+    rhohat: np.ndarray
+    u: np.ndarray
+    ubar: np.ndarray
+    gammahat: np.ndarray
+    gamma_a: np.ndarray
+    gamma_ol: np.ndarray
+    cbf_active: np.ndarray
+    infeasible: np.ndarray  # [T] number of infeasible QPs at each sample
+    status: str  # completed | interrupted | non-finite
+    stopped_at: float | None
+    stop_reason: str | None
+    n_rhs: int
+    n_steps: int
+    wall_s: float
+
+    @property
+    def dt(self) -> float:
+        return float(self.t[1] - self.t[0]) if len(self.t) > 1 else float("nan")
+
+
+ProgressFn = Callable[[float], None]
+
+
+def integrate(system: ReferenceSystem, duration: float, sample_period: float,
+              progress: ProgressFn | None = None, rtol: float | None = None, atol: float | None = None,
+              method: str | None = None, max_step: float | None = None,
+              wall_timeout: float | None = None, min_step: float = 1e-10) -> ReferenceRun:
+    """Integrate ``system`` on [0, duration] and sample it every ``sample_period`` seconds.
+
+    The solver restarts at every attack switch (the right-hand side jumps there).  The run stops
+    early, keeping the samples computed so far, when the state turns non-finite or an adaptive
+    exponent reaches the overflow cap (status "non-finite"), when the step size collapses below
+    ``min_step`` or the wall time exceeds ``wall_timeout`` (status "non-finite" with the reason),
+    or on Ctrl-C (status "interrupted").
+    """
+    settings = system.sc.integration
+    method = method or settings.method
+    rtol = rtol or settings.rtol
+    atol = atol or settings.atol
+    max_step = max_step or settings.max_step
+    wall_timeout = wall_timeout or settings.wall_timeout
+    solver_cls = getattr(scipy.integrate, method)
+
+    n_samples = int(math.floor(duration / sample_period + 1e-9)) + 1
+    t_samples = np.arange(n_samples) * sample_period
+    N, n, m, M = system.N, system.n, system.m, system.sc.M
+    out = {
+        "x": np.empty((n_samples, N, n)), "v": np.empty((n_samples, N, n)), "leaders": np.empty((n_samples, M, n)),
+        "zeta": np.empty((n_samples, N, n)), "theta": np.empty((n_samples, N)), "rhohat": np.empty((n_samples, N)),
+        "u": np.empty((n_samples, N, m)), "ubar": np.empty((n_samples, N, m)),
+        "gammahat": np.empty((n_samples, N, m)), "gamma_a": np.empty((n_samples, N, m)),
+        "gamma_ol": np.empty((n_samples, N, n)), "cbf_active": np.empty((n_samples, N, N), bool),
+        "infeasible": np.empty(n_samples, int),
+    }
+    k_next = 0  # next sample to fill
+
+    def record(k: int, y: np.ndarray) -> None:
+        s = system.signals(t_samples[k], y)
+        x, zeta, theta, rhohat = system.unpack(y)
+        out["x"][k], out["zeta"][k], out["theta"][k], out["rhohat"][k] = x, zeta, theta, rhohat
+        out["v"][k], out["leaders"][k], out["u"][k], out["ubar"][k] = s.dx, s.leaders, s.u, s.ubar
+        out["gammahat"][k], out["gamma_a"][k], out["gamma_ol"][k] = s.gammahat, s.gamma_a, s.gamma_ol
+        out["cbf_active"][k], out["infeasible"][k] = s.active, s.infeasible
+
+    def healthy(y: np.ndarray) -> str | None:
+        if not np.all(np.isfinite(y)):
+            return "the state became non-finite"
+        _, _, theta, rhohat = system.unpack(y)
+        if theta.max() >= EXP_CAP or rhohat.max() >= EXP_CAP:
+            return "an adaptive gain exponent (theta_i or rhohat_i) reached the overflow cap"
+        return None
+
+    status, stopped_at, reason = "completed", None, None
+    wall0 = time.perf_counter()
+    n_steps = 0
+    system.n_rhs = 0
+    y = system.initial_state()
+    record(0, y)
+    k_next = 1
+    t_breaks = [0.0] + system.attacks.switch_times(0.0, duration) + [duration]
+    try:
+        for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
+            solver = solver_cls(system.rhs, t_a, y, t_b, rtol=rtol, atol=atol, max_step=max_step)
+            while solver.status == "running":
+                msg = solver.step()
+                n_steps += 1
+                if solver.status == "failed":
+                    raise _Stop(solver.t, f"the {method} solver failed: {msg}")
+                bad = healthy(solver.y)
+                if bad:
+                    raise _Stop(solver.t, bad)
+                if solver.step_size is not None and solver.step_size < min_step and solver.t < t_b:
+                    raise _Stop(solver.t, f"the step size collapsed to {solver.step_size:.3g} s")
+                if time.perf_counter() - wall0 > wall_timeout:
+                    raise _Stop(solver.t, f"the wall-time limit of {wall_timeout:g} s was reached")
+                if k_next < n_samples and t_samples[k_next] <= solver.t + 1e-12:
+                    dense = solver.dense_output()
+                    while k_next < n_samples and t_samples[k_next] <= solver.t + 1e-12:
+                        tk = t_samples[k_next]
+                        record(k_next, solver.y if abs(tk - solver.t) <= 1e-12 else dense(tk))
+                        k_next += 1
+                    if progress is not None:
+                        progress(solver.t)
+            y = solver.y
+    except _Stop as stop:
+        status, stopped_at, reason = "non-finite", float(stop.t), stop.reason
+    except KeyboardInterrupt:
+        status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
+    kept = k_next
+    return ReferenceRun(t=t_samples[:kept].copy(), **{k: v[:kept].copy() for k, v in out.items()}, status=status,
+                        stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
+                        wall_s=time.perf_counter() - wall0)
+
+
+class _Stop(Exception):
+    def __init__(self, t: float, reason: str):
+        self.t, self.reason = t, reason

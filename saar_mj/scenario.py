@@ -1,0 +1,472 @@
+"""Scene files: load a TOML scenario, validate it, and hold it as arrays.
+
+A scene describes one whole experiment: the leaders' command generator ``S`` and initial states,
+the heterogeneous followers ``(A_i, B_i, Q_i, U_i)`` with their gains and initial states, the
+digraph (``a_ij``, ``g_ir``), the attacks, the safety distance ``d_s``, the run length, the
+integration settings and the world position of the state-space origin.
+
+Every rule violation raises :class:`~saar_mj.errors.SceneError` naming the file and the field.
+The paper-specific assumptions (controllability, regulator equation, reachability, spectrum of
+``S``) are checked here too, so that nothing downstream runs on a scene the theory excludes.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import SceneError
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+SCENES_DIR = PROJECT_ROOT / "scenes"
+ASSETS_DIR = PROJECT_ROOT / "assets"
+PAPER_SCENE = SCENES_DIR / "paper.toml"
+
+BODY_TYPES = ("none", "pointmass", "quadrotor")
+INTEGRATION_METHODS = ("Radau", "BDF", "LSODA")
+ATTACK_EXPONENTS = ("t", "t-start")
+ATTACK_KINDS = ("exponential",)
+
+# Tolerances of the structural checks (relative to the size of the matrices involved).
+REGULATOR_TOL = 1e-9
+RANK_TOL = 1e-9
+IMAG_AXIS_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class AttackSet:
+    """Exponential FDI attacks ``gamma_k(t) = amp_k * exp(rate_k * tau)`` for ``t >= start``.
+
+    ``tau`` is ``t`` (``exponent = "t"``, the paper's literal form) or ``t - start``.
+    Arrays are [N, n]: one amplitude and one growth rate per follower and component.
+    """
+
+    start: float
+    exponent: str
+    a_amp: np.ndarray  # control-input layer gamma^a_i
+    a_rate: np.ndarray
+    ol_amp: np.ndarray  # observer layer gamma^ol_i
+    ol_rate: np.ndarray
+
+
+@dataclass(frozen=True)
+class IntegrationSettings:
+    """Reference-layer integrator (an implicit scipy solver; see README "Numerics")."""
+
+    method: str = "Radau"
+    rtol: float = 1e-6
+    atol: float = 1e-8
+    max_step: float = 0.05  # s
+    output_rate: float = 1000.0  # Hz, samples written to trajectory.npz
+    wall_timeout: float = 900.0  # s of wall time before the run is stopped by the guard
+    qp_solver: str = "exact"  # "exact" (active-set LDP) or "osqp"
+
+
+@dataclass(frozen=True)
+class PhysicsSettings:
+    """MuJoCo timing and the measured reference-level safety margin per body type."""
+
+    timestep: float = 0.001  # s
+    control_period: float = 0.001  # s, an integer multiple of timestep
+    margin: dict[str, float] = field(default_factory=dict)  # m, body type -> margin
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scene.  Shapes: N followers, M leaders, state dim n, input dim m."""
+
+    name: str
+    path: Path | None
+    S: np.ndarray  # [n, n]
+    leaders_x0: np.ndarray  # [M, n]
+    follower_names: tuple[str, ...]
+    A: np.ndarray  # [N, n, n]
+    B: np.ndarray  # [N, n, m]
+    Q: np.ndarray  # [N, n, n]
+    U: np.ndarray  # [N, m, m]
+    x0: np.ndarray  # [N, n]
+    zeta0: np.ndarray  # [N, n]
+    theta0: np.ndarray  # [N]
+    rhohat0: np.ndarray  # [N]
+    q: np.ndarray  # [N]   observer adaptation gains q_i
+    alpha: np.ndarray  # [N] compensator adaptation gains alpha_i
+    c: np.ndarray  # [N]   boundary-layer decay c_i
+    delta: np.ndarray  # [N, N] CBF class-K gains delta_ij
+    c0: float  # fixed observer gain of the standard controller
+    adjacency: np.ndarray  # [N, N] a_ij: follower i receives from follower j
+    pinning: np.ndarray  # [N, M] g_ir: follower i receives from leader r
+    attacks: AttackSet
+    d_s: float  # m
+    duration: float  # s
+    origin: np.ndarray  # [3] world position of the state origin, m
+    integration: IntegrationSettings
+    physics: PhysicsSettings
+
+    @property
+    def N(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def M(self) -> int:
+        return self.leaders_x0.shape[0]
+
+    @property
+    def n(self) -> int:
+        return self.S.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[2]
+
+    def with_(self, **changes: Any) -> "Scenario":
+        """A copy with some fields replaced (no re-validation of the structure)."""
+        return replace(self, **changes)
+
+    def margin_for(self, body: str) -> float:
+        """Reference-level safety margin for ``body`` (0 for the reference layer alone)."""
+        if body == "none":
+            return 0.0
+        return float(self.physics.margin.get(body, 0.0))
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing helpers
+
+
+class _Table:
+    """A TOML table that remembers its dotted location and which keys were read."""
+
+    def __init__(self, path: Path | None, where: str, data: Any):
+        self.path = path
+        self.where = where
+        if not isinstance(data, dict):
+            raise SceneError(path, where or "<root>", f"must be a table, got {type(data).__name__}")
+        self.data = data
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def error(self, key: str, message: str) -> SceneError:
+        return SceneError(self.path, self._name(key), message)
+
+    def check_keys(self, allowed: set[str]) -> None:
+        unknown = sorted(set(self.data) - allowed)
+        if unknown:
+            raise self.error(unknown[0], f"unknown key; allowed keys here: {', '.join(sorted(allowed))}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        if key not in self.data:
+            if default is ...:
+                raise self.error(key, "missing required key")
+            return default
+        return self.data[key]
+
+    def table(self, key: str, required: bool = True) -> "_Table":
+        if key not in self.data:
+            if required:
+                raise self.error(key, "missing required table")
+            return _Table(self.path, self._name(key), {})
+        return _Table(self.path, self._name(key), self.data[key])
+
+    def tables(self, key: str) -> list["_Table"]:
+        value = self.raw(key)
+        if not isinstance(value, list) or not value:
+            raise self.error(key, "must be a non-empty array of tables ([[...]])")
+        return [_Table(self.path, f"{self._name(key)}[{k}]", v) for k, v in enumerate(value)]
+
+    def number(self, key: str, default: Any = ..., *, positive: bool = False, nonneg: bool = False) -> float:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.error(key, f"must be finite, got {value}")
+        if positive and value <= 0:
+            raise self.error(key, f"must be positive, got {value}")
+        if nonneg and value < 0:
+            raise self.error(key, f"must be non-negative, got {value}")
+        return value
+
+    def string(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
+        value = self.raw(key, default)
+        if not isinstance(value, str):
+            raise self.error(key, f"must be a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.error(key, f"must be one of {', '.join(choices)}; got {value!r}")
+        return value
+
+    def array(self, key: str, shape: tuple[int | None, ...], default: Any = ...) -> np.ndarray:
+        value = self.raw(key, default)
+        return _as_array(value, shape, lambda msg: self.error(key, msg))
+
+
+def _as_array(value: Any, shape: tuple[int | None, ...], err) -> np.ndarray:
+    def check_numbers(v: Any, depth: int) -> None:
+        if depth == len(shape):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise err(f"entries must be numbers, got {v!r}")
+            return
+        if not isinstance(v, list):
+            raise err(f"must be a {len(shape)}-d array of numbers, got {v!r}")
+        for item in v:
+            check_numbers(item, depth + 1)
+
+    check_numbers(value, 0)
+    try:
+        arr = np.array(value, dtype=float)
+    except ValueError:
+        raise err("rows have unequal lengths") from None
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "x".join("?" if s is None else str(s) for s in shape)
+        got = "x".join(str(a) for a in arr.shape) if arr.ndim else "scalar"
+        raise err(f"must have shape {want}, got {got}")
+    if not np.all(np.isfinite(arr)):
+        raise err("entries must be finite (no NaN or inf)")
+    return arr
+
+
+# --------------------------------------------------------------------------------------------
+# Structural checks from the paper
+
+
+def controllable(A: np.ndarray, B: np.ndarray) -> bool:
+    """Kalman rank test rank [B, AB, ..., A^(n-1) B] = n (Assumption 3)."""
+    n = A.shape[0]
+    blocks, AkB = [], B
+    for _ in range(n):
+        blocks.append(AkB)
+        AkB = A @ AkB
+    ctrb = np.hstack(blocks)
+    sv = np.linalg.svd(ctrb, compute_uv=False)
+    return bool(sv[-1] > RANK_TOL * max(1.0, sv[0])) if len(sv) >= n else False
+
+
+def regulator_residual(A: np.ndarray, B: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares Pi_i of S = A_i + B_i Pi_i (eq: solution for tracking) and its residual."""
+    Pi, *_ = np.linalg.lstsq(B, S - A, rcond=None)
+    return Pi, float(np.linalg.norm(A + B @ Pi - S))
+
+
+def reachable_followers(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
+    """Boolean mask: followers with a directed path from at least one leader (Assumption 1)."""
+    reached = pinning.sum(axis=1) > 0
+    while True:
+        new = reached | ((adjacency > 0) & reached[None, :]).any(axis=1)
+        if (new == reached).all():
+            return reached
+        reached = new
+
+
+def spectrum_meets_assumption2(S: np.ndarray) -> tuple[bool, str]:
+    """Assumption 2: Re(lambda) <= 0, and eigenvalues on the imaginary axis are not repeated."""
+    lam = np.linalg.eigvals(S)
+    scale = max(1.0, float(np.abs(lam).max()))
+    if np.any(lam.real > IMAG_AXIS_TOL * scale):
+        return False, f"has eigenvalues with positive real part: {np.round(lam, 6).tolist()}"
+    axis = lam[np.abs(lam.real) <= IMAG_AXIS_TOL * scale]
+    for a in range(len(axis)):
+        for b in range(a + 1, len(axis)):
+            if abs(axis[a] - axis[b]) <= 1e-7 * scale:
+                return False, f"has a repeated eigenvalue on the imaginary axis: {axis[a]:.6g}"
+    return True, ""
+
+
+def _is_symmetric_pd(M: np.ndarray) -> bool:
+    if not np.allclose(M, M.T, atol=1e-12 * max(1.0, np.abs(M).max())):
+        return False
+    return bool(np.linalg.eigvalsh(M).min() > 0)
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+
+
+def load_scene(path: str | Path) -> Scenario:
+    """Read and validate a scene file; raises SceneError naming the file and field."""
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(path, "<file>", "no such scene file")
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(path, "<file>", f"not valid TOML: {exc}") from None
+    return parse_scene(data, path)
+
+
+def parse_scene(data: dict, path: Path | None = None) -> Scenario:
+    """Validate a scene given as a TOML-shaped dict (``path`` is only used in messages)."""
+    root = _Table(path, "", data)
+    root.check_keys({"scene", "integration", "physics", "leaders", "graph", "controller", "attacks", "followers"})
+
+    scene = root.table("scene")
+    scene.check_keys({"name", "description", "duration", "d_s", "origin"})
+    name = scene.string("name", default=path.stem if path else "scene")
+    scene.string("description", default="")
+    duration = scene.number("duration", positive=True)
+    d_s = scene.number("d_s", positive=True)
+    origin = scene.array("origin", (3,), default=[0.0, 0.0, 0.0])
+
+    integ = root.table("integration", required=False)
+    integ.check_keys({"method", "rtol", "atol", "max_step", "output_rate", "wall_timeout", "qp_solver"})
+    d = IntegrationSettings()
+    integration = IntegrationSettings(
+        method=integ.string("method", d.method, INTEGRATION_METHODS),
+        rtol=integ.number("rtol", d.rtol, positive=True),
+        atol=integ.number("atol", d.atol, positive=True),
+        max_step=integ.number("max_step", d.max_step, positive=True),
+        output_rate=integ.number("output_rate", d.output_rate, positive=True),
+        wall_timeout=integ.number("wall_timeout", d.wall_timeout, positive=True),
+        qp_solver=integ.string("qp_solver", d.qp_solver, ("exact", "osqp")),
+    )
+
+    phys = root.table("physics", required=False)
+    phys.check_keys({"timestep", "control_period", "margin"})
+    pd = PhysicsSettings()
+    timestep = phys.number("timestep", pd.timestep, positive=True)
+    control_period = phys.number("control_period", pd.control_period, positive=True)
+    _check_multiple(path, "physics.control_period", control_period / timestep, "physics.timestep divided into")
+    output_period = 1.0 / integration.output_rate
+    _check_multiple(path, "integration.output_rate", output_period / control_period,
+                    "the output period divided by physics.control_period")
+    margin_tab = phys.table("margin", required=False)
+    margin_tab.check_keys(set(BODY_TYPES) - {"none"})
+    margin = {k: margin_tab.number(k, nonneg=True) for k in margin_tab.data}
+    physics = PhysicsSettings(timestep=timestep, control_period=control_period, margin=margin)
+
+    leaders = root.table("leaders")
+    leaders.check_keys({"S", "x0"})
+    S = leaders.array("S", (None, None))
+    n = S.shape[0]
+    if S.shape != (n, n):
+        raise leaders.error("S", f"must be square, got {S.shape[0]}x{S.shape[1]}")
+    ok, why = spectrum_meets_assumption2(S)
+    if not ok:
+        raise leaders.error("S", f"violates Assumption 2 (non-positive real parts, simple imaginary eigenvalues): {why}")
+    leaders_x0 = leaders.array("x0", (None, n))
+    M = leaders_x0.shape[0]
+    if M < 1:
+        raise leaders.error("x0", "needs at least one leader")
+
+    followers = root.tables("followers")
+    N = len(followers)
+    fields: dict[str, list] = {k: [] for k in
+                               ("name", "A", "B", "Q", "U", "x0", "zeta0", "theta0", "rhohat0", "q", "alpha", "c",
+                                "a_amp", "a_rate", "ol_amp", "ol_rate")}
+    m = None
+    for k, f in enumerate(followers):
+        f.check_keys({"name", "A", "B", "Q", "U", "x0", "zeta0", "theta0", "rhohat0", "q", "alpha", "c",
+                      "attack_a", "attack_ol"})
+        fields["name"].append(f.string("name", default=str(k + 1)))
+        A = f.array("A", (n, n))
+        B = f.array("B", (n, None))
+        if m is None:
+            m = B.shape[1]
+        elif B.shape[1] != m:
+            raise f.error("B", f"all followers must have the same input dimension m = {m}, got {B.shape[1]}")
+        if not controllable(A, B):
+            raise f.error("B", "(A, B) is not controllable (Assumption 3)")
+        _, res = regulator_residual(A, B, S)
+        if res > REGULATOR_TOL * max(1.0, np.linalg.norm(S)):
+            raise f.error("B", f"regulator equation S = A + B Pi has no solution (residual {res:.3g})")
+        Q = f.array("Q", (n, n))
+        if not _is_symmetric_pd(Q):
+            raise f.error("Q", "must be symmetric positive definite")
+        U = f.array("U", (m, m))
+        if not _is_symmetric_pd(U):
+            raise f.error("U", "must be symmetric positive definite")
+        fields["A"].append(A)
+        fields["B"].append(B)
+        fields["Q"].append(Q)
+        fields["U"].append(U)
+        fields["x0"].append(f.array("x0", (n,)))
+        fields["zeta0"].append(f.array("zeta0", (n,), default=[0.0] * n))
+        fields["theta0"].append(f.number("theta0", 0.0))
+        fields["rhohat0"].append(f.number("rhohat0", 0.0))
+        fields["q"].append(f.number("q", positive=True))
+        fields["alpha"].append(f.number("alpha", positive=True))
+        fields["c"].append(f.number("c", positive=True))
+        for layer in ("a", "ol"):
+            key = f"attack_{layer}"
+            if f.has(key):
+                at = f.table(key)
+                at.check_keys({"kind", "amp", "rate"})
+                at.string("kind", "exponential", ATTACK_KINDS)
+                dim = m if layer == "a" else n  # gamma^a_i acts on u_i, gamma^ol_i on zeta_i
+                amp, rate = at.array("amp", (dim,)), at.array("rate", (dim,))
+            else:
+                amp, rate = np.zeros(m if layer == "a" else n), np.zeros(m if layer == "a" else n)
+            fields[f"{layer}_amp"].append(amp)
+            fields[f"{layer}_rate"].append(rate)
+
+    names = fields["name"]
+    if len(set(names)) != N:
+        raise SceneError(path, "followers.name", f"names must be unique, got {names}")
+
+    graph = root.table("graph")
+    graph.check_keys({"adjacency", "pinning"})
+    adjacency = graph.array("adjacency", (N, N))
+    pinning = graph.array("pinning", (N, M))
+    if np.any(adjacency < 0):
+        raise graph.error("adjacency", "weights a_ij must be non-negative")
+    if np.any(np.diag(adjacency) != 0):
+        raise graph.error("adjacency", "self-loops a_ii must be zero")
+    if np.any(pinning < 0):
+        raise graph.error("pinning", "weights g_ir must be non-negative")
+    reached = reachable_followers(adjacency, pinning)
+    if not reached.all():
+        bad = [names[i] for i in np.flatnonzero(~reached)]
+        raise graph.error("pinning", f"followers {bad} have no directed path from any leader (Assumption 1)")
+
+    ctrl = root.table("controller")
+    ctrl.check_keys({"c0", "delta"})
+    c0 = ctrl.number("c0", positive=True)
+    delta_raw = ctrl.raw("delta")
+    if isinstance(delta_raw, list):
+        delta = ctrl.array("delta", (N, N))
+        iu = np.triu_indices(N, 1)
+        if np.any(delta[iu] <= 0):
+            raise ctrl.error("delta", "delta_ij must be positive for every pair i < j")
+    else:
+        delta = np.full((N, N), ctrl.number("delta", positive=True))
+
+    att = root.table("attacks", required=False)
+    att.check_keys({"start", "exponent"})
+    attacks = AttackSet(
+        start=att.number("start", 0.0, nonneg=True),
+        exponent=att.string("exponent", "t", ATTACK_EXPONENTS),
+        a_amp=np.array(fields["a_amp"]),
+        a_rate=np.array(fields["a_rate"]),
+        ol_amp=np.array(fields["ol_amp"]),
+        ol_rate=np.array(fields["ol_rate"]),
+    )
+
+    x0 = np.array(fields["x0"])
+    for i in range(N):
+        for j in range(i + 1, N):
+            dist = float(np.linalg.norm(x0[i] - x0[j]))
+            if dist < d_s:
+                raise SceneError(path, f"followers[{j}].x0",
+                                 f"starts {dist:.3g} m from follower {names[i]}, closer than d_s = {d_s}")
+
+    return Scenario(
+        name=name, path=path, S=S, leaders_x0=leaders_x0, follower_names=tuple(names),
+        A=np.array(fields["A"]), B=np.array(fields["B"]), Q=np.array(fields["Q"]), U=np.array(fields["U"]),
+        x0=x0, zeta0=np.array(fields["zeta0"]), theta0=np.array(fields["theta0"]),
+        rhohat0=np.array(fields["rhohat0"]), q=np.array(fields["q"]), alpha=np.array(fields["alpha"]),
+        c=np.array(fields["c"]), delta=delta, c0=c0, adjacency=adjacency, pinning=pinning, attacks=attacks,
+        d_s=d_s, duration=duration, origin=origin, integration=integration, physics=physics,
+    )
+
+
+def _check_multiple(path: Path | None, field_name: str, ratio: float, what: str) -> None:
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, abs(ratio)) or round(ratio) < 1:
+        raise SceneError(path, field_name, f"{what} must give a positive whole number, got {ratio:.6g}")
