@@ -470,3 +470,45 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
 def _check_multiple(path: Path | None, field_name: str, ratio: float, what: str) -> None:
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, abs(ratio)) or round(ratio) < 1:
         raise SceneError(path, field_name, f"{what} must give a positive whole number, got {ratio:.6g}")
+
+
+# --------------------------------------------------------------------------------------------
+# The scenario inside trajectory.npz
+
+
+def scenario_arrays(sc: Scenario) -> dict[str, Any]:
+    """The scenario's numbers under the names of the output contract (trajectory.npz)."""
+    import json
+    from dataclasses import asdict
+
+    a = sc.attacks
+    return {
+        "A": sc.A, "B": sc.B, "S": sc.S, "adjacency": sc.adjacency, "pinning": sc.pinning, "Q": sc.Q, "U": sc.U,
+        "d_s": sc.d_s, "q": sc.q, "alpha": sc.alpha, "c": sc.c, "delta": sc.delta, "c0": sc.c0,
+        "attack_a_amp": a.a_amp, "attack_a_rate": a.a_rate, "attack_ol_amp": a.ol_amp, "attack_ol_rate": a.ol_rate,
+        "attack_start": a.start, "attack_exponent": a.exponent, "origin": sc.origin,
+        "follower_names": np.array(sc.follower_names), "scene_name": sc.name, "duration": sc.duration,
+        "integration_json": json.dumps(asdict(sc.integration)), "physics_json": json.dumps(asdict(sc.physics)),
+    }
+
+
+def scenario_from_arrays(arr: dict[str, np.ndarray]) -> Scenario:
+    """Rebuild the Scenario of a run from its trajectory.npz (initial states are the first samples)."""
+    import json
+
+    def f(k):
+        return float(np.asarray(arr[k]))
+
+    integ = json.loads(str(arr["integration_json"]))
+    phys = json.loads(str(arr["physics_json"]))
+    return Scenario(
+        name=str(arr["scene_name"]), path=None, S=arr["S"], leaders_x0=arr["leaders"][0],
+        follower_names=tuple(str(s) for s in arr["follower_names"]), A=arr["A"], B=arr["B"], Q=arr["Q"], U=arr["U"],
+        x0=arr["x"][0], zeta0=arr["zeta"][0], theta0=arr["theta"][0], rhohat0=arr["rhohat"][0], q=arr["q"],
+        alpha=arr["alpha"], c=arr["c"], delta=arr["delta"], c0=f("c0"), adjacency=arr["adjacency"],
+        pinning=arr["pinning"],
+        attacks=AttackSet(start=f("attack_start"), exponent=str(arr["attack_exponent"]), a_amp=arr["attack_a_amp"],
+                          a_rate=arr["attack_a_rate"], ol_amp=arr["attack_ol_amp"], ol_rate=arr["attack_ol_rate"]),
+        d_s=f("d_s"), duration=f("duration"), origin=arr["origin"], integration=IntegrationSettings(**integ),
+        physics=PhysicsSettings(**phys),
+    )

@@ -1,0 +1,173 @@
+"""Command line: ``saar-mj run | figures | bench | margin``.
+
+Exit status: 0 completed, 2 bad input (nothing written), 3 stopped by a numerical guard and
+130 interrupted (both with the outputs up to that time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import InputError, SaarError
+from .scenario import BODY_TYPES, PAPER_SCENE
+
+
+def _add_controller_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("controller (each switch is one ablation; all are recorded in summary.json)")
+    g.add_argument("--controller", choices=("saar", "standard"), default="saar",
+                   help="saar (default) or the paper's standard baseline: fixed-gain observer, no compensation, no CBF")
+    g.add_argument("--no-cbf", action="store_true", help="turn the CBF safety filter off")
+    g.add_argument("--observer", choices=("resilient", "fixed"), default=None,
+                   help="observer layer: resilient (adaptive gain, default for saar) or fixed (gain c0)")
+    g.add_argument("--no-compensation", action="store_true", help="turn the adaptive compensational signal off")
+
+
+def _options(args):
+    from .saar.reference import ControllerOptions
+
+    return ControllerOptions.from_flags(args.controller, args.no_cbf, args.observer, args.no_compensation)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="saar-mj", description=(
+        "Safety-aware and attack-resilient (SAAR) containment control of a heterogeneous swarm, "
+        "simulated on MuJoCo bodies."))
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run a scene headless and write summary.json and trajectory.npz",
+                         description="Run a scene (default: the paper's) and write DIR/summary.json and "
+                                     "DIR/trajectory.npz.")
+    run.add_argument("scene", nargs="?", default=str(PAPER_SCENE), help="scene file (TOML); default: scenes/paper.toml")
+    run.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scene>-<controller>-<body>)")
+    run.add_argument("--body", choices=BODY_TYPES, default="pointmass",
+                     help="follower bodies in MuJoCo (default pointmass); none keeps the reference layer alone")
+    run.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds (default: the scene's)")
+    run.add_argument("--qp", choices=("exact", "osqp"), default=None,
+                     help="CBF QP solver (default: the scene's integration.qp_solver)")
+    _add_controller_flags(run)
+    rec = run.add_argument_group("recorders")
+    rec.add_argument("--rrd", type=Path, default=None, help="write a rerun recording to FILE")
+    rec.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream the run to it")
+    rec.add_argument("--connect", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None, metavar="ADDR",
+                     help="stream to a running rerun viewer (default address rerun+http://127.0.0.1:9876/proxy)")
+    rec.add_argument("--video", type=Path, default=None, help="write an MP4 of the MuJoCo scene to FILE")
+    rec.add_argument("--fps", type=_positive_float, default=30.0, help="video frame rate (default 30)")
+    rec.add_argument("--resolution", default="640x480", help="video WIDTHxHEIGHT (default 640x480)")
+    run.add_argument("--quiet", action="store_true", help="no progress display and no summary print")
+
+    fig = sub.add_parser("figures", help="reproduce the paper's figures (and videos) from runs of the paper scene")
+    fig.add_argument("--out", type=Path, default=Path("figures"), help="output folder (default ./figures)")
+    fig.add_argument("--body", choices=("pointmass", "quadrotor"), default="pointmass")
+    fig.add_argument("--no-video", action="store_true", help="skip the MP4 of both runs")
+
+    bench = sub.add_parser("bench", help="wall time, real-time factor and convergence of the paper scene")
+    bench.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
+    bench.add_argument("--bodies", default="none,pointmass,quadrotor",
+                       help="comma-separated body types to time (default none,pointmass,quadrotor)")
+    bench.add_argument("--duration", type=_positive_float, default=None)
+
+    margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
+    margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
+    margin.add_argument("--body", choices=("pointmass", "quadrotor"), required=True)
+    return parser
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--resolution: expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise InputError(f"--resolution: width and height must be positive, got {text!r}")
+    return w, h
+
+
+def cmd_run(args) -> int:
+    from .runner import run_scene, resolve_scene
+
+    options = _options(args)
+    sc = resolve_scene(args.scene)
+    if args.qp:
+        from dataclasses import replace
+
+        sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
+    if args.video is not None:
+        _resolution(args.resolution)
+    out = args.out or Path("runs") / f"{sc.name}-{options.controller}-{args.body}"
+    result = run_scene(sc, options, body=args.body, duration=args.duration, out_dir=out,
+                       progress=False if args.quiet else None)
+    s = result.summary
+    if args.rrd or args.spawn or args.connect:
+        from .record.rerun_rec import record_rerun
+
+        record_rerun(result.trajectory, s, rrd_path=args.rrd, spawn=args.spawn, connect=args.connect)
+    if args.video is not None:
+        from .record.video import render_video
+
+        w, h = _resolution(args.resolution)
+        render_video(result.scenario, result.trajectory, args.video, body=args.body, fps=args.fps, width=w,
+                     height=h)
+    if not args.quiet:
+        keys = ("status", "controller", "body", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance",
+                "min_pair_distance_body", "contacts_pairs", "contacts_floor", "max_tracking_error",
+                "qp_infeasible", "wall_s", "real_time_factor")
+        print(json.dumps({k: s[k] for k in keys}, indent=1))
+        print(f"wrote {result.out_dir}/summary.json and trajectory.npz")
+    if s["status"] != "completed":
+        print(f"saar-mj: run stopped at t = {s['stopped_at']:.3f} s: {s['stop_reason']}", file=sys.stderr)
+    return result.exit_status
+
+
+def cmd_figures(args) -> int:
+    from .record.figures import make_figures
+
+    paths = make_figures(args.out, body=args.body, video=not args.no_video)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    run_bench(args.scene, bodies=[b for b in args.bodies.split(",") if b], duration=args.duration)
+    return 0
+
+
+def cmd_margin(args) -> int:
+    from .runner import resolve_scene
+    from .sim.margin import measure_margin
+
+    history = measure_margin(resolve_scene(args.scene), args.body)
+    print(json.dumps(history, indent=1, default=float))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handler = {"run": cmd_run, "figures": cmd_figures, "bench": cmd_bench, "margin": cmd_margin}[args.command]
+    try:
+        return handler(args)
+    except SaarError as err:
+        print(f"saar-mj: error: {err}", file=sys.stderr)
+        return err.exit_status
+    except KeyboardInterrupt:
+        print("saar-mj: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

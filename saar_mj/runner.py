@@ -1,0 +1,150 @@
+"""One run end to end: scene -> design -> SAAR reference -> bodies -> metrics -> outputs.
+
+``run_scene`` is what ``saar-mj run`` calls; it returns the summary and the trajectory (the
+contents of summary.json and trajectory.npz) and writes them when ``out_dir`` is given.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .design import Design, design
+from .errors import InputError
+from .metrics import containment_error, ec_norm, pair_distances, tail_max
+from .progress import Progress
+from .record.outputs import check_output_dir, write_outputs
+from .saar.reference import ControllerOptions, ReferenceRun, ReferenceSystem, integrate
+from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
+
+EXIT_STATUS = {"completed": 0, "non-finite": 3, "interrupted": 130}
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    options: ControllerOptions
+    body: str
+    design: Design
+    reference: ReferenceRun
+    bodies: Any | None  # saar_mj.sim.physics.BodyRun
+    summary: dict[str, Any]
+    trajectory: dict[str, Any]
+    out_dir: Path | None = None
+
+    @property
+    def exit_status(self) -> int:
+        return EXIT_STATUS[self.summary["status"]]
+
+
+def resolve_scene(scene: str | Path | Scenario | None) -> Scenario:
+    if isinstance(scene, Scenario):
+        return scene
+    return load_scene(PAPER_SCENE if scene is None else scene)
+
+
+def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOptions | None = None,
+              body: str = "pointmass", duration: float | None = None, out_dir: str | Path | None = None,
+              progress: bool | None = None) -> RunResult:
+    """Run one scenario; ``progress=None`` shows progress only on a terminal."""
+    options = options or ControllerOptions()
+    if body not in BODY_TYPES:
+        raise InputError(f"--body: must be one of {', '.join(BODY_TYPES)}; got {body!r}")
+    sc = resolve_scene(scene)
+    if duration is not None:
+        if not duration > 0 or not np.isfinite(duration):
+            raise InputError(f"--duration: must be a positive number of seconds, got {duration}")
+        sc = sc.with_(duration=float(duration))
+    if out_dir is not None:
+        check_output_dir(out_dir)
+
+    wall0 = time.perf_counter()
+    dz = design(sc)
+    d_s_reference = sc.d_s + sc.margin_for(body)
+    system = ReferenceSystem(sc, dz, options, d_s_reference)
+    output_period = 1.0 / sc.integration.output_rate
+    sample_period = output_period if body == "none" else sc.physics.control_period
+    decimate = int(round(output_period / sample_period))
+
+    bar = Progress("reference", sc.duration, enabled=progress)
+    ref = integrate(system, sc.duration, sample_period, progress=bar)
+    bar(ref.t[-1])
+    bar.close()
+
+    bodies = None
+    if body != "none":
+        from .sim.physics import simulate_bodies
+
+        bar = Progress(body, float(ref.t[-1]), enabled=progress)
+        bodies = simulate_bodies(sc, ref, body, progress=bar)
+        bar.close()
+    wall_s = time.perf_counter() - wall0
+
+    summary, trajectory = _assemble(sc, options, body, dz, ref, bodies, d_s_reference, decimate, wall_s)
+    result = RunResult(sc, options, body, dz, ref, bodies, summary, trajectory)
+    if out_dir is not None:
+        result.out_dir = write_outputs(out_dir, summary, trajectory)
+    return result
+
+
+def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, ref: ReferenceRun, bodies: Any,
+              d_s_reference: float, decimate: int, wall_s: float) -> tuple[dict, dict]:
+    status, stopped_at, reason = ref.status, ref.stopped_at, ref.stop_reason
+    n_kept = len(ref.t)
+    if bodies is not None and bodies.status != "completed" and status == "completed":
+        status, reason = bodies.status, "interrupted by the user"
+    if bodies is not None:
+        n_kept = min(n_kept, len(bodies.body_pos))
+        if status != "completed" and stopped_at is None:
+            stopped_at = float(ref.t[n_kept - 1])
+    idx = np.arange(0, n_kept, decimate)
+
+    e_c = containment_error(ref.x[:n_kept], ref.leaders[:n_kept], dz.W)
+    ec_n = ec_norm(e_c)
+    d_pairs = pair_distances(ref.x[:n_kept])
+    t = ref.t[:n_kept]
+
+    traj: dict[str, Any] = {
+        "t": t[idx], "x": ref.x[idx], "leaders": ref.leaders[idx], "zeta": ref.zeta[idx], "theta": ref.theta[idx],
+        "rhohat": ref.rhohat[idx], "u": ref.u[idx], "ubar": ref.ubar[idx], "e_c": e_c[idx],
+        "gammahat": ref.gammahat[idx], "gamma_a": ref.gamma_a[idx], "gamma_ol": ref.gamma_ol[idx],
+        "cbf_active": ref.cbf_active[idx], "v": ref.v[idx], "qp_infeasible_samples": ref.infeasible[idx],
+        "d_s_reference": d_s_reference, **scenario_arrays(sc),
+    }
+    summary: dict[str, Any] = {
+        "scene": sc.name, "controller": options.controller, "body": body, "duration_s": sc.duration,
+        "wall_s": wall_s, "real_time_factor": float(t[-1]) / wall_s if wall_s > 0 else None,
+        "ec_norm_final": float(ec_n[-1]), "ec_norm_tail_max": tail_max(ec_n, t),
+        "min_pair_distance": float(d_pairs.min()) if d_pairs.size else None,
+        "min_pair_distance_body": None, "contacts_pairs": None, "contacts_floor": None,
+        "max_tracking_error": None, "d_s": sc.d_s, "d_s_reference": d_s_reference, "cbf": options.cbf,
+        "observer": options.observer, "compensation": options.compensation, "status": status,
+        "stopped_at": stopped_at, "qp_infeasible": int(ref.infeasible[:n_kept].astype(bool).sum()),
+        "stop_reason": reason, "simulated_s": float(t[-1]), "tail_start_s": 0.75 * float(t[-1]),
+        "qp_solver": sc.integration.qp_solver, "integrator": {
+            "method": sc.integration.method, "rtol": sc.integration.rtol, "atol": sc.integration.atol,
+            "max_step": sc.integration.max_step, "steps": ref.n_steps, "rhs_evaluations": ref.n_rhs,
+            "wall_s": ref.wall_s},
+        "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
+        "max_rhohat": float(ref.rhohat[:n_kept].max()), "max_input_norm": float(
+            np.linalg.norm(ref.u[:n_kept], axis=-1).max()),
+        "scene_path": str(sc.path) if sc.path else None, "saar_mj_version": __version__,
+    }
+    if bodies is not None:
+        traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
+                    tracking_error=bodies.tracking_error[idx])
+        for key in ("contacts_pair_steps", "contacts_floor_steps"):
+            if hasattr(bodies, key):
+                traj[key] = getattr(bodies, key)[idx]
+        summary.update(
+            min_pair_distance_body=float(bodies.min_pair_distance_body), contacts_pairs=int(bodies.contacts_pairs),
+            contacts_floor=int(bodies.contacts_floor), max_tracking_error=float(bodies.max_tracking_error),
+            max_tilt_deg=float(bodies.max_tilt_deg), saturated_s=float(bodies.saturated_s),
+            physics_timestep=sc.physics.timestep, control_period=sc.physics.control_period,
+            physics_wall_s=float(bodies.physics_wall_s))
+    return summary, traj
