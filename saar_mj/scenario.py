@@ -486,14 +486,15 @@ def scenario_arrays(sc: Scenario) -> dict[str, Any]:
         "A": sc.A, "B": sc.B, "S": sc.S, "adjacency": sc.adjacency, "pinning": sc.pinning, "Q": sc.Q, "U": sc.U,
         "d_s": sc.d_s, "q": sc.q, "alpha": sc.alpha, "c": sc.c, "delta": sc.delta, "c0": sc.c0,
         "attack_a_amp": a.a_amp, "attack_a_rate": a.a_rate, "attack_ol_amp": a.ol_amp, "attack_ol_rate": a.ol_rate,
-        "attack_start": a.start, "attack_exponent": a.exponent, "origin": sc.origin,
+        "attack_start": a.start, "attack_exponent": a.exponent, "origin": sc.origin, "leaders_x0": sc.leaders_x0,
         "follower_names": np.array(sc.follower_names), "scene_name": sc.name, "duration": sc.duration,
         "integration_json": json.dumps(asdict(sc.integration)), "physics_json": json.dumps(asdict(sc.physics)),
     }
 
 
 def scenario_from_arrays(arr: dict[str, np.ndarray]) -> Scenario:
-    """Rebuild the Scenario of a run from its trajectory.npz (initial states are the first samples)."""
+    """Rebuild the Scenario of a run from its trajectory.npz (follower initial states are the first
+    samples; the leaders' initial states are stored exactly in ``leaders_x0``)."""
     import json
 
     def f(k):
@@ -502,7 +503,7 @@ def scenario_from_arrays(arr: dict[str, np.ndarray]) -> Scenario:
     integ = json.loads(str(arr["integration_json"]))
     phys = json.loads(str(arr["physics_json"]))
     return Scenario(
-        name=str(arr["scene_name"]), path=None, S=arr["S"], leaders_x0=arr["leaders"][0],
+        name=str(arr["scene_name"]), path=None, S=arr["S"], leaders_x0=arr["leaders_x0"],
         follower_names=tuple(str(s) for s in arr["follower_names"]), A=arr["A"], B=arr["B"], Q=arr["Q"], U=arr["U"],
         x0=arr["x"][0], zeta0=arr["zeta"][0], theta0=arr["theta"][0], rhohat0=arr["rhohat"][0], q=arr["q"],
         alpha=arr["alpha"], c=arr["c"], delta=arr["delta"], c0=f("c0"), adjacency=arr["adjacency"],

@@ -27,10 +27,14 @@ class Attacks:
     def active(self, t: float) -> bool:
         return t >= self.spec.start
 
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(gamma^a [N, m], gamma^ol [N, n]) at time t."""
+    def __call__(self, t: float, on: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(gamma^a [N, m], gamma^ol [N, n]) at time t.
+
+        ``on`` overrides the switch (``t >= start``): an integrator segment that ends at the onset
+        evaluates its last collocation point with the attacks still off.
+        """
         s = self.spec
-        if t < s.start:
+        if not (t >= s.start if on is None else on):
             return np.zeros_like(s.a_amp), np.zeros_like(s.ol_amp)
         tau = t - self.offset
         return s.a_amp * safe_exp(s.a_rate * tau), s.ol_amp * safe_exp(s.ol_rate * tau)

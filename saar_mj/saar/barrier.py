@@ -33,6 +33,10 @@ SLACK_WEIGHT = 1e4  # weight w of the infeasibility slack (cost w s^2)
 FEAS_TOL = 1e-10  # relative tolerance on constraint satisfaction
 
 
+class QPFailure(ArithmeticError):
+    """A CBF QP could not be solved (non-finite data or a solver failure)."""
+
+
 class Constraints(NamedTuple):
     """Linear constraints ``G u <= h`` on one agent's input (G [k, m], h [k])."""
 
@@ -121,7 +125,7 @@ def project_exact(ubar: np.ndarray, G: np.ndarray, h: np.ndarray) -> Projection:
     f = np.concatenate([viol, [0.0]])
     sol = _ldp(E, f)
     if sol is None:  # cannot happen: the relaxation is always feasible
-        raise RuntimeError("slack relaxation of the CBF QP reported infeasible")
+        raise QPFailure("the slack relaxation of a CBF QP could not be solved")
     z, mu = sol
     return Projection(ubar + z[:m], 2.0 * mu[:k], True, float(z[m] / sw))
 
@@ -139,7 +143,7 @@ class OsqpProjector:
         import osqp
 
         self.k, self.m = k, m
-        settings = dict(eps_abs=eps, eps_rel=eps, polish=True, polish_refine_iter=10, verbose=False,
+        settings = dict(eps_abs=eps, eps_rel=eps, polishing=True, polish_refine_iter=10, verbose=False,
                         max_iter=100000)
         self._hard_pattern = sp.csc_matrix(np.ones((k, m)))
         self.hard = osqp.OSQP()
@@ -160,20 +164,20 @@ class OsqpProjector:
         if np.all(_violation(G, h, ubar) <= FEAS_TOL):  # nothing to filter (and OSQP stays quiet)
             return Projection(ubar.copy(), np.zeros(k), False, 0.0)
         self.hard.update(q=-2.0 * ubar, Ax=_csc_values(G, self._hard_pattern), u=h)
-        res = self.hard.solve()
+        res = self.hard.solve(raise_error=False)
         status = str(res.info.status).lower()
         if "infeasible" not in status:
             if "solved" not in status:
-                raise RuntimeError(f"OSQP failed on a CBF QP: {res.info.status}")
+                raise QPFailure(f"OSQP failed on a CBF QP: {res.info.status}")
             return Projection(res.x.copy(), np.maximum(res.y, 0.0), False, 0.0)
         soft = np.zeros((k + 1, m + 1))
         soft[:k, :m] = G
         soft[:k, m] = -1.0
         soft[k, m] = 1.0
         self.soft.update(q=np.r_[-2.0 * ubar, 0.0], Ax=_csc_values(soft, self._soft_pattern), u=np.r_[h, np.inf])
-        res = self.soft.solve()
+        res = self.soft.solve(raise_error=False)
         if "solved" not in str(res.info.status).lower():
-            raise RuntimeError(f"OSQP failed on a relaxed CBF QP: {res.info.status}")
+            raise QPFailure(f"OSQP failed on a relaxed CBF QP: {res.info.status}")
         return Projection(res.x[:m].copy(), np.maximum(res.y[:k], 0.0), True, max(float(res.x[m]), 0.0))
 
 
@@ -203,6 +207,8 @@ class SafetyFilter:
     def __call__(self, x: np.ndarray, ubar: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         A, B = self.A, self.B
         N = x.shape[0]
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ubar))):
+            raise QPFailure("the CBF QP received a non-finite state or input")
         Ax = np.einsum("nij,nj->ni", A, x)
         u = ubar.copy()
         xdot = Ax + np.einsum("nij,nj->ni", B, u)

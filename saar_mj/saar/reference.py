@@ -26,7 +26,7 @@ from ..design import Design
 from ..errors import InputError
 from ..scenario import Scenario
 from .attacks import EXP_CAP, Attacks
-from .barrier import SafetyFilter
+from .barrier import QPFailure, SafetyFilter
 from .compensator import compensation
 from .observer import containment_information, observer_rates
 
@@ -106,6 +106,7 @@ class ReferenceSystem:
         self.filter = SafetyFilter(sc.A, sc.B, self.d_s_reference, sc.delta, sc.integration.qp_solver) \
             if options.cbf else None
         self.n_rhs = 0
+        self.attacks_on: bool | None = None  # set per integration segment; None: t >= start
 
     # state packing ------------------------------------------------------------------------
     def pack(self, x, zeta, theta, rhohat) -> np.ndarray:
@@ -122,11 +123,11 @@ class ReferenceSystem:
         return self.pack(sc.x0, sc.zeta0, sc.theta0, sc.rhohat0)
 
     # closed loop --------------------------------------------------------------------------
-    def signals(self, t: float, y: np.ndarray) -> Signals:
+    def signals(self, t: float, y: np.ndarray, attacks_on: bool | None = None) -> Signals:
         sc, dz, opt = self.sc, self.dz, self.options
         x, zeta, theta, rhohat = self.unpack(y)
         leaders = self.leaders(t)
-        gamma_a, gamma_ol = self.attacks(t)
+        gamma_a, gamma_ol = self.attacks(t, attacks_on)
         xi = containment_information(zeta, leaders, sc.adjacency, sc.pinning)
         dzeta, dtheta = observer_rates(zeta, theta, xi, sc.S, sc.q, gamma_ol, opt.observer == "resilient", sc.c0)
         u_c = np.einsum("nij,nj->ni", dz.K, x) + np.einsum("nij,nj->ni", dz.H, zeta)
@@ -145,7 +146,7 @@ class ReferenceSystem:
 
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         self.n_rhs += 1
-        s = self.signals(t, y)
+        s = self.signals(t, y, self.attacks_on)
         return np.concatenate([s.dx.ravel(), s.dzeta.ravel(), s.dtheta, s.drhohat])
 
 
@@ -245,16 +246,20 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     t_breaks = [0.0] + system.attacks.switch_times(0.0, duration) + [duration]
     try:
         for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
+            system.attacks_on = system.attacks.active(t_a)
             solver = solver_cls(system.rhs, t_a, y, t_b, rtol=rtol, atol=atol, max_step=max_step)
             while solver.status == "running":
-                msg = solver.step()
+                try:
+                    msg = solver.step()
+                except QPFailure as exc:
+                    raise _Stop(solver.t, str(exc)) from None
                 n_steps += 1
                 if solver.status == "failed":
                     raise _Stop(solver.t, f"the {method} solver failed: {msg}")
                 bad = healthy(solver.y)
                 if bad:
                     raise _Stop(solver.t, bad)
-                if solver.step_size is not None and solver.step_size < min_step and solver.t < t_b:
+                if solver.step_size is not None and solver.step_size < min_step and t_b - solver.t > 1e-6:
                     raise _Stop(solver.t, f"the step size collapsed to {solver.step_size:.3g} s")
                 if time.perf_counter() - wall0 > wall_timeout:
                     raise _Stop(solver.t, f"the wall-time limit of {wall_timeout:g} s was reached")
@@ -262,7 +267,10 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
                     dense = solver.dense_output()
                     while k_next < n_samples and t_samples[k_next] <= solver.t + 1e-12:
                         tk = t_samples[k_next]
-                        record(k_next, solver.y if abs(tk - solver.t) <= 1e-12 else dense(tk))
+                        try:
+                            record(k_next, solver.y if abs(tk - solver.t) <= 1e-12 else dense(tk))
+                        except QPFailure as exc:
+                            raise _Stop(tk, str(exc)) from None
                         k_next += 1
                     if progress is not None:
                         progress(solver.t)
@@ -271,6 +279,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
         status, stopped_at, reason = "non-finite", float(stop.t), stop.reason
     except KeyboardInterrupt:
         status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
+    system.attacks_on = None
     kept = k_next
     return ReferenceRun(t=t_samples[:kept].copy(), **{k: v[:kept].copy() for k, v in out.items()}, status=status,
                         stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,

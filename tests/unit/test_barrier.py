@@ -1,0 +1,146 @@
+"""The CBF QP against an independent KKT enumeration, OSQP, and the paper's backward order."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from saar_mj.saar.barrier import SafetyFilter, OsqpProjector, pair_constraints, project_exact, safety_filter
+
+
+def kkt_bruteforce(ubar, G, h, tol=1e-9):
+    """min ||u - ubar||^2 s.t. G u <= h by enumerating active sets (independent oracle)."""
+    k, m = G.shape
+    best = None
+    for size in range(0, min(k, m) + 1):
+        for act in itertools.combinations(range(k), size):
+            act = list(act)
+            if size:
+                Ga = G[act]
+                if np.linalg.matrix_rank(Ga) < size:
+                    continue
+                # u = ubar - Ga^T lam/2 with Ga u = h_a
+                lam = 2 * np.linalg.solve(Ga @ Ga.T, Ga @ ubar - h[act])
+                u = ubar - Ga.T @ lam / 2
+                if np.any(lam < -tol):
+                    continue
+            else:
+                u = ubar.copy()
+            if np.all(G @ u - h <= tol * (1 + np.abs(h))):
+                cost = np.sum((u - ubar) ** 2)
+                if best is None or cost < best[1] - 1e-12:
+                    best = (u, cost)
+    return None if best is None else best[0]
+
+
+def random_case(rng, k, m=3):
+    return rng.normal(size=m) * 3, rng.normal(size=(k, m)), rng.normal(size=k)
+
+
+@pytest.mark.parametrize("seed", range(200))
+def test_exact_matches_kkt_and_osqp(seed):
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(1, 6))
+    ubar, G, h = random_case(rng, k)
+    oracle = kkt_bruteforce(ubar, G, h)
+    got = project_exact(ubar, G, h)
+    osqp = OsqpProjector(k, 3)(ubar, G, h)
+    assert got.infeasible == (oracle is None) == osqp.infeasible
+    np.testing.assert_allclose(got.u, osqp.u, atol=1e-6)
+    if oracle is not None:
+        np.testing.assert_allclose(got.u, oracle, atol=1e-6)
+        assert np.all(G @ got.u - h <= 1e-8)
+        assert np.all(got.lam >= 0)
+        # complementary slackness: inactive constraints carry no multiplier
+        assert np.all(got.lam[G @ got.u - h < -1e-6] == 0)
+
+
+def test_feasible_nominal_is_returned_unchanged():
+    ubar = np.array([1.0, 2.0, 3.0])
+    G = np.array([[1.0, 0.0, 0.0]])
+    res = project_exact(ubar, G, np.array([5.0]))
+    assert np.array_equal(res.u, ubar) and not res.lam.any()
+
+
+def test_parallel_and_duplicate_constraints():
+    ubar = np.array([2.0, 0.0, 0.0])
+    g = np.array([1.0, 0.0, 0.0])
+    for G, h in [(np.stack([g, g]), np.array([1.0, 1.0])),  # duplicate
+                 (np.stack([g, 2 * g]), np.array([1.0, 3.0])),  # parallel, second one looser
+                 (np.stack([g, g, g]), np.array([1.0, 0.5, 0.8]))]:  # parallel, several levels
+        for solve in (project_exact, OsqpProjector(len(h), 3)):
+            res = solve(ubar, G, h)
+            assert not res.infeasible
+            np.testing.assert_allclose(res.u, kkt_bruteforce(ubar, G, h), atol=1e-6)
+            assert np.all(G @ res.u - h <= 1e-8)
+
+
+def test_infeasible_set_uses_counted_slack():
+    g = np.array([1.0, 0.0, 0.0])
+    G = np.stack([g, -g])
+    h = np.array([-1.0, -1.0])  # x <= -1 and x >= 1
+    ubar = np.array([0.3, 1.0, -2.0])
+    assert kkt_bruteforce(ubar, G, h) is None
+    a = project_exact(ubar, G, h)
+    b = OsqpProjector(2, 3)(ubar, G, h)
+    assert a.infeasible and b.infeasible and a.slack > 0.9
+    np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+    np.testing.assert_allclose(a.u[1:], ubar[1:], atol=1e-9)  # untouched directions stay as they were
+
+
+def test_pair_constraint_is_the_cbf_condition():
+    rng = np.random.default_rng(3)
+    N, n = 3, 3
+    A = rng.normal(size=(N, n, n))
+    B = rng.normal(size=(N, n, n))
+    x = rng.normal(size=(N, n))
+    u = rng.normal(size=(N, n))
+    Ax = np.einsum("nij,nj->ni", A, x)
+    xdot = Ax + np.einsum("nij,nj->ni", B, u)
+    d_s, delta = 0.3, np.full(N, 2.0)
+    con = pair_constraints(0, np.array([1, 2]), x, Ax, B, xdot[[1, 2]], d_s, delta)
+    for row, j in enumerate((1, 2)):
+        d = x[0] - x[j]
+        hdot = -2 * d @ (xdot[0] - xdot[j])
+        h = d_s ** 2 - d @ d
+        # G u <= h_rhs  <=>  dh/dt <= -delta h
+        assert (con.G[row] @ u[0] - con.h[row]) == pytest.approx(hdot + delta[j] * h)
+
+
+def crossing_swarm(N=5, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(N, 3)) * 0.4
+    ubar = -3 * x + rng.normal(size=(N, 3))  # everyone heads for the origin
+    A = np.stack([-np.eye(3) * (1 + 0.1 * i) for i in range(N)])
+    B = np.stack([np.eye(3)] * N)
+    return x, ubar, A, B
+
+
+def test_backward_order_is_the_papers():
+    x, ubar, A, B = crossing_swarm()
+    N = len(x)
+    d_s, delta = 0.5, 3.0
+    u, active, _ = safety_filter(x, ubar, A, B, d_s, delta)
+    assert np.array_equal(u[-1], ubar[-1])  # u_N = ubar_N
+    assert active.any()
+    assert not np.tril(active).any()  # agent i only carries pairs (i, j) with j > i
+    # Each agent solves its own QP against the already filtered higher-index inputs.
+    Ax = np.einsum("nij,nj->ni", A, x)
+    for i in range(N - 2, -1, -1):
+        js = np.arange(i + 1, N)
+        xdot = Ax[js] + np.einsum("nij,nj->ni", B[js], u[js])
+        con = pair_constraints(i, js, x, Ax, B, xdot, d_s, np.full(N, delta))
+        np.testing.assert_allclose(u[i], project_exact(ubar[i], con.G, con.h).u, atol=1e-12)
+    # Changing agent 1's nominal input leaves every higher-index agent alone.
+    ubar2 = ubar.copy()
+    ubar2[0] += 10.0
+    u2, _, _ = safety_filter(x, ubar2, A, B, d_s, delta)
+    np.testing.assert_array_equal(u2[1:], u[1:])
+
+
+def test_filter_solvers_agree():
+    x, ubar, A, B = crossing_swarm(6, seed=4)
+    ue, ae, _ = SafetyFilter(A, B, 0.5, 3.0, "exact")(x, ubar)
+    uo, ao, _ = SafetyFilter(A, B, 0.5, 3.0, "osqp")(x, ubar)
+    np.testing.assert_allclose(ue, uo, atol=1e-6)
+    assert np.array_equal(ae, ao)
