@@ -28,3 +28,22 @@ def containment_weights(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarra
     """
     Phi_sum = phi(adjacency, pinning).sum(axis=0)  # = L + G
     return np.linalg.solve(Phi_sum, pinning)
+
+
+class GraphSchedule:
+    """The digraph over time: the nominal (a_ij, g_ir) with the scene's lost links removed."""
+
+    def __init__(self, adjacency: np.ndarray, pinning: np.ndarray, losses=()):
+        self.adjacency, self.pinning, self.losses = adjacency, pinning, tuple(losses)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        adjacency, pinning = self.adjacency, self.pinning
+        down = [loss for loss in self.losses if loss.start <= t < loss.end]
+        if down:
+            adjacency, pinning = adjacency.copy(), pinning.copy()
+            for loss in down:
+                (pinning if loss.from_leader else adjacency)[loss.receiver, loss.sender] = 0.0
+        return adjacency, pinning
+
+    def switch_times(self, t0: float, t1: float) -> list[float]:
+        return sorted({float(s) for loss in self.losses for s in (loss.start, loss.end) if t0 < s < t1})

@@ -30,7 +30,7 @@ PAPER_SCENE = SCENES_DIR / "paper.toml"
 BODY_TYPES = ("none", "pointmass", "quadrotor")
 INTEGRATION_METHODS = ("Radau", "BDF", "LSODA")
 ATTACK_EXPONENTS = ("t", "t-start")
-ATTACK_KINDS = ("exponential",)
+ATTACK_KINDS = ("exponential", "constant", "sinusoid", "ramp")
 
 # Tolerances of the structural checks (relative to the size of the matrices involved).
 REGULATOR_TOL = 1e-9
@@ -40,10 +40,13 @@ IMAG_AXIS_TOL = 1e-9
 
 @dataclass(frozen=True)
 class AttackSet:
-    """Exponential FDI attacks ``gamma_k(t) = amp_k * exp(rate_k * tau)`` for ``t >= start``.
+    """FDI attacks on the control-input layer (``a``, [N, m]) and the observer layer (``ol``, [N, n]).
 
-    ``tau`` is ``t`` (``exponent = "t"``, the paper's literal form) or ``t - start``.
-    Arrays are [N, n]: one amplitude and one growth rate per follower and component.
+    The paper's family is ``kind = "exponential"``: ``amp * exp(rate * tau)`` with ``tau`` equal to
+    ``t`` (``exponent = "t"``, the paper's literal form) or ``t - start``.  Kinds beyond the paper,
+    per follower and layer: ``constant`` (``amp``), ``sinusoid`` (``amp * sin(omega (t - start) +
+    phase)``) and ``ramp`` (``amp + rate (t - start)``).  Every attack is zero before its onset;
+    ``a_start``/``ol_start`` [N] hold each follower's onset (default: the global ``start``).
     """
 
     start: float
@@ -52,6 +55,45 @@ class AttackSet:
     a_rate: np.ndarray
     ol_amp: np.ndarray  # observer layer gamma^ol_i
     ol_rate: np.ndarray
+    a_kind: np.ndarray | None = None  # [N] index into ATTACK_KINDS (None: all exponential)
+    ol_kind: np.ndarray | None = None
+    a_omega: np.ndarray | None = None  # [N, m] rad/s (sinusoid)
+    a_phase: np.ndarray | None = None
+    ol_omega: np.ndarray | None = None
+    ol_phase: np.ndarray | None = None
+    a_start: np.ndarray | None = None  # [N] s
+    ol_start: np.ndarray | None = None
+
+    def layer(self, name: str) -> dict[str, np.ndarray]:
+        """Arrays of one layer ("a" or "ol") with every optional field filled in."""
+        amp = getattr(self, f"{name}_amp")
+        N = amp.shape[0]
+
+        def get(key, default):
+            value = getattr(self, f"{name}_{key}")
+            return default if value is None else value
+
+        return {"amp": amp, "rate": getattr(self, f"{name}_rate"), "kind": get("kind", np.zeros(N, int)),
+                "omega": get("omega", np.zeros_like(amp)), "phase": get("phase", np.zeros_like(amp)),
+                "start": get("start", np.full(N, self.start))}
+
+    @property
+    def paper_family(self) -> bool:
+        """True when every attack is the paper's exponential with the global onset."""
+        return all(not np.any(self.layer(k)["kind"]) and np.all(self.layer(k)["start"] == self.start)
+                   for k in ("a", "ol"))
+
+
+@dataclass(frozen=True)
+class LinkLoss:
+    """A communication link that is down on [start, end): follower ``receiver`` stops hearing
+    follower ``sender`` (a_ij = 0) or, with ``from_leader``, leader ``sender`` (g_ir = 0)."""
+
+    receiver: int  # 0-based follower index
+    sender: int  # 0-based follower or leader index
+    from_leader: bool
+    start: float
+    end: float
 
 
 @dataclass(frozen=True)
@@ -98,6 +140,7 @@ class Scenario:
     c: np.ndarray  # [N]   boundary-layer decay c_i
     delta: np.ndarray  # [N, N] CBF class-K gains delta_ij
     c0: float  # fixed observer gain of the standard controller
+    layer_floor: float  # floor on the compensator's boundary layer exp(-c_i t^2); 0 = the paper
     adjacency: np.ndarray  # [N, N] a_ij: follower i receives from follower j
     pinning: np.ndarray  # [N, M] g_ir: follower i receives from leader r
     attacks: AttackSet
@@ -106,6 +149,7 @@ class Scenario:
     origin: np.ndarray  # [3] world position of the state origin, m
     integration: IntegrationSettings
     physics: PhysicsSettings
+    link_loss: tuple[LinkLoss, ...] = ()
 
     @property
     def N(self) -> int:
@@ -360,8 +404,9 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     N = len(followers)
     fields: dict[str, list] = {k: [] for k in
                                ("name", "A", "B", "Q", "U", "x0", "zeta0", "theta0", "rhohat0", "q", "alpha", "c",
-                                "a_amp", "a_rate", "ol_amp", "ol_rate")}
+                                )}
     m = None
+    attack_entries: dict[str, list[dict]] = {"a": [], "ol": []}
     for k, f in enumerate(followers):
         f.check_keys({"name", "A", "B", "Q", "U", "x0", "zeta0", "theta0", "rhohat0", "q", "alpha", "c",
                       "attack_a", "attack_ol"})
@@ -396,23 +441,29 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
         fields["c"].append(f.number("c", positive=True))
         for layer in ("a", "ol"):
             key = f"attack_{layer}"
+            dim = m if layer == "a" else n  # gamma^a_i acts on u_i, gamma^ol_i on zeta_i
+            zeros = [0.0] * dim
             if f.has(key):
                 at = f.table(key)
-                at.check_keys({"kind", "amp", "rate"})
-                at.string("kind", "exponential", ATTACK_KINDS)
-                dim = m if layer == "a" else n  # gamma^a_i acts on u_i, gamma^ol_i on zeta_i
-                amp, rate = at.array("amp", (dim,)), at.array("rate", (dim,))
+                at.check_keys({"kind", "amp", "rate", "omega", "phase", "start"})
+                kind = at.string("kind", "exponential", ATTACK_KINDS)
+                needs_rate = kind in ("exponential", "ramp")
+                entry = {"kind": ATTACK_KINDS.index(kind), "amp": at.array("amp", (dim,)),
+                         "rate": at.array("rate", (dim,)) if needs_rate else at.array("rate", (dim,), zeros),
+                         "omega": at.array("omega", (dim,)) if kind == "sinusoid" else at.array("omega", (dim,), zeros),
+                         "phase": at.array("phase", (dim,), zeros),
+                         "start": at.number("start", None, nonneg=True) if at.has("start") else None}
             else:
-                amp, rate = np.zeros(m if layer == "a" else n), np.zeros(m if layer == "a" else n)
-            fields[f"{layer}_amp"].append(amp)
-            fields[f"{layer}_rate"].append(rate)
+                entry = {"kind": 0, "amp": np.zeros(dim), "rate": np.zeros(dim), "omega": np.zeros(dim),
+                         "phase": np.zeros(dim), "start": None}
+            attack_entries[layer].append(entry)
 
     names = fields["name"]
     if len(set(names)) != N:
         raise SceneError(path, "followers.name", f"names must be unique, got {names}")
 
     graph = root.table("graph")
-    graph.check_keys({"adjacency", "pinning"})
+    graph.check_keys({"adjacency", "pinning", "link_loss"})
     adjacency = graph.array("adjacency", (N, N))
     pinning = graph.array("pinning", (N, M))
     if np.any(adjacency < 0):
@@ -426,9 +477,39 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
         bad = [names[i] for i in np.flatnonzero(~reached)]
         raise graph.error("pinning", f"followers {bad} have no directed path from any leader (Assumption 1)")
 
+    link_loss = []
+    if graph.has("link_loss"):
+        for lt in graph.tables("link_loss"):
+            lt.check_keys({"receiver", "sender", "leader", "start", "end"})
+            receiver = lt.string("receiver")
+            if receiver not in names:
+                raise lt.error("receiver", f"no follower named {receiver!r}; followers: {names}")
+            if lt.has("leader") == lt.has("sender"):
+                raise lt.error("sender", "give exactly one of sender (a follower name) or leader (1..M)")
+            i = names.index(receiver)
+            if lt.has("sender"):
+                sender = lt.string("sender")
+                if sender not in names:
+                    raise lt.error("sender", f"no follower named {sender!r}; followers: {names}")
+                j, from_leader = names.index(sender), False
+                if adjacency[i, j] == 0:
+                    raise lt.error("sender", f"there is no link from follower {sender} to follower {receiver}")
+            else:
+                r = lt.number("leader")
+                if r != int(r) or not 1 <= r <= M:
+                    raise lt.error("leader", f"must be a leader number 1..{M}, got {r}")
+                j, from_leader = int(r) - 1, True
+                if pinning[i, j] == 0:
+                    raise lt.error("leader", f"there is no link from leader {j + 1} to follower {receiver}")
+            start, end = lt.number("start", nonneg=True), lt.number("end", positive=True)
+            if end <= start:
+                raise lt.error("end", f"must be later than start = {start}")
+            link_loss.append(LinkLoss(i, j, from_leader, start, end))
+
     ctrl = root.table("controller")
-    ctrl.check_keys({"c0", "delta"})
+    ctrl.check_keys({"c0", "delta", "layer_floor"})
     c0 = ctrl.number("c0", positive=True)
+    layer_floor = ctrl.number("layer_floor", 0.0, nonneg=True)
     delta_raw = ctrl.raw("delta")
     if isinstance(delta_raw, list):
         delta = ctrl.array("delta", (N, N))
@@ -440,14 +521,13 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
 
     att = root.table("attacks", required=False)
     att.check_keys({"start", "exponent"})
-    attacks = AttackSet(
-        start=att.number("start", 0.0, nonneg=True),
-        exponent=att.string("exponent", "t", ATTACK_EXPONENTS),
-        a_amp=np.array(fields["a_amp"]),
-        a_rate=np.array(fields["a_rate"]),
-        ol_amp=np.array(fields["ol_amp"]),
-        ol_rate=np.array(fields["ol_rate"]),
-    )
+    start = att.number("start", 0.0, nonneg=True)
+    layers = {}
+    for layer, entries in attack_entries.items():
+        layers.update({f"{layer}_{k}": np.array([e[k] for e in entries]) for k in ("amp", "rate", "omega", "phase")})
+        layers[f"{layer}_kind"] = np.array([e["kind"] for e in entries], dtype=int)
+        layers[f"{layer}_start"] = np.array([start if e["start"] is None else e["start"] for e in entries])
+    attacks = AttackSet(start=start, exponent=att.string("exponent", "t", ATTACK_EXPONENTS), **layers)
 
     x0 = np.array(fields["x0"])
     for i in range(N):
@@ -462,8 +542,9 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
         A=np.array(fields["A"]), B=np.array(fields["B"]), Q=np.array(fields["Q"]), U=np.array(fields["U"]),
         x0=x0, zeta0=np.array(fields["zeta0"]), theta0=np.array(fields["theta0"]),
         rhohat0=np.array(fields["rhohat0"]), q=np.array(fields["q"]), alpha=np.array(fields["alpha"]),
-        c=np.array(fields["c"]), delta=delta, c0=c0, adjacency=adjacency, pinning=pinning, attacks=attacks,
-        d_s=d_s, duration=duration, origin=origin, integration=integration, physics=physics,
+        c=np.array(fields["c"]), delta=delta, c0=c0, layer_floor=layer_floor, adjacency=adjacency, pinning=pinning,
+        attacks=attacks, d_s=d_s, duration=duration, origin=origin, integration=integration, physics=physics,
+        link_loss=tuple(link_loss),
     )
 
 
@@ -489,6 +570,10 @@ def scenario_arrays(sc: Scenario) -> dict[str, Any]:
         "attack_start": a.start, "attack_exponent": a.exponent, "origin": sc.origin, "leaders_x0": sc.leaders_x0,
         "follower_names": np.array(sc.follower_names), "scene_name": sc.name, "duration": sc.duration,
         "integration_json": json.dumps(asdict(sc.integration)), "physics_json": json.dumps(asdict(sc.physics)),
+        "layer_floor": sc.layer_floor,
+        "link_loss_json": json.dumps([asdict(loss) for loss in sc.link_loss]),
+        "attacks_json": json.dumps({layer: {k: np.asarray(v).tolist() for k, v in a.layer(layer).items()}
+                                    for layer in ("a", "ol")}),
     }
 
 
@@ -506,10 +591,12 @@ def scenario_from_arrays(arr: dict[str, np.ndarray]) -> Scenario:
         name=str(arr["scene_name"]), path=None, S=arr["S"], leaders_x0=arr["leaders_x0"],
         follower_names=tuple(str(s) for s in arr["follower_names"]), A=arr["A"], B=arr["B"], Q=arr["Q"], U=arr["U"],
         x0=arr["x"][0], zeta0=arr["zeta"][0], theta0=arr["theta"][0], rhohat0=arr["rhohat"][0], q=arr["q"],
-        alpha=arr["alpha"], c=arr["c"], delta=arr["delta"], c0=f("c0"), adjacency=arr["adjacency"],
+        alpha=arr["alpha"], c=arr["c"], delta=arr["delta"], c0=f("c0"), layer_floor=f("layer_floor"),
+        link_loss=tuple(LinkLoss(**d) for d in json.loads(str(arr["link_loss_json"]))), adjacency=arr["adjacency"],
         pinning=arr["pinning"],
-        attacks=AttackSet(start=f("attack_start"), exponent=str(arr["attack_exponent"]), a_amp=arr["attack_a_amp"],
-                          a_rate=arr["attack_a_rate"], ol_amp=arr["attack_ol_amp"], ol_rate=arr["attack_ol_rate"]),
+        attacks=AttackSet(start=f("attack_start"), exponent=str(arr["attack_exponent"]), **{
+            f"{layer}_{k}": np.array(v, dtype=int if k == "kind" else float)
+            for layer, table in json.loads(str(arr["attacks_json"])).items() for k, v in table.items()}),
         d_s=f("d_s"), duration=f("duration"), origin=arr["origin"], integration=IntegrationSettings(**integ),
         physics=PhysicsSettings(**phys),
     )

@@ -24,6 +24,7 @@ import scipy.linalg
 
 from ..design import Design
 from ..errors import InputError
+from ..graph import GraphSchedule
 from ..scenario import Scenario
 from .attacks import EXP_CAP, Attacks
 from .barrier import QPFailure, SafetyFilter
@@ -103,10 +104,11 @@ class ReferenceSystem:
         self.N, self.n, self.m = sc.N, sc.n, sc.m
         self.leaders = LeaderGenerator(sc.S, sc.leaders_x0)
         self.attacks = Attacks(sc.attacks)
+        self.graph = GraphSchedule(sc.adjacency, sc.pinning, sc.link_loss)
         self.filter = SafetyFilter(sc.A, sc.B, self.d_s_reference, sc.delta, sc.integration.qp_solver) \
             if options.cbf else None
         self.n_rhs = 0
-        self.attacks_on: bool | None = None  # set per integration segment; None: t >= start
+        self.segment: tuple | None = None  # (attack switches, adjacency, pinning) held over a segment
 
     # state packing ------------------------------------------------------------------------
     def pack(self, x, zeta, theta, rhohat) -> np.ndarray:
@@ -123,16 +125,26 @@ class ReferenceSystem:
         return self.pack(sc.x0, sc.zeta0, sc.theta0, sc.rhohat0)
 
     # closed loop --------------------------------------------------------------------------
-    def signals(self, t: float, y: np.ndarray, attacks_on: bool | None = None) -> Signals:
+    def start_segment(self, t: float) -> None:
+        """Hold the attack switches and the digraph of time t until the next discontinuity."""
+        self.segment = (self.attacks.onsets(t), *self.graph.at(t))
+
+    def breakpoints(self, t0: float, t1: float) -> list[float]:
+        """Times in (t0, t1) where the right-hand side jumps (attack onsets, link changes)."""
+        return sorted(set(self.attacks.switch_times(t0, t1)) | set(self.graph.switch_times(t0, t1)))
+
+    def signals(self, t: float, y: np.ndarray, segment: tuple | None = None) -> Signals:
+        """All closed-loop signals at (t, y); ``segment`` holds the switches (else taken at t)."""
         sc, dz, opt = self.sc, self.dz, self.options
         x, zeta, theta, rhohat = self.unpack(y)
         leaders = self.leaders(t)
-        gamma_a, gamma_ol = self.attacks(t, attacks_on)
-        xi = containment_information(zeta, leaders, sc.adjacency, sc.pinning)
+        on, adjacency, pinning = segment if segment is not None else (None, *self.graph.at(t))
+        gamma_a, gamma_ol = self.attacks(t, on)
+        xi = containment_information(zeta, leaders, adjacency, pinning)
         dzeta, dtheta = observer_rates(zeta, theta, xi, sc.S, sc.q, gamma_ol, opt.observer == "resilient", sc.c0)
         u_c = np.einsum("nij,nj->ni", dz.K, x) + np.einsum("nij,nj->ni", dz.H, zeta)
         if opt.compensation:
-            gammahat, drhohat = compensation(t, x - zeta, rhohat, dz.BtP, sc.c, sc.alpha)
+            gammahat, drhohat = compensation(t, x - zeta, rhohat, dz.BtP, sc.c, sc.alpha, sc.layer_floor)
         else:
             gammahat, drhohat = np.zeros_like(u_c), np.zeros(self.N)
         ubar = u_c - gammahat + gamma_a
@@ -144,9 +156,16 @@ class ReferenceSystem:
         return Signals(leaders, xi, u, ubar, gammahat, gamma_a, gamma_ol, active, infeasible, dx, dzeta, dtheta,
                        drhohat)
 
+    def diagnose(self, t: float, y: np.ndarray) -> str:
+        """The stiffness drivers at (t, y), for stop messages."""
+        _, _, theta, rhohat = self.unpack(y)
+        layer = np.maximum(np.exp(-self.sc.c * t * t), self.sc.layer_floor).min()
+        return (f"boundary layer exp(-c_i t^2) = {layer:.2g}, max exp(rhohat_i) = {np.exp(min(rhohat.max(), 700)):.3g}, "
+                f"max exp(theta_i) = {np.exp(min(theta.max(), 700)):.3g}")
+
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         self.n_rhs += 1
-        s = self.signals(t, y, self.attacks_on)
+        s = self.signals(t, y, self.segment)
         return np.concatenate([s.dx.ravel(), s.dzeta.ravel(), s.dtheta, s.drhohat])
 
 
@@ -243,10 +262,10 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     y = system.initial_state()
     record(0, y)
     k_next = 1
-    t_breaks = [0.0] + system.attacks.switch_times(0.0, duration) + [duration]
+    t_breaks = [0.0] + system.breakpoints(0.0, duration) + [duration]
     try:
         for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
-            system.attacks_on = system.attacks.active(t_a)
+            system.start_segment(t_a)
             solver = solver_cls(system.rhs, t_a, y, t_b, rtol=rtol, atol=atol, max_step=max_step)
             while solver.status == "running":
                 try:
@@ -260,7 +279,8 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
                 if bad:
                     raise _Stop(solver.t, bad)
                 if solver.step_size is not None and solver.step_size < min_step and t_b - solver.t > 1e-6:
-                    raise _Stop(solver.t, f"the step size collapsed to {solver.step_size:.3g} s")
+                    raise _Stop(solver.t, f"the step size collapsed to {solver.step_size:.3g} s "
+                                          f"({system.diagnose(solver.t, solver.y)})")
                 if time.perf_counter() - wall0 > wall_timeout:
                     raise _Stop(solver.t, f"the wall-time limit of {wall_timeout:g} s was reached")
                 if k_next < n_samples and t_samples[k_next] <= solver.t + 1e-12:
@@ -279,7 +299,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
         status, stopped_at, reason = "non-finite", float(stop.t), stop.reason
     except KeyboardInterrupt:
         status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
-    system.attacks_on = None
+    system.segment = None
     kept = k_next
     return ReferenceRun(t=t_samples[:kept].copy(), **{k: v[:kept].copy() for k, v in out.items()}, status=status,
                         stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
