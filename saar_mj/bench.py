@@ -15,13 +15,14 @@ import numpy as np
 from .design import design
 from .metrics import containment_error, ec_norm, pair_distances, tail_max
 from .runner import resolve_scene, run_scene
-from .saar.reference import ControllerOptions, ReferenceSystem, integrate
+from .saar.kernel import build_reference
+from .saar.reference import ControllerOptions, integrate
 
 
 def _reference_case(sc, dz, **settings):
     s = sc.with_(integration=replace(sc.integration, **settings))
     t0 = time.perf_counter()
-    ref = integrate(ReferenceSystem(s, dz, ControllerOptions()), s.duration, 1.0 / s.integration.output_rate)
+    ref = integrate(build_reference(s, dz, ControllerOptions()), s.duration, 1.0 / s.integration.output_rate)
     wall = time.perf_counter() - t0
     ec = ec_norm(containment_error(ref.x, ref.leaders, dz.W))
     return ref, wall, tail_max(ec, ref.t), float(pair_distances(ref.x).min())

@@ -106,6 +106,11 @@ def cmd_run(args) -> int:
         sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
     if args.video is not None:
         _resolution(args.resolution)
+    if args.connect:
+        from .record.rerun_rec import viewer_reachable
+
+        if not viewer_reachable(args.connect):
+            raise InputError(f"--connect {args.connect}: no rerun viewer listens there (start one with `rerun`)")
     out = args.out or Path("runs") / f"{sc.name}-{options.controller}-{args.body}"
     result = run_scene(sc, options, body=args.body, duration=args.duration, out_dir=out,
                        progress=False if args.quiet else None)

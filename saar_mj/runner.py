@@ -19,7 +19,8 @@ from .errors import InputError
 from .metrics import containment_error, ec_norm, pair_distances, tail_max
 from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
-from .saar.reference import ControllerOptions, ReferenceRun, ReferenceSystem, integrate
+from .saar.kernel import FastReferenceSystem, build_reference
+from .saar.reference import ControllerOptions, ReferenceRun, integrate
 from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
 
 EXIT_STATUS = {"completed": 0, "non-finite": 3, "interrupted": 130}
@@ -66,7 +67,7 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     wall0 = time.perf_counter()
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
-    system = ReferenceSystem(sc, dz, options, d_s_reference)
+    system = build_reference(sc, dz, options, d_s_reference)
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
@@ -86,6 +87,7 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     wall_s = time.perf_counter() - wall0
 
     summary, trajectory = _assemble(sc, options, body, dz, ref, bodies, d_s_reference, decimate, wall_s)
+    summary["kernel"] = "numba" if isinstance(system, FastReferenceSystem) else "numpy"
     result = RunResult(sc, options, body, dz, ref, bodies, summary, trajectory)
     if out_dir is not None:
         result.out_dir = write_outputs(out_dir, summary, trajectory)

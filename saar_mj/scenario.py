@@ -107,6 +107,7 @@ class IntegrationSettings:
     output_rate: float = 1000.0  # Hz, samples written to trajectory.npz
     wall_timeout: float = 900.0  # s of wall time before the run is stopped by the guard
     qp_solver: str = "exact"  # "exact" (active-set LDP) or "osqp"
+    kernel: str = "numba"  # "numba" (compiled right-hand side) or "numpy" (the plain definition)
 
 
 @dataclass(frozen=True)
@@ -360,7 +361,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     origin = scene.array("origin", (3,), default=[0.0, 0.0, 0.0])
 
     integ = root.table("integration", required=False)
-    integ.check_keys({"method", "rtol", "atol", "max_step", "output_rate", "wall_timeout", "qp_solver"})
+    integ.check_keys({"method", "rtol", "atol", "max_step", "output_rate", "wall_timeout", "qp_solver", "kernel"})
     d = IntegrationSettings()
     integration = IntegrationSettings(
         method=integ.string("method", d.method, INTEGRATION_METHODS),
@@ -370,6 +371,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
         output_rate=integ.number("output_rate", d.output_rate, positive=True),
         wall_timeout=integ.number("wall_timeout", d.wall_timeout, positive=True),
         qp_solver=integ.string("qp_solver", d.qp_solver, ("exact", "osqp")),
+        kernel=integ.string("kernel", d.kernel, ("numba", "numpy")),
     )
 
     phys = root.table("physics", required=False)

@@ -9,6 +9,7 @@ from saar_mj.design import design
 from saar_mj.metrics import ec_norm, pair_distances
 from saar_mj.record.outputs import load_trajectory
 from saar_mj.runner import run_scene
+from saar_mj.saar.kernel import build_reference
 from saar_mj.saar.reference import ControllerOptions, ReferenceSystem, integrate
 from saar_mj.scenario import PAPER_SCENE, load_scene, scenario_from_arrays
 
@@ -84,7 +85,7 @@ def test_identical_runs_give_identical_arrays(paper_runs, tmp_path):
 def test_npz_alone_resimulates_the_run(paper_runs):
     traj = load_trajectory(paper_runs["standard"].out_dir)
     sc = scenario_from_arrays(traj)
-    ref = integrate(ReferenceSystem(sc, design(sc), ControllerOptions.from_flags("standard")), sc.duration, 1e-3)
+    ref = integrate(build_reference(sc, design(sc), ControllerOptions.from_flags("standard")), sc.duration, 1e-3)
     np.testing.assert_array_equal(ref.x, traj["x"])
 
 

@@ -1,0 +1,426 @@
+"""Compiled closed loop: the same equations as :class:`ReferenceSystem`, in one numba kernel.
+
+The plain numpy implementation (``reference.py``, ``observer.py``, ``compensator.py``,
+``barrier.py``) is the definition; this kernel is its fast path and is tested against it.  One
+kernel call evaluates the whole right-hand side, CBF QPs included, so the Python overhead per
+evaluation is a single call.  Parameters travel in one flat float array whose layout both sides
+derive from (N, n, m, M) in the order of ``_PARAM_ORDER``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency, but keep the plain path usable
+    numba = None
+
+from .attacks import EXP_CAP
+from .barrier import FEAS_TOL, SLACK_WEIGHT
+from .reference import ReferenceSystem, Signals
+
+AVAILABLE = numba is not None
+
+# name -> shape as a function of (N, n, m, M)
+_PARAM_ORDER = (
+    ("S", lambda N, n, m, M: (n, n)),
+    ("lam_re", lambda N, n, m, M: (n,)), ("lam_im", lambda N, n, m, M: (n,)),
+    ("V_re", lambda N, n, m, M: (n, n)), ("V_im", lambda N, n, m, M: (n, n)),
+    ("c_re", lambda N, n, m, M: (n, M)), ("c_im", lambda N, n, m, M: (n, M)),
+    ("A", lambda N, n, m, M: (N, n, n)), ("B", lambda N, n, m, M: (N, n, m)),
+    ("K", lambda N, n, m, M: (N, m, n)), ("H", lambda N, n, m, M: (N, m, n)),
+    ("BtP", lambda N, n, m, M: (N, m, n)),
+    ("q", lambda N, n, m, M: (N,)), ("alpha", lambda N, n, m, M: (N,)), ("c", lambda N, n, m, M: (N,)),
+    ("delta", lambda N, n, m, M: (N, N)),
+    ("a_kind", lambda N, n, m, M: (N,)), ("a_amp", lambda N, n, m, M: (N, m)), ("a_rate", lambda N, n, m, M: (N, m)),
+    ("a_omega", lambda N, n, m, M: (N, m)), ("a_phase", lambda N, n, m, M: (N, m)),
+    ("a_start", lambda N, n, m, M: (N,)), ("a_offset", lambda N, n, m, M: (N,)),
+    ("ol_kind", lambda N, n, m, M: (N,)), ("ol_amp", lambda N, n, m, M: (N, n)),
+    ("ol_rate", lambda N, n, m, M: (N, n)), ("ol_omega", lambda N, n, m, M: (N, n)),
+    ("ol_phase", lambda N, n, m, M: (N, n)), ("ol_start", lambda N, n, m, M: (N,)),
+    ("ol_offset", lambda N, n, m, M: (N,)),
+    # scalars: layer_floor, c0, resilient, compensation, cbf, d_s
+    ("scalars", lambda N, n, m, M: (6,)),
+)
+
+
+def _pack(values: dict[str, np.ndarray], dims) -> np.ndarray:
+    parts = []
+    for name, shape in _PARAM_ORDER:
+        arr = np.asarray(values[name], dtype=float)
+        assert arr.shape == shape(*dims), (name, arr.shape, shape(*dims))
+        parts.append(arr.ravel())
+    return np.concatenate(parts)
+
+
+if AVAILABLE:
+    njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
+
+    @njit
+    def _nnls(E, f, maxiter):
+        """Lawson-Hanson NNLS: min ||E y - f|| subject to y >= 0."""
+        p, k = E.shape
+        x = np.zeros(k)
+        passive = np.zeros(k, dtype=np.bool_)
+        tol = 10.0 * 2.220446049250313e-16 * np.abs(E).sum() * max(p, k)
+        w = E.T @ (f - E @ x)
+        it = 0
+        while it < maxiter:
+            j = -1
+            best = tol
+            for i in range(k):
+                if not passive[i] and w[i] > best:
+                    best = w[i]
+                    j = i
+            if j < 0:
+                break
+            passive[j] = True
+            while it < maxiter:
+                it += 1
+                idx = np.flatnonzero(passive)
+                Ep = np.ascontiguousarray(E[:, idx])
+                zp = np.linalg.lstsq(Ep, f)[0]
+                if np.all(zp > tol):
+                    x[:] = 0.0
+                    x[idx] = zp
+                    break
+                step = np.inf
+                for a in range(len(idx)):
+                    if zp[a] <= tol:
+                        denom = x[idx[a]] - zp[a]
+                        if denom > 0:
+                            step = min(step, x[idx[a]] / denom)
+                if not np.isfinite(step):
+                    step = 0.0
+                for a in range(len(idx)):
+                    x[idx[a]] += step * (zp[a] - x[idx[a]])
+                for a in range(len(idx)):
+                    if x[idx[a]] <= tol:
+                        x[idx[a]] = 0.0
+                        passive[idx[a]] = False
+            w = E.T @ (f - E @ x)
+        return x
+
+    @njit
+    def _ldp(E, f):
+        """min ||z|| s.t. E z >= f; returns (ok, z, mu)."""
+        k, m = E.shape
+        Ebig = np.empty((m + 1, k))
+        Ebig[:m, :] = E.T
+        Ebig[m, :] = f
+        rhs = np.zeros(m + 1)
+        rhs[m] = 1.0
+        y = _nnls(Ebig, rhs, 50 * (k + m + 1))
+        r = Ebig @ y - rhs
+        if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12:
+            return False, np.zeros(m), np.zeros(k)
+        return True, -r[:m] / r[m], y / (-r[m])
+
+    @njit
+    def _feasible(G, h, u):
+        umax = np.abs(u).max()
+        for j in range(len(h)):
+            scale = 1.0 + abs(h[j]) + np.abs(G[j]).sum() * (1.0 + umax)
+            if (G[j] @ u - h[j]) / scale > FEAS_TOL:
+                return False
+        return True
+
+    @njit
+    def _project(ubar, G, h, u_out, lam_out):
+        """Exact projection of ubar onto {G u <= h} (same algorithm as barrier.project_exact)."""
+        k, m = G.shape
+        lam_out[:] = 0.0
+        u_out[:] = ubar
+        if k == 0 or _feasible(G, h, ubar):
+            return 0
+        viol = G @ ubar - h
+        order = np.argsort(-viol)
+        for jj in range(k):
+            j = order[jj]
+            if viol[j] <= 0:
+                break
+            gg = G[j] @ G[j]
+            if gg <= 0.0:
+                continue
+            u = ubar - (viol[j] / gg) * G[j]
+            if _feasible(G, h, u):
+                u_out[:] = u
+                lam_out[j] = viol[j] / gg * 2.0
+                return 0
+        ok, z, mu = _ldp(-G, viol)
+        if ok:
+            u_out[:] = ubar + z
+            lam_out[:] = 2.0 * mu
+            return 0
+        sw = np.sqrt(SLACK_WEIGHT)
+        E = np.zeros((k + 1, m + 1))
+        E[:k, :m] = -G
+        E[:k, m] = 1.0 / sw
+        E[k, m] = 1.0
+        f = np.zeros(k + 1)
+        f[:k] = viol
+        ok, z, mu = _ldp(E, f)
+        if not ok:
+            u_out[:] = np.nan
+            return -1
+        u_out[:] = ubar + z[:m]
+        lam_out[:] = 2.0 * mu[:k]
+        return 1
+
+    @njit
+    def _attack(kind, amp, rate, omega, phase, start, offset, on, t, out):
+        N, d = amp.shape
+        for i in range(N):
+            if not on[i]:
+                out[i, :] = 0.0
+                continue
+            kd = int(kind[i])
+            for k in range(d):
+                if kd == 0:
+                    out[i, k] = amp[i, k] * np.exp(min(rate[i, k] * (t - offset[i]), EXP_CAP))
+                elif kd == 1:
+                    out[i, k] = amp[i, k]
+                elif kd == 2:
+                    out[i, k] = amp[i, k] * np.sin(omega[i, k] * (t - start[i]) + phase[i, k])
+                else:
+                    out[i, k] = amp[i, k] + rate[i, k] * (t - start[i])
+
+    @njit
+    def closed_loop(t, y, fp, dims, seg, out):
+        """Evaluate all signals into ``out``; returns the number of infeasible QPs (-1: failure).
+
+        seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M)].
+        out = [dx, dzeta, dtheta, drhohat, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi].
+        """
+        N, n, m, M = dims[0], dims[1], dims[2], dims[3]
+        o = 0
+        # unpack parameters (views)
+        S = fp[o:o + n * n].reshape(n, n); o += n * n
+        lam_re = fp[o:o + n]; o += n
+        lam_im = fp[o:o + n]; o += n
+        V_re = fp[o:o + n * n].reshape(n, n); o += n * n
+        V_im = fp[o:o + n * n].reshape(n, n); o += n * n
+        c_re = fp[o:o + n * M].reshape(n, M); o += n * M
+        c_im = fp[o:o + n * M].reshape(n, M); o += n * M
+        A = fp[o:o + N * n * n].reshape(N, n, n); o += N * n * n
+        B = fp[o:o + N * n * m].reshape(N, n, m); o += N * n * m
+        K = fp[o:o + N * m * n].reshape(N, m, n); o += N * m * n
+        H = fp[o:o + N * m * n].reshape(N, m, n); o += N * m * n
+        BtP = fp[o:o + N * m * n].reshape(N, m, n); o += N * m * n
+        q = fp[o:o + N]; o += N
+        alpha = fp[o:o + N]; o += N
+        c = fp[o:o + N]; o += N
+        delta = fp[o:o + N * N].reshape(N, N); o += N * N
+        a_kind = fp[o:o + N]; o += N
+        a_amp = fp[o:o + N * m].reshape(N, m); o += N * m
+        a_rate = fp[o:o + N * m].reshape(N, m); o += N * m
+        a_omega = fp[o:o + N * m].reshape(N, m); o += N * m
+        a_phase = fp[o:o + N * m].reshape(N, m); o += N * m
+        a_start = fp[o:o + N]; o += N
+        a_offset = fp[o:o + N]; o += N
+        ol_kind = fp[o:o + N]; o += N
+        ol_amp = fp[o:o + N * n].reshape(N, n); o += N * n
+        ol_rate = fp[o:o + N * n].reshape(N, n); o += N * n
+        ol_omega = fp[o:o + N * n].reshape(N, n); o += N * n
+        ol_phase = fp[o:o + N * n].reshape(N, n); o += N * n
+        ol_start = fp[o:o + N]; o += N
+        ol_offset = fp[o:o + N]; o += N
+        layer_floor, c0 = fp[o], fp[o + 1]
+        resilient, comp, cbf, d_s = fp[o + 2] > 0.5, fp[o + 3] > 0.5, fp[o + 4] > 0.5, fp[o + 5]
+
+        on_a = seg[0:N] > 0.5
+        on_ol = seg[N:2 * N] > 0.5
+        adj = seg[2 * N:2 * N + N * N].reshape(N, N)
+        pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
+
+        # output views
+        p = 0
+        dx = out[p:p + N * n].reshape(N, n); p += N * n
+        dzeta = out[p:p + N * n].reshape(N, n); p += N * n
+        dtheta = out[p:p + N]; p += N
+        drho = out[p:p + N]; p += N
+        leaders = out[p:p + M * n].reshape(M, n); p += M * n
+        u = out[p:p + N * m].reshape(N, m); p += N * m
+        ubar = out[p:p + N * m].reshape(N, m); p += N * m
+        gammahat = out[p:p + N * m].reshape(N, m); p += N * m
+        gamma_a = out[p:p + N * m].reshape(N, m); p += N * m
+        gamma_ol = out[p:p + N * n].reshape(N, n); p += N * n
+        active = out[p:p + N * N].reshape(N, N); p += N * N
+        xi = out[p:p + N * n].reshape(N, n); p += N * n
+
+        x = y[:N * n].reshape(N, n)
+        zeta = y[N * n:2 * N * n].reshape(N, n)
+        theta = y[2 * N * n:2 * N * n + N]
+        rho = y[2 * N * n + N:2 * N * n + 2 * N]
+
+        # leaders x_r(t) = Re(V e^{lam t} c)  (eq: leader dynamics)
+        for r in range(M):
+            for a in range(n):
+                acc = 0.0
+                for b in range(n):
+                    er = np.exp(lam_re[b] * t)
+                    wr = er * np.cos(lam_im[b] * t)
+                    wi = er * np.sin(lam_im[b] * t)
+                    zr = wr * c_re[b, r] - wi * c_im[b, r]
+                    zi = wr * c_im[b, r] + wi * c_re[b, r]
+                    acc += V_re[a, b] * zr - V_im[a, b] * zi
+                leaders[r, a] = acc
+
+        _attack(a_kind, a_amp, a_rate, a_omega, a_phase, a_start, a_offset, on_a, t, gamma_a)
+        _attack(ol_kind, ol_amp, ol_rate, ol_omega, ol_phase, ol_start, ol_offset, on_ol, t, gamma_ol)
+
+        for i in range(N):
+            # containment information xi_i (eq: containment information)
+            for a in range(n):
+                acc = 0.0
+                for j in range(N):
+                    if adj[i, j] != 0.0:
+                        acc += adj[i, j] * (zeta[j, a] - zeta[i, a])
+                for r in range(M):
+                    if pin[i, r] != 0.0:
+                        acc += pin[i, r] * (leaders[r, a] - zeta[i, a])
+                xi[i, a] = acc
+            gain = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
+            dtheta[i] = q[i] * (xi[i] @ xi[i]) if resilient else 0.0
+            # observer (eq: single agent observer dynamics)
+            for a in range(n):
+                dzeta[i, a] = S[a] @ zeta[i] + gain * xi[i, a] + gamma_ol[i, a]
+            # compensator (eq: compensational signal, eq: adaptively tuned parameter)
+            eps = x[i] - zeta[i]
+            w = BtP[i] @ eps
+            wn = np.sqrt(w @ w)
+            if comp:
+                layer = max(np.exp(-c[i] * t * t), layer_floor)
+                scale = np.exp(min(rho[i], EXP_CAP)) / (wn + layer)
+                for k in range(m):
+                    gammahat[i, k] = w[k] * scale
+                drho[i] = alpha[i] * wn
+            else:
+                gammahat[i, :] = 0.0
+                drho[i] = 0.0
+            # corrupted input ubar_i = u^c_i - gammahat_i + gamma^a_i (eq: control input)
+            uc = K[i] @ x[i] + H[i] @ zeta[i]
+            for k in range(m):
+                ubar[i, k] = uc[k] - gammahat[i, k] + gamma_a[i, k]
+                u[i, k] = ubar[i, k]
+
+        active[:, :] = 0.0
+        infeasible = 0
+        Ax = np.empty((N, n))
+        for i in range(N):
+            Ax[i] = A[i] @ x[i]
+        if cbf:
+            xdot = np.empty((N, n))
+            for i in range(N):
+                xdot[i] = Ax[i] + B[i] @ u[i]
+            u_i = np.empty(m)
+            for i in range(N - 2, -1, -1):  # sequential backward scheme
+                k = N - 1 - i
+                G = np.empty((k, m))
+                h = np.empty(k)
+                for jj in range(k):
+                    j = i + 1 + jj
+                    d = x[i] - x[j]
+                    hij = d_s * d_s - d @ d
+                    G[jj] = -2.0 * (d @ B[i])
+                    h[jj] = -delta[i, j] * hij + 2.0 * (d @ Ax[i]) - 2.0 * (d @ xdot[j])
+                lam = np.empty(k)
+                status = _project(ubar[i].copy(), G, h, u_i, lam)
+                if status < 0:
+                    return -1
+                infeasible += status
+                u[i] = u_i
+                xdot[i] = Ax[i] + B[i] @ u_i
+                for jj in range(k):
+                    if lam[jj] > 1e-9:
+                        active[i, i + 1 + jj] = 1.0
+        for i in range(N):
+            dx[i] = Ax[i] + B[i] @ u[i]
+        return infeasible
+
+
+class FastReferenceSystem(ReferenceSystem):
+    """ReferenceSystem whose right-hand side and signals come from the compiled kernel."""
+
+    def __init__(self, *args, **kwargs):
+        if not AVAILABLE:
+            raise ImportError("the compiled kernel needs numba (pip install numba)")
+        super().__init__(*args, **kwargs)
+        sc, dz, opt = self.sc, self.dz, self.options
+        N, n, m, M = self.N, self.n, self.m, sc.M
+        self.dims = np.array([N, n, m, M], dtype=np.int64)
+        lam, V = np.linalg.eig(sc.S)
+        cL = np.linalg.solve(V, sc.leaders_x0.T)
+        values = {"S": sc.S, "lam_re": lam.real, "lam_im": lam.imag, "V_re": V.real, "V_im": V.imag,
+                  "c_re": cL.real, "c_im": cL.imag, "A": sc.A, "B": sc.B, "K": dz.K, "H": dz.H, "BtP": dz.BtP,
+                  "q": sc.q, "alpha": sc.alpha, "c": sc.c, "delta": sc.delta,
+                  "scalars": [sc.layer_floor, sc.c0, opt.observer == "resilient", opt.compensation, opt.cbf,
+                              self.d_s_reference]}
+        for layer, att in (("a", self.attacks.a), ("ol", self.attacks.ol)):
+            values.update({f"{layer}_kind": att.kind[:, 0], f"{layer}_amp": att.amp, f"{layer}_rate": att.rate,
+                           f"{layer}_omega": att.omega, f"{layer}_phase": att.phase, f"{layer}_start": att.start,
+                           f"{layer}_offset": att.exp_offset[:, 0]})
+        self.fp = _pack(values, (N, n, m, M))
+        self.ny = 2 * N * n + 2 * N
+        self.n_out = self.ny + M * n + 4 * N * m + N * n + N * N + N * n
+        self.out = np.empty(self.n_out)
+        self._seg_cache: dict = {}
+
+    def _seg(self, segment) -> np.ndarray:
+        on, adjacency, pinning = segment
+        key = (on[0].tobytes(), on[1].tobytes(), adjacency.tobytes(), pinning.tobytes())
+        seg = self._seg_cache.get(key)
+        if seg is None:
+            seg = np.concatenate([on[0], on[1], adjacency.ravel(), pinning.ravel()]).astype(float)
+            self._seg_cache[key] = seg
+        return seg
+
+    def _eval(self, t: float, y: np.ndarray, segment) -> int:
+        if segment is None:
+            segment = (self.attacks.onsets(t), *self.graph.at(t))
+        status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.dims, self._seg(segment),
+                             self.out)
+        if status < 0:
+            from .barrier import QPFailure
+
+            raise QPFailure("the slack relaxation of a CBF QP could not be solved")
+        return status
+
+    def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
+        self.n_rhs += 1
+        if not np.all(np.isfinite(y)):
+            from .barrier import QPFailure
+
+            raise QPFailure("the CBF QP received a non-finite state or input")
+        self._eval(t, y, self.segment)
+        return self.out[:self.ny].copy()
+
+    def signals(self, t: float, y: np.ndarray, segment: tuple | None = None) -> Signals:
+        infeasible = self._eval(t, y, segment)
+        N, n, m, M = (int(v) for v in self.dims)
+        o = self.out
+        p = 0
+
+        def take(size, shape):
+            nonlocal p
+            arr = o[p:p + size].reshape(shape).copy()
+            p += size
+            return arr
+
+        dx, dzeta = take(N * n, (N, n)), take(N * n, (N, n))
+        dtheta, drho = take(N, (N,)), take(N, (N,))
+        leaders = take(M * n, (M, n))
+        u, ubar, gammahat, gamma_a = (take(N * m, (N, m)) for _ in range(4))
+        gamma_ol = take(N * n, (N, n))
+        active = take(N * N, (N, N)).astype(bool)
+        xi = take(N * n, (N, n))
+        return Signals(leaders, xi, u, ubar, gammahat, gamma_a, gamma_ol, active, infeasible, dx, dzeta, dtheta,
+                       drho)
+
+
+def build_reference(sc, dz, options, d_s_reference: float | None = None) -> ReferenceSystem:
+    """The reference system of the scene's ``integration.kernel``: "numba" (compiled) or "numpy"."""
+    if sc.integration.kernel == "numba" and AVAILABLE:
+        return FastReferenceSystem(sc, dz, options, d_s_reference)
+    return ReferenceSystem(sc, dz, options, d_s_reference)
