@@ -132,7 +132,9 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             "method": sc.integration.method, "rtol": sc.integration.rtol, "atol": sc.integration.atol,
             "max_step": sc.integration.max_step, "steps": ref.n_steps, "rhs_evaluations": ref.n_rhs,
             "wall_s": ref.wall_s},
-        "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
+        "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
+        if sc.safety.scheme == "neighbourhood" else None,
+        "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
         "max_rhohat": float(ref.rhohat[:n_kept].max()), "max_input_norm": float(
             np.linalg.norm(ref.u[:n_kept], axis=-1).max()),
         "scene_path": str(sc.path) if sc.path else None, "saar_mj_version": __version__,

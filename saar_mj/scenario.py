@@ -111,6 +111,26 @@ class IntegrationSettings:
 
 
 @dataclass(frozen=True)
+class SafetySettings:
+    """Which pairs the CBF filter considers.
+
+    ``all-pairs`` is the paper's scheme.  ``neighbourhood`` keeps only pairs closer than
+    ``radius = d_s_reference + 2 speed_bound refresh_period`` at each refresh (every
+    ``refresh_period`` seconds): two followers moving at most ``speed_bound`` close their distance by
+    at most ``2 speed_bound refresh_period`` before the next refresh, so a pair left out cannot come
+    closer than d_s_reference in between.  The bound is checked at every refresh and violations are
+    counted in the summary.
+    """
+
+    scheme: str = "all-pairs"
+    speed_bound: float = 20.0  # m/s
+    refresh_period: float = 0.02  # s
+
+    def radius(self, d_s_reference: float) -> float:
+        return d_s_reference + 2.0 * self.speed_bound * self.refresh_period
+
+
+@dataclass(frozen=True)
 class PhysicsSettings:
     """MuJoCo timing and the measured reference-level safety margin per body type."""
 
@@ -151,6 +171,7 @@ class Scenario:
     integration: IntegrationSettings
     physics: PhysicsSettings
     link_loss: tuple[LinkLoss, ...] = ()
+    safety: SafetySettings = SafetySettings()
 
     @property
     def N(self) -> int:
@@ -509,9 +530,13 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
             link_loss.append(LinkLoss(i, j, from_leader, start, end))
 
     ctrl = root.table("controller")
-    ctrl.check_keys({"c0", "delta", "layer_floor"})
+    ctrl.check_keys({"c0", "delta", "layer_floor", "cbf_scheme", "speed_bound", "refresh_period"})
     c0 = ctrl.number("c0", positive=True)
     layer_floor = ctrl.number("layer_floor", 0.0, nonneg=True)
+    sd = SafetySettings()
+    safety = SafetySettings(scheme=ctrl.string("cbf_scheme", sd.scheme, ("all-pairs", "neighbourhood")),
+                            speed_bound=ctrl.number("speed_bound", sd.speed_bound, positive=True),
+                            refresh_period=ctrl.number("refresh_period", sd.refresh_period, positive=True))
     delta_raw = ctrl.raw("delta")
     if isinstance(delta_raw, list):
         delta = ctrl.array("delta", (N, N))
@@ -546,7 +571,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
         rhohat0=np.array(fields["rhohat0"]), q=np.array(fields["q"]), alpha=np.array(fields["alpha"]),
         c=np.array(fields["c"]), delta=delta, c0=c0, layer_floor=layer_floor, adjacency=adjacency, pinning=pinning,
         attacks=attacks, d_s=d_s, duration=duration, origin=origin, integration=integration, physics=physics,
-        link_loss=tuple(link_loss),
+        link_loss=tuple(link_loss), safety=safety,
     )
 
 
@@ -572,7 +597,7 @@ def scenario_arrays(sc: Scenario) -> dict[str, Any]:
         "attack_start": a.start, "attack_exponent": a.exponent, "origin": sc.origin, "leaders_x0": sc.leaders_x0,
         "follower_names": np.array(sc.follower_names), "scene_name": sc.name, "duration": sc.duration,
         "integration_json": json.dumps(asdict(sc.integration)), "physics_json": json.dumps(asdict(sc.physics)),
-        "layer_floor": sc.layer_floor,
+        "layer_floor": sc.layer_floor, "safety_json": json.dumps(asdict(sc.safety)),
         "link_loss_json": json.dumps([asdict(loss) for loss in sc.link_loss]),
         "attacks_json": json.dumps({layer: {k: np.asarray(v).tolist() for k, v in a.layer(layer).items()}
                                     for layer in ("a", "ol")}),
@@ -595,6 +620,7 @@ def scenario_from_arrays(arr: dict[str, np.ndarray]) -> Scenario:
         x0=arr["x"][0], zeta0=arr["zeta"][0], theta0=arr["theta"][0], rhohat0=arr["rhohat"][0], q=arr["q"],
         alpha=arr["alpha"], c=arr["c"], delta=arr["delta"], c0=f("c0"), layer_floor=f("layer_floor"),
         link_loss=tuple(LinkLoss(**d) for d in json.loads(str(arr["link_loss_json"]))), adjacency=arr["adjacency"],
+        safety=SafetySettings(**json.loads(str(arr["safety_json"]))),
         pinning=arr["pinning"],
         attacks=AttackSet(start=f("attack_start"), exponent=str(arr["attack_exponent"]), **{
             f"{layer}_{k}": np.array(v, dtype=int if k == "kind" else float)

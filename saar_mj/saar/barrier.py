@@ -204,7 +204,9 @@ class SafetyFilter:
         N, m = A.shape[0], B.shape[2]
         self._osqp = [OsqpProjector(N - 1 - i, m) for i in range(N - 1)] if solver == "osqp" else None
 
-    def __call__(self, x: np.ndarray, ubar: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    def __call__(self, x: np.ndarray, ubar: np.ndarray, pairs: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, int]:
+        """``pairs`` [N, N] bool restricts agent i's constraints to j with pairs[i, j] (None: all)."""
         A, B = self.A, self.B
         N = x.shape[0]
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ubar))):
@@ -215,9 +217,9 @@ class SafetyFilter:
         active = np.zeros((N, N), dtype=bool)
         infeasible = 0
         for i in range(N - 2, -1, -1):  # u_N = ubar_N; then N-1, ..., 1
-            js = np.arange(i + 1, N)
+            js = np.arange(i + 1, N) if pairs is None else np.flatnonzero(pairs[i, i + 1:]) + i + 1
             con = pair_constraints(i, js, x, Ax, B, xdot[js], self.d_s, self.delta[i])
-            if self._osqp is None:
+            if self._osqp is None or len(js) != N - 1 - i:
                 res = project_exact(ubar[i], con.G, con.h)
             else:
                 res = self._osqp[i](ubar[i], con.G, con.h)
@@ -228,11 +230,22 @@ class SafetyFilter:
         return u, active, infeasible
 
 
+def neighbour_pairs(x: np.ndarray, radius: float) -> np.ndarray:
+    """[N, N] bool: pairs (i, j), i < j, closer than ``radius`` (the neighbourhood scheme's list)."""
+    d2 = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    return np.triu(d2 < radius * radius, 1)
+
+
 def safety_filter(x: np.ndarray, ubar: np.ndarray, A: np.ndarray, B: np.ndarray, d_s: float,
-                  delta: float | np.ndarray, solver: str = "exact") -> tuple[np.ndarray, np.ndarray, int]:
+                  delta: float | np.ndarray, solver: str = "exact", radius: float | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, int]:
     """Filter nominal inputs ``ubar`` [N, m] at positions ``x`` [N, n] (public one-shot form).
 
-    Returns ``(u, active, n_infeasible)``; see :class:`SafetyFilter`.
+    With ``radius`` only pairs closer than it are constrained (neighbourhood scheme, after Wang,
+    Ames and Egerstedt 2017); otherwise all pairs (the paper's scheme).  Returns
+    ``(u, active, n_infeasible)``; see :class:`SafetyFilter`.
     """
+    x = np.asarray(x, float)
+    pairs = None if radius is None else neighbour_pairs(x, radius)
     return SafetyFilter(np.asarray(A, float), np.asarray(B, float), d_s, delta, solver)(
-        np.asarray(x, float), np.asarray(ubar, float))
+        x, np.asarray(ubar, float), pairs)

@@ -190,7 +190,7 @@ if AVAILABLE:
     def closed_loop(t, y, fp, dims, seg, out):
         """Evaluate all signals into ``out``; returns the number of infeasible QPs (-1: failure).
 
-        seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M)].
+        seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M), CBF pairs (N*N)].
         out = [dx, dzeta, dtheta, drhohat, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi].
         """
         N, n, m, M = dims[0], dims[1], dims[2], dims[3]
@@ -233,6 +233,7 @@ if AVAILABLE:
         on_ol = seg[N:2 * N] > 0.5
         adj = seg[2 * N:2 * N + N * N].reshape(N, N)
         pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
+        pairs = seg[2 * N + N * N + N * M:2 * N + 2 * N * N + N * M].reshape(N, N)
 
         # output views
         p = 0
@@ -315,12 +316,17 @@ if AVAILABLE:
             for i in range(N):
                 xdot[i] = Ax[i] + B[i] @ u[i]
             u_i = np.empty(m)
+            js = np.empty(N, dtype=np.int64)
             for i in range(N - 2, -1, -1):  # sequential backward scheme
-                k = N - 1 - i
+                k = 0
+                for j in range(i + 1, N):
+                    if pairs[i, j] > 0.5:
+                        js[k] = j
+                        k += 1
                 G = np.empty((k, m))
                 h = np.empty(k)
                 for jj in range(k):
-                    j = i + 1 + jj
+                    j = js[jj]
                     d = x[i] - x[j]
                     hij = d_s * d_s - d @ d
                     G[jj] = -2.0 * (d @ B[i])
@@ -334,7 +340,7 @@ if AVAILABLE:
                 xdot[i] = Ax[i] + B[i] @ u_i
                 for jj in range(k):
                     if lam[jj] > 1e-9:
-                        active[i, i + 1 + jj] = 1.0
+                        active[i, js[jj]] = 1.0
         for i in range(N):
             dx[i] = Ax[i] + B[i] @ u[i]
         return infeasible
@@ -366,13 +372,17 @@ class FastReferenceSystem(ReferenceSystem):
         self.n_out = self.ny + M * n + 4 * N * m + N * n + N * N + N * n
         self.out = np.empty(self.n_out)
         self._seg_cache: dict = {}
+        self._all_pairs = np.triu(np.ones((N, N), dtype=bool), 1)
 
     def _seg(self, segment) -> np.ndarray:
         on, adjacency, pinning = segment
-        key = (on[0].tobytes(), on[1].tobytes(), adjacency.tobytes(), pinning.tobytes())
+        pairs = self._all_pairs if self.pairs is None else self.pairs
+        key = (on[0].tobytes(), on[1].tobytes(), adjacency.tobytes(), pinning.tobytes(), pairs.tobytes())
         seg = self._seg_cache.get(key)
         if seg is None:
-            seg = np.concatenate([on[0], on[1], adjacency.ravel(), pinning.ravel()]).astype(float)
+            if len(self._seg_cache) > 64:
+                self._seg_cache.clear()
+            seg = np.concatenate([on[0], on[1], adjacency.ravel(), pinning.ravel(), pairs.ravel()]).astype(float)
             self._seg_cache[key] = seg
         return seg
 

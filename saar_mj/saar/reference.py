@@ -27,7 +27,7 @@ from ..errors import InputError
 from ..graph import GraphSchedule
 from ..scenario import Scenario
 from .attacks import EXP_CAP, Attacks
-from .barrier import QPFailure, SafetyFilter
+from .barrier import QPFailure, SafetyFilter, neighbour_pairs
 from .compensator import compensation
 from .observer import containment_information, observer_rates
 
@@ -109,6 +109,10 @@ class ReferenceSystem:
             if options.cbf else None
         self.n_rhs = 0
         self.segment: tuple | None = None  # (attack switches, adjacency, pinning) held over a segment
+        self.neighbourhood = options.cbf and sc.safety.scheme == "neighbourhood"
+        self.radius = sc.safety.radius(self.d_s_reference)
+        self.pairs: np.ndarray | None = None  # CBF pairs of the neighbourhood scheme (None: all pairs)
+        self.speed_bound_violations = 0
 
     # state packing ------------------------------------------------------------------------
     def pack(self, x, zeta, theta, rhohat) -> np.ndarray:
@@ -125,13 +129,22 @@ class ReferenceSystem:
         return self.pack(sc.x0, sc.zeta0, sc.theta0, sc.rhohat0)
 
     # closed loop --------------------------------------------------------------------------
-    def start_segment(self, t: float) -> None:
-        """Hold the attack switches and the digraph of time t until the next discontinuity."""
+    def start_segment(self, t: float, y: np.ndarray) -> None:
+        """Hold the attack switches, the digraph and the CBF pair list of (t, y) until the next
+        discontinuity."""
         self.segment = (self.attacks.onsets(t), *self.graph.at(t))
+        if self.neighbourhood:
+            x = self.unpack(y)[0]
+            self.pairs = neighbour_pairs(x, self.radius)
 
     def breakpoints(self, t0: float, t1: float) -> list[float]:
-        """Times in (t0, t1) where the right-hand side jumps (attack onsets, link changes)."""
-        return sorted(set(self.attacks.switch_times(t0, t1)) | set(self.graph.switch_times(t0, t1)))
+        """Times in (t0, t1) where the right-hand side may jump (attack onsets, link changes and
+        the neighbour-list refreshes)."""
+        times = set(self.attacks.switch_times(t0, t1)) | set(self.graph.switch_times(t0, t1))
+        if self.neighbourhood:
+            T = self.sc.safety.refresh_period
+            times |= {k * T for k in range(1, int(np.ceil(t1 / T))) if t0 < k * T < t1}
+        return sorted(times)
 
     def signals(self, t: float, y: np.ndarray, segment: tuple | None = None) -> Signals:
         """All closed-loop signals at (t, y); ``segment`` holds the switches (else taken at t)."""
@@ -149,7 +162,7 @@ class ReferenceSystem:
             gammahat, drhohat = np.zeros_like(u_c), np.zeros(self.N)
         ubar = u_c - gammahat + gamma_a
         if self.filter is not None:
-            u, active, infeasible = self.filter(x, ubar)
+            u, active, infeasible = self.filter(x, ubar, self.pairs)
         else:
             u, active, infeasible = ubar, np.zeros((self.N, self.N), bool), 0
         dx = np.einsum("nij,nj->ni", sc.A, x) + np.einsum("nij,nj->ni", sc.B, u)
@@ -197,6 +210,7 @@ class ReferenceRun:
     n_rhs: int
     n_steps: int
     wall_s: float
+    speed_bound_violations: int = 0  # samples faster than the neighbourhood scheme's speed bound
 
     @property
     def dt(self) -> float:
@@ -241,6 +255,8 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
 
     def record(k: int, y: np.ndarray) -> None:
         s = system.signals(t_samples[k], y)
+        if system.neighbourhood and np.einsum("ni,ni->n", s.dx, s.dx).max() > system.sc.safety.speed_bound ** 2:
+            system.speed_bound_violations += 1  # the neighbourhood radius argument does not hold here
         x, zeta, theta, rhohat = system.unpack(y)
         out["x"][k], out["zeta"][k], out["theta"][k], out["rhohat"][k] = x, zeta, theta, rhohat
         out["v"][k], out["leaders"][k], out["u"][k], out["ubar"][k] = s.dx, s.leaders, s.u, s.ubar
@@ -259,13 +275,14 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     wall0 = time.perf_counter()
     n_steps = 0
     system.n_rhs = 0
+    system.speed_bound_violations = 0
     y = system.initial_state()
     record(0, y)
     k_next = 1
     t_breaks = [0.0] + system.breakpoints(0.0, duration) + [duration]
     try:
         for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
-            system.start_segment(t_a)
+            system.start_segment(t_a, y)
             solver = solver_cls(system.rhs, t_a, y, t_b, rtol=rtol, atol=atol, max_step=max_step)
             while solver.status == "running":
                 try:
@@ -303,6 +320,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     kept = k_next
     return ReferenceRun(t=t_samples[:kept].copy(), **{k: v[:kept].copy() for k, v in out.items()}, status=status,
                         stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
+                        speed_bound_violations=system.speed_bound_violations,
                         wall_s=time.perf_counter() - wall0)
 
 

@@ -137,3 +137,19 @@ def test_non_finite_state_stops_cleanly(tmp_path):
     traj = load_trajectory(out)
     assert 2.9 < traj["t"][-1] <= s["stopped_at"] and np.all(np.isfinite(traj["x"]))
     assert "stopped" in proc.stderr
+
+
+def test_neighbourhood_scheme_keeps_the_distance():
+    from saar_mj.scenario import SafetySettings
+
+    sc = load_scene(PAPER_SCENE).with_(safety=SafetySettings("neighbourhood", speed_bound=20.0, refresh_period=0.05))
+    r = run_scene(sc, ControllerOptions(), body="none", progress=False)
+    s = r.summary
+    assert s["cbf_scheme"] == "neighbourhood" and s["neighbourhood_radius"] == pytest.approx(0.3 + 2 * 20 * 0.05)
+    assert s["speed_bound_violations"] == 0  # the radius argument held at every sample
+    assert s["min_pair_distance"] >= s["d_s"] - DISTANCE_TOL
+    assert s["ec_norm_tail_max"] < SAAR_TAIL_BOUND
+    # a speed bound that is too low is caught, not ignored
+    slow = sc.with_(safety=SafetySettings("neighbourhood", speed_bound=5.0, refresh_period=0.05))
+    assert run_scene(slow, ControllerOptions(), body="none", duration=4.0, progress=False).summary[
+        "speed_bound_violations"] > 0

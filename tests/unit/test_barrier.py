@@ -144,3 +144,19 @@ def test_filter_solvers_agree():
     uo, ao, _ = SafetyFilter(A, B, 0.5, 3.0, "osqp")(x, ubar)
     np.testing.assert_allclose(ue, uo, atol=1e-6)
     assert np.array_equal(ae, ao)
+
+
+def test_neighbourhood_filter():
+    from saar_mj.saar.barrier import neighbour_pairs
+
+    x, ubar, A, B = crossing_swarm(8, seed=2)
+    full = safety_filter(x, ubar, A, B, 0.5, 3.0)
+    wide = safety_filter(x, ubar, A, B, 0.5, 3.0, radius=1e3)  # every pair inside: the paper's scheme
+    np.testing.assert_array_equal(full[0], wide[0])
+    radius = 0.6
+    u, active, _ = safety_filter(x, ubar, A, B, 0.5, 3.0, radius=radius)
+    pairs = neighbour_pairs(x, radius)
+    assert pairs.sum() < len(x) * (len(x) - 1) // 2
+    assert not (active & ~pairs).any()  # only listed pairs can be active
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    assert np.array_equal(pairs, np.triu(d < radius, 1))
