@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 from pathlib import Path
 
@@ -66,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--video", type=Path, default=None, help="write an MP4 of the MuJoCo scene to FILE")
     rec.add_argument("--fps", type=_positive_float, default=30.0, help="video frame rate (default 30)")
     rec.add_argument("--resolution", default="640x480", help="video WIDTHxHEIGHT (default 640x480)")
+    run.add_argument("--layer-floor", type=_positive_float, default=None, metavar="W",
+                     help="DEVIATION from the paper for long runs: floor W on the compensator's boundary layer "
+                          "exp(-c_i t^2) (default: the scene's controller.layer_floor, 0 in the paper scene)")
     run.add_argument("--quiet", action="store_true", help="no progress display and no summary print")
 
     fig = sub.add_parser("figures", help="reproduce the paper's figures (and videos) from runs of the paper scene")
@@ -104,8 +109,12 @@ def cmd_run(args) -> int:
         from dataclasses import replace
 
         sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
+    if args.layer_floor is not None:
+        sc = sc.with_(layer_floor=args.layer_floor)
     if args.video is not None:
-        _resolution(args.resolution)
+        from .record.video import check_video_options
+
+        check_video_options(args.video, *_resolution(args.resolution), args.fps)
     if args.connect:
         from .record.rerun_rec import viewer_reachable
 
@@ -122,9 +131,15 @@ def cmd_run(args) -> int:
     if args.video is not None:
         from .record.video import render_video
 
+        from .progress import Progress
+
         w, h = _resolution(args.resolution)
-        render_video(result.scenario, result.trajectory, args.video, body=args.body, fps=args.fps, width=w,
-                     height=h)
+        bar = Progress("video", s["simulated_s"], enabled=False if args.quiet else None)
+        info = render_video(result.scenario, result.trajectory, args.video, body=args.body, fps=args.fps, width=w,
+                            height=h, progress=bar)
+        bar.close()
+        if not args.quiet:
+            print(f"wrote {args.video} ({info['frames']} frames, {info['seconds']:.1f} s)")
     if not args.quiet:
         keys = ("status", "controller", "body", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance",
                 "min_pair_distance_body", "contacts_pairs", "contacts_floor", "max_tracking_error",
@@ -162,6 +177,11 @@ def cmd_margin(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Offscreen rendering must be chosen before mujoco is first imported.
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    # Ctrl-C must stop a run even when the parent started us with SIGINT ignored (background jobs).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser().parse_args(argv)
     handler = {"run": cmd_run, "figures": cmd_figures, "bench": cmd_bench, "margin": cmd_margin}[args.command]
     try:

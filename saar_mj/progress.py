@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -9,7 +10,9 @@ import time
 class Progress:
     def __init__(self, label: str, total: float, unit: str = "s", enabled: bool | None = None, stream=None):
         self.stream = stream or sys.stderr
-        self.enabled = self.stream.isatty() if enabled is None else enabled
+        if enabled is None:  # SAAR_MJ_PROGRESS=1 forces the display, e.g. into a pipe
+            enabled = self.stream.isatty() or os.environ.get("SAAR_MJ_PROGRESS") == "1"
+        self.enabled = enabled
         self.label, self.total, self.unit = label, float(total), unit
         self._last = 0.0
         self._t0 = time.perf_counter()
