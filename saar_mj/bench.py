@@ -1,14 +1,24 @@
-"""``saar-mj bench``: wall time, real-time factor and convergence of the reference layer.
+"""``saar-mj bench``: speed, memory and accuracy, each case in a separate process.
 
-Convergence is shown, not assumed: the paper scene is integrated with the scene's settings and
-again with rtol, atol and max_step tightened tenfold, and with the other implicit solvers; the
-tail bound of ||e_c||, the minimum pair distance and max_t ||x - x_tight|| are printed.
+For every case the benchmark prints the wall time and real-time factor of the whole loop (after a
+warm-up that loads the compiled kernel), the peak resident memory of its process (``ru_maxrss``,
+C allocations included) and an accuracy check against the same case integrated with rtol, atol
+and max_step tightened tenfold: the tail bound of ||e_c|| must agree within 2 % and the minimum
+pair distance within 1 mm; max_t ||x - x_tight|| is printed.  It also times the safety filter
+alone on single integrators and prints the reference layer's convergence table.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -18,59 +28,176 @@ from .runner import resolve_scene, run_scene
 from .saar.kernel import build_reference
 from .saar.reference import ControllerOptions, integrate
 
+from .cli import DEFAULT_CASES  # noqa: E402  (one list of cases for the CLI and this module)
 
-def _reference_case(sc, dz, **settings):
-    s = sc.with_(integration=replace(sc.integration, **settings))
+
+# ------------------------------------------------------------------------------------------------
+# one case, run inside its own process
+
+
+def _scene_for(case: str, duration: float | None):
+    if case.startswith("N"):
+        from .generate import generate_scene
+        from .scenario import SafetySettings, parse_scene
+
+        N = int(case[1:].split("+")[0])
+        sc = parse_scene(generate_scene(N, max(4, N // 5), seed=1))
+        if N >= 100:
+            sc = sc.with_(safety=SafetySettings("neighbourhood", speed_bound=20.0, refresh_period=0.02))
+    else:
+        sc = resolve_scene(None)
+    return sc if duration is None else sc.with_(duration=duration)
+
+
+def _tight(sc):
+    ig = sc.integration
+    return sc.with_(integration=replace(ig, rtol=ig.rtol / 10, atol=ig.atol / 10, max_step=ig.max_step / 10))
+
+
+def run_case(case: str, duration: float | None = None) -> dict:
+    """Run one benchmark case in this process and return its figures."""
+    sc = _scene_for(case, duration)
+    body = "none" if case == "reference" else ("quadrotor" if case.startswith("quadrotor") else "pointmass")
+    run_scene(sc, body=body, duration=0.05, progress=False)  # warm-up: load the compiled kernel
     t0 = time.perf_counter()
-    ref = integrate(build_reference(s, dz, ControllerOptions()), s.duration, 1.0 / s.integration.output_rate)
-    wall = time.perf_counter() - t0
-    ec = ec_norm(containment_error(ref.x, ref.leaders, dz.W))
-    return ref, wall, tail_max(ec, ref.t), float(pair_distances(ref.x).min())
+    result = run_scene(sc, body=body, progress=False)
+    run_wall = time.perf_counter() - t0
+    extra = {}
+    if case.endswith("+rerun"):
+        from .record.rerun_rec import record_rerun
+
+        with tempfile.TemporaryDirectory() as tmp:
+            t1 = time.perf_counter()
+            record_rerun(result.trajectory, result.summary, rrd_path=Path(tmp) / "run.rrd")
+            extra["rerun_s"] = time.perf_counter() - t1
+    if case.endswith("+video"):
+        from .record.video import render_video
+
+        with tempfile.TemporaryDirectory() as tmp:
+            t1 = time.perf_counter()
+            info = render_video(result.scenario, result.trajectory, Path(tmp) / "run.mp4", body=body)
+            extra["video_s"] = time.perf_counter() - t1
+            extra["frames"] = info["frames"]
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    s = result.summary
+    tight = _tight(result.scenario)
+    dz = design(tight)
+    ref = integrate(build_reference(tight, dz, result.options, s["d_s_reference"]), tight.duration,
+                    1.0 / tight.integration.output_rate)
+    n = min(len(ref.t), len(result.trajectory["t"]))
+    ec_tight = tail_max(ec_norm(containment_error(ref.x, ref.leaders, dz.W)), ref.t)
+    dmin_tight = float(pair_distances(ref.x).min())
+    total = run_wall + sum(v for k, v in extra.items() if k.endswith("_s"))
+    return {
+        "case": case, "N": result.scenario.N, "body": body, "status": s["status"], "simulated_s": s["simulated_s"],
+        "run_wall_s": run_wall, "wall_s": total, "real_time_factor": s["simulated_s"] / total,
+        "physics_wall_s": s.get("physics_wall_s"), "peak_rss_mb": peak_mb,
+        "ec_tail": s["ec_norm_tail_max"], "ec_tail_tight": ec_tight, "min_d": s["min_pair_distance"],
+        "min_d_tight": dmin_tight, "contacts_pairs": s["contacts_pairs"],
+        "max_dx_tight": float(np.linalg.norm(result.trajectory["x"][:n] - ref.x[:n], axis=-1).max()),
+        "converged": bool(abs(s["ec_norm_tail_max"] - ec_tight) <= 0.02 * ec_tight
+                          and abs(s["min_pair_distance"] - dmin_tight) <= 1e-3),
+        **extra,
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+# tables
 
 
 def convergence_table(sc) -> list[dict]:
     """The scene's integrator against tightened and alternative ones (reference layer, SAAR)."""
     dz = design(sc)
     ig = sc.integration
-    cases = {
-        f"{ig.method} rtol {ig.rtol:g} (scene)": {},
-        f"{ig.method} rtol {ig.rtol / 10:g} (tight)": dict(rtol=ig.rtol / 10, atol=ig.atol / 10,
-                                                          max_step=ig.max_step / 10),
-    }
+    cases = {f"{ig.method} rtol {ig.rtol:g} (scene)": sc, f"{ig.method} rtol {ig.rtol / 10:g} (tight)": _tight(sc)}
     for other in ("Radau", "BDF", "LSODA"):
         if other != ig.method:
-            cases[f"{other} rtol {ig.rtol:g}"] = dict(method=other)
-    rows, runs = [], {}
-    for name, settings in cases.items():
-        runs[name] = _reference_case(sc, dz, **settings)
+            cases[f"{other} rtol {ig.rtol:g}"] = sc.with_(integration=replace(ig, method=other))
+    runs = {}
+    for name, s in cases.items():
+        t0 = time.perf_counter()
+        ref = integrate(build_reference(s, dz, ControllerOptions()), s.duration, 1.0 / s.integration.output_rate)
+        runs[name] = (ref, time.perf_counter() - t0)
     tight = runs[list(cases)[1]][0]
-    for name, (ref, wall, tail, dmin) in runs.items():
+    rows = []
+    for name, (ref, wall) in runs.items():
         n = min(len(ref.t), len(tight.t))
         rows.append(dict(case=name, status=ref.status, wall_s=wall, real_time_factor=float(ref.t[-1]) / wall,
-                         ec_tail_max=tail, min_pair_distance=dmin, rhs_evaluations=ref.n_rhs,
+                         ec_tail_max=tail_max(ec_norm(containment_error(ref.x, ref.leaders, dz.W)), ref.t),
+                         min_pair_distance=float(pair_distances(ref.x).min()),
                          max_dx_vs_tight=float(np.linalg.norm(ref.x[:n] - tight.x[:n], axis=-1).max())))
     return rows
 
 
-def run_bench(scene=None, bodies=("none", "pointmass", "quadrotor"), duration: float | None = None) -> None:
+def filter_table(sizes=(4, 10, 30, 100), repeats: int = 50) -> list[dict]:
+    """The public safety filter on single integrators (A_i = 0, B_i = I), timed per call, and
+    its agreement with OSQP solving the same per-agent QPs."""
+    from .saar.barrier import SafetyFilter
+    from .saar.kernel import compiled_safety_filter
+
+    rows = []
+    for N in sizes:
+        rng = np.random.default_rng(N)
+        x = rng.uniform(-1.0, 1.0, (N, 3)) * 0.6 * N ** (1 / 3)  # about one follower per 0.2 m^3
+        ubar = -2.0 * x + rng.normal(size=(N, 3))  # everyone heads for the centre
+        A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+        compiled_safety_filter(x, ubar, A, B, 0.3, 5.0)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            u, active, _ = compiled_safety_filter(x, ubar, A, B, 0.3, 5.0)
+        t_fast = (time.perf_counter() - t0) / repeats
+        t0 = time.perf_counter()
+        u_np, _, _ = SafetyFilter(A, B, 0.3, 5.0, "exact")(x, ubar)
+        t_np = time.perf_counter() - t0
+        u_osqp, _, _ = SafetyFilter(A, B, 0.3, 5.0, "osqp")(x, ubar)
+        rows.append(dict(N=N, pairs=N * (N - 1) // 2, active=int(active.sum()), compiled_us=t_fast * 1e6,
+                         numpy_us=t_np * 1e6, max_du_osqp=float(np.abs(u - u_osqp).max()),
+                         max_du_numpy=float(np.abs(u - u_np).max())))
+    return rows
+
+
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True) -> None:
     sc = resolve_scene(scene)
-    if duration is not None:
-        sc = sc.with_(duration=duration)
-    print(f"# saar-mj bench: scene {sc.name}, {sc.duration:g} s simulated, SAAR controller")
-    print("\n## Reference-layer convergence (tightened tenfold and other implicit solvers)")
-    print(f"{'case':<28} {'wall s':>7} {'RTF':>6} {'tail max |e_c|':>15} {'min d_ij m':>11} {'max|x-x_tight| m':>17}")
-    for r in convergence_table(sc):
-        print(f"{r['case']:<28} {r['wall_s']:7.2f} {r['real_time_factor']:6.2f} {r['ec_tail_max']:15.6f} "
-              f"{r['min_pair_distance']:11.6f} {r['max_dx_vs_tight']:17.3g}")
-    print("\n## Whole run per body type")
-    print(f"{'body':<10} {'wall s':>7} {'RTF':>6} {'physics s':>9} {'contacts':>8} {'min body d m':>12} "
-          f"{'max track err m':>15}")
-    for body in bodies:
-        r = run_scene(sc, ControllerOptions(), body=body, progress=False)
-        s = r.summary
-        phys = s.get("physics_wall_s")
-        print(f"{body:<10} {s['wall_s']:7.2f} {s['real_time_factor']:6.2f} "
-              f"{'-' if phys is None else format(phys, '9.2f'):>9} "
-              f"{'-' if s['contacts_pairs'] is None else s['contacts_pairs']:>8} "
-              f"{'-' if s['min_pair_distance_body'] is None else format(s['min_pair_distance_body'], '.4f'):>12} "
-              f"{'-' if s['max_tracking_error'] is None else format(s['max_tracking_error'], '.4f'):>15}")
+    print(f"# saar-mj bench (SAAR controller; {sc.duration if duration is None else duration:g} s simulated "
+          f"unless noted)", flush=True)
+    if convergence:
+        print("\n## Reference-layer convergence, paper scene (tightened tenfold, other implicit solvers)")
+        print(f"{'case':<28} {'wall s':>7} {'RTF':>6} {'tail max |e_c|':>15} {'min d_ij m':>11} "
+              f"{'max|x-x_tight| m':>17}")
+        for r in convergence_table(sc if duration is None else sc.with_(duration=duration)):
+            print(f"{r['case']:<28} {r['wall_s']:7.2f} {r['real_time_factor']:6.2f} {r['ec_tail_max']:15.6f} "
+                  f"{r['min_pair_distance']:11.6f} {r['max_dx_vs_tight']:17.3g}", flush=True)
+    print("\n## Whole loop per case (separate process each; accuracy against rtol/atol/max_step / 10)")
+    print(f"{'case':<17} {'N':>4} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
+          f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
+    for case in cases:
+        cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        extra = r.get("rerun_s", r.get("video_s"))
+        print(f"{case:<17} {r['N']:>4} {r['wall_s']:7.2f} {r['real_time_factor']:7.2f} "
+              f"{_fmt(r['physics_wall_s'], '7.2f'):>7} {_fmt(extra, '8.2f'):>8} {r['peak_rss_mb']:8.0f} "
+              f"{r['ec_tail']:10.4f} {r['ec_tail_tight']:8.4f} {r['min_d']:8.4f} {r['min_d_tight']:8.4f} "
+              f"{r['max_dx_tight']:9.2g} {'yes' if r['converged'] else 'NO':>3}", flush=True)
+        if "rerun_s" in r:
+            print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
+    print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
+    print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
+    for r in filter_table():
+        print(f"{r['N']:>4} {r['pairs']:>6} {r['active']:>6} {r['compiled_us']:12.1f} {r['numpy_us']:10.1f} "
+              f"{r['max_du_osqp']:14.2g}", flush=True)
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(prog="python -m saar_mj.bench", description="run one benchmark case")
+    p.add_argument("case")
+    p.add_argument("duration", nargs="?", type=float, default=None)
+    a = p.parse_args()
+    print(json.dumps(run_case(a.case, a.duration)))

@@ -16,6 +16,8 @@ from pathlib import Path
 from .errors import InputError, SaarError
 from .scenario import BODY_TYPES, PAPER_SCENE
 
+DEFAULT_CASES = ("reference", "pointmass", "quadrotor", "pointmass+rerun", "pointmass+video", "N10", "N30", "N100")
+
 
 def _add_controller_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("controller (each switch is one ablation; all are recorded in summary.json)")
@@ -78,11 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--body", choices=("pointmass", "quadrotor"), default="pointmass")
     fig.add_argument("--no-video", action="store_true", help="skip the MP4 of both runs")
 
-    bench = sub.add_parser("bench", help="wall time, real-time factor and convergence of the paper scene")
-    bench.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
-    bench.add_argument("--bodies", default="none,pointmass,quadrotor",
-                       help="comma-separated body types to time (default none,pointmass,quadrotor)")
-    bench.add_argument("--duration", type=_positive_float, default=None)
+    bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
+    bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
+                       help=f"comma-separated cases (default {','.join(DEFAULT_CASES)})")
+    bench.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per case")
+    bench.add_argument("--no-convergence", action="store_true", help="skip the reference-layer convergence table")
 
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
@@ -163,7 +165,8 @@ def cmd_figures(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
-    run_bench(args.scene, bodies=[b for b in args.bodies.split(",") if b], duration=args.duration)
+    run_bench(None, cases=[c for c in args.cases.split(",") if c], duration=args.duration,
+              convergence=not args.no_convergence)
     return 0
 
 
@@ -171,9 +174,17 @@ def cmd_margin(args) -> int:
     from .runner import resolve_scene
     from .sim.margin import measure_margin
 
-    history = measure_margin(resolve_scene(args.scene), args.body)
-    print(json.dumps(history, indent=1, default=float))
-    return 0
+    from dataclasses import asdict
+
+    def show(step) -> None:
+        print(", ".join(f"{key} = {value:.4g}" if isinstance(value, float) else f"{key} = {value}"
+                        for key, value in asdict(step).items()), flush=True)
+
+    result = measure_margin(resolve_scene(args.scene), args.body, progress=show)
+    verdict = "converged" if result.converged else "did NOT converge"
+    print(f"{args.body}: {verdict}; margin = {result.margin:.3f} m "
+          f"(set [physics] margin.{args.body} in the scene to use it)")
+    return 0 if result.converged else 3
 
 
 def main(argv: list[str] | None = None) -> int:

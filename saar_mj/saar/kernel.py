@@ -187,6 +187,47 @@ if AVAILABLE:
                     out[i, k] = amp[i, k] + rate[i, k] * (t - start[i])
 
     @njit
+    def backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active):
+        """The sequential backward CBF scheme (same as barrier.SafetyFilter), filling u and active.
+
+        Returns the number of infeasible QPs, or -1 when a relaxed QP could not be solved.
+        """
+        N, n = x.shape
+        m = ubar.shape[1]
+        u[:, :] = ubar
+        infeasible = 0
+        xdot = np.empty((N, n))
+        for i in range(N):
+            xdot[i] = Ax[i] + B[i] @ u[i]
+        u_i = np.empty(m)
+        js = np.empty(N, dtype=np.int64)
+        for i in range(N - 2, -1, -1):  # u_N = ubar_N, then N-1, ..., 1
+            k = 0
+            for j in range(i + 1, N):
+                if pairs[i, j] > 0.5:
+                    js[k] = j
+                    k += 1
+            G = np.empty((k, m))
+            h = np.empty(k)
+            for jj in range(k):
+                j = js[jj]
+                d = x[i] - x[j]
+                hij = d_s * d_s - d @ d
+                G[jj] = -2.0 * (d @ B[i])
+                h[jj] = -delta[i, j] * hij + 2.0 * (d @ Ax[i]) - 2.0 * (d @ xdot[j])
+            lam = np.empty(k)
+            status = _project(ubar[i].copy(), G, h, u_i, lam)
+            if status < 0:
+                return -1
+            infeasible += status
+            u[i] = u_i
+            xdot[i] = Ax[i] + B[i] @ u_i
+            for jj in range(k):
+                if lam[jj] > 1e-9:
+                    active[i, js[jj]] = 1.0
+        return infeasible
+
+    @njit
     def closed_loop(t, y, fp, dims, seg, out):
         """Evaluate all signals into ``out``; returns the number of infeasible QPs (-1: failure).
 
@@ -312,38 +353,23 @@ if AVAILABLE:
         for i in range(N):
             Ax[i] = A[i] @ x[i]
         if cbf:
-            xdot = np.empty((N, n))
-            for i in range(N):
-                xdot[i] = Ax[i] + B[i] @ u[i]
-            u_i = np.empty(m)
-            js = np.empty(N, dtype=np.int64)
-            for i in range(N - 2, -1, -1):  # sequential backward scheme
-                k = 0
-                for j in range(i + 1, N):
-                    if pairs[i, j] > 0.5:
-                        js[k] = j
-                        k += 1
-                G = np.empty((k, m))
-                h = np.empty(k)
-                for jj in range(k):
-                    j = js[jj]
-                    d = x[i] - x[j]
-                    hij = d_s * d_s - d @ d
-                    G[jj] = -2.0 * (d @ B[i])
-                    h[jj] = -delta[i, j] * hij + 2.0 * (d @ Ax[i]) - 2.0 * (d @ xdot[j])
-                lam = np.empty(k)
-                status = _project(ubar[i].copy(), G, h, u_i, lam)
-                if status < 0:
-                    return -1
-                infeasible += status
-                u[i] = u_i
-                xdot[i] = Ax[i] + B[i] @ u_i
-                for jj in range(k):
-                    if lam[jj] > 1e-9:
-                        active[i, js[jj]] = 1.0
+            infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active)
+            if infeasible < 0:
+                return -1
         for i in range(N):
             dx[i] = Ax[i] + B[i] @ u[i]
         return infeasible
+
+
+if AVAILABLE:
+
+    @njit
+    def closed_loop_batch(ts, Y, fp, dims, seg, out):
+        """closed_loop at samples (ts[k], Y[k]) into out[k]; returns per-sample statuses."""
+        status = np.empty(len(ts), dtype=np.int64)
+        for k in range(len(ts)):
+            status[k] = closed_loop(ts[k], Y[k], fp, dims, seg, out[k])
+        return status
 
 
 class FastReferenceSystem(ReferenceSystem):
@@ -397,6 +423,35 @@ class FastReferenceSystem(ReferenceSystem):
             raise QPFailure("the slack relaxation of a CBF QP could not be solved")
         return status
 
+    def signals_batch(self, ts: np.ndarray, Y: np.ndarray) -> dict[str, np.ndarray]:
+        N, n, m, M = (int(v) for v in self.dims)
+        K = len(ts)
+        out = np.empty((K, self.n_out))
+        status = np.empty(K, dtype=np.int64)
+        # samples share the switches of their time; group runs of equal switch state
+        keys = [self._seg((self.attacks.onsets(t), *self.graph.at(t))) for t in ts]
+        start = 0
+        for k in range(1, K + 1):
+            if k == K or keys[k] is not keys[start]:
+                status[start:k] = closed_loop_batch(np.ascontiguousarray(ts[start:k], dtype=float),
+                                                    np.ascontiguousarray(Y[start:k], dtype=float), self.fp,
+                                                    self.dims, keys[start], out[start:k])
+                start = k
+        if np.any(status < 0):
+            from .barrier import QPFailure
+
+            raise QPFailure("the slack relaxation of a CBF QP could not be solved")
+        res = {"dx": out[:, :N * n].reshape(K, N, n)}
+        p = self.ny
+        for name, size, shape in (("leaders", M * n, (M, n)), ("u", N * m, (N, m)), ("ubar", N * m, (N, m)),
+                                  ("gammahat", N * m, (N, m)), ("gamma_a", N * m, (N, m)),
+                                  ("gamma_ol", N * n, (N, n)), ("active", N * N, (N, N))):
+            res[name] = out[:, p:p + size].reshape(K, *shape)
+            p += size
+        res["active"] = res["active"].astype(bool)
+        res["infeasible"] = status
+        return res
+
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         self.n_rhs += 1
         if not np.all(np.isfinite(y)):
@@ -434,3 +489,23 @@ def build_reference(sc, dz, options, d_s_reference: float | None = None) -> Refe
     if sc.integration.kernel == "numba" and AVAILABLE:
         return FastReferenceSystem(sc, dz, options, d_s_reference)
     return ReferenceSystem(sc, dz, options, d_s_reference)
+
+
+def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None):
+    """The compiled backward scheme with the signature of :func:`barrier.safety_filter`'s core:
+    positions x [N, n], nominal inputs ubar [N, m], A [N, n, n], B [N, n, m] -> (u, active, n_infeasible).
+    ``pairs`` [N, N] bool restricts the constraints (None: all pairs)."""
+    x = np.ascontiguousarray(x, float)
+    ubar = np.ascontiguousarray(ubar, float)
+    N = len(x)
+    Ax = np.einsum("nij,nj->ni", A, x)
+    delta = np.ascontiguousarray(np.broadcast_to(np.asarray(delta, float), (N, N)))
+    mask = np.triu(np.ones((N, N)), 1) if pairs is None else np.asarray(pairs, float)
+    u = np.empty_like(ubar)
+    active = np.zeros((N, N))
+    status = backward_filter(x, Ax, np.ascontiguousarray(B, float), ubar, float(d_s), delta, mask, u, active)
+    if status < 0:
+        from .barrier import QPFailure
+
+        raise QPFailure("the slack relaxation of a CBF QP could not be solved")
+    return u, active.astype(bool), int(status)

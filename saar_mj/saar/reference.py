@@ -169,6 +169,12 @@ class ReferenceSystem:
         return Signals(leaders, xi, u, ubar, gammahat, gamma_a, gamma_ol, active, infeasible, dx, dzeta, dtheta,
                        drhohat)
 
+    def signals_batch(self, ts: np.ndarray, Y: np.ndarray) -> dict[str, np.ndarray]:
+        """Signals at several samples (t_k, y_k), stacked along a first axis."""
+        rows = [self.signals(float(t), y) for t, y in zip(ts, Y)]
+        return {f: np.array([getattr(r, f) for r in rows]) for f in
+                ("leaders", "u", "ubar", "gammahat", "gamma_a", "gamma_ol", "active", "infeasible", "dx")}
+
     def diagnose(self, t: float, y: np.ndarray) -> str:
         """The stiffness drivers at (t, y), for stop messages."""
         _, _, theta, rhohat = self.unpack(y)
@@ -253,15 +259,21 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     }
     k_next = 0  # next sample to fill
 
-    def record(k: int, y: np.ndarray) -> None:
-        s = system.signals(t_samples[k], y)
-        if system.neighbourhood and np.einsum("ni,ni->n", s.dx, s.dx).max() > system.sc.safety.speed_bound ** 2:
-            system.speed_bound_violations += 1  # the neighbourhood radius argument does not hold here
-        x, zeta, theta, rhohat = system.unpack(y)
-        out["x"][k], out["zeta"][k], out["theta"][k], out["rhohat"][k] = x, zeta, theta, rhohat
-        out["v"][k], out["leaders"][k], out["u"][k], out["ubar"][k] = s.dx, s.leaders, s.u, s.ubar
-        out["gammahat"][k], out["gamma_a"][k], out["gamma_ol"][k] = s.gammahat, s.gamma_a, s.gamma_ol
-        out["cbf_active"][k], out["infeasible"][k] = s.active, s.infeasible
+    def record(k0: int, Y: np.ndarray) -> None:
+        """Store samples k0, k0 + 1, ... from the states Y [K, ny]."""
+        ks = slice(k0, k0 + len(Y))
+        s = system.signals_batch(t_samples[ks], Y)
+        if system.neighbourhood:  # the neighbourhood radius argument needs the speed bound
+            speed2 = np.einsum("kni,kni->kn", s["dx"], s["dx"]).max(axis=1)
+            system.speed_bound_violations += int((speed2 > system.sc.safety.speed_bound ** 2).sum())
+        N2n = N * n
+        out["x"][ks] = Y[:, :N2n].reshape(-1, N, n)
+        out["zeta"][ks] = Y[:, N2n:2 * N2n].reshape(-1, N, n)
+        out["theta"][ks] = Y[:, 2 * N2n:2 * N2n + N]
+        out["rhohat"][ks] = Y[:, 2 * N2n + N:]
+        out["v"][ks], out["leaders"][ks], out["u"][ks], out["ubar"][ks] = s["dx"], s["leaders"], s["u"], s["ubar"]
+        out["gammahat"][ks], out["gamma_a"][ks], out["gamma_ol"][ks] = s["gammahat"], s["gamma_a"], s["gamma_ol"]
+        out["cbf_active"][ks], out["infeasible"][ks] = s["active"], s["infeasible"]
 
     def healthy(y: np.ndarray) -> str | None:
         if not np.all(np.isfinite(y)):
@@ -277,7 +289,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     system.n_rhs = 0
     system.speed_bound_violations = 0
     y = system.initial_state()
-    record(0, y)
+    record(0, y[None, :])
     k_next = 1
     t_breaks = [0.0] + system.breakpoints(0.0, duration) + [duration]
     try:
@@ -300,15 +312,19 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
                                           f"({system.diagnose(solver.t, solver.y)})")
                 if time.perf_counter() - wall0 > wall_timeout:
                     raise _Stop(solver.t, f"the wall-time limit of {wall_timeout:g} s was reached")
-                if k_next < n_samples and t_samples[k_next] <= solver.t + 1e-12:
-                    dense = solver.dense_output()
-                    while k_next < n_samples and t_samples[k_next] <= solver.t + 1e-12:
-                        tk = t_samples[k_next]
-                        try:
-                            record(k_next, solver.y if abs(tk - solver.t) <= 1e-12 else dense(tk))
-                        except QPFailure as exc:
-                            raise _Stop(tk, str(exc)) from None
-                        k_next += 1
+                k_end = k_next
+                while k_end < n_samples and t_samples[k_end] <= solver.t + 1e-12:
+                    k_end += 1
+                if k_end > k_next:
+                    ts = t_samples[k_next:k_end]
+                    Y = solver.dense_output()(ts).T
+                    at_end = np.abs(ts - solver.t) <= 1e-12
+                    Y[at_end] = solver.y  # a sample on the step's end takes the accepted state itself
+                    try:
+                        record(k_next, Y)
+                    except QPFailure as exc:
+                        raise _Stop(ts[0], str(exc)) from None
+                    k_next = k_end
                     if progress is not None:
                         progress(solver.t)
             y = solver.y

@@ -1,0 +1,187 @@
+"""Build the MuJoCo scene of a scenario: the arena, one body per agent, shells and sensors.
+
+The arena (``scenes/arena.xml``: floor, lights, cameras) is loaded as an :class:`mujoco.MjSpec`
+and every agent's model file from ``assets/`` is attached to it with a per-agent prefix:
+followers ``f1/``, ``f2/``, ... (``assets/pointmass.xml`` or ``assets/quadrotor.xml``), leaders
+``l1/``, ``l2/``, ... (``assets/leader.xml``, mocap bodies).  Agents are numbered from 1 in the
+scene's order.  Each follower body gets a safety shell, a sphere of radius ``d_s / 2`` named
+``fK/shell``, so two shells touch exactly when the body centres are closer than ``d_s``.
+
+Contact bits (a pair of geoms is tested when ``contype`` of one and ``conaffinity`` of the other
+share a bit):
+
+=================  =======  ===========  ==============================================
+geom               contype  conaffinity  collides with
+=================  =======  ===========  ==============================================
+floor              1        1 | 2        body geoms (with force), shells (report only)
+body collision     1        1            floor and other bodies' collision geoms
+shell              2        2            other shells and the floor (report only)
+visual, leaders    0        0            nothing
+=================  =======  ===========  ==============================================
+
+Shells only report, they never push: their ``margin`` is ``-gap`` (MuJoCo >= 4.0 semantics:
+contacts are created for ``dist < margin + gap`` and generate force only for ``dist < margin``;
+both are summed over the two geoms).  So a shell contact appears in ``mjData.contact`` the
+moment the shells overlap (``dist < 0``), with no constraint force, and the ``contact``
+sensors, which also match such inactive contacts, see it.  ``gap`` is ``2 d_s`` per shell,
+more than any overlap two shells of diameter ``d_s`` (or a shell and the floor, while the body's
+own collision geom rests on it) can reach.  Physical pushing would hide the very violations
+the shells are there to count and would add forces that the tracking model does not know.
+
+Sensors (all ``contact`` sensors with ``data="found dist"``, ``num=1``, ``reduce="mindist"``):
+``pair_i_j`` between the shells of followers i < j, and ``floor_i`` between follower i's body
+and the floor.  ``found`` (first value) is the number of matching contacts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import mujoco
+import numpy as np
+
+from ..errors import InputError
+from ..scenario import ASSETS_DIR, SCENES_DIR, Scenario
+
+ARENA = SCENES_DIR / "arena.xml"
+BODY_MODELS = {"pointmass": ASSETS_DIR / "pointmass.xml", "quadrotor": ASSETS_DIR / "quadrotor.xml"}
+LEADER_MODEL = ASSETS_DIR / "leader.xml"
+
+BODY_BIT, SHELL_BIT = 1, 2  # contact bits, see the module docstring
+SHELL_RGBA = (0.2, 0.8, 0.3, 0.15)
+SHELL_GROUP = 4  # geom group of the shells: hidden unless mjvOption.geomgroup[4] is set
+
+# Contact sensor parameters: intprm = (data fields bit mask, reduce mode, num).
+_CONTACT_DATA = (1 << int(mujoco.mjtConDataField.mjCONDATA_FOUND)) | (1 << int(mujoco.mjtConDataField.mjCONDATA_DIST))
+_REDUCE_MINDIST = 1
+
+
+def follower_prefix(i: int) -> str:
+    """Name prefix of follower ``i`` (0-based index): ``f1/``, ``f2/``, ..."""
+    return f"f{i + 1}/"
+
+
+def leader_prefix(r: int) -> str:
+    """Name prefix of leader ``r`` (0-based index): ``l1/``, ``l2/``, ..."""
+    return f"l{r + 1}/"
+
+
+def build_spec(sc: Scenario, body: str) -> mujoco.MjSpec:
+    """The scene of ``sc`` with followers of type ``body`` ("pointmass" or "quadrotor").
+
+    Bodies start at their initial world positions ``sc.origin + x0`` (followers) and
+    ``sc.origin + leaders_x0`` (leaders), so the compiled model's default state is the scene's
+    initial state.  The timestep is ``sc.physics.timestep``.  The caller may edit the returned
+    spec (tests switch the shells' contact bits off this way) before :func:`resolve`.
+    """
+    if body not in BODY_MODELS:
+        raise InputError(f"body: must be one of {', '.join(BODY_MODELS)}; got {body!r}")
+    spec = mujoco.MjSpec.from_file(str(ARENA))
+    spec.option.timestep = sc.physics.timestep
+    floor = spec.geom("floor")
+    floor.contype, floor.conaffinity = BODY_BIT, BODY_BIT | SHELL_BIT
+    spec.frame("stage").pos = sc.origin
+
+    for i in range(sc.N):
+        child = mujoco.MjSpec.from_file(str(BODY_MODELS[body]))
+        frame = spec.worldbody.add_frame(pos=sc.origin + sc.x0[i])
+        b = frame.attach_body(child.body(body), follower_prefix(i), "")
+        for g in b.geoms:
+            if g.contype or g.conaffinity:  # the model's collision geoms
+                g.contype, g.conaffinity = BODY_BIT, BODY_BIT
+        b.add_geom(name=f"{follower_prefix(i)}shell", type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                   size=[sc.d_s / 2, 0, 0], contype=SHELL_BIT, conaffinity=SHELL_BIT,
+                   margin=-2 * sc.d_s, gap=2 * sc.d_s, density=0, group=SHELL_GROUP, rgba=SHELL_RGBA)
+
+    for r in range(sc.M):
+        child = mujoco.MjSpec.from_file(str(LEADER_MODEL))
+        frame = spec.worldbody.add_frame(pos=sc.origin + sc.leaders_x0[r])
+        frame.attach_body(child.body("leader"), leader_prefix(r), "")
+
+    for i in range(sc.N):
+        for j in range(i + 1, sc.N):
+            _contact_sensor(spec, f"pair_{i + 1}_{j + 1}", mujoco.mjtObj.mjOBJ_GEOM, f"{follower_prefix(i)}shell",
+                            mujoco.mjtObj.mjOBJ_GEOM, f"{follower_prefix(j)}shell")
+        _contact_sensor(spec, f"floor_{i + 1}", mujoco.mjtObj.mjOBJ_BODY, f"{follower_prefix(i)}{body}",
+                        mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    return spec
+
+
+def _contact_sensor(spec: mujoco.MjSpec, name: str, type1, name1: str, type2, name2: str) -> None:
+    spec.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=type1, objname=name1,
+                    reftype=type2, refname=name2, intprm=[_CONTACT_DATA, _REDUCE_MINDIST, 1])
+
+
+@dataclass(frozen=True)
+class SceneModel:
+    """A compiled scene and the ids of everything the simulation and the recorders touch.
+
+    Placing a recorded state (what the video module does), for follower i and leader r::
+
+        data.qpos[scene.qpos_adr[i]:scene.qpos_adr[i] + 3] = body_pos[k, i]   # world frame, m
+        data.qpos[scene.qpos_adr[i] + 3:scene.qpos_adr[i] + 7] = body_quat[k, i]  # w, x, y, z
+        data.mocap_pos[scene.leader_mocap[r]] = sc.origin + leaders[k, r]
+        mujoco.mj_forward(scene.model, data)
+
+    ``body_pos``/``body_quat`` are :class:`~saar_mj.sim.physics.BodyRun` arrays and ``leaders``
+    the reference layer's leader states.  Geom groups: 2 visual, 3 collision, 4 (``SHELL_GROUP``)
+    the translucent shells, drawn only with ``mjvOption.geomgroup[4] = 1``.  Cameras (in the
+    arena's "stage" frame, at the state origin): "swarm", "close", "top".  Shapes: N followers, M leaders, P = N (N - 1) / 2
+    follower pairs (i < j, in the order of ``pairs``), ``nu`` actuators per follower (3 for the
+    point mass, 4 for the quadrotor).
+    """
+
+    model: mujoco.MjModel
+    body: str  # "pointmass" or "quadrotor"
+    follower_body: np.ndarray  # [N] body ids
+    qpos_adr: np.ndarray  # [N] first qpos index of each follower's free joint (3 position + 4 quaternion)
+    qvel_adr: np.ndarray  # [N] first qvel index (3 linear world-frame + 3 angular body-frame)
+    leader_mocap: np.ndarray  # [M] mocap ids (rows of mjData.mocap_pos)
+    actuators: np.ndarray  # [N, nu] actuator ids, in the model file's order
+    pairs: np.ndarray  # [P, 2] follower indices (i, j), i < j
+    pair_sensor_adr: np.ndarray  # [P] sensordata index of each pair sensor's ``found`` value
+    floor_sensor_adr: np.ndarray  # [N] sensordata index of each floor sensor's ``found`` value
+
+    @property
+    def N(self) -> int:
+        return len(self.follower_body)
+
+
+def resolve(model: mujoco.MjModel, sc: Scenario, body: str) -> SceneModel:
+    """Look up, once, the ids of a model compiled from :func:`build_spec` (possibly edited)."""
+    def obj_id(kind, name: str) -> int:
+        k = mujoco.mj_name2id(model, kind, name)
+        if k < 0:
+            raise InputError(f"the scene model has no {kind.name[6:].lower()} named {name!r}")
+        return k
+
+    fbody, qpos, qvel, acts, floor_adr = [], [], [], [], []
+    for i in range(sc.N):
+        p = follower_prefix(i)
+        fbody.append(obj_id(mujoco.mjtObj.mjOBJ_BODY, f"{p}{body}"))
+        joint = obj_id(mujoco.mjtObj.mjOBJ_JOINT, f"{p}root")
+        qpos.append(model.jnt_qposadr[joint])
+        qvel.append(model.jnt_dofadr[joint])
+        acts.append([a for a in range(model.nu) if model.actuator(a).name.startswith(p)])
+        floor_adr.append(model.sensor_adr[obj_id(mujoco.mjtObj.mjOBJ_SENSOR, f"floor_{i + 1}")])
+    pairs = [(i, j) for i in range(sc.N) for j in range(i + 1, sc.N)]
+    pair_adr = [model.sensor_adr[obj_id(mujoco.mjtObj.mjOBJ_SENSOR, f"pair_{i + 1}_{j + 1}")] for i, j in pairs]
+    mocap = [model.body_mocapid[obj_id(mujoco.mjtObj.mjOBJ_BODY, f"{leader_prefix(r)}leader")] for r in range(sc.M)]
+    fbody, qpos, qvel, mocap, acts, pair_adr, floor_adr = (np.array(v, dtype=int) for v in
+                                                           (fbody, qpos, qvel, mocap, acts, pair_adr, floor_adr))
+    return SceneModel(model=model, body=body, follower_body=fbody, qpos_adr=qpos, qvel_adr=qvel, leader_mocap=mocap,
+                      actuators=acts, pairs=np.array(pairs, dtype=int).reshape(-1, 2), pair_sensor_adr=pair_adr,
+                      floor_sensor_adr=floor_adr)
+
+
+def build_model(sc: Scenario, body: str) -> SceneModel:
+    """Compile the scene of ``sc`` with followers of type ``body`` and resolve its ids."""
+    return resolve(build_spec(sc, body).compile(), sc, body)
+
+
+def contact_counts(scene: SceneModel, sensordata: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Contacts the sensors report in one state: ``(pairs [P], floor [N])``, numbers of contacts.
+
+    ``sensordata`` is ``mjData.sensordata`` after ``mj_forward`` (or ``mj_step``, whose
+    sensors describe the state at the start of the step).
+    """
+    return sensordata[scene.pair_sensor_adr], sensordata[scene.floor_sensor_adr]

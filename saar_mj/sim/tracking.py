@@ -1,0 +1,264 @@
+"""Low-level tracking loops: reference position, velocity and acceleration in, actuator commands out.
+
+Both trackers work on all N followers at once (arrays [N, 3], world frame, SI units) and read
+the physical parameters they need (mass, inertia, rotor layout, thrust range, motor lag) from
+the compiled model, so the model files in ``assets/`` are their only source.  The interface::
+
+    tracker = make_tracker(scene)
+    tracker.reset(data, a0)                   # initial attitude and actuator states
+    saturated = tracker.update(data, x, v, a)  # writes data.ctrl; True if the request was cut
+
+``update`` expects the kinematics of the current state in ``data`` (call it between
+``mj_step1`` and ``mj_step2``, or after ``mj_forward``).
+
+The reference acceleration is not differentiated inside the trackers: the caller passes the
+derivative of the reference velocity through a first-order low-pass of time constant
+``accel_tau`` (see :func:`filtered_acceleration`), because the SAAR reference contains the
+derivative of a QP output with a high-gain boundary layer, which finite differences amplify.
+The point mass uses 5 ms (its forces are unbounded, so a short filter keeps the feed-forward
+in step with the reference), the quadrotor 20 ms (the motors' own time constant: anything
+faster only feeds single-sample spikes into a saturated mixer).
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import scipy.signal
+
+from .scene import SceneModel
+
+
+def filtered_acceleration(v: np.ndarray, dt: float, tau: float) -> np.ndarray:
+    """Low-passed derivative of sampled velocities ``v`` [T, ...] (period ``dt`` s), m/s^2.
+
+    ``a[k] = a[k-1] + dt / (tau + dt) * ((v[k] - v[k-1]) / dt - a[k-1])`` (backward-Euler
+    first-order filter of time constant ``tau`` s), started at the first difference so that a
+    smooth reference has no start-up transient.  Causal: ``a[k]`` uses samples up to ``k``.
+    """
+    if len(v) < 2:
+        return np.zeros_like(v)
+    u = np.empty_like(v)
+    u[1:] = np.diff(v, axis=0) / dt
+    u[0] = u[1]
+    alpha = dt / (tau + dt)
+    return scipy.signal.lfilter([alpha], [1.0, alpha - 1.0], u, axis=0, zi=(1.0 - alpha) * u[:1])[0]
+
+
+class _Tracker:
+    """State access shared by the trackers (index arrays into qpos, qvel, xpos, xmat, ctrl)."""
+
+    accel_tau: float  # s, time constant of the acceleration feed-forward filter
+
+    def __init__(self, scene: SceneModel):
+        self.scene = scene
+        model = scene.model
+        self.N = scene.N
+        self.gravity = float(-model.opt.gravity[2])  # m/s^2
+        self.mass = float(model.body_mass[scene.follower_body[0]])  # kg
+        self._xpos = scene.follower_body[:, None] * 3 + np.arange(3)  # flat indices into data.xpos
+        self._xmat = scene.follower_body[:, None] * 9 + np.arange(9)
+        self._vel = scene.qvel_adr[:, None] + np.arange(3)  # world-frame linear velocity
+        self._ctrl = scene.actuators
+        self.ctrl = np.zeros(scene.actuators.shape)
+
+    def _write(self, data: mujoco.MjData) -> None:
+        data.ctrl[self._ctrl] = self.ctrl
+
+    def reset(self, data: mujoco.MjData, a: np.ndarray | None = None) -> None:
+        """Prepare the initial state for the reference acceleration ``a`` [N, 3] (nothing here)."""
+
+
+class PointMassTracker(_Tracker):
+    """PD plus feed-forward on a point mass, gravity compensated.
+
+    ``F = m (a_ref + w^2 (x_ref - x) + 2 zeta w (v_ref - v) + g e_z)``: a critically damped
+    error of natural frequency ``w`` (rad/s).  The forces are unbounded (an ideal body): the
+    point mass measures how well tracking *can* go, the quadrotor how well it does.
+    """
+
+    accel_tau = 0.005  # s
+    omega = 40.0  # rad/s, error natural frequency
+    zeta = 1.0
+
+    def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
+        pos = data.xpos.take(self._xpos)
+        vel = data.qvel.take(self._vel)
+        acc = a + self.omega**2 * (x - pos) + 2 * self.zeta * self.omega * (v - vel)
+        acc[:, 2] += self.gravity
+        np.multiply(acc, self.mass, out=self.ctrl)
+        self._write(data)
+        return False
+
+
+class QuadrotorTracker(_Tracker):
+    """Geometric tracking controller on SE(3) (Lee, Leok and McClamroch, CDC 2010) and a mixer.
+
+    Position loop: desired force ``F = m (a_ref + kx (x_ref - x) + kv (v_ref - v) + g e_z)``,
+    limited so that weight support comes first: the vertical component stays within
+    ``[MIN_LIFT m g, cap]``, and the horizontal component is cut to the tilt limit
+    ``TILT_MAX`` and to what the collective-thrust cap leaves.  The cap is ``THRUST_SHARE`` of
+    the four motors' maximum, so some thrust range always remains for the attitude moments.
+    Attitude loop: ``b3_d = F / |F|``, ``b1_d`` the heading ``(cos yaw, sin yaw, 0)``
+    projected normal to ``b3_d``, ``e_R = vee(R_d^T R - R^T R_d) / 2``,
+    ``M = -kR e_R - kW W + W x J W`` (the desired angular velocity is taken as zero), and
+    collective thrust ``f = F . R e_z``.
+
+    Gains: the attitude loop is a PD on a plant with the motors' first-order lag tau, with
+    closed-loop polynomial ``tau s^3 + s^2 + 2 zeta w s + w^2``; ``w = 12`` rad/s,
+    ``zeta = 0.9`` give poles near -11 and -19 +- 16j for tau = 0.02 s (faster ``w`` loses
+    damping quickly: 0.5 at 20 rad/s).  The position loop runs about three times slower.
+
+    Mixer: ``(f, M)`` map to the four motor thrusts by the inverse of the allocation matrix
+    built from the rotor sites and gears.  Where a motor would leave ``[0, f_max]``, the
+    roll-pitch moments are scaled down first around the collective thrust, then the yaw
+    moment: collective thrust keeps priority, then roll-pitch, then yaw.
+    """
+
+    accel_tau = 0.02  # s
+    omega_pos, zeta_pos = 4.0, 0.9  # rad/s: position error loop
+    omega_att, zeta_att = 12.0, 0.9  # rad/s: roll and pitch
+    omega_yaw, zeta_yaw = 6.0, 1.0  # rad/s
+    TILT_MAX = math.radians(60.0)
+    THRUST_SHARE = 0.9
+    MIN_LIFT = 0.3
+
+    def __init__(self, scene: SceneModel):
+        super().__init__(scene)
+        model = scene.model
+        acts = scene.actuators[0]
+        if len(acts) != 4:
+            raise ValueError(f"a quadrotor needs 4 actuators per follower, got {len(acts)}")
+        J = model.body_inertia[scene.follower_body[0]].copy()  # kg m^2, principal axes = body axes
+        self.f_max = float(model.actuator_ctrlrange[acts, 1].min())  # N per motor
+        rotor = model.site_pos[model.actuator_trnid[acts, 0]]  # [4, 3] rotor positions, body frame
+        gear = model.actuator_gear[acts]
+        # (f, Mx, My, Mz) = alloc @ motor thrusts, each thrust along the body z axis.
+        alloc = np.stack([gear[:, 2], rotor[:, 1] * gear[:, 2], -rotor[:, 0] * gear[:, 2], gear[:, 5]])
+        self.mix = np.linalg.inv(alloc)  # [4 motors, (f, Mx, My, Mz)]
+        self._mix_t = self.mix.T.copy()
+        self.kx = self.mass * self.omega_pos**2
+        self.kv = self.mass * 2 * self.zeta_pos * self.omega_pos
+        w = np.array([self.omega_att, self.omega_att, self.omega_yaw])
+        z = np.array([self.zeta_att, self.zeta_att, self.zeta_yaw])
+        self.kR = J * w**2
+        self.kW = J * 2 * z * w
+        self._gyro = J[_Q] - J[_P]  # (W x J W)_k = W_P W_Q (J_Q - J_P) for diagonal J
+        self.weight = self.mass * self.gravity
+        self.thrust_cap = self.THRUST_SHARE * 4 * self.f_max
+        self._lift_min = self.MIN_LIFT * self.weight
+        self._cap2 = self.thrust_cap**2
+        self._tan2_tilt = math.tan(self.TILT_MAX) ** 2
+        self._sec2_tilt = 1.0 + self._tan2_tilt  # |F|^2 <= sec^2 * Fz^2  <=>  tilt <= TILT_MAX
+        self._qvel = scene.qvel_adr[:, None] + np.arange(6)  # linear (world), angular (body)
+        self._heading = np.tile([1.0, 0.0, 0.0], (self.N, 1))
+        self._Rd = np.empty((self.N, 3, 3))
+        self._wrench = np.empty((self.N, 4))
+
+    @property
+    def hover_thrust(self) -> float:
+        """Per-motor thrust that holds the weight, N."""
+        return self.weight / 4
+
+    def set_yaw(self, yaw: np.ndarray | float) -> None:
+        """Desired heading of each follower, rad about the world z axis (default 0)."""
+        yaw = np.broadcast_to(np.asarray(yaw, dtype=float), (self.N,))
+        self._heading = np.stack([np.cos(yaw), np.sin(yaw), np.zeros(self.N)], axis=1)
+
+    def reset(self, data: mujoco.MjData, a: np.ndarray | None = None) -> None:
+        """Start trimmed for the reference acceleration ``a`` [N, 3] (hover when None).
+
+        Each body is turned so that its thrust axis is the desired one for ``m (a + g e_z)``
+        (after the limits), with the motors already spinning at a quarter of that thrust: the
+        body starts on the reference's position, velocity and acceleration.
+        """
+        F = np.zeros((self.N, 3)) if a is None else self.mass * np.asarray(a, dtype=float)
+        F[:, 2] += self.weight
+        self._limit_force(F)
+        Rd = self._desired_rotation(F, np.einsum("ni,ni->n", F, F))
+        for i in range(self.N):
+            mujoco.mju_mat2Quat(data.qpos[self.scene.qpos_adr[i] + 3:self.scene.qpos_adr[i] + 7], Rd[i].ravel())
+        self.ctrl[:] = (np.linalg.norm(F, axis=1) / 4)[:, None]
+        data.act[self.scene.model.actuator_actadr[self._ctrl]] = self.ctrl
+        self._write(data)
+
+    def _desired_rotation(self, F: np.ndarray, F2: np.ndarray) -> np.ndarray:
+        """R_d [N, 3, 3]: columns b1_d (heading projected normal to b3_d), b3_d x b1_d, b3_d = F / |F|."""
+        b3 = F / np.sqrt(F2)[:, None]
+        b1 = self._heading - np.einsum("ni,ni->n", self._heading, b3)[:, None] * b3
+        b1 /= np.sqrt(np.einsum("ni,ni->n", b1, b1))[:, None]
+        Rd = self._Rd
+        Rd[:, :, 0] = b1
+        Rd[:, :, 1] = b3[:, _P] * b1[:, _Q] - b3[:, _Q] * b1[:, _P]
+        Rd[:, :, 2] = b3
+        return Rd
+
+    def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
+        """Motor thrust commands for references ``x, v, a`` [N, 3]; True if any were cut."""
+        pos = data.xpos.take(self._xpos)
+        qv = data.qvel.take(self._qvel)
+        R = data.xmat.take(self._xmat).reshape(self.N, 3, 3)
+
+        F = self.kx * (x - pos)
+        F += self.kv * (v - qv[:, :3])
+        F += self.mass * a
+        F[:, 2] += self.weight
+        F2 = np.einsum("ni,ni->n", F, F)
+        Fz = F[:, 2]
+        # Inside the limits (Fz >= MIN_LIFT m g, |F| <= cap, tilt <= TILT_MAX) nothing is cut.
+        cut = bool(Fz.min() < self._lift_min or (F2 > np.minimum(self._cap2, Fz * Fz * self._sec2_tilt)).any())
+        if cut:
+            self._limit_force(F)
+            F2 = np.einsum("ni,ni->n", F, F)
+        Rd = self._desired_rotation(F, F2)
+        E = np.matmul(Rd.transpose(0, 2, 1), R).reshape(self.N, 9)  # Rd^T R, row-major
+        W = qv[:, 3:]
+        wrench = self._wrench
+        e_R = 0.5 * (E[:, _VEE_A] - E[:, _VEE_B])
+        wrench[:, 1:] = -self.kR * e_R - self.kW * W + W[:, _P] * W[:, _Q] * self._gyro
+        wrench[:, 0] = np.einsum("ni,ni->n", F, R[:, :, 2])
+        np.maximum(wrench[:, 0], 0.0, out=wrench[:, 0])  # at most the cap: F was limited
+        u = wrench @ self._mix_t
+        if u.min() < 0.0 or u.max() > self.f_max:
+            u = self._desaturate(wrench)
+            cut = True
+        self.ctrl[:] = u
+        self._write(data)
+        return cut
+
+    def _desaturate(self, wrench: np.ndarray) -> np.ndarray:
+        """Motor thrusts in [0, f_max]: roll-pitch moments scaled first, then yaw."""
+        base = wrench[:, :1] * self.mix[:, 0]
+        rp = wrench[:, 1:3] @ self._mix_t[1:3]
+        base += _fit(base, rp, self.f_max)[:, None] * rp
+        yaw = wrench[:, 3:] * self.mix[:, 3]
+        base += _fit(base, yaw, self.f_max)[:, None] * yaw
+        return np.clip(base, 0.0, self.f_max, out=base)
+
+    def _limit_force(self, F: np.ndarray) -> None:
+        """Weight support first, then the tilt and thrust-cap limits on the horizontal part."""
+        Fz = F[:, 2]
+        np.clip(Fz, self._lift_min, self.thrust_cap, out=Fz)
+        h2 = F[:, 0] ** 2 + F[:, 1] ** 2
+        h2_max = np.minimum(Fz**2 * self._tan2_tilt, self._cap2 - Fz**2)
+        over = h2 > h2_max
+        F[over, :2] *= np.sqrt(h2_max[over] / h2[over])[:, None]
+
+
+_P, _Q = np.array([1, 2, 0]), np.array([2, 0, 1])  # a x b = a[_P] b[_Q] - a[_Q] b[_P]
+# vee(E - E^T) = (E21 - E12, E02 - E20, E10 - E01) = E[_VEE_A] - E[_VEE_B] for E flattened row-major
+_VEE_A, _VEE_B = np.array([7, 2, 3]), np.array([5, 6, 1])
+
+
+def _fit(base: np.ndarray, delta: np.ndarray, f_max: float) -> np.ndarray:
+    """Largest ``lam`` in [0, 1] per row with ``base + lam * delta`` inside ``[0, f_max]``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(delta > 0, (f_max - base) / delta, np.where(delta < 0, -base / delta, np.inf))
+    return np.clip(room.min(axis=1), 0.0, 1.0)
+
+
+def make_tracker(scene: SceneModel) -> PointMassTracker | QuadrotorTracker:
+    """The tracking loop of the scene's body type."""
+    return {"pointmass": PointMassTracker, "quadrotor": QuadrotorTracker}[scene.body](scene)

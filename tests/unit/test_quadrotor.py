@@ -1,0 +1,132 @@
+"""The quadrotor model and its tracking controller: facts, signs, hover, yaw, mixer, mesh."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from saar_mj.scenario import ASSETS_DIR, PAPER_SCENE, PROJECT_ROOT, load_scene
+from saar_mj.sim.scene import build_model
+from saar_mj.sim.tracking import QuadrotorTracker, filtered_acceleration
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_model(load_scene(PAPER_SCENE), "quadrotor")
+
+
+def _yaw(quat: np.ndarray) -> float:
+    w, x, y, z = quat
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _fly(scene, seconds: float, yaw: float = 0.0, controller: bool = True):
+    """Hold every quadrotor at its start position for ``seconds``; returns (data, tracker)."""
+    model = scene.model
+    data = mujoco.MjData(model)
+    tracker = QuadrotorTracker(scene)
+    tracker.set_yaw(yaw)
+    tracker.reset(data)
+    mujoco.mj_forward(model, data)
+    x = np.take(data.xpos, tracker._xpos).copy()
+    zero = np.zeros_like(x)
+    for _ in range(round(seconds / model.opt.timestep)):
+        mujoco.mj_step1(model, data)
+        if controller:
+            tracker.update(data, x, zero, zero)
+        mujoco.mj_step2(model, data)
+    mujoco.mj_forward(model, data)
+    return data, tracker, x
+
+
+def test_model_carries_the_crazyflie_figures(scene):
+    model = scene.model
+    b = scene.follower_body[0]
+    assert model.body_mass[b] == pytest.approx(0.027)
+    np.testing.assert_allclose(model.body_inertia[b], [2.3951e-5, 2.3951e-5, 3.2347e-5])
+    acts = scene.actuators[0]
+    rotor = model.site_pos[model.actuator_trnid[acts, 0]]
+    np.testing.assert_allclose(np.abs(rotor[:, :2]), 0.0325)
+    np.testing.assert_allclose(np.hypot(rotor[:, 0], rotor[:, 1]), 0.046, atol=1e-4)
+    gear = model.actuator_gear[acts]
+    np.testing.assert_allclose(gear[:, 2], 1.0)
+    np.testing.assert_allclose(np.abs(gear[:, 5]), 0.006)
+    # Diagonal rotors spin the same way, neighbours opposite: zero net yaw at equal thrust.
+    assert gear[0, 5] == gear[2, 5] == -gear[1, 5] == -gear[3, 5]
+    assert model.actuator_dyntype[acts[0]] == mujoco.mjtDyn.mjDYN_FILTEREXACT
+    assert 0.01 <= model.actuator_dynprm[acts[0], 0] <= 0.05  # motor time constant, s
+    f_max = model.actuator_ctrlrange[acts[0], 1]
+    assert 0.15 <= f_max <= 0.18
+    assert 4 * f_max / (0.027 * 9.81) > 2.2  # thrust-to-weight
+
+
+def test_hover_thrust_holds_the_weight_without_control(scene):
+    data, tracker, x0 = _fly(scene, 1.0, controller=False)
+    assert tracker.hover_thrust == pytest.approx(0.027 * 9.81 / 4)
+    np.testing.assert_allclose(np.take(data.xpos, tracker._xpos), x0, atol=1e-6)
+    quat = data.qpos[scene.qpos_adr[:, None] + 3 + np.arange(4)]
+    np.testing.assert_allclose(quat, np.tile([1.0, 0, 0, 0], (scene.N, 1)), atol=1e-9)
+
+
+def test_controller_hovers_in_place(scene):
+    data, tracker, x0 = _fly(scene, 2.0)
+    np.testing.assert_allclose(np.take(data.xpos, tracker._xpos), x0, atol=1e-4)
+    np.testing.assert_allclose(tracker.ctrl, tracker.hover_thrust, rtol=1e-3)
+
+
+@pytest.mark.parametrize("target", [0.5, -0.5])
+def test_yaw_step_turns_the_commanded_way(scene, target):
+    data, tracker, x0 = _fly(scene, 3.0, yaw=target)
+    for i in range(scene.N):
+        quat = data.qpos[scene.qpos_adr[i] + 3:scene.qpos_adr[i] + 7]
+        assert _yaw(quat) == pytest.approx(target, abs=0.02)
+    np.testing.assert_allclose(np.take(data.xpos, tracker._xpos), x0, atol=0.01)
+
+
+def test_mixer_inverts_the_allocation_and_signs(scene):
+    tracker = QuadrotorTracker(scene)
+    hover = np.array([4 * tracker.hover_thrust, 0, 0, 0])
+    np.testing.assert_allclose(tracker.mix @ hover, tracker.hover_thrust)
+    # A positive roll moment (about +x) lifts the +y (left) rotors 3 and 4.
+    u = tracker.mix @ (hover + [0, 1e-4, 0, 0])
+    assert u[2] > u[1] and u[3] > u[0]
+    # A positive pitch moment (about +y) lifts the -x (back) rotors 2 and 3.
+    u = tracker.mix @ (hover + [0, 0, 1e-4, 0])
+    assert u[1] > u[0] and u[2] > u[3]
+    # A positive yaw moment speeds up the rotors whose reaction torque is +z.
+    u = tracker.mix @ (hover + [0, 0, 0, 1e-5])
+    gear = scene.model.actuator_gear[scene.actuators[0], 5]
+    assert np.all((u > tracker.hover_thrust) == (gear > 0))
+
+
+def test_desaturation_keeps_thrust_and_bounds(scene):
+    tracker = QuadrotorTracker(scene)
+    collective = 2.0 * tracker.weight
+    wrench = np.tile([collective, 5e-3, -4e-3, 2e-3], (scene.N, 1))  # far beyond the motors
+    u = tracker._desaturate(wrench)
+    assert u.min() >= 0.0 and u.max() <= tracker.f_max
+    np.testing.assert_allclose(u.sum(axis=1), collective, rtol=1e-9)
+
+
+def test_filtered_acceleration():
+    dt, tau = 0.001, 0.02
+    t = np.arange(0, 2, dt)
+    a = filtered_acceleration(np.sin(t)[:, None], dt, tau)[:, 0]
+    # A first-order low-pass of cos t: lag tau, gain 1/sqrt(1 + tau^2) ~ 1.
+    np.testing.assert_allclose(a[500:], np.cos(t[500:] - tau), atol=2e-3)
+    step = filtered_acceleration(np.where(t < 1, 0.0, 3.0)[:, None], dt, tau)[:, 0]
+    assert step.sum() * dt == pytest.approx(3.0, rel=1e-6)  # the velocity step is delivered whole
+    assert step.max() < 3.0 / tau
+
+
+def test_mesh_script_regenerates_the_identical_file(tmp_path):
+    spec = importlib.util.spec_from_file_location("make_mesh", PROJECT_ROOT / "scripts" / "make_quadrotor_mesh.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "quadrotor.obj"
+    assert module.main([str(out)]) == 0
+    assert out.read_bytes() == (ASSETS_DIR / "quadrotor.obj").read_bytes()
