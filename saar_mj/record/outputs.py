@@ -30,7 +30,7 @@ def check_output_dir(out_dir: str | Path) -> Path:
     while not probe.exists():
         probe = probe.parent
     if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError(f"--out {out_dir}: folder {probe} is not writable")
+        raise InputError(f"--out {out_dir}: {probe} is not a writable folder")
     return out_dir
 
 
