@@ -90,6 +90,9 @@ def test_unwritable_output_folder(tmp_path, capsys):
     blocker.write_text("not a folder")
     assert main(["run", "--body", "none", "--out", str(blocker / "run"), "--quiet"]) == 2
     assert "not a writable folder" in capsys.readouterr().err
+
+
+def test_read_only_output_folder(tmp_path, capsys):
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
