@@ -56,6 +56,34 @@ def _pack(values: dict[str, np.ndarray], dims) -> np.ndarray:
 
 if AVAILABLE:
     njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
+    njit_inline = numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+
+    # Small dense products as plain loops: numba's ``@`` calls BLAS, whose per-call overhead
+    # dominates at these sizes (3x3).
+    @njit_inline
+    def _dot(a, b):
+        acc = 0.0
+        for k in range(a.shape[0]):
+            acc += a[k] * b[k]
+        return acc
+
+    @njit_inline
+    def _mv(M, v):
+        out = np.empty(M.shape[0])
+        for r in range(M.shape[0]):
+            acc = 0.0
+            for k in range(M.shape[1]):
+                acc += M[r, k] * v[k]
+            out[r] = acc
+        return out
+
+    @njit_inline
+    def _vm(v, M):
+        out = np.zeros(M.shape[1])
+        for k in range(M.shape[0]):
+            for c in range(M.shape[1]):
+                out[c] += v[k] * M[k, c]
+        return out
 
     @njit
     def _nnls(E, f, maxiter):
@@ -122,7 +150,7 @@ if AVAILABLE:
         umax = np.abs(u).max()
         for j in range(len(h)):
             scale = 1.0 + abs(h[j]) + np.abs(G[j]).sum() * (1.0 + umax)
-            if (G[j] @ u - h[j]) / scale > FEAS_TOL:
+            if (_dot(G[j], u) - h[j]) / scale > FEAS_TOL:
                 return False
         return True
 
@@ -134,13 +162,13 @@ if AVAILABLE:
         u_out[:] = ubar
         if k == 0 or _feasible(G, h, ubar):
             return 0
-        viol = G @ ubar - h
+        viol = _mv(G, ubar) - h
         order = np.argsort(-viol)
         for jj in range(k):
             j = order[jj]
             if viol[j] <= 0:
                 break
-            gg = G[j] @ G[j]
+            gg = _dot(G[j], G[j])
             if gg <= 0.0:
                 continue
             u = ubar - (viol[j] / gg) * G[j]
@@ -198,7 +226,7 @@ if AVAILABLE:
         infeasible = 0
         xdot = np.empty((N, n))
         for i in range(N):
-            xdot[i] = Ax[i] + B[i] @ u[i]
+            xdot[i] = Ax[i] + _mv(B[i], u[i])
         u_i = np.empty(m)
         js = np.empty(N, dtype=np.int64)
         for i in range(N - 2, -1, -1):  # u_N = ubar_N, then N-1, ..., 1
@@ -212,16 +240,16 @@ if AVAILABLE:
             for jj in range(k):
                 j = js[jj]
                 d = x[i] - x[j]
-                hij = d_s * d_s - d @ d
-                G[jj] = -2.0 * (d @ B[i])
-                h[jj] = -delta[i, j] * hij + 2.0 * (d @ Ax[i]) - 2.0 * (d @ xdot[j])
+                hij = d_s * d_s - _dot(d, d)
+                G[jj] = -2.0 * _vm(d, B[i])
+                h[jj] = -delta[i, j] * hij + 2.0 * _dot(d, Ax[i]) - 2.0 * _dot(d, xdot[j])
             lam = np.empty(k)
             status = _project(ubar[i].copy(), G, h, u_i, lam)
             if status < 0:
                 return -1
             infeasible += status
             u[i] = u_i
-            xdot[i] = Ax[i] + B[i] @ u_i
+            xdot[i] = Ax[i] + _mv(B[i], u_i)
             for jj in range(k):
                 if lam[jj] > 1e-9:
                     active[i, js[jj]] = 1.0
@@ -297,15 +325,18 @@ if AVAILABLE:
         rho = y[2 * N * n + N:2 * N * n + 2 * N]
 
         # leaders x_r(t) = Re(V e^{lam t} c)  (eq: leader dynamics)
+        wr = np.empty(n)
+        wi = np.empty(n)
+        for b in range(n):  # e^{lam_b t}
+            er = np.exp(lam_re[b] * t)
+            wr[b] = er * np.cos(lam_im[b] * t)
+            wi[b] = er * np.sin(lam_im[b] * t)
         for r in range(M):
             for a in range(n):
                 acc = 0.0
                 for b in range(n):
-                    er = np.exp(lam_re[b] * t)
-                    wr = er * np.cos(lam_im[b] * t)
-                    wi = er * np.sin(lam_im[b] * t)
-                    zr = wr * c_re[b, r] - wi * c_im[b, r]
-                    zi = wr * c_im[b, r] + wi * c_re[b, r]
+                    zr = wr[b] * c_re[b, r] - wi[b] * c_im[b, r]
+                    zi = wr[b] * c_im[b, r] + wi[b] * c_re[b, r]
                     acc += V_re[a, b] * zr - V_im[a, b] * zi
                 leaders[r, a] = acc
 
@@ -324,14 +355,14 @@ if AVAILABLE:
                         acc += pin[i, r] * (leaders[r, a] - zeta[i, a])
                 xi[i, a] = acc
             gain = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
-            dtheta[i] = q[i] * (xi[i] @ xi[i]) if resilient else 0.0
+            dtheta[i] = q[i] * _dot(xi[i], xi[i]) if resilient else 0.0
             # observer (eq: single agent observer dynamics)
             for a in range(n):
-                dzeta[i, a] = S[a] @ zeta[i] + gain * xi[i, a] + gamma_ol[i, a]
+                dzeta[i, a] = _dot(S[a], zeta[i]) + gain * xi[i, a] + gamma_ol[i, a]
             # compensator (eq: compensational signal, eq: adaptively tuned parameter)
             eps = x[i] - zeta[i]
-            w = BtP[i] @ eps
-            wn = np.sqrt(w @ w)
+            w = _mv(BtP[i], eps)
+            wn = np.sqrt(_dot(w, w))
             if comp:
                 layer = max(np.exp(-c[i] * t * t), layer_floor)
                 scale = np.exp(min(rho[i], EXP_CAP)) / (wn + layer)
@@ -342,7 +373,7 @@ if AVAILABLE:
                 gammahat[i, :] = 0.0
                 drho[i] = 0.0
             # corrupted input ubar_i = u^c_i - gammahat_i + gamma^a_i (eq: control input)
-            uc = K[i] @ x[i] + H[i] @ zeta[i]
+            uc = _mv(K[i], x[i]) + _mv(H[i], zeta[i])
             for k in range(m):
                 ubar[i, k] = uc[k] - gammahat[i, k] + gamma_a[i, k]
                 u[i, k] = ubar[i, k]
@@ -351,13 +382,13 @@ if AVAILABLE:
         infeasible = 0
         Ax = np.empty((N, n))
         for i in range(N):
-            Ax[i] = A[i] @ x[i]
+            Ax[i] = _mv(A[i], x[i])
         if cbf:
             infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active)
             if infeasible < 0:
                 return -1
         for i in range(N):
-            dx[i] = Ax[i] + B[i] @ u[i]
+            dx[i] = Ax[i] + _mv(B[i], u[i])
         return infeasible
 
 
