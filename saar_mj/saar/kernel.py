@@ -443,11 +443,16 @@ class FastReferenceSystem(ReferenceSystem):
             self._seg_cache[key] = seg
         return seg
 
+    def start_segment(self, t: float, y: np.ndarray) -> None:
+        super().start_segment(t, y)
+        self._segment_seg = self._seg(self.segment)
+
     def _eval(self, t: float, y: np.ndarray, segment) -> int:
         if segment is None:
-            segment = (self.attacks.onsets(t), *self.graph.at(t))
-        status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.dims, self._seg(segment),
-                             self.out)
+            seg = self._seg((self.attacks.onsets(t), *self.graph.at(t)))
+        else:
+            seg = self._segment_seg if segment is self.segment else self._seg(segment)
+        status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.dims, seg, self.out)
         if status < 0:
             from .barrier import QPFailure
 
@@ -459,8 +464,11 @@ class FastReferenceSystem(ReferenceSystem):
         K = len(ts)
         out = np.empty((K, self.n_out))
         status = np.empty(K, dtype=np.int64)
-        # samples share the switches of their time; group runs of equal switch state
-        keys = [self._seg((self.attacks.onsets(t), *self.graph.at(t))) for t in ts]
+        # samples share the switches of their time; group runs of equal switch state (a step
+        # ends at a breakpoint at most, so usually the first and last sample agree)
+        first, last = (self._seg((self.attacks.onsets(t), *self.graph.at(t))) for t in (ts[0], ts[-1]))
+        keys = [first] * K if first is last else [self._seg((self.attacks.onsets(t), *self.graph.at(t)))
+                                                  for t in ts]
         start = 0
         for k in range(1, K + 1):
             if k == K or keys[k] is not keys[start]:
