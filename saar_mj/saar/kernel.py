@@ -524,8 +524,11 @@ class FastReferenceSystem(ReferenceSystem):
 
 
 def build_reference(sc, dz, options, d_s_reference: float | None = None) -> ReferenceSystem:
-    """The reference system of the scene's ``integration.kernel``: "numba" (compiled) or "numpy"."""
-    if sc.integration.kernel == "numba" and AVAILABLE:
+    """The reference system of the scene's ``integration.kernel``: "numba" (compiled) or "numpy".
+
+    The compiled kernel answers the CBF QPs with the exact path only; ``qp_solver = "osqp"``
+    therefore selects the numpy implementation."""
+    if sc.integration.kernel == "numba" and sc.integration.qp_solver == "exact" and AVAILABLE:
         return FastReferenceSystem(sc, dz, options, d_s_reference)
     return ReferenceSystem(sc, dz, options, d_s_reference)
 

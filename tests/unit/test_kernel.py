@@ -54,3 +54,15 @@ def test_trajectories_agree():
     runs = [integrate(cls(sc, dz, ControllerOptions()), 10.0, 1e-3) for cls in (ReferenceSystem, FastReferenceSystem)]
     assert runs[0].status == runs[1].status == "completed"
     np.testing.assert_allclose(runs[0].x, runs[1].x, atol=1e-5)
+
+
+def test_osqp_choice_selects_the_numpy_path():
+    from dataclasses import replace
+
+    from saar_mj.saar.kernel import build_reference
+
+    sc = load_scene(PAPER_SCENE)
+    assert type(build_reference(sc, design(sc), ControllerOptions())) is FastReferenceSystem
+    sc = sc.with_(integration=replace(sc.integration, qp_solver="osqp"))
+    system = build_reference(sc, design(sc), ControllerOptions())
+    assert type(system) is ReferenceSystem and system.filter.solver == "osqp"
