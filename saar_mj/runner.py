@@ -7,7 +7,7 @@ contents of summary.json and trajectory.npz) and writes them when ``out_dir`` is
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,11 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
         sc = sc.with_(duration=float(duration))
     if out_dir is not None:
         check_output_dir(out_dir)
+    if body == "pointmass":
+        for weak in sc.physics.weak_motor:
+            if weak.motor > 3:
+                raise InputError(f"{sc.path or 'scene'}: field 'physics.weak_motor': a point mass has actuators "
+                                 f"1..3 (forces x, y, z), got motor {weak.motor}")
 
     wall0 = time.perf_counter()
     dz = design(sc)
@@ -150,5 +155,6 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             contacts_floor=int(bodies.contacts_floor), max_tracking_error=float(bodies.max_tracking_error),
             max_tilt_deg=float(bodies.max_tilt_deg), saturated_s=float(bodies.saturated_s),
             physics_timestep=sc.physics.timestep, control_period=sc.physics.control_period,
-            physics_wall_s=float(bodies.physics_wall_s))
+            physics_wall_s=float(bodies.physics_wall_s), contact_check=bodies.contact_check,
+            measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor])
     return summary, traj

@@ -130,13 +130,64 @@ class SafetySettings:
         return d_s_reference + 2.0 * self.speed_bound * self.refresh_period
 
 
+CONTACT_CHECKS = ("auto", "sensors", "contact-list")
+
+
+@dataclass(frozen=True)
+class MeasurementNoise:
+    """White Gaussian noise on the body states the tracking loops measure (a fault beyond the paper).
+
+    At every control update each follower's measured position and linear velocity get
+    independent zero-mean Gaussian noise of standard deviation ``position`` (m) and
+    ``velocity`` (m/s) per axis.  Only the controller's measurement is noisy: the physics and
+    the recorded body states stay true.  ``seed`` makes the noise reproducible.
+    """
+
+    position: float = 0.0  # m, standard deviation per axis
+    velocity: float = 0.0  # m/s, standard deviation per axis
+    seed: int = 0
+
+    @property
+    def active(self) -> bool:
+        return self.position > 0.0 or self.velocity > 0.0
+
+
+@dataclass(frozen=True)
+class WeakMotor:
+    """One weakened actuator (a fault beyond the paper): from ``start`` the actuator of number
+    ``motor`` (1-based, in the body model's order: rotors 1..4 of the quadrotor, forces x, y, z
+    of the point mass) of follower ``follower`` (its scene name) delivers ``factor`` times the
+    force it is commanded.  The tracking loop is not told."""
+
+    follower: str
+    motor: int  # 1-based
+    factor: float  # in [0, 1]
+    start: float = 0.0  # s
+
+
 @dataclass(frozen=True)
 class PhysicsSettings:
-    """MuJoCo timing and the measured reference-level safety margin per body type."""
+    """MuJoCo timing, the measured reference-level safety margin per body type, the physics-layer
+    faults (measurement noise, weakened motors) and how shell contacts are counted.
+
+    ``contact_check``: "sensors" (a MuJoCo contact sensor per follower pair and per follower
+    and the floor), "contact-list" (the same contacts read from ``mjData.contact``, no
+    sensors) or "auto" (sensors up to ``saar_mj.sim.scene.AUTO_SENSORS_MAX_N`` followers).
+    """
 
     timestep: float = 0.001  # s
     control_period: float = 0.001  # s, an integer multiple of timestep
     margin: dict[str, float] = field(default_factory=dict)  # m, body type -> margin
+    noise: MeasurementNoise = MeasurementNoise()
+    weak_motor: tuple[WeakMotor, ...] = ()
+    contact_check: str = "auto"
+
+    def __post_init__(self) -> None:
+        # Accept the plain dicts and lists of the JSON stored in trajectory.npz (physics_json).
+        if isinstance(self.noise, dict):
+            object.__setattr__(self, "noise", MeasurementNoise(**self.noise))
+        object.__setattr__(self, "weak_motor", tuple(WeakMotor(**w) if isinstance(w, dict) else w
+                                                     for w in self.weak_motor))
 
 
 @dataclass(frozen=True)
@@ -396,7 +447,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     )
 
     phys = root.table("physics", required=False)
-    phys.check_keys({"timestep", "control_period", "margin"})
+    phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check"})
     pd = PhysicsSettings()
     timestep = phys.number("timestep", pd.timestep, positive=True)
     control_period = phys.number("control_period", pd.control_period, positive=True)
@@ -407,7 +458,39 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     margin_tab = phys.table("margin", required=False)
     margin_tab.check_keys(set(BODY_TYPES) - {"none"})
     margin = {k: margin_tab.number(k, nonneg=True) for k in margin_tab.data}
-    physics = PhysicsSettings(timestep=timestep, control_period=control_period, margin=margin)
+    noise_tab = phys.table("noise", required=False)
+    noise_tab.check_keys({"position", "velocity", "seed"})
+    seed = noise_tab.number("seed", 0, nonneg=True)
+    if seed != int(seed):
+        raise noise_tab.error("seed", f"must be a whole number, got {seed}")
+    noise = MeasurementNoise(position=noise_tab.number("position", 0.0, nonneg=True),
+                             velocity=noise_tab.number("velocity", 0.0, nonneg=True), seed=int(seed))
+    weak_motor = []
+    if phys.has("weak_motor"):  # one inline table, or an array of them
+        raw = phys.raw("weak_motor")
+        entries = ([_Table(path, f"physics.weak_motor[{k}]", v) for k, v in enumerate(raw)]
+                   if isinstance(raw, list) else [phys.table("weak_motor")])
+        raw_followers = data.get("followers")  # names only; [[followers]] itself is checked below
+        known = ([str(f.get("name", str(k + 1))) for k, f in enumerate(raw_followers) if isinstance(f, dict)]
+                 if isinstance(raw_followers, list) else None)
+        for wt in entries:
+            wt.check_keys({"follower", "motor", "factor", "start"})
+            who = wt.string("follower")
+            if known is not None and who not in known:
+                raise wt.error("follower", f"no follower named {who!r}; followers: {known}")
+            motor = wt.number("motor")
+            if motor != int(motor) or not 1 <= motor <= 4:
+                raise wt.error("motor", f"must be a motor number 1..4 (point masses: 1..3), got {motor:g}")
+            factor = wt.number("factor", nonneg=True)
+            if factor > 1:
+                raise wt.error("factor", f"must lie in [0, 1] (the share of the thrust left), got {factor}")
+            entry = WeakMotor(follower=who, motor=int(motor), factor=factor, start=wt.number("start", 0.0, nonneg=True))
+            if any((w.follower, w.motor) == (entry.follower, entry.motor) for w in weak_motor):
+                raise wt.error("motor", f"motor {entry.motor} of follower {who!r} is weakened twice")
+            weak_motor.append(entry)
+    physics = PhysicsSettings(timestep=timestep, control_period=control_period, margin=margin, noise=noise,
+                              weak_motor=tuple(weak_motor),
+                              contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS))
 
     leaders = root.table("leaders")
     leaders.check_keys({"S", "x0"})

@@ -10,6 +10,25 @@ Each physics step is ``mj_step1`` (kinematics, collisions, sensors of the curren
 then the control update when one is due, the per-step log, and ``mj_step2`` (actuation and
 integration), so the contacts and the distances of a step describe the same state the
 controller sees.  The final state is checked too.
+
+Contacts are counted from the pair sensors or from MuJoCo's contact list, as the scene model
+was built (:mod:`saar_mj.sim.scene`, ``[physics] contact_check``); both read the same list
+and give the same counts.  The smallest body-centre distance over all steps is exact and
+found without forming every pair's distance at every step for large N (:func:`min_distance2`).
+
+Faults of the physics layer (beyond the paper), from ``sc.physics``:
+
+* ``noise``: the trackers measure positions and velocities through white Gaussian noise
+  (:class:`~saar_mj.sim.tracking.MeasurementNoise`); the physics and ``body_pos`` stay true.
+* ``weak_motor``: from its ``start`` a weakened actuator delivers ``factor`` times the force
+  it is commanded.  It is applied where the fault lives, in the plant: the actuator's gain
+  (``actuator_gainprm[0]``, thrust = gain x motor state) is scaled in the model, while the
+  command range and the tracker's model of the motors stay as built, so the tracker keeps
+  mixing as if every motor were healthy and ``data.ctrl`` keeps what it asked for.  (Cutting
+  ``ctrlrange`` instead would model a thrust *limit*, full thrust below it; scaling
+  ``data.ctrl`` would put the fault into the command signal.)  The quadrotor's rotor reaction
+  torque rides on the same force through the gear, so it weakens with the thrust, as a slower
+  propeller's drag torque does.  The model's gains are restored when the run ends.
 """
 
 from __future__ import annotations
@@ -21,15 +40,19 @@ from typing import Callable
 
 import mujoco
 import numpy as np
+import scipy.spatial
 
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
-from .scene import SceneModel, build_model
-from .tracking import filtered_acceleration, make_tracker
+from .scene import SceneModel, build_model, listed_contacts
+from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
 
 PROGRESS_EVERY = 0.1  # s of simulated time between progress callbacks
-_CHUNK = 1024  # physics steps buffered before the per-step log is reduced
+_CHUNK = 1024  # physics steps buffered (at most) before the per-step log is reduced
+_SENSOR_BUFFER = 1 << 20  # sensor values buffered at most (8 MB): fewer steps per chunk at large N
+_DIST_BLOCK = 64  # physics steps per block of the pruned minimum-distance search (min_distance2)
+_BRUTE_MAX_PAIRS = 64  # up to this many follower pairs min_distance2 simply forms every distance
 
 
 @dataclass
@@ -57,6 +80,7 @@ class BodyRun:
     status: str  # "completed" or "interrupted"
     physics_wall_s: float  # s of wall time in the stepping loop
     physics_steps: int  # physics states checked: the steps taken plus the final state
+    contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
 
 
 ProgressFn = Callable[[float], None]
@@ -80,8 +104,11 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     quadrotors turned and spinning for the reference's initial acceleration (see
     :meth:`QuadrotorTracker.reset <saar_mj.sim.tracking.QuadrotorTracker.reset>`).  ``scene`` is a prebuilt
     :class:`SceneModel` of ``sc`` and ``body`` (built here when None; tests pass edited
-    ones).  ``progress(t)`` is called every ``PROGRESS_EVERY`` s of simulated time.  Ctrl-C
-    stops the run with status "interrupted" and the samples computed so far.
+    ones; it is left as it was given).  ``progress(t)`` is called every ``PROGRESS_EVERY`` s of
+    simulated time.  Ctrl-C stops the run with status "interrupted" and the samples computed so
+    far.  The faults in ``sc.physics`` (measurement noise, weakened motors; see the module
+    docstring) are applied; a weak motor is switched on at the first control sample at or
+    after its ``start``.
     """
     substeps = substeps_per_control(sc)
     T = len(ref.t)
@@ -95,8 +122,12 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
         raise InputError(f"the scene model has {scene.body} followers, not {body}")
     model = scene.model
     data = mujoco.MjData(model)
-    tracker = make_tracker(scene)
     N = sc.N
+    tracker = make_tracker(scene, MeasurementNoise.from_settings(sc.physics.noise, N))
+    faults = weak_motor_schedule(sc, scene)  # [(control sample, actuator id, factor)], by sample
+    fault_next = faults[0][0] if faults else T  # next control sample at which a fault switches on
+    fault_acts = [a for _, a, _ in faults]
+    healthy_gain = model.actuator_gainprm[fault_acts].copy()
 
     x_ref = sc.origin + ref.x  # [T, N, 3] world frame
     a_ref = filtered_acceleration(ref.v, sc.physics.control_period, tracker.accel_tau)
@@ -117,6 +148,11 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     wall0 = time.perf_counter()
     try:
         for k in range(T):
+            if k >= fault_next:
+                for kf, a, factor in faults:
+                    if kf == k:
+                        model.actuator_gainprm[a, 0] *= factor
+                fault_next = next((kf for kf, _, _ in faults if kf > k), T)
             data.mocap_pos[scene.leader_mocap] = leaders[k]
             mujoco.mj_step1(model, data)
             data.qpos.take(pos_idx, out=body_pos[k])
@@ -135,6 +171,8 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
         status = "interrupted"
+    finally:
+        model.actuator_gainprm[fault_acts] = healthy_gain
     wall = time.perf_counter() - wall0
     log.flush()
 
@@ -152,30 +190,114 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
         max_tracking_error=float(err.max()) if err.size else 0.0,
         max_tilt_deg=tilt,
         saturated_s=saturated * sc.physics.control_period, status=status, physics_wall_s=wall,
-        physics_steps=log.steps,
+        physics_steps=log.steps, contact_check=scene.contact_check,
     )
 
 
-class _StepLog:
-    """Per-physics-step sensor readings and body poses, buffered and reduced in chunks.
+def weak_motor_schedule(sc: Scenario, scene: SceneModel) -> list[tuple[int, int, float]]:
+    """``sc.physics.weak_motor`` as ``(control sample, actuator id, factor)``, sorted by sample.
 
-    ``push`` copies the followers' ``found`` values, centres and z-axis tilt cosines of the
-    current state into preallocated buffers (three ``take`` calls, no allocation).  Physics
+    The sample is the first one at or after the fault's ``start``.  InputError when a follower
+    name is unknown, a motor number exceeds the body's actuators, or an actuator's gain is not
+    a fixed one (then force = gain x control or motor state, and scaling the gain scales it).
+    """
+    out = []
+    for w in sc.physics.weak_motor:
+        if w.follower not in sc.follower_names:
+            raise InputError(f"physics.weak_motor.follower: no follower named {w.follower!r}; "
+                             f"followers: {list(sc.follower_names)}")
+        i = sc.follower_names.index(w.follower)
+        nu = scene.actuators.shape[1]
+        if not 1 <= w.motor <= nu:
+            raise InputError(f"physics.weak_motor.motor: a {scene.body} has actuators 1..{nu}, got {w.motor}")
+        a = int(scene.actuators[i, w.motor - 1])
+        if scene.model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED:
+            raise InputError(f"physics.weak_motor: actuator {scene.model.actuator(a).name!r} has no fixed gain")
+        k = max(0, math.ceil(w.start / sc.physics.control_period - 1e-9))
+        out.append((k, a, float(w.factor)))
+    return sorted(out)
+
+
+def min_distance2(pos: np.ndarray, best: float = math.inf, block: int = _DIST_BLOCK) -> float:
+    """Smallest squared distance between any two bodies over n steps: ``min(best, min_t,i<j |pos[t,i] - pos[t,j]|^2)``.
+
+    ``pos`` [n, N, 3] holds the body centres of n steps.  Exact.  For at most
+    ``_BRUTE_MAX_PAIRS`` pairs every pair's distance is formed at every step (one vectorised
+    pass).  Above, the steps are cut into blocks of ``block``, and in each block the distance
+    of pair (i, j) is bounded from below by ``d0_ij - r_i - r_j``: ``d0`` is the distance at the
+    block's first step and ``r_i`` body i's largest excursion from it within the block.  A k-d
+    tree of the first step gives its closest pair (which updates ``best``) and the pairs within
+    ``sqrt(best) + 2 max r``, the only ones whose bound can be below ``best``; the pairs whose
+    own bound is below it are evaluated step by step.  The cost is about N log N per block plus
+    N per step instead of P = N (N - 1) / 2 per step, and the memory a few [block, N, 3] arrays
+    (forming all pairs of a 1024-step chunk at N = 100 takes 120 MB).
+    """
+    n, N = pos.shape[:2]
+    if n == 0 or N < 2:
+        return best
+    if N * (N - 1) // 2 <= _BRUTE_MAX_PAIRS:
+        first, second = np.triu_indices(N, 1)
+        d = pos[:, first] - pos[:, second]
+        return min(best, float(np.einsum("tpi,tpi->tp", d, d).min()))
+    nb = -(-n // block)
+    if nb * block != n:  # pad with copies of the last step: it changes no minimum
+        pos = np.concatenate([pos, np.repeat(pos[-1:], nb * block - n, axis=0)])
+    pos = pos.reshape(nb, block, N, 3)
+    excursion = pos - pos[:, :1]
+    reach = np.sqrt(np.einsum("bsni,bsni->bsn", excursion, excursion).max(axis=1))  # [nb, N]
+    for b in range(nb):
+        p, r = pos[b], reach[b]
+        tree = scipy.spatial.cKDTree(p[0])
+        _, nearest = tree.query(p[0], k=2)
+        d = p[0] - p[0, nearest[:, 1]]
+        best = min(best, float(np.einsum("ni,ni->n", d, d).min()))
+        # 1e-9 m of slack keeps rounding in the bounds from dropping a pair that reaches the minimum.
+        limit = math.sqrt(best) + 1e-9
+        near = tree.query_pairs(limit + 2.0 * float(r.max()), output_type="ndarray")
+        if len(near) == 0:
+            continue
+        i, j = near[:, 0], near[:, 1]
+        d = p[0, i] - p[0, j]
+        keep = np.sqrt(np.einsum("ki,ki->k", d, d)) - r[i] - r[j] < limit
+        if keep.any():
+            d = p[:, i[keep]] - p[:, j[keep]]  # [block, K, 3]
+            best = min(best, float(np.einsum("tki,tki->tk", d, d).min()))
+    return best
+
+
+class _StepLog:
+    """Per-physics-step contacts and body poses, buffered and reduced in chunks.
+
+    ``push`` records the current state into preallocated buffers: the body centres and the
+    z-axis tilt cosines (two ``take`` calls), and the contacts.  With the sensors (scene mode
+    "sensors") it copies their ``found`` values (one more ``take``); with the contact list it
+    reads ``mjData.ncon`` and, only when MuJoCo found contacts, maps them to pairs and
+    followers (:func:`~saar_mj.sim.scene.listed_contacts`).  A chunk holds at most ``_CHUNK``
+    steps, fewer when the sensor values would exceed ``_SENSOR_BUFFER`` (large N).  Physics
     state number s belongs to control sample ``s // substeps`` (T samples).
     """
 
     def __init__(self, scene: SceneModel, T: int, substeps: int):
         N, P = scene.N, len(scene.pairs)
+        self.scene = scene
         self.substeps = substeps
         self.sample_pairs = np.zeros(T, dtype=int)
         self.sample_floor = np.zeros(T, dtype=int)
-        self.pairs = scene.pairs
-        self._found = np.concatenate([scene.pair_sensor_adr, scene.floor_sensor_adr])
         self._xpos = (scene.follower_body[:, None] * 3 + np.arange(3)).ravel()
         self._cos_tilt = scene.follower_body * 9 + 8  # R_zz in data.xmat
-        self.found = np.empty((_CHUNK, P + N))
-        self.pos = np.empty((_CHUNK, N, 3))
-        self.cos_tilt = np.empty((_CHUNK, N))
+        self.sensors = scene.contact_check == "sensors"
+        if self.sensors:
+            self.chunk = max(16, min(_CHUNK, _SENSOR_BUFFER // max(1, P + N)))
+            self._found = np.concatenate([scene.pair_sensor_adr, scene.floor_sensor_adr])
+            self.found = np.empty((self.chunk, P + N))
+            self.push = self._push_sensors
+        else:
+            self.chunk = _CHUNK
+            self.step_pairs = np.zeros(self.chunk, dtype=int)  # pairs in contact, per buffered step
+            self.step_floor = np.zeros(self.chunk, dtype=int)
+            self.push = self._push_list
+        self.pos = np.empty((self.chunk, N, 3))
+        self.cos_tilt = np.empty((self.chunk, N))
         self.P, self.n = P, 0
         self.steps = 0
         self.pair_steps = np.zeros(P, dtype=int)
@@ -184,30 +306,45 @@ class _StepLog:
         self.min_d2 = math.inf
         self.min_cos_tilt = 1.0
 
-    def push(self, data: mujoco.MjData) -> None:
+    def _push_sensors(self, data: mujoco.MjData) -> None:
         n = self.n
         data.sensordata.take(self._found, out=self.found[n])
         data.xpos.take(self._xpos, out=self.pos[n].reshape(-1))
         data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
         self.n = n + 1
-        if self.n == _CHUNK:
+        if self.n == self.chunk:
+            self.flush()
+
+    def _push_list(self, data: mujoco.MjData) -> None:
+        n = self.n
+        if data.ncon:
+            pairs, floor = listed_contacts(self.scene, data.contact.geom)
+            self.step_pairs[n], self.step_floor[n] = len(pairs), len(floor)
+            self.pair_steps[pairs] += 1
+        data.xpos.take(self._xpos, out=self.pos[n].reshape(-1))
+        data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
+        self.n = n + 1
+        if self.n == self.chunk:
             self.flush()
 
     def flush(self) -> None:
         n, P = self.n, self.P
         if n == 0:
             return
-        touching = self.found[:n] > 0
-        pairs, floor = touching[:, :P].sum(axis=1), touching[:, P:].sum(axis=1)
+        if self.sensors:
+            touching = self.found[:n] > 0
+            pairs, floor = touching[:, :P].sum(axis=1), touching[:, P:].sum(axis=1)
+            self.pair_steps += touching[:, :P].sum(axis=0)
+        else:
+            pairs, floor = self.step_pairs[:n].copy(), self.step_floor[:n].copy()
+            self.step_pairs[:n] = 0
+            self.step_floor[:n] = 0
         sample = (self.steps + np.arange(n)) // self.substeps
         np.maximum.at(self.sample_pairs, sample, pairs)
         np.maximum.at(self.sample_floor, sample, floor)
-        self.pair_steps += touching[:, :P].sum(axis=0)
         self.any_pair_steps += int((pairs > 0).sum())
         self.floor_steps += int((floor > 0).sum())
-        if P:
-            diff = self.pos[:n, self.pairs[:, 0]] - self.pos[:n, self.pairs[:, 1]]
-            self.min_d2 = min(self.min_d2, float(np.einsum("tpi,tpi->tp", diff, diff).min()))
+        self.min_d2 = min_distance2(self.pos[:n], self.min_d2)
         self.min_cos_tilt = min(self.min_cos_tilt, float(self.cos_tilt[:n].min()))
         self.steps += n
         self.n = 0

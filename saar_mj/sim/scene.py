@@ -28,9 +28,24 @@ more than any overlap two shells of diameter ``d_s`` (or a shell and the floor, 
 own collision geom rests on it) can reach.  Physical pushing would hide the very violations
 the shells are there to count and would add forces that the tracking model does not know.
 
-Sensors (all ``contact`` sensors with ``data="found dist"``, ``num=1``, ``reduce="mindist"``):
-``pair_i_j`` between the shells of followers i < j, and ``floor_i`` between follower i's body
-and the floor.  ``found`` (first value) is the number of matching contacts.
+Two ways to count the shells' contacts (``[physics] contact_check``), which read the same list:
+
+* ``"sensors"``: ``contact`` sensors (``data="found dist"``, ``num=1``, ``reduce="mindist"``),
+  ``pair_i_j`` between the shells of followers i < j and ``floor_i`` between follower i's body
+  and the floor; ``found`` (first value) is the number of matching contacts.  Each sensor scans
+  ``mjData.contact`` on its own, so the P = N (N - 1) / 2 pair sensors cost little at N = 10
+  (about 1 us of a 15 us point-mass step) but make a step 2.6 times slower at N = 100 when no
+  shells touch, and 19 times slower when many do (each sensor scans every contact).
+* ``"contact-list"``: no sensors; the contacts MuJoCo found (``mjData.ncon``,
+  ``mjData.contact.geom``, after the same contype/conaffinity filtering the sensors see) are
+  mapped through lookup tables from geom id to follower (``SceneModel.shell_owner``,
+  ``body_owner``) and from follower pair to pair number (``pair_index``).  A shell-shell contact
+  counts for its pair, a contact between the floor and any geom of a follower's body for that
+  follower, exactly what the sensors match.  A step without contacts costs one integer read.
+
+``"auto"`` (the default) takes the sensors up to ``AUTO_SENSORS_MAX_N`` followers and the
+contact list above.  Either way the check depends on the shells' collision bits: shells with
+``contype = conaffinity = 0`` produce no contacts, so both report none.
 """
 
 from __future__ import annotations
@@ -54,6 +69,9 @@ SHELL_GROUP = 4  # geom group of the shells: hidden unless mjvOption.geomgroup[4
 _CONTACT_DATA = (1 << int(mujoco.mjtConDataField.mjCONDATA_FOUND)) | (1 << int(mujoco.mjtConDataField.mjCONDATA_DIST))
 _REDUCE_MINDIST = 1
 
+CONTACT_MODES = ("sensors", "contact-list")  # what "auto" resolves to
+AUTO_SENSORS_MAX_N = 10  # "auto": pair sensors up to this many followers, the contact list above
+
 
 def follower_prefix(i: int) -> str:
     """Name prefix of follower ``i`` (0-based index): ``f1/``, ``f2/``, ..."""
@@ -65,16 +83,30 @@ def leader_prefix(r: int) -> str:
     return f"l{r + 1}/"
 
 
-def build_spec(sc: Scenario, body: str) -> mujoco.MjSpec:
+def contact_mode(sc: Scenario, contact_check: str | None = None) -> str:
+    """The counting mode, "sensors" or "contact-list", of ``contact_check`` (default: the scene's
+    ``physics.contact_check``); "auto" means sensors for at most ``AUTO_SENSORS_MAX_N`` followers."""
+    mode = sc.physics.contact_check if contact_check is None else contact_check
+    if mode == "auto":
+        return "sensors" if sc.N <= AUTO_SENSORS_MAX_N else "contact-list"
+    if mode not in CONTACT_MODES:
+        raise InputError(f"contact_check: must be one of auto, {', '.join(CONTACT_MODES)}; got {mode!r}")
+    return mode
+
+
+def build_spec(sc: Scenario, body: str, contact_check: str | None = None) -> mujoco.MjSpec:
     """The scene of ``sc`` with followers of type ``body`` ("pointmass" or "quadrotor").
 
     Bodies start at their initial world positions ``sc.origin + x0`` (followers) and
     ``sc.origin + leaders_x0`` (leaders), so the compiled model's default state is the scene's
-    initial state.  The timestep is ``sc.physics.timestep``.  The caller may edit the returned
-    spec (tests switch the shells' contact bits off this way) before :func:`resolve`.
+    initial state.  The timestep is ``sc.physics.timestep``.  The contact sensors are added
+    only when :func:`contact_mode` of ``contact_check`` (default: the scene's) is "sensors".
+    The caller may edit the returned spec (tests switch the shells' contact bits off this way)
+    before :func:`resolve`.
     """
     if body not in BODY_MODELS:
         raise InputError(f"body: must be one of {', '.join(BODY_MODELS)}; got {body!r}")
+    mode = contact_mode(sc, contact_check)
     spec = mujoco.MjSpec.from_file(str(ARENA))
     spec.option.timestep = sc.physics.timestep
     floor = spec.geom("floor")
@@ -97,7 +129,7 @@ def build_spec(sc: Scenario, body: str) -> mujoco.MjSpec:
         frame = spec.worldbody.add_frame(pos=sc.origin + sc.leaders_x0[r])
         frame.attach_body(child.body("leader"), leader_prefix(r), "")
 
-    for i in range(sc.N):
+    for i in range(sc.N if mode == "sensors" else 0):
         for j in range(i + 1, sc.N):
             _contact_sensor(spec, f"pair_{i + 1}_{j + 1}", mujoco.mjtObj.mjOBJ_GEOM, f"{follower_prefix(i)}shell",
                             mujoco.mjtObj.mjOBJ_GEOM, f"{follower_prefix(j)}shell")
@@ -127,7 +159,11 @@ class SceneModel:
     the translucent shells, drawn only with ``mjvOption.geomgroup[4] = 1``.  Cameras (in the
     arena's "stage" frame, at the state origin): "swarm", "close", "top".  Shapes: N followers, M leaders, P = N (N - 1) / 2
     follower pairs (i < j, in the order of ``pairs``), ``nu`` actuators per follower (3 for the
-    point mass, 4 for the quadrotor).
+    point mass, 4 for the quadrotor), G geoms.
+
+    The contact-list lookup tables are built in both modes; the sensor addresses are empty
+    in "contact-list" mode (the model has no contact sensors then).  The owner tables have
+    G + 1 entries, the last one -1, so that an index of -1 maps to "no follower".
     """
 
     model: mujoco.MjModel
@@ -140,6 +176,11 @@ class SceneModel:
     pairs: np.ndarray  # [P, 2] follower indices (i, j), i < j
     pair_sensor_adr: np.ndarray  # [P] sensordata index of each pair sensor's ``found`` value
     floor_sensor_adr: np.ndarray  # [N] sensordata index of each floor sensor's ``found`` value
+    contact_check: str = "sensors"  # "sensors" or "contact-list": how contacts are counted
+    shell_owner: np.ndarray | None = None  # [G + 1] follower index of each shell geom, else -1
+    body_owner: np.ndarray | None = None  # [G + 1] follower index of each geom of a follower body, else -1
+    floor_geom: int = -1  # geom id of the floor
+    pair_index: np.ndarray | None = None  # [N, N] pair number of (i, j) and (j, i) (rows of ``pairs``), -1 for i = j
 
     @property
     def N(self) -> int:
@@ -147,41 +188,96 @@ class SceneModel:
 
 
 def resolve(model: mujoco.MjModel, sc: Scenario, body: str) -> SceneModel:
-    """Look up, once, the ids of a model compiled from :func:`build_spec` (possibly edited)."""
+    """Look up, once, the ids of a model compiled from :func:`build_spec` (possibly edited).
+
+    The counting mode is the model's: "sensors" when it has the contact sensors (``floor_1``),
+    "contact-list" otherwise.
+    """
     def obj_id(kind, name: str) -> int:
         k = mujoco.mj_name2id(model, kind, name)
         if k < 0:
             raise InputError(f"the scene model has no {kind.name[6:].lower()} named {name!r}")
         return k
 
+    N = sc.N
+    sensors = N > 0 and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "floor_1") >= 0
     fbody, qpos, qvel, acts, floor_adr = [], [], [], [], []
-    for i in range(sc.N):
+    shell_owner = np.full(model.ngeom + 1, -1, dtype=np.intp)
+    body_owner = np.full(model.ngeom + 1, -1, dtype=np.intp)
+    for i in range(N):
         p = follower_prefix(i)
-        fbody.append(obj_id(mujoco.mjtObj.mjOBJ_BODY, f"{p}{body}"))
+        b = obj_id(mujoco.mjtObj.mjOBJ_BODY, f"{p}{body}")
+        fbody.append(b)
         joint = obj_id(mujoco.mjtObj.mjOBJ_JOINT, f"{p}root")
         qpos.append(model.jnt_qposadr[joint])
         qvel.append(model.jnt_dofadr[joint])
         acts.append([a for a in range(model.nu) if model.actuator(a).name.startswith(p)])
-        floor_adr.append(model.sensor_adr[obj_id(mujoco.mjtObj.mjOBJ_SENSOR, f"floor_{i + 1}")])
-    pairs = [(i, j) for i in range(sc.N) for j in range(i + 1, sc.N)]
-    pair_adr = [model.sensor_adr[obj_id(mujoco.mjtObj.mjOBJ_SENSOR, f"pair_{i + 1}_{j + 1}")] for i, j in pairs]
+        if sensors:
+            floor_adr.append(model.sensor_adr[obj_id(mujoco.mjtObj.mjOBJ_SENSOR, f"floor_{i + 1}")])
+        shell_owner[obj_id(mujoco.mjtObj.mjOBJ_GEOM, f"{p}shell")] = i
+        body_owner[:-1][model.geom_bodyid == b] = i
+    pairs = [(i, j) for i in range(N) for j in range(i + 1, N)]
+    pair_adr = [model.sensor_adr[obj_id(mujoco.mjtObj.mjOBJ_SENSOR, f"pair_{i + 1}_{j + 1}")] for i, j in pairs] \
+        if sensors else []
+    pair_index = np.full((N, N), -1, dtype=np.intp)
+    for k, (i, j) in enumerate(pairs):
+        pair_index[i, j] = pair_index[j, i] = k
     mocap = [model.body_mocapid[obj_id(mujoco.mjtObj.mjOBJ_BODY, f"{leader_prefix(r)}leader")] for r in range(sc.M)]
     fbody, qpos, qvel, mocap, acts, pair_adr, floor_adr = (np.array(v, dtype=int) for v in
                                                            (fbody, qpos, qvel, mocap, acts, pair_adr, floor_adr))
     return SceneModel(model=model, body=body, follower_body=fbody, qpos_adr=qpos, qvel_adr=qvel, leader_mocap=mocap,
                       actuators=acts, pairs=np.array(pairs, dtype=int).reshape(-1, 2), pair_sensor_adr=pair_adr,
-                      floor_sensor_adr=floor_adr)
+                      floor_sensor_adr=floor_adr, contact_check="sensors" if sensors else "contact-list",
+                      shell_owner=shell_owner, body_owner=body_owner,
+                      floor_geom=obj_id(mujoco.mjtObj.mjOBJ_GEOM, "floor"), pair_index=pair_index)
 
 
-def build_model(sc: Scenario, body: str) -> SceneModel:
-    """Compile the scene of ``sc`` with followers of type ``body`` and resolve its ids."""
-    return resolve(build_spec(sc, body).compile(), sc, body)
+def build_model(sc: Scenario, body: str, contact_check: str | None = None) -> SceneModel:
+    """Compile the scene of ``sc`` with followers of type ``body`` and resolve its ids
+    (``contact_check`` as in :func:`build_spec`)."""
+    return resolve(build_spec(sc, body, contact_check).compile(), sc, body)
 
 
-def contact_counts(scene: SceneModel, sensordata: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Contacts the sensors report in one state: ``(pairs [P], floor [N])``, numbers of contacts.
+def listed_contacts(scene: SceneModel, geom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs and followers in contact among the contacts ``geom`` [ncon, 2] (``mjData.contact.geom``).
 
-    ``sensordata`` is ``mjData.sensordata`` after ``mj_forward`` (or ``mj_step``, whose
-    sensors describe the state at the start of the step).
+    Returns ``(pair numbers, follower indices)``: the rows of ``scene.pairs`` whose shells
+    touch, and the followers whose body touches the floor, each sorted and without repeats.
     """
-    return sensordata[scene.pair_sensor_adr], sensordata[scene.floor_sensor_adr]
+    owner = scene.shell_owner[geom]
+    both = (owner[:, 0] >= 0) & (owner[:, 1] >= 0)
+    pairs = np.unique(scene.pair_index[owner[both, 0], owner[both, 1]]) if both.any() else _NONE
+    on_floor = geom == scene.floor_geom
+    if not on_floor.any():
+        return pairs, _NONE
+    other = np.where(on_floor[:, 0], geom[:, 1], np.where(on_floor[:, 1], geom[:, 0], -1))
+    who = scene.body_owner[other]
+    return pairs, np.unique(who[who >= 0])
+
+
+_NONE = np.zeros(0, dtype=np.intp)
+
+
+def contact_counts(scene: SceneModel, data: mujoco.MjData | np.ndarray,
+                   mode: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Contacts in one state: ``(pairs [P], floor [N])``, numbers of contacts per pair and follower.
+
+    ``data`` is the ``mjData`` after ``mj_forward`` (or ``mj_step1``); a plain array is taken
+    as its ``sensordata``.  ``mode`` (default: the scene's ``contact_check``) picks the sensors'
+    ``found`` values or the contact list; the contact list counts each touching pair (follower)
+    once, the sensors every matching contact, so compare them as ``> 0``.  "sensors" needs a
+    model built with the sensors.
+    """
+    if isinstance(data, np.ndarray):
+        sensordata, mode = data, "sensors"
+    else:
+        sensordata, mode = data.sensordata, mode or scene.contact_check
+    if mode == "sensors":
+        if scene.contact_check != "sensors":
+            raise InputError("this scene model was built without contact sensors (contact_check = contact-list)")
+        return sensordata[scene.pair_sensor_adr], sensordata[scene.floor_sensor_adr]
+    pairs, floor = np.zeros(len(scene.pairs), dtype=int), np.zeros(scene.N, dtype=int)
+    if data.ncon:
+        p, f = listed_contacts(scene, data.contact.geom)
+        pairs[p], floor[f] = 1, 1
+    return pairs, floor

@@ -11,6 +11,11 @@ the compiled model, so the model files in ``assets/`` are their only source.  Th
 ``update`` expects the kinematics of the current state in ``data`` (call it between
 ``mj_step1`` and ``mj_step2``, or after ``mj_forward``).
 
+Measurement noise (``make_tracker(scene, noise)``, a :class:`MeasurementNoise`): what a tracker
+*measures* of each follower, its position and linear velocity, gets white Gaussian noise at
+every update; the attitude and angular velocity of the quadrotor stay exact (an onboard IMU
+is far better than external position sensing).  The state in ``data`` is never touched.
+
 The reference acceleration is not differentiated inside the trackers: the caller passes the
 derivative of the reference velocity through a first-order low-pass of time constant
 ``accel_tau`` (see :func:`filtered_acceleration`), because the SAAR reference contains the
@@ -47,13 +52,50 @@ def filtered_acceleration(v: np.ndarray, dt: float, tau: float) -> np.ndarray:
     return scipy.signal.lfilter([alpha], [1.0, alpha - 1.0], u, axis=0, zi=(1.0 - alpha) * u[:1])[0]
 
 
+class MeasurementNoise:
+    """White Gaussian noise on measured positions (std ``position`` m) and velocities (``velocity`` m/s).
+
+    :meth:`draw` returns the next ``(dp, dv)`` pair, arrays [N, 3], independent across
+    followers, axes and calls.  The draws come from ``numpy.random.default_rng(seed)`` in
+    blocks of ``BLOCK`` calls (one generator call per block, so the per-update cost is an
+    index), always in the same order: the same seed gives the same sequence.
+    """
+
+    BLOCK = 1024
+
+    def __init__(self, N: int, position: float, velocity: float, seed: int):
+        if position < 0 or velocity < 0:
+            raise ValueError(f"noise standard deviations must be non-negative, got {position}, {velocity}")
+        self.N = N
+        self.rng = np.random.default_rng(seed)
+        self._std = np.array([position, velocity]).reshape(1, 2, 1, 1)
+        self._buf = np.empty((0, 2, N, 3))
+        self._k = 0
+
+    @classmethod
+    def from_settings(cls, settings, N: int) -> "MeasurementNoise | None":
+        """From a :class:`saar_mj.scenario.MeasurementNoise`; None when it adds no noise."""
+        if not settings.active:
+            return None
+        return cls(N, settings.position, settings.velocity, settings.seed)
+
+    def draw(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._k == len(self._buf):
+            self._buf = self.rng.standard_normal((self.BLOCK, 2, self.N, 3)) * self._std
+            self._k = 0
+        b = self._buf[self._k]
+        self._k += 1
+        return b[0], b[1]
+
+
 class _Tracker:
     """State access shared by the trackers (index arrays into qpos, qvel, xpos, xmat, ctrl)."""
 
     accel_tau: float  # s, time constant of the acceleration feed-forward filter
 
-    def __init__(self, scene: SceneModel):
+    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None):
         self.scene = scene
+        self.noise = noise  # added to the measured position and linear velocity at every update
         model = scene.model
         self.N = scene.N
         self.gravity = float(-model.opt.gravity[2])  # m/s^2
@@ -86,6 +128,10 @@ class PointMassTracker(_Tracker):
     def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
         pos = data.xpos.take(self._xpos)
         vel = data.qvel.take(self._vel)
+        if self.noise is not None:
+            dp, dv = self.noise.draw()
+            pos += dp
+            vel += dv
         acc = a + self.omega**2 * (x - pos) + 2 * self.zeta * self.omega * (v - vel)
         acc[:, 2] += self.gravity
         np.multiply(acc, self.mass, out=self.ctrl)
@@ -125,8 +171,8 @@ class QuadrotorTracker(_Tracker):
     THRUST_SHARE = 0.9
     MIN_LIFT = 0.3
 
-    def __init__(self, scene: SceneModel):
-        super().__init__(scene)
+    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None):
+        super().__init__(scene, noise)
         model = scene.model
         acts = scene.actuators[0]
         if len(acts) != 4:
@@ -199,6 +245,10 @@ class QuadrotorTracker(_Tracker):
         """Motor thrust commands for references ``x, v, a`` [N, 3]; True if any were cut."""
         pos = data.xpos.take(self._xpos)
         qv = data.qvel.take(self._qvel)
+        if self.noise is not None:
+            dp, dv = self.noise.draw()
+            pos += dp
+            qv[:, :3] += dv
         R = data.xmat.take(self._xmat).reshape(self.N, 3, 3)
 
         F = self.kx * (x - pos)
@@ -222,7 +272,10 @@ class QuadrotorTracker(_Tracker):
         np.maximum(wrench[:, 0], 0.0, out=wrench[:, 0])  # at most the cap: F was limited
         u = wrench @ self._mix_t
         if u.min() < 0.0 or u.max() > self.f_max:
-            u = self._desaturate(wrench)
+            # Only the rows that leave [0, f_max]: the others keep the exact same numbers, so
+            # one follower's saturation never touches another's commands, not even in rounding.
+            bad = (u.min(axis=1) < 0.0) | (u.max(axis=1) > self.f_max)
+            u[bad] = self._desaturate(wrench[bad])
             cut = True
         self.ctrl[:] = u
         self._write(data)
@@ -259,6 +312,6 @@ def _fit(base: np.ndarray, delta: np.ndarray, f_max: float) -> np.ndarray:
     return np.clip(room.min(axis=1), 0.0, 1.0)
 
 
-def make_tracker(scene: SceneModel) -> PointMassTracker | QuadrotorTracker:
-    """The tracking loop of the scene's body type."""
-    return {"pointmass": PointMassTracker, "quadrotor": QuadrotorTracker}[scene.body](scene)
+def make_tracker(scene: SceneModel, noise: MeasurementNoise | None = None) -> PointMassTracker | QuadrotorTracker:
+    """The tracking loop of the scene's body type, measuring through ``noise`` when given."""
+    return {"pointmass": PointMassTracker, "quadrotor": QuadrotorTracker}[scene.body](scene, noise)
