@@ -147,10 +147,17 @@ if AVAILABLE:
 
     @njit
     def _feasible(G, h, u):
-        umax = np.abs(u).max()
-        for j in range(len(h)):
-            scale = 1.0 + abs(h[j]) + np.abs(G[j]).sum() * (1.0 + umax)
-            if (_dot(G[j], u) - h[j]) / scale > FEAS_TOL:
+        k, m = G.shape
+        umax = 0.0
+        for c in range(m):
+            umax = max(umax, abs(u[c]))
+        for j in range(k):
+            gsum = 0.0
+            gu = 0.0
+            for c in range(m):
+                gsum += abs(G[j, c])
+                gu += G[j, c] * u[c]
+            if (gu - h[j]) / (1.0 + abs(h[j]) + gsum * (1.0 + umax)) > FEAS_TOL:
                 return False
         return True
 
@@ -226,30 +233,49 @@ if AVAILABLE:
         infeasible = 0
         xdot = np.empty((N, n))
         for i in range(N):
-            xdot[i] = Ax[i] + _mv(B[i], u[i])
+            for a in range(n):
+                acc = Ax[i, a]
+                for c in range(m):
+                    acc += B[i, a, c] * u[i, c]
+                xdot[i, a] = acc
         u_i = np.empty(m)
         js = np.empty(N, dtype=np.int64)
+        G_buf = np.empty((N, m))
+        h_buf = np.empty(N)
+        lam_buf = np.empty(N)
         for i in range(N - 2, -1, -1):  # u_N = ubar_N, then N-1, ..., 1
             k = 0
             for j in range(i + 1, N):
                 if pairs[i, j] > 0.5:
                     js[k] = j
                     k += 1
-            G = np.empty((k, m))
-            h = np.empty(k)
-            for jj in range(k):
+            G, h, lam = G_buf[:k], h_buf[:k], lam_buf[:k]
+            for jj in range(k):  # eq: the safety constraints, G u_i <= h
                 j = js[jj]
-                d = x[i] - x[j]
-                hij = d_s * d_s - _dot(d, d)
-                G[jj] = -2.0 * _vm(d, B[i])
-                h[jj] = -delta[i, j] * hij + 2.0 * _dot(d, Ax[i]) - 2.0 * _dot(d, xdot[j])
-            lam = np.empty(k)
-            status = _project(ubar[i].copy(), G, h, u_i, lam)
+                dd = 0.0
+                dAx = 0.0
+                dxd = 0.0
+                for c in range(m):
+                    G[jj, c] = 0.0
+                for a in range(n):
+                    da = x[i, a] - x[j, a]
+                    dd += da * da
+                    dAx += da * Ax[i, a]
+                    dxd += da * xdot[j, a]
+                    for c in range(m):
+                        G[jj, c] -= 2.0 * da * B[i, a, c]
+                h[jj] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dAx - 2.0 * dxd
+            status = _project(ubar[i], G, h, u_i, lam)
             if status < 0:
                 return -1
             infeasible += status
-            u[i] = u_i
-            xdot[i] = Ax[i] + _mv(B[i], u_i)
+            for c in range(m):
+                u[i, c] = u_i[c]
+            for a in range(n):
+                acc = Ax[i, a]
+                for c in range(m):
+                    acc += B[i, a, c] * u_i[c]
+                xdot[i, a] = acc
             for jj in range(k):
                 if lam[jj] > 1e-9:
                     active[i, js[jj]] = 1.0
@@ -343,6 +369,7 @@ if AVAILABLE:
         _attack(a_kind, a_amp, a_rate, a_omega, a_phase, a_start, a_offset, on_a, t, gamma_a)
         _attack(ol_kind, ol_amp, ol_rate, ol_omega, ol_phase, ol_start, ol_offset, on_ol, t, gamma_ol)
 
+        w = np.empty(m)
         for i in range(N):
             # containment information xi_i (eq: containment information)
             for a in range(n):
@@ -360,9 +387,14 @@ if AVAILABLE:
             for a in range(n):
                 dzeta[i, a] = _dot(S[a], zeta[i]) + gain * xi[i, a] + gamma_ol[i, a]
             # compensator (eq: compensational signal, eq: adaptively tuned parameter)
-            eps = x[i] - zeta[i]
-            w = _mv(BtP[i], eps)
-            wn = np.sqrt(_dot(w, w))
+            wn2 = 0.0
+            for k in range(m):  # w = B_i^T P_i eps_i, eps_i = x_i - zeta_i
+                acc = 0.0
+                for a in range(n):
+                    acc += BtP[i, k, a] * (x[i, a] - zeta[i, a])
+                w[k] = acc
+                wn2 += acc * acc
+            wn = np.sqrt(wn2)
             if comp:
                 layer = max(np.exp(-c[i] * t * t), layer_floor)
                 scale = np.exp(min(rho[i], EXP_CAP)) / (wn + layer)
@@ -373,22 +405,32 @@ if AVAILABLE:
                 gammahat[i, :] = 0.0
                 drho[i] = 0.0
             # corrupted input ubar_i = u^c_i - gammahat_i + gamma^a_i (eq: control input)
-            uc = _mv(K[i], x[i]) + _mv(H[i], zeta[i])
             for k in range(m):
-                ubar[i, k] = uc[k] - gammahat[i, k] + gamma_a[i, k]
+                uc = 0.0  # u^c_i = K_i x_i + H_i zeta_i (eq: conventional control input)
+                for a in range(n):
+                    uc += K[i, k, a] * x[i, a] + H[i, k, a] * zeta[i, a]
+                ubar[i, k] = uc - gammahat[i, k] + gamma_a[i, k]
                 u[i, k] = ubar[i, k]
 
         active[:, :] = 0.0
         infeasible = 0
         Ax = np.empty((N, n))
         for i in range(N):
-            Ax[i] = _mv(A[i], x[i])
+            for a in range(n):
+                acc = 0.0
+                for b in range(n):
+                    acc += A[i, a, b] * x[i, b]
+                Ax[i, a] = acc
         if cbf:
             infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active)
             if infeasible < 0:
                 return -1
-        for i in range(N):
-            dx[i] = Ax[i] + _mv(B[i], u[i])
+        for i in range(N):  # eq: follower dynamics
+            for a in range(n):
+                acc = Ax[i, a]
+                for k in range(m):
+                    acc += B[i, a, k] * u[i, k]
+                dx[i, a] = acc
         return infeasible
 
 
