@@ -202,6 +202,9 @@ class QuadrotorTracker(_Tracker):
         self._heading = np.tile([1.0, 0.0, 0.0], (self.N, 1))
         self._Rd = np.empty((self.N, 3, 3))
         self._wrench = np.empty((self.N, 4))
+        self._params = np.array([self.mass, self.kx, self.kv, self.weight, self._lift_min, self.thrust_cap,
+                                 self._cap2, self._tan2_tilt, self._sec2_tilt, self.f_max, *self.kR, *self.kW,
+                                 *self._gyro])
 
     @property
     def hover_thrust(self) -> float:
@@ -242,7 +245,26 @@ class QuadrotorTracker(_Tracker):
         return Rd
 
     def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
-        """Motor thrust commands for references ``x, v, a`` [N, 3]; True if any were cut."""
+        """Motor thrust commands for references ``x, v, a`` [N, 3]; True if any were cut.
+
+        Runs the compiled :func:`_se3_commands` when numba is available; :meth:`update_numpy`
+        is the same control law in numpy, the definition the compiled one is tested against.
+        """
+        if _se3_commands is None:
+            return self.update_numpy(data, x, v, a)
+        pos = data.xpos.take(self._xpos)
+        qv = data.qvel.take(self._qvel)
+        if self.noise is not None:
+            dp, dv = self.noise.draw()
+            pos += dp
+            qv[:, :3] += dv
+        R = data.xmat.take(self._xmat).reshape(self.N, 3, 3)
+        cut = _se3_commands(pos, qv, R, x, v, a, self._heading, self._params, self.mix, self._mix_t, self.ctrl)
+        self._write(data)
+        return bool(cut)
+
+    def update_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
+        """:meth:`update` written with numpy array operations (the plain definition)."""
         pos = data.xpos.take(self._xpos)
         qv = data.qvel.take(self._qvel)
         if self.noise is not None:
@@ -310,6 +332,87 @@ def _fit(base: np.ndarray, delta: np.ndarray, f_max: float) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         room = np.where(delta > 0, (f_max - base) / delta, np.where(delta < 0, -base / delta, np.inf))
     return np.clip(room.min(axis=1), 0.0, 1.0)
+
+
+try:
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
+if numba is not None:
+
+    @numba.njit(cache=True)
+    def _fit_row(base, delta, f_max):
+        lam = np.inf
+        for k in range(base.shape[0]):
+            if delta[k] > 0:
+                lam = min(lam, (f_max - base[k]) / delta[k])
+            elif delta[k] < 0:
+                lam = min(lam, -base[k] / delta[k])
+        return min(max(lam, 0.0), 1.0)
+
+    @numba.njit(cache=True)
+    def _se3_commands(pos, qv, R, x, v, a, heading, prm, mix, mix_t, u_out):
+        """QuadrotorTracker.update_numpy's control law, one follower at a time; returns cut."""
+        mass, kx, kv, weight, lift_min, cap, cap2, tan2, sec2, f_max = (prm[0], prm[1], prm[2], prm[3], prm[4],
+                                                                       prm[5], prm[6], prm[7], prm[8], prm[9])
+        kR, kW, gyro = prm[10:13], prm[13:16], prm[16:19]
+        N = pos.shape[0]
+        F = np.empty((N, 3))
+        cut = False
+        for i in range(N):
+            for k in range(3):
+                F[i, k] = kx * (x[i, k] - pos[i, k]) + kv * (v[i, k] - qv[i, k]) + mass * a[i, k]
+            F[i, 2] += weight
+            F2 = F[i, 0] ** 2 + F[i, 1] ** 2 + F[i, 2] ** 2
+            if F[i, 2] < lift_min or F2 > min(cap2, F[i, 2] ** 2 * sec2):
+                cut = True
+        for i in range(N):
+            if cut:  # _limit_force: weight support first, then tilt and thrust cap
+                Fz = min(max(F[i, 2], lift_min), cap)
+                F[i, 2] = Fz
+                h2 = F[i, 0] ** 2 + F[i, 1] ** 2
+                h2_max = min(Fz * Fz * tan2, cap2 - Fz * Fz)
+                if h2 > h2_max:
+                    scale = np.sqrt(h2_max / h2)
+                    F[i, 0] *= scale
+                    F[i, 1] *= scale
+            Fn = np.sqrt(F[i, 0] ** 2 + F[i, 1] ** 2 + F[i, 2] ** 2)
+            b3 = F[i] / Fn
+            hb = heading[i, 0] * b3[0] + heading[i, 1] * b3[1] + heading[i, 2] * b3[2]
+            b1 = heading[i] - hb * b3
+            b1 /= np.sqrt(b1[0] ** 2 + b1[1] ** 2 + b1[2] ** 2)
+            b2 = np.array([b3[1] * b1[2] - b3[2] * b1[1], b3[2] * b1[0] - b3[0] * b1[2],
+                           b3[0] * b1[1] - b3[1] * b1[0]])
+            E = np.empty((3, 3))  # Rd^T R with Rd = [b1 b2 b3]
+            for c in range(3):
+                E[0, c] = b1[0] * R[i, 0, c] + b1[1] * R[i, 1, c] + b1[2] * R[i, 2, c]
+                E[1, c] = b2[0] * R[i, 0, c] + b2[1] * R[i, 1, c] + b2[2] * R[i, 2, c]
+                E[2, c] = b3[0] * R[i, 0, c] + b3[1] * R[i, 1, c] + b3[2] * R[i, 2, c]
+            e_R = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+            W = qv[i, 3:6]
+            wrench = np.empty(4)
+            wrench[1] = -kR[0] * e_R[0] - kW[0] * W[0] + W[1] * W[2] * gyro[0]
+            wrench[2] = -kR[1] * e_R[1] - kW[1] * W[1] + W[2] * W[0] * gyro[1]
+            wrench[3] = -kR[2] * e_R[2] - kW[2] * W[2] + W[0] * W[1] * gyro[2]
+            wrench[0] = max(F[i, 0] * R[i, 0, 2] + F[i, 1] * R[i, 1, 2] + F[i, 2] * R[i, 2, 2], 0.0)
+            u = np.zeros(4)
+            for mtr in range(4):
+                for k in range(4):
+                    u[mtr] += wrench[k] * mix_t[k, mtr]
+            if u.min() < 0.0 or u.max() > f_max:  # _desaturate: roll-pitch first, then yaw
+                cut = True
+                base = wrench[0] * mix[:, 0]
+                rp = wrench[1] * mix_t[1] + wrench[2] * mix_t[2]
+                base = base + _fit_row(base, rp, f_max) * rp
+                yaw = wrench[3] * mix[:, 3]
+                base = base + _fit_row(base, yaw, f_max) * yaw
+                for mtr in range(4):
+                    u[mtr] = min(max(base[mtr], 0.0), f_max)
+            u_out[i] = u
+        return cut
+else:  # pragma: no cover
+    _se3_commands = None
 
 
 def make_tracker(scene: SceneModel, noise: MeasurementNoise | None = None) -> PointMassTracker | QuadrotorTracker:

@@ -130,3 +130,34 @@ def test_mesh_script_regenerates_the_identical_file(tmp_path):
     out = tmp_path / "quadrotor.obj"
     assert module.main([str(out)]) == 0
     assert out.read_bytes() == (ASSETS_DIR / "quadrotor.obj").read_bytes()
+
+
+def test_compiled_control_law_matches_the_numpy_definition():
+    import mujoco
+
+    from saar_mj.scenario import PAPER_SCENE, load_scene
+    from saar_mj.sim.scene import build_model
+    from saar_mj.sim.tracking import make_tracker
+
+    scene = build_model(load_scene(PAPER_SCENE), "quadrotor")
+    data = mujoco.MjData(scene.model)
+    tracker = make_tracker(scene)
+    tracker.reset(data, None)
+    rng = np.random.default_rng(0)
+    seen = set()
+    for k in range(600):
+        size = (0.02, 0.02, 0.0) if k % 2 else (3.0, 2.0, 1.0)  # inside the limits, or far outside
+        data.qvel[:] = rng.normal(size=data.qvel.shape) * size[2]
+        q = rng.normal(size=(4, 4)) * size[2] + [1.0, 0.0, 0.0, 0.0]
+        q /= np.linalg.norm(q, axis=1)[:, None]
+        for i in range(4):
+            data.qpos[scene.qpos_adr[i] + 3:scene.qpos_adr[i] + 7] = q[i]
+        mujoco.mj_forward(scene.model, data)
+        x = data.xpos[scene.follower_body] + rng.normal(size=(4, 3)) * size[0]
+        v, a = rng.normal(size=(4, 3)) * size[1], rng.normal(size=(4, 3)) * size[1] * 5
+        cut = tracker.update(data, x, v, a)
+        u = tracker.ctrl.copy()
+        assert tracker.update_numpy(data, x, v, a) == cut
+        np.testing.assert_allclose(u, tracker.ctrl, rtol=0, atol=1e-12)
+        seen.add(cut)
+    assert seen == {True, False}
