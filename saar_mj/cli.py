@@ -1,4 +1,4 @@
-"""Command line: ``saar-mj run | figures | bench | margin``.
+"""Command line: ``saar-mj run | figures | bench | margin | scene generate | sweep``.
 
 Exit status: 0 completed, 2 bad input (nothing written), 3 stopped by a numerical guard and
 130 interrupted (both with the outputs up to that time).
@@ -89,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
     margin.add_argument("--body", choices=("pointmass", "quadrotor"), required=True)
+
+    from .generate import add_parser as add_scene_parser
+    from .sweep import add_parser as add_sweep_parser
+
+    add_scene_parser(sub)
+    add_sweep_parser(sub)
     return parser
 
 
@@ -194,7 +200,11 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C must stop a run even when the parent started us with SIGINT ignored (background jobs).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser().parse_args(argv)
-    handler = {"run": cmd_run, "figures": cmd_figures, "bench": cmd_bench, "margin": cmd_margin}[args.command]
+    from .generate import cmd_scene
+    from .sweep import cmd_sweep
+
+    handler = {"run": cmd_run, "figures": cmd_figures, "bench": cmd_bench, "margin": cmd_margin, "scene": cmd_scene,
+               "sweep": cmd_sweep}[args.command]
     try:
         return handler(args)
     except SaarError as err:

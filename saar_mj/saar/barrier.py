@@ -70,19 +70,31 @@ def pair_constraints(i: int, js: np.ndarray, x: np.ndarray, Ax: np.ndarray, B: n
 def _ldp(E: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Least-distance programme min ||z|| s.t. E z >= f, via NNLS; None when infeasible.
 
-    Returns z and the multipliers mu >= 0 of the KKT condition z = E^T mu.
+    Returns z and the multipliers mu >= 0 of the KKT condition z = E^T mu.  Rows are scaled to
+    unit norm and the right-hand side to at most one before NNLS (the feasible set does not
+    change), so that its tolerances hold for inputs of any size; the answer is then checked
+    against the unscaled constraints and rejected (None) if it does not meet them.
     """
     k, m = E.shape
-    Ebig = np.vstack([E.T, f[None, :]])  # [m+1, k]
+    norm = np.sqrt(np.einsum("km,km->k", E, E))
+    zero = norm <= 1e-300
+    if np.any(f[zero] > 0):
+        return None  # 0 >= f_j > 0 cannot hold
+    norm[zero] = 1.0
+    En, fn = E / norm[:, None], np.where(zero, 0.0, f / norm)
+    scale = max(1.0, float(np.abs(fn).max()))
+    fn = fn / scale
+    Ebig = np.vstack([En.T, fn[None, :]])  # [m+1, k]
     rhs = np.zeros(m + 1)
     rhs[m] = 1.0
     y, _ = scipy.optimize.nnls(Ebig, rhs, maxiter=50 * (k + m + 1))
     r = Ebig @ y - rhs
     if np.linalg.norm(r) <= 1e-12 or r[m] >= -1e-12:
         return None
-    z = -r[:m] / r[m]
-    mu = y / (-r[m])
-    return z, mu
+    zn = -r[:m] / r[m]
+    if np.any(En @ zn - fn < -1e-9):
+        return None
+    return scale * zn, np.where(zero, 0.0, scale * y / (-r[m]) / norm)
 
 
 def _violation(G: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -107,6 +107,8 @@ if AVAILABLE:
             while it < maxiter:
                 it += 1
                 idx = np.flatnonzero(passive)
+                if len(idx) == 0:  # rounding dropped every index: stop, the caller checks the answer
+                    return x
                 Ep = np.ascontiguousarray(E[:, idx])
                 zp = np.linalg.lstsq(Ep, f)[0]
                 if np.all(zp > tol):
@@ -132,18 +134,43 @@ if AVAILABLE:
 
     @njit
     def _ldp(E, f):
-        """min ||z|| s.t. E z >= f; returns (ok, z, mu)."""
+        """min ||z|| s.t. E z >= f; returns (ok, z, mu).  Same scaling and check as barrier._ldp."""
         k, m = E.shape
+        norm = np.empty(k)
+        En = np.empty((k, m))
+        fn = np.empty(k)
+        scale = 1.0
+        for j in range(k):
+            nj = np.sqrt((E[j] * E[j]).sum())
+            if nj <= 1e-300:
+                if f[j] > 0:
+                    return False, np.zeros(m), np.zeros(k)
+                norm[j] = 0.0
+                En[j] = 0.0
+                fn[j] = 0.0
+            else:
+                norm[j] = nj
+                En[j] = E[j] / nj
+                fn[j] = f[j] / nj
+                scale = max(scale, abs(fn[j]))
+        fn /= scale
         Ebig = np.empty((m + 1, k))
-        Ebig[:m, :] = E.T
-        Ebig[m, :] = f
+        Ebig[:m, :] = En.T
+        Ebig[m, :] = fn
         rhs = np.zeros(m + 1)
         rhs[m] = 1.0
         y = _nnls(Ebig, rhs, 50 * (k + m + 1))
         r = Ebig @ y - rhs
         if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12:
             return False, np.zeros(m), np.zeros(k)
-        return True, -r[:m] / r[m], y / (-r[m])
+        zn = -r[:m] / r[m]
+        if np.any(En @ zn - fn < -1e-9):
+            return False, np.zeros(m), np.zeros(k)
+        mu = np.zeros(k)
+        for j in range(k):
+            if norm[j] > 0:
+                mu[j] = scale * y[j] / (-r[m]) / norm[j]
+        return True, scale * zn, mu
 
     @njit
     def _feasible(G, h, u):

@@ -160,3 +160,25 @@ def test_neighbourhood_filter():
     assert not (active & ~pairs).any()  # only listed pairs can be active
     d = np.linalg.norm(x[:, None] - x[None], axis=-1)
     assert np.array_equal(pairs, np.triu(d < radius, 1))
+
+
+@pytest.mark.parametrize("seed", range(40))
+@pytest.mark.parametrize("size", [1e4, 1e8])
+def test_badly_scaled_qps(seed, size):
+    """Violations of 1e8 (seen at Radau's trial states) must not break the exact path."""
+    from saar_mj.saar.kernel import compiled_safety_filter  # noqa: F401  (compiles the kernel)
+    from saar_mj.saar.kernel import _project
+
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(2, 6))
+    ubar = rng.normal(size=3) * size
+    G = rng.normal(size=(k, 3)) * rng.choice([1e-3, 1.0, 1e3], size=(k, 1))
+    h = rng.normal(size=k) * size
+    oracle = kkt_bruteforce(ubar / size, G, h / size)  # the same QP, rescaled
+    got = project_exact(ubar, G, h)
+    u, lam = np.empty(3), np.empty(k)
+    status = _project(ubar, G, h, u, lam)
+    assert got.infeasible == (oracle is None) == (status == 1)
+    np.testing.assert_allclose(u, got.u, rtol=1e-6, atol=1e-6 * size)
+    if oracle is not None:
+        np.testing.assert_allclose(got.u / size, oracle, atol=1e-6)

@@ -1,0 +1,634 @@
+"""Generated scenes: ``saar-mj scene generate --followers N --leaders M --seed S [--out FILE]``.
+
+:func:`generate_scene` returns a TOML-shaped dict that :func:`saar_mj.scenario.parse_scene`
+accepts; :func:`write_scene` writes it (atomically, never over an existing file unless forced).
+The same (N, M, seed, options) give the same dict and the same file, byte for byte.  The TOML
+text comes from a small writer with inline arrays (readable at N = 100, no tomli-w needed at run
+time), checked by reading it back with tomllib.
+
+What is drawn and what is designed
+----------------------------------
+Drawn (``numpy.random.default_rng``, one independent stream each for the followers' dynamics,
+the attacks, the digraph and the layout, all spawned from ``seed``), around the paper's families:
+
+* ``A_i``: diagonal uniform in [-3, -0.5], each off-diagonal entry non-zero with probability 1/2,
+  of magnitude uniform in [0, 1] (negative with probability 1/4), rounded to 0.01; redrawn until
+  Hurwitz with a stability margin (max Re lambda <= -0.1).
+* ``B_i``: the identity (probability 1/2), the paper's mixing block ``[[a, b], [b, a]]`` on a
+  random pair of axes with a, b in [0.5, 1] (``B_2`` of the paper is a = 0.5, b = 1; probability
+  1/4), or a near-identity ``I + E`` with entries of E in [-0.3, 0.3] (probability 1/4); redrawn
+  until its condition number is at most ``cond_max`` (10).  B_i is square and invertible, so
+  (A_i, B_i) is controllable and S = A_i + B_i Pi_i has the solution Pi_i = B_i^-1 (S - A_i).
+* ``Q_i = 3 I``, ``U_i = I``, ``q_i = 10``, ``alpha_i = 1``, ``c_i = 0.01``, ``delta = 5``,
+  ``c0 = 5`` and ``S`` as in the paper scene (S is skew-symmetric: the leaders rotate rigidly
+  about the origin).
+* Attacks of the paper's family ``amp e^(rate t)`` from t = 3 s (``exponent = "t"``): |amp|
+  uniform in [1, 12] on the control-input layer and [1, 5.5] on the observer layer (random
+  signs, rounded to 0.1), rates uniform in [0.04, 0.17] (rounded to 0.01).
+
+Designed (the containment targets are fixed by construction, not sampled):
+
+1. **Leaders.** A fixed unit configuration centred on the origin (centroid 0, farthest vertex at
+   1): one point (M = 1), a segment (2), an equilateral triangle (3), the paper's regular
+   tetrahedron (4), a Fibonacci sphere with its centroid removed (M >= 5); it is scaled by the
+   leader radius R.  The hull is centred on the origin, so S keeps it centred.
+2. **Target points.** A cubic lattice of spacing ``s = spacing_factor * d_s`` (default
+   2.2 d_s), randomly rotated and offset, in the affine hull of the leaders (a line, a plane or
+   space, k = 1, 2, 3 dimensions).  The candidates are the lattice points lying at least
+   ``s / 2`` inside the hull; follower i gets the i-th deepest candidate ``p_i``.  R is the
+   smallest radius (grown in steps of 2 %) that holds N candidates, starting from the ball
+   estimate: N lattice points of spacing s fill a k-ball of radius ``s (N / omega_k)^(1/k)``
+   (omega_k the volume of the unit k-ball), and the hull of radius R contains a ball of radius
+   ``r_in R`` (``r_in`` the inradius of the unit configuration, 1/3 for the tetrahedron).
+3. **Follower subgraph.** A random directed tree: follower i >= 2 receives (weight ``a_ij =
+   coupling``, 0.25) from one earlier follower j, drawn among those whose target lies within
+   1.8 s of its own (the nearest earlier one when none does).
+4. **Pinning, solved for exact targets.** The containment targets are ``W X`` with
+   ``W = (L + G)^-1 G``.  ``W X = P`` holds exactly when, for every follower,
+   ``sum_r g_ir x_r = g_i p_i + sum_j a_ij (p_i - p_j)``.  Choose ``g_ir = g * beta_r(q_i)``, with
+   ``g = pinning_gain`` (1) and ``beta(q_i)`` the barycentric coordinates of the aim point
+   ``q_i = p_i + (1/g) sum_j a_ij (p_i - p_j)`` in the simplex of a Delaunay triangulation of the
+   leaders that contains it: then ``sum_r g_ir x_r = g q_i`` and ``g_i = g``, which is the
+   condition above.  So follower i is pinned to at most k + 1 leaders (those of its simplex) and
+   its target is exactly the lattice point p_i.  ``q_i`` must lie in the hull: its offset from
+   p_i is ``a_ij |p_i - p_j| / g <= 0.45 s`` for a tree edge within 1.8 s, less than the depth
+   ``s / 2`` of p_i; an edge that would push q_i within 10 % of p_i's depth from the boundary has
+   its weight reduced until it does not.
+5. **Why the targets stay 2 d_s apart for all time.** Distinct lattice points are at least s
+   apart, so the targets at t = 0 are at least ``s = 2.2 d_s`` apart.  The leaders move as
+   ``x_r(t) = e^(S t) x_r(0)`` with e^(S t) orthogonal (S skew-symmetric), so the targets
+   ``W X(t) = W X(0) e^(S^T t)`` rotate rigidly and every pairwise distance is constant.  After
+   the weights are rounded (to 1e-6), W is recomputed from the written numbers and the minimum
+   pairwise target distance is checked against 2 d_s.
+6. **Initial states.** A Fibonacci sphere of N points, randomly rotated, of radius
+   ``R0 = R + shell_gap`` (1 m), enlarged until the points are at least s apart, so every
+   follower starts outside the hull.  ``assignment = "optimal"`` (default) gives the followers
+   the starts of least total squared distance to their targets (few crossing paths; on the
+   N = 10 scenes measured the pairs still come closer than d_s without the CBF, so it has work
+   as they converge); ``"random"`` assigns them at random (every follower crosses the others'
+   paths; the reference layer then stops more often on a collapsed step).
+7. **Origin.** ``z = R0 + 5`` m (at least R + 6 m): the SAAR transient after the attack onset
+   takes reference states a few metres from the hull (up to 4 m from the centre in the paper
+   scene).
+
+``[integration]`` and ``[physics.margin]`` are copied from ``scenes/paper.toml`` (the margins
+were measured on the paper scene; measure a generated scene with ``saar-mj margin`` before
+relying on them); ``[physics]`` timestep and control period are 1 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+
+PAPER_S = [[0.0, -2.0, 1.0], [2.0, 0.0, 1.0], [-1.0, -1.0, 0.0]]
+
+# Used when scenes/paper.toml cannot be read (the values of the paper scene).
+_DEFAULT_INTEGRATION = {"method": "Radau", "rtol": 1e-6, "atol": 1e-8, "max_step": 0.05, "output_rate": 1000.0,
+                        "qp_solver": "exact"}
+
+DEFAULTS: dict[str, Any] = {
+    "d_s": 0.3,  # m
+    "duration": 20.0,  # s
+    "spacing_factor": 2.2,  # lattice spacing of the targets, in units of d_s (must be >= 2)
+    "coupling": 0.25,  # a_ij of the follower tree
+    "pinning_gain": 1.0,  # g_i = sum_r g_ir
+    "shell_gap": 1.0,  # m between the leader radius and the initial shell
+    "cond_max": 10.0,  # largest condition number of B_i
+    "link_radius": 1.8,  # tree edges reach this many lattice spacings
+}
+ASSIGNMENTS = ("optimal", "random")  # which start on the shell each follower gets
+
+_DIGITS_MATRIX = 2  # A_i, B_i
+_DIGITS_WEIGHT = 6  # a_ij, g_ir
+_DIGITS_LEADER = 6  # m
+_DIGITS_STATE = 4  # m
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry
+
+
+def _unit_leaders(M: int) -> np.ndarray:
+    """Leader configuration [M, 3]: centroid at the origin, farthest vertex at distance 1."""
+    if M == 1:
+        X = np.zeros((1, 3))
+    elif M == 2:
+        X = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    elif M == 3:
+        ang = 2 * np.pi * np.arange(3) / 3
+        X = np.stack([np.cos(ang), np.sin(ang), np.zeros(3)], axis=1)
+    elif M == 4:  # the paper's regular tetrahedron
+        X = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+    else:
+        X = _fibonacci_sphere(M)
+    X = X - X.mean(axis=0)
+    scale = np.linalg.norm(X, axis=1).max()
+    return X / scale if scale > 0 else X
+
+
+def _fibonacci_sphere(K: int) -> np.ndarray:
+    """K nearly evenly spread unit vectors [K, 3]."""
+    k = np.arange(K) + 0.5
+    z = 1.0 - 2.0 * k / K
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = np.pi * (3.0 - math.sqrt(5.0)) * np.arange(K)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _rotation(rng: np.random.Generator, k: int) -> np.ndarray:
+    """A random proper rotation of R^k (QR of a Gaussian matrix with the signs fixed)."""
+    if k == 0:
+        return np.zeros((0, 0))
+    Qm, Rm = np.linalg.qr(rng.standard_normal((k, k)))
+    Qm = Qm * np.sign(np.diag(Rm))
+    if np.linalg.det(Qm) < 0:
+        Qm[:, 0] = -Qm[:, 0]
+    return Qm
+
+
+class _Hull:
+    """The leaders' convex hull at radius R, in coordinates y = V^T x of its affine (= linear) hull."""
+
+    def __init__(self, unit: np.ndarray):
+        self.unit = unit
+        _, sv, Vt = np.linalg.svd(unit, full_matrices=True)
+        self.k = int(np.sum(sv > 1e-9))
+        self.V = Vt[: self.k].T  # [3, k]
+        self.Y = unit @ self.V  # [M, k], unit radius
+        if self.k >= 2:
+            from scipy.spatial import ConvexHull
+
+            eq = ConvexHull(self.Y).equations  # n . y + b <= 0 inside, |n| = 1
+            self.normals, self.offsets = eq[:, :-1], eq[:, -1]
+        elif self.k == 1:
+            self.lo, self.hi = float(self.Y.min()), float(self.Y.max())
+
+    def depth(self, y: np.ndarray, R: float) -> np.ndarray:
+        """Distance from points y [P, k] to the boundary of the hull of radius R (negative outside)."""
+        if self.k >= 2:
+            return np.min(-(y @ self.normals.T + R * self.offsets), axis=1)
+        if self.k == 1:
+            return np.minimum(y[:, 0] - R * self.lo, R * self.hi - y[:, 0])
+        return np.zeros(len(y))
+
+    @property
+    def inradius(self) -> float:
+        return float(self.depth(np.zeros((1, self.k)), 1.0)[0]) if self.k else 0.0
+
+    def barycentric(self, q: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
+        """(leader indices, barycentric weights) of a simplex of the leaders that contains q [k]."""
+        if self.k == 0:
+            return np.array([0]), np.array([1.0])
+        if self.k == 1:
+            lo, hi = int(np.argmin(self.Y[:, 0])), int(np.argmax(self.Y[:, 0]))
+            w = (q[0] - R * self.lo) / (R * (self.hi - self.lo))
+            return np.array([lo, hi]), np.array([1.0 - w, w])
+        tri = self._delaunay()
+        s = int(tri.find_simplex((q / R)[None, :])[0])
+        if s < 0:
+            raise RuntimeError("aim point outside the leaders' hull")
+        T = tri.transform[s]
+        b = T[: self.k] @ (q / R - T[self.k])
+        w = np.append(b, 1.0 - b.sum())
+        w = np.clip(w, 0.0, None)
+        return tri.simplices[s], w / w.sum()
+
+    def _delaunay(self):
+        if not hasattr(self, "_tri"):
+            from scipy.spatial import Delaunay
+
+            self._tri = Delaunay(self.Y)
+        return self._tri
+
+
+def _lattice_candidates(hull: _Hull, R: float, s: float, rot: np.ndarray, offset: np.ndarray,
+                        min_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lattice points (k-space) at least min_depth inside the hull of radius R, and their depths."""
+    k = hull.k
+    if k == 0:
+        return np.zeros((1, 0)), np.zeros(1)
+    half = int(math.ceil(R / s)) + 2
+    axes = [np.arange(-half, half + 1, dtype=float)] * k
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, k)
+    y = ((grid + offset) * s) @ rot.T
+    d = hull.depth(y, R)
+    keep = d >= min_depth
+    return y[keep], d[keep]
+
+
+def _ball_volume(k: int) -> float:
+    return math.pi ** (k / 2) / math.gamma(k / 2 + 1)
+
+
+def _min_pair_distance(P: np.ndarray) -> float:
+    if len(P) < 2:
+        return math.inf
+    from scipy.spatial.distance import pdist
+
+    return float(pdist(P).min())
+
+
+# --------------------------------------------------------------------------------------------
+# Followers
+
+
+def _sample_A(rng: np.random.Generator) -> np.ndarray:
+    while True:
+        A = np.diag(rng.uniform(-3.0, -0.5, 3))
+        off = [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
+        present = rng.random(6) < 0.5
+        mag = rng.uniform(0.0, 1.0, 6)
+        sign = np.where(rng.random(6) < 0.25, -1.0, 1.0)
+        for (a, b), p, v, sg in zip(off, present, mag, sign):
+            if p:
+                A[a, b] = sg * v
+        A = np.round(A, _DIGITS_MATRIX) + 0.0
+        if np.linalg.eigvals(A).real.max() <= -0.1:
+            return A
+
+
+def _sample_B(rng: np.random.Generator, cond_max: float) -> np.ndarray:
+    while True:
+        kind = rng.choice(3, p=[0.5, 0.25, 0.25])
+        B = np.eye(3)
+        if kind == 1:  # the paper's B_2 family: a mixing block on two axes
+            i, j = sorted(int(v) for v in rng.choice(3, 2, replace=False))
+            a, b = rng.uniform(0.5, 1.0, 2)
+            B[i, i] = B[j, j] = a
+            B[i, j] = B[j, i] = b
+        elif kind == 2:  # near identity
+            B = B + rng.uniform(-0.3, 0.3, (3, 3))
+        B = np.round(B, _DIGITS_MATRIX) + 0.0
+        if np.linalg.cond(B) <= cond_max:
+            return B
+
+
+def _sample_attack(rng: np.random.Generator, amp_max: float) -> dict[str, list[float]]:
+    amp = rng.uniform(1.0, amp_max, 3) * np.where(rng.random(3) < 0.5, -1.0, 1.0)
+    rate = rng.uniform(0.04, 0.17, 3)
+    return {"amp": [float(v) for v in np.round(amp, 1)], "rate": [float(v) for v in np.round(rate, 2)]}
+
+
+def _matrix(A: np.ndarray) -> list[list[float]]:
+    return [[float(v) for v in row] for row in A]
+
+
+def _vector(v: np.ndarray) -> list[float]:
+    return [float(x) for x in v]
+
+
+# --------------------------------------------------------------------------------------------
+# The scene
+
+
+def _check_count(value: Any, flag: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"{flag}: must be a whole number, got {value!r}")
+    if value < 1:
+        raise InputError(f"{flag}: must be at least 1, got {value}")
+    return int(value)
+
+
+def _paper_tables() -> tuple[dict, dict]:
+    """([integration], [physics.margin]) of scenes/paper.toml (defaults when it cannot be read)."""
+    from .scenario import PAPER_SCENE
+
+    try:
+        with open(PAPER_SCENE, "rb") as fh:
+            paper = tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError):
+        return dict(_DEFAULT_INTEGRATION), {}
+    integration = dict(paper.get("integration", _DEFAULT_INTEGRATION))
+    margin = dict(paper.get("physics", {}).get("margin", {}))
+    return integration, margin
+
+
+def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
+    """A scene with N followers and M leaders drawn from ``seed`` (see the module docstring).
+
+    Options (defaults in :data:`DEFAULTS`): ``d_s``, ``duration``, ``spacing_factor``,
+    ``coupling``, ``pinning_gain``, ``shell_gap``, ``cond_max``, ``link_radius``, ``name`` and
+    ``assignment`` (one of :data:`ASSIGNMENTS`).
+    Raises :class:`InputError` naming the command-line flag for a bad N, M, seed or option.
+    """
+    N = _check_count(N, "--followers")
+    M = _check_count(M, "--leaders")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"--seed: must be a non-negative whole number, got {seed!r}")
+    seed = int(seed)
+    name = options.pop("name", None)
+    assignment = options.pop("assignment", "optimal")
+    if assignment not in ASSIGNMENTS:
+        raise InputError(f"--assignment: must be one of {', '.join(ASSIGNMENTS)}; got {assignment!r}")
+    unknown = sorted(set(options) - set(DEFAULTS))
+    if unknown:
+        known = ", ".join(sorted([*DEFAULTS, "assignment", "name"]))
+        raise InputError(f"unknown option {unknown[0]!r}; options: {known}")
+    opt = {**DEFAULTS, **options}
+    for key, value in opt.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise InputError(f"--{key.replace('_', '-')}: must be a positive number, got {value!r}")
+    if opt["spacing_factor"] < 2.0:
+        raise InputError(f"--spacing-factor: must be at least 2 (targets 2 d_s apart), got {opt['spacing_factor']}")
+    if M == 1 and N > 1:
+        raise InputError(f"--leaders: one leader spans a single point, so {N} followers cannot have "
+                         f"targets 2 d_s apart; use --leaders 2 or more")
+    d_s = float(opt["d_s"])
+    s = float(opt["spacing_factor"]) * d_s
+    a_nom, g = float(opt["coupling"]), float(opt["pinning_gain"])
+
+    rng_dyn, rng_att, rng_graph, rng_layout = (np.random.default_rng(ss)
+                                               for ss in np.random.SeedSequence(seed).spawn(4))
+
+    # Leaders and target lattice.
+    hull = _Hull(_unit_leaders(M))
+    k = hull.k
+    rot = _rotation(rng_layout, k)
+    offset = rng_layout.random(k)
+    min_depth = 0.5 * s
+    if k == 0:
+        R = 0.0
+        Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+    else:
+        rho = s * (N / _ball_volume(k)) ** (1.0 / k)
+        R = max(1.0, 0.8 * (rho + min_depth) / hull.inradius)
+        while True:
+            Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+            if len(Yc) >= N:
+                break
+            R *= 1.02
+        R = round(R, 3)
+        Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+        while len(Yc) < N:  # rounding R down lost a candidate
+            R = round(R + 0.001, 3)
+            Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+    order = np.lexsort((rng_layout.random(len(Yc)), -np.round(dc, 9)))  # deepest first, random ties
+    Yp, depth_p = Yc[order[:N]], dc[order[:N]]
+
+    X0 = np.round(R * hull.unit, _DIGITS_LEADER) + 0.0  # [M, 3]
+    P = Yp @ hull.V.T if k else np.zeros((N, 3))  # [N, 3] target points at t = 0
+
+    # Follower tree and pinning.
+    adjacency = np.zeros((N, N))
+    pinning = np.zeros((N, M))
+    for i in range(N):
+        aim = Yp[i].copy()
+        if i > 0:
+            dist = np.linalg.norm(Yp[:i] - Yp[i], axis=1)
+            near = np.flatnonzero(dist <= opt["link_radius"] * s)
+            j = int(rng_graph.choice(near)) if len(near) else int(np.argmin(dist))
+            # a_ij |p_i - p_j| / g <= 0.9 depth(p_i): the aim point stays inside the hull.
+            a = min(a_nom, 0.9 * g * depth_p[i] / max(dist[j], 1e-12))
+            a = math.floor(a * 10**_DIGITS_WEIGHT) / 10**_DIGITS_WEIGHT
+            if a > 0:
+                adjacency[i, j] = a
+                aim = Yp[i] + (a / g) * (Yp[i] - Yp[j])
+        idx, w = hull.barycentric(aim, R)
+        pinning[i, idx] = np.round(g * w, _DIGITS_WEIGHT)
+        if pinning[i].sum() <= 0:  # cannot happen: the weights sum to g
+            raise RuntimeError(f"follower {i + 1} has no leader weight")
+
+    # Initial states on a shell outside the hull.
+    R0 = R + float(opt["shell_gap"])
+    if N == 1:
+        U0 = np.array([[1.0, 0.0, 0.0]]) @ _rotation(rng_layout, 3).T
+    else:
+        U0 = _fibonacci_sphere(N) @ _rotation(rng_layout, 3).T
+        R0 = max(R0, 1.001 * s / _min_pair_distance(U0))
+    perm = rng_layout.permutation(N)  # drawn in both modes, so the rest of the stream is the same
+    if assignment == "random":
+        U0 = U0[perm]
+    else:  # minimum total squared distance from start to target: few crossing paths
+        from scipy.optimize import linear_sum_assignment
+
+        cost = ((P[:, None, :] - R0 * U0[None, :, :]) ** 2).sum(axis=-1)
+        _, cols = linear_sum_assignment(cost)
+        U0 = U0[cols]
+    R0 = round(R0, 3)
+    x0 = np.round(R0 * U0, _DIGITS_STATE) + 0.0
+
+    # Followers' dynamics and attacks.
+    followers = []
+    for i in range(N):
+        A = _sample_A(rng_dyn)
+        B = _sample_B(rng_dyn, float(opt["cond_max"]))
+        att_a = _sample_attack(rng_att, 12.0)
+        att_ol = _sample_attack(rng_att, 5.5)
+        followers.append({
+            "name": str(i + 1), "A": _matrix(A), "B": _matrix(B),
+            "Q": _matrix(3.0 * np.eye(3)), "U": _matrix(np.eye(3)), "x0": _vector(x0[i]),
+            "q": 10.0, "alpha": 1.0, "c": 0.01, "attack_a": att_a, "attack_ol": att_ol,
+        })
+
+    integration, margin = _paper_tables()
+    physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001}
+    if margin:
+        physics["margin"] = margin
+
+    flags = f"--followers {N} --leaders {M} --seed {seed}"
+    if assignment != "optimal":
+        flags += f" --assignment {assignment}"
+    for key, value in options.items():
+        if value != DEFAULTS[key]:
+            flags += f" --{key.replace('_', '-')} {value}" if key in ("d_s", "duration") else f" {key}={value}"
+    target_sep = min_target_distance_arrays(adjacency, pinning, X0)
+    plural = lambda n, word: f"{n} {word}" + ("s" if n != 1 else "")  # noqa: E731
+    targets = (f"targets on a lattice of spacing {s:g} m (min {target_sep:.4g} m apart)" if N > 1
+               else "one target")
+    description = (f"generated by `saar-mj scene generate {flags}`: {plural(N, 'follower')}, "
+                   f"{plural(M, 'leader')} on radius {R:g} m, {targets}, followers starting on a {R0:g} m shell")
+    scene = {
+        "scene": {"name": name or f"gen-n{N}-m{M}-s{seed}", "description": description,
+                  "duration": float(opt["duration"]), "d_s": d_s,
+                  "origin": [0.0, 0.0, round(R0 + 5.0, 3)]},
+        "integration": integration,
+        "physics": physics,
+        "leaders": {"S": [row[:] for row in PAPER_S], "x0": _matrix(X0)},
+        "graph": {"adjacency": _matrix(adjacency), "pinning": _matrix(pinning)},
+        "controller": {"c0": 5.0, "delta": 5.0},
+        "attacks": {"start": 3.0, "exponent": "t"},
+        "followers": followers,
+    }
+
+    # The design's promise, checked on the numbers that are written.
+    if N > 1 and not target_sep >= 2.0 * d_s:
+        raise RuntimeError(f"generated targets only {target_sep:.4g} m apart (< 2 d_s = {2 * d_s:g} m)")
+    from .scenario import parse_scene
+
+    parse_scene(scene)
+    return scene
+
+
+def min_target_distance_arrays(adjacency: np.ndarray, pinning: np.ndarray, leaders_x0: np.ndarray) -> float:
+    """Smallest pairwise distance of the containment targets W X(0), W = (L + G)^-1 G (inf for N = 1).
+
+    S is skew-symmetric in the paper, so this distance is the same at every time."""
+    from .graph import containment_weights
+
+    W = containment_weights(np.asarray(adjacency, float), np.asarray(pinning, float))
+    return _min_pair_distance(W @ np.asarray(leaders_x0, float))
+
+
+def min_target_distance(scene: dict) -> float:
+    """:func:`min_target_distance_arrays` of a TOML-shaped scene dict."""
+    return min_target_distance_arrays(scene["graph"]["adjacency"], scene["graph"]["pinning"], scene["leaders"]["x0"])
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+
+def dumps_scene(scene: dict) -> str:
+    """The scene as TOML text, behind a two-line header comment.
+
+    Arrays are written inline (a matrix one row per line when long), so that a 100-follower
+    scene stays readable; the text is read back with tomllib and must give ``scene`` again.
+    """
+    header = f"# {scene['scene'].get('description', 'generated scene')}\n# See saar_mj/generate.py for the design.\n"
+    body = []
+    for key, value in scene.items():
+        if isinstance(value, dict):
+            body.append(f"\n[{_toml_key(key)}]\n" + "".join(_toml_pairs(value)))
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            body.extend(f"\n[[{_toml_key(key)}]]\n" + "".join(_toml_pairs(v)) for v in value)
+        else:
+            body.insert(0, "".join(_toml_pairs({key: value})))
+    text = header + "".join(body)
+    if tomllib.loads(text) != scene:  # cannot happen for the types generate_scene writes
+        raise RuntimeError("the TOML writer did not reproduce the scene")
+    return text
+
+
+def _toml_key(key: str) -> str:
+    import json
+    import re
+
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
+
+
+def _toml_pairs(table: dict) -> list[str]:
+    return [f"{_toml_key(k)} = {_toml_value(v)}\n" for k, v in table.items()]
+
+
+def _toml_value(v: Any) -> str:
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        if not math.isfinite(v):
+            raise ValueError(f"non-finite number {v!r} in a scene")
+        return repr(float(v))
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # a valid TOML basic string
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }" if v else "{}"
+    if isinstance(v, (list, tuple)):
+        items = [_toml_value(x) for x in v]
+        inline = "[" + ", ".join(items) + "]"
+        if len(inline) <= 100 or not all(isinstance(x, (list, tuple)) for x in v):
+            return inline
+        return "[\n" + "".join(f"    {item},\n" for item in items) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to a scene file")
+
+
+def write_scene(scene: dict, path: str | Path, force: bool = False) -> Path:
+    """Write ``scene`` to ``path`` atomically (a temporary file in the same folder, then a rename).
+
+    An existing file is only replaced with ``force``; otherwise :class:`InputError` names it."""
+    path = Path(path)
+    text = dumps_scene(scene)
+    if path.is_dir():
+        raise InputError(f"--out {path}: is a folder, not a file")
+    if not path.parent.is_dir():
+        raise InputError(f"--out {path}: folder {path.parent} does not exist")
+    if path.exists() and not force:
+        raise InputError(f"--out {path}: file exists; pass --force to replace it")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if force:
+            os.replace(tmp, path)
+        else:
+            try:
+                os.link(tmp, path)  # atomic, and never clobbers a file that appeared meanwhile
+            except FileExistsError:
+                raise InputError(f"--out {path}: file exists; pass --force to replace it") from None
+            except OSError:  # no hard links on this file system
+                if path.exists():
+                    raise InputError(f"--out {path}: file exists; pass --force to replace it") from None
+                os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Command line (wired into saar_mj.cli by add_parser / cmd_scene)
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``scene`` (with the ``generate`` sub-command) to the CLI's subparsers."""
+    scene = subparsers.add_parser("scene", help="scene files: generate a random heterogeneous scene",
+                                  description="Scene-file tools.")
+    ssub = scene.add_subparsers(dest="scene_command", required=True, metavar="{generate}")
+    gen = ssub.add_parser(
+        "generate", help="write a random scene with N followers and M leaders",
+        description="Generate a valid scene: heterogeneous stable followers around the paper's families, "
+                    "the paper's attack family, a random follower tree and a pinning solved so that the "
+                    "containment targets are lattice points at least 2 d_s apart for all time. The same "
+                    "N, M and seed give the same file.")
+    gen.add_argument("--followers", type=int, required=True, metavar="N", help="number of followers (>= 1)")
+    gen.add_argument("--leaders", type=int, required=True, metavar="M",
+                     help="number of leaders (>= 1; >= 2 when N > 1, >= 4 for a hull with volume)")
+    gen.add_argument("--seed", type=int, default=0, help="random seed (>= 0, default 0)")
+    gen.add_argument("--out", type=Path, default=None, metavar="FILE", help="scene file to write (default: stdout)")
+    gen.add_argument("--force", action="store_true", help="replace FILE if it exists")
+    gen.add_argument("--d-s", dest="d_s", type=float, default=DEFAULTS["d_s"],
+                     help=f"safety distance in m (default {DEFAULTS['d_s']})")
+    gen.add_argument("--duration", type=float, default=DEFAULTS["duration"],
+                     help=f"run length in s (default {DEFAULTS['duration']})")
+    gen.add_argument("--assignment", choices=ASSIGNMENTS, default="optimal",
+                     help="which start on the outer shell each follower gets: optimal (least total squared "
+                          "distance to the targets, default) or random")
+    return scene
+
+
+def cmd_scene(args) -> int:
+    """Handler of ``saar-mj scene ...``; raises InputError (exit status 2) on bad input."""
+    command = getattr(args, "scene_command", "generate")
+    if command != "generate":
+        raise InputError(f"scene: unknown sub-command {command!r}; choose generate")
+    N = getattr(args, "followers", None)
+    M = getattr(args, "leaders", None)
+    _check_count(N, "--followers")
+    _check_count(M, "--leaders")
+    options = {}
+    for key in ("d_s", "duration", "assignment"):
+        value = getattr(args, key, None)
+        if value is not None:
+            options[key] = value
+    scene = generate_scene(N, M, getattr(args, "seed", 0), **options)
+    out = getattr(args, "out", None)
+    if out is None or str(out) == "-":
+        sys.stdout.write(dumps_scene(scene))
+        return 0
+    path = write_scene(scene, out, force=getattr(args, "force", False))
+    print(f"wrote {path}: {scene['scene']['description']}")
+    return 0
