@@ -35,6 +35,11 @@ from .cli import DEFAULT_CASES  # noqa: E402  (one list of cases for the CLI and
 # one case, run inside its own process
 
 
+# Simulated seconds of the scaled cases (the all-pairs reference layer slows down as N^2 and its
+# integrator takes many more steps when many CBF constraints are active at once).
+SCALED_DURATION = {10: 20.0, 30: 2.0, 100: 0.5}
+
+
 def _scene_for(case: str, duration: float | None):
     if case.startswith("N"):
         from .generate import generate_scene
@@ -44,6 +49,8 @@ def _scene_for(case: str, duration: float | None):
         sc = parse_scene(generate_scene(N, max(4, N // 5), seed=1))
         if N >= 100:
             sc = sc.with_(safety=SafetySettings("neighbourhood", speed_bound=20.0, refresh_period=0.02))
+        if duration is None:
+            duration = SCALED_DURATION.get(N, 2.0)
     else:
         sc = resolve_scene(None)
     return sc if duration is None else sc.with_(duration=duration)
