@@ -88,7 +88,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, SceneError
+from .graph import containment_weights
+from .scenario import PAPER_SCENE, parse_scene, read_toml
 
 PAPER_S = [[0.0, -2.0, 1.0], [2.0, 0.0, 1.0], [-1.0, -1.0, 0.0]]
 
@@ -301,12 +303,9 @@ def _check_count(value: Any, flag: str) -> int:
 
 def _paper_tables() -> tuple[dict, dict]:
     """([integration], [physics.margin]) of scenes/paper.toml (defaults when it cannot be read)."""
-    from .scenario import PAPER_SCENE
-
     try:
-        with open(PAPER_SCENE, "rb") as fh:
-            paper = tomllib.load(fh)
-    except (OSError, tomllib.TOMLDecodeError):
+        paper = read_toml(PAPER_SCENE, "scene")
+    except (OSError, SceneError):
         return dict(_DEFAULT_INTEGRATION), {}
     integration = dict(paper.get("integration", _DEFAULT_INTEGRATION))
     margin = dict(paper.get("physics", {}).get("margin", {}))
@@ -463,9 +462,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     # The design's promise, checked on the numbers that are written.
     if N > 1 and not target_sep >= 2.0 * d_s:
         raise RuntimeError(f"generated targets only {target_sep:.4g} m apart (< 2 d_s = {2 * d_s:g} m)")
-    from .scenario import parse_scene
-
-    parse_scene(scene)
+    parse_scene(scene)  # controllability, regulator equation, reachability (Assumption 1), ...
     return scene
 
 
@@ -473,8 +470,6 @@ def min_target_distance_arrays(adjacency: np.ndarray, pinning: np.ndarray, leade
     """Smallest pairwise distance of the containment targets W X(0), W = (L + G)^-1 G (inf for N = 1).
 
     S is skew-symmetric in the paper, so this distance is the same at every time."""
-    from .graph import containment_weights
-
     W = containment_weights(np.asarray(adjacency, float), np.asarray(pinning, float))
     return _min_pair_distance(W @ np.asarray(leaders_x0, float))
 

@@ -255,8 +255,8 @@ class Scenario:
 # Parsing helpers
 
 
-class _Table:
-    """A TOML table that remembers its dotted location and which keys were read."""
+class TomlTable:
+    """A TOML table that knows its file and dotted location; its readers raise SceneError naming both."""
 
     def __init__(self, path: Path | None, where: str, data: Any):
         self.path = path
@@ -286,21 +286,23 @@ class _Table:
             return default
         return self.data[key]
 
-    def table(self, key: str, required: bool = True) -> "_Table":
+    def table(self, key: str, required: bool = True) -> "TomlTable":
         if key not in self.data:
             if required:
                 raise self.error(key, "missing required table")
-            return _Table(self.path, self._name(key), {})
-        return _Table(self.path, self._name(key), self.data[key])
+            return TomlTable(self.path, self._name(key), {})
+        return TomlTable(self.path, self._name(key), self.data[key])
 
-    def tables(self, key: str) -> list["_Table"]:
+    def tables(self, key: str) -> list["TomlTable"]:
         value = self.raw(key)
         if not isinstance(value, list) or not value:
             raise self.error(key, "must be a non-empty array of tables ([[...]])")
-        return [_Table(self.path, f"{self._name(key)}[{k}]", v) for k, v in enumerate(value)]
+        return [TomlTable(self.path, f"{self._name(key)}[{k}]", v) for k, v in enumerate(value)]
 
     def number(self, key: str, default: Any = ..., *, positive: bool = False, nonneg: bool = False) -> float:
-        value = self.raw(key, default)
+        return self._number(key, self.raw(key, default), positive=positive, nonneg=nonneg)
+
+    def _number(self, key: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {value!r}")
         value = float(value)
@@ -311,6 +313,37 @@ class _Table:
         if nonneg and value < 0:
             raise self.error(key, f"must be non-negative, got {value}")
         return value
+
+    def integer(self, key: str, default: Any = ..., *, minimum: int | None = None) -> int:
+        """A TOML integer (not a float, not a bool), at least ``minimum``."""
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, f"must be an integer, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise self.error(key, f"must be at least {minimum}, got {value}")
+        return value
+
+    def boolean(self, key: str, default: Any = ...) -> bool:
+        value = self.raw(key, default)
+        if not isinstance(value, bool):
+            raise self.error(key, f"must be true or false, got {value!r}")
+        return value
+
+    def interval(self, key: str, default: Any = ..., *, positive: bool = False,
+                 nonneg: bool = False) -> tuple[float, float]:
+        """``[low, high]``, or one number for low = high; ``positive``/``nonneg`` bound low."""
+        value = self.raw(key, default)
+        if isinstance(value, list):
+            if len(value) != 2:
+                raise self.error(key, f"must be [low, high] or one number, got a list of {len(value)}")
+            low, high = (self._number(key, v) for v in value)
+        else:
+            low = high = self._number(key, value)
+        if low > high:
+            raise self.error(key, f"low must not exceed high, got [{low}, {high}]")
+        if (positive and low <= 0) or (nonneg and low < 0):
+            raise self.error(key, f"every value must be {'>' if positive else '>='} 0, got low = {low}")
+        return low, high
 
     def string(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
         value = self.raw(key, default)
@@ -409,19 +442,23 @@ def _is_symmetric_pd(M: np.ndarray) -> bool:
 def load_scene(path: str | Path) -> Scenario:
     """Read and validate a scene file; raises SceneError naming the file and field."""
     path = Path(path)
+    return parse_scene(read_toml(path, "scene"), path)
+
+
+def read_toml(path: Path, what: str) -> dict:
+    """The TOML file at ``path``; SceneError (field '<file>') when it is missing or not valid TOML."""
     if not path.is_file():
-        raise SceneError(path, "<file>", "no such scene file")
+        raise SceneError(path, "<file>", f"no such {what} file")
     try:
         with path.open("rb") as fh:
-            data = tomllib.load(fh)
+            return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(path, "<file>", f"not valid TOML: {exc}") from None
-    return parse_scene(data, path)
 
 
 def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     """Validate a scene given as a TOML-shaped dict (``path`` is only used in messages)."""
-    root = _Table(path, "", data)
+    root = TomlTable(path, "", data)
     root.check_keys({"scene", "integration", "physics", "leaders", "graph", "controller", "attacks", "followers"})
 
     scene = root.table("scene")
@@ -468,7 +505,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     weak_motor = []
     if phys.has("weak_motor"):  # one inline table, or an array of them
         raw = phys.raw("weak_motor")
-        entries = ([_Table(path, f"physics.weak_motor[{k}]", v) for k, v in enumerate(raw)]
+        entries = ([TomlTable(path, f"physics.weak_motor[{k}]", v) for k, v in enumerate(raw)]
                    if isinstance(raw, list) else [phys.table("weak_motor")])
         raw_followers = data.get("followers")  # names only; [[followers]] itself is checked below
         known = ([str(f.get("name", str(k + 1))) for k, f in enumerate(raw_followers) if isinstance(f, dict)]

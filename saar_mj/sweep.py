@@ -75,19 +75,20 @@ import math
 import os
 import sys
 import time
-import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from .errors import InputError, SceneError
-from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, parse_scene
+from .errors import InputError, SaarError, SceneError
+from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, TomlTable, parse_scene, read_toml
 
 # Perturbations in the fixed order of their random streams (never reorder: it changes the draws).
 PERTURBATIONS = ("x0_jitter", "attack_amp_scale", "attack_rate_scale", "attack_rate_offset", "q", "alpha", "c",
                  "delta")
+RANGES = PERTURBATIONS[1:]  # every perturbation but x0_jitter is a range
+SCALES = ("attack_amp_scale", "attack_rate_scale")  # ranges >= 0 (the gains' ranges are > 0)
 GAINS = ("q", "alpha", "c", "delta")
 MAX_REDRAWS = 1000  # attempts at initial positions at least d_s apart
 
@@ -136,8 +137,6 @@ class SweepSpec:
     ranges: dict[str, Range] = field(default_factory=dict)  # attack_* and gains
 
     def with_(self, **changes: Any) -> "SweepSpec":
-        from dataclasses import replace
-
         return replace(self, **changes)
 
     def options(self):
@@ -155,148 +154,68 @@ class SweepSpec:
                 "perturb": {"x0_jitter": self.x0_jitter, **{k: [r.low, r.high] for k, r in self.ranges.items()}}}
 
 
-def _err(path: Path | None, key: str, message: str) -> SceneError:
-    return SceneError(path, key, message)
-
-
-def _table(path, data: dict, key: str) -> dict:
-    value = data.get(key, {})
-    if not isinstance(value, dict):
-        raise _err(path, key, f"must be a table ([{key}]), got {type(value).__name__}")
-    return value
-
-
-def _check_keys(path, where: str, table: dict, allowed: Iterable[str]) -> None:
-    allowed = sorted(allowed)
-    for key in table:
-        if key not in allowed:
-            name = f"{where}.{key}" if where else key
-            raise _err(path, name, f"unknown key; allowed keys here: {', '.join(allowed)}")
-
-
-def _number(path, name: str, value: Any, *, positive=False, nonneg=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _err(path, name, f"must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise _err(path, name, f"must be finite, got {value}")
-    if positive and value <= 0:
-        raise _err(path, name, f"must be positive, got {value}")
-    if nonneg and value < 0:
-        raise _err(path, name, f"must be non-negative, got {value}")
-    return value
-
-
-def _integer(path, name: str, value: Any, *, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise _err(path, name, f"must be an integer, got {value!r}")
-    if value < minimum:
-        raise _err(path, name, f"must be at least {minimum}, got {value}")
-    return value
-
-
-def _string(path, name: str, value: Any, choices: tuple[str, ...] | None = None) -> str:
-    if not isinstance(value, str):
-        raise _err(path, name, f"must be a string, got {value!r}")
-    if choices is not None and value not in choices:
-        raise _err(path, name, f"must be one of {', '.join(choices)}; got {value!r}")
-    return value
-
-
-def _bool(path, name: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise _err(path, name, f"must be true or false, got {value!r}")
-    return value
-
-
-def _range(path, name: str, value: Any, *, low_min: float | None = None, strict: bool = False) -> Range:
-    """[low, high] or a single number; ``low_min`` bounds low from below (strictly with ``strict``)."""
-    if isinstance(value, list):
-        if len(value) != 2:
-            raise _err(path, name, f"must be [low, high] or one number, got a list of {len(value)}")
-        low, high = (_number(path, name, v) for v in value)
-    else:
-        low = high = _number(path, name, value)
-    if low > high:
-        raise _err(path, name, f"low must not exceed high, got [{low}, {high}]")
-    if low_min is not None and (low <= low_min if strict else low < low_min):
-        rel = ">" if strict else ">="
-        raise _err(path, name, f"every value must be {rel} {low_min:g}, got low = {low}")
-    return Range(low, high)
-
-
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and validate a sweep SPEC; raises SceneError naming the file and the field."""
     path = Path(path)
-    if not path.is_file():
-        raise SceneError(path, "<file>", "no such sweep spec file")
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(path, "<file>", f"not valid TOML: {exc}") from None
-    return parse_spec(data, path)
+    return parse_spec(read_toml(path, "sweep spec"), path)
 
 
 def parse_spec(data: dict, path: Path | None = None) -> SweepSpec:
     """Validate a SPEC given as a TOML-shaped dict (``path``: for messages and relative scenes)."""
-    _check_keys(path, "", data, ("sweep", "controller", "perturb"))
-    sw = _table(path, data, "sweep")
-    _check_keys(path, "sweep", sw, ("name", "description", "scene", "runs", "seed", "body", "duration",
-                                    "ec_tail_bound"))
-    if "runs" not in sw:
-        raise _err(path, "sweep.runs", "missing required key (the number of runs)")
-    name = _string(path, "sweep.name", sw.get("name", path.stem if path else "sweep"))
-    _string(path, "sweep.description", sw.get("description", ""))
-    if "scene" in sw:
-        scene = Path(_string(path, "sweep.scene", sw["scene"]))
-        if not scene.is_absolute() and path is not None:
-            scene = path.parent / scene
-        if not scene.is_file():
-            raise _err(path, "sweep.scene", f"no such scene file: {scene}")
-    else:
-        scene = PAPER_SCENE
-    runs = _integer(path, "sweep.runs", sw["runs"], minimum=1)
-    seed = _integer(path, "sweep.seed", sw.get("seed", 0), minimum=0)
-    body = _string(path, "sweep.body", sw.get("body", "pointmass"), BODY_TYPES)
-    duration = _number(path, "sweep.duration", sw["duration"], positive=True) if "duration" in sw else None
-    bound = _number(path, "sweep.ec_tail_bound", sw["ec_tail_bound"], positive=True) if "ec_tail_bound" in sw \
-        else None
-
-    ct = _table(path, data, "controller")
-    _check_keys(path, "controller", ct, ("controller", "no_cbf", "observer", "no_compensation"))
-    controller = _string(path, "controller.controller", ct.get("controller", "saar"), ("saar", "standard"))
-    no_cbf = _bool(path, "controller.no_cbf", ct.get("no_cbf", False))
-    observer = _string(path, "controller.observer", ct["observer"], ("resilient", "fixed")) if "observer" in ct \
-        else None
-    no_comp = _bool(path, "controller.no_compensation", ct.get("no_compensation", False))
-    if controller == "standard" and observer == "resilient":
-        raise _err(path, "controller.observer", "the standard controller uses the fixed-gain observer")
-
-    pt = _table(path, data, "perturb")
-    _check_keys(path, "perturb", pt, PERTURBATIONS)
-    jitter = _number(path, "perturb.x0_jitter", pt.get("x0_jitter", 0.0), nonneg=True)
-    ranges: dict[str, Range] = {}
-    limits = {"attack_amp_scale": (0.0, False), "attack_rate_scale": (0.0, False), "attack_rate_offset": (None, False),
-              "q": (0.0, True), "alpha": (0.0, True), "c": (0.0, True), "delta": (0.0, True)}
-    for key, (low_min, strict) in limits.items():
-        if key in pt:
-            ranges[key] = _range(path, f"perturb.{key}", pt[key], low_min=low_min, strict=strict)
-
-    spec = SweepSpec(path=path, name=name, scene=scene, runs=runs, seed=seed, body=body, duration=duration,
-                     ec_tail_bound=bound, controller=controller, no_cbf=no_cbf, observer=observer,
-                     no_compensation=no_comp, x0_jitter=jitter, ranges=ranges)
+    root = TomlTable(path, "", data)
+    root.check_keys({"sweep", "controller", "perturb"})
+    spec = SweepSpec(path=path, **_sweep_fields(root.table("sweep", required=False)),
+                     **_controller_fields(root.table("controller", required=False)),
+                     **_perturb_fields(root.table("perturb", required=False)))
     base_scene_dict(spec)  # the base scene must load
     return spec
 
 
+def _sweep_fields(sw: TomlTable) -> dict[str, Any]:
+    """The ``[sweep]`` table: name, base scene, runs, seed, body, duration, ec_tail_bound."""
+    sw.check_keys({"name", "description", "scene", "runs", "seed", "body", "duration", "ec_tail_bound"})
+    if not sw.has("runs"):
+        raise sw.error("runs", "missing required key (the number of runs)")
+    name = sw.string("name", sw.path.stem if sw.path else "sweep")
+    sw.string("description", "")
+    if sw.has("scene"):
+        scene = Path(sw.string("scene"))
+        if not scene.is_absolute() and sw.path is not None:
+            scene = sw.path.parent / scene
+        if not scene.is_file():
+            raise sw.error("scene", f"no such scene file: {scene}")
+    else:
+        scene = PAPER_SCENE
+    return {"name": name, "scene": scene, "runs": sw.integer("runs", minimum=1),
+            "seed": sw.integer("seed", 0, minimum=0), "body": sw.string("body", "pointmass", BODY_TYPES),
+            "duration": sw.number("duration", positive=True) if sw.has("duration") else None,
+            "ec_tail_bound": sw.number("ec_tail_bound", positive=True) if sw.has("ec_tail_bound") else None}
+
+
+def _controller_fields(ct: TomlTable) -> dict[str, Any]:
+    """The ``[controller]`` table: the flags of ``saar-mj run``."""
+    ct.check_keys({"controller", "no_cbf", "observer", "no_compensation"})
+    controller = ct.string("controller", "saar", ("saar", "standard"))
+    no_cbf = ct.boolean("no_cbf", False)
+    observer = ct.string("observer", choices=("resilient", "fixed")) if ct.has("observer") else None
+    no_compensation = ct.boolean("no_compensation", False)
+    if controller == "standard" and observer == "resilient":
+        raise ct.error("observer", "the standard controller uses the fixed-gain observer")
+    return {"controller": controller, "no_cbf": no_cbf, "observer": observer, "no_compensation": no_compensation}
+
+
+def _perturb_fields(pt: TomlTable) -> dict[str, Any]:
+    """The ``[perturb]`` table: the jitter radius and the ranges (scales >= 0, gains > 0)."""
+    pt.check_keys(set(PERTURBATIONS))
+    jitter = pt.number("x0_jitter", 0.0, nonneg=True)
+    ranges = {key: Range(*pt.interval(key, positive=key in GAINS, nonneg=key in SCALES))
+              for key in RANGES if pt.has(key)}
+    return {"x0_jitter": jitter, "ranges": ranges}
+
+
 def base_scene_dict(spec: SweepSpec) -> dict:
     """The base scene as its TOML dict, validated once (SceneError names the scene file)."""
-    try:
-        with spec.scene.open("rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(spec.scene, "<file>", f"not valid TOML: {exc}") from None
+    data = read_toml(spec.scene, "scene")
     parse_scene(data, spec.scene)
     return data
 
@@ -324,6 +243,7 @@ class RunTask:
 
 
 def _uniform_ball(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
+    """A point drawn uniformly inside the n-ball of ``radius`` (the origin for radius 0)."""
     if radius == 0:
         return np.zeros(n)
     direction = rng.standard_normal(n)
@@ -341,15 +261,24 @@ def perturb_scene(spec: SweepSpec, base: dict, seed: int) -> tuple[Scenario, dic
     streams = {name: np.random.default_rng(child)
                for name, child in zip(PERTURBATIONS, np.random.SeedSequence(seed).spawn(len(PERTURBATIONS)))}
     data = copy.deepcopy(base)
-    followers = data["followers"]
-    d_s = float(data["scene"]["d_s"])
-    values: dict[str, Any] = {}
-
     draws = {key: r.draw(streams[key]) for key, r in spec.ranges.items()}
+    values = _scale_attacks(data["followers"], draws)
+    values.update(_set_gains(data, draws))
+    values.update(_jitter_x0(data["followers"], float(data["scene"]["d_s"]), spec, streams["x0_jitter"], seed))
+    try:
+        scenario = parse_scene(data, spec.scene)
+    except SceneError as exc:
+        raise SceneError(spec.path, "perturb",
+                         f"run seed {seed}: the perturbed scene is invalid ({exc})") from None
+    return scenario, values
+
+
+def _scale_attacks(followers: list[dict], draws: dict[str, float]) -> dict[str, float]:
+    """Scale every attack amplitude, scale and offset the exponential rates (in place); returns the
+    three values and kappa, the largest exponential rate of a non-zero attack component."""
     amp_scale = draws.get("attack_amp_scale", 1.0)
     rate_scale = draws.get("attack_rate_scale", 1.0)
     rate_offset = draws.get("attack_rate_offset", 0.0)
-    values.update(attack_amp_scale=amp_scale, attack_rate_scale=rate_scale, attack_rate_offset=rate_offset)
     kappa = 0.0
     for f in followers:
         for layer in ("attack_a", "attack_ol"):
@@ -363,20 +292,27 @@ def perturb_scene(spec: SweepSpec, base: dict, seed: int) -> tuple[Scenario, dic
                 at["rate"] = rate.tolist()
                 if np.any(amp != 0):
                     kappa = max(kappa, float(rate[amp != 0].max()))
-    values["kappa"] = kappa
+    return {"attack_amp_scale": amp_scale, "attack_rate_scale": rate_scale, "attack_rate_offset": rate_offset,
+            "kappa": kappa}
 
+
+def _set_gains(data: dict, draws: dict[str, float]) -> dict[str, float | None]:
+    """Give every follower (every pair for delta) the drawn gains (in place); returns them (None: not drawn)."""
     for gain in ("q", "alpha", "c"):
         if gain in draws:
-            for f in followers:
+            for f in data["followers"]:
                 f[gain] = draws[gain]
     if "delta" in draws:
         data["controller"]["delta"] = draws["delta"]
-    for gain in GAINS:
-        values[gain] = draws.get(gain)
+    return {gain: draws.get(gain) for gain in GAINS}
 
+
+def _jitter_x0(followers: list[dict], d_s: float, spec: SweepSpec, rng: np.random.Generator,
+               seed: int) -> dict[str, Any]:
+    """Move each follower's x0 inside the jitter ball (in place), redrawn until every pair is at least
+    d_s apart; returns the shift statistics and the per-follower offsets."""
     x0 = np.array([f["x0"] for f in followers], dtype=float)
     N, n = x0.shape
-    rng = streams["x0_jitter"]
     for attempt in range(MAX_REDRAWS):
         offsets = np.array([_uniform_ball(rng, n, spec.x0_jitter) for _ in range(N)])
         new = x0 + offsets
@@ -390,21 +326,12 @@ def perturb_scene(spec: SweepSpec, base: dict, seed: int) -> tuple[Scenario, dic
                          f"closer than d_s = {d_s} m: reduce the jitter radius {spec.x0_jitter} m")
     for f, x in zip(followers, new):
         f["x0"] = x.tolist()
-    names = [str(f.get("name", k + 1)) for k, f in enumerate(followers)]
-    comps = _component_names(n)
-    values["x0_shift_max"] = float(np.linalg.norm(offsets, axis=1).max())
-    values["x0_min_separation"] = sep
-    values["x0_redraws"] = attempt
-    for name, off in zip(names, offsets):
-        for comp, v in zip(comps, off):
-            values[f"dx0_{name}_{comp}"] = float(v)
-
-    try:
-        scenario = parse_scene(data, spec.scene)
-    except SceneError as exc:
-        raise SceneError(spec.path, "perturb",
-                         f"run seed {seed}: the perturbed scene is invalid ({exc})") from None
-    return scenario, values
+    values: dict[str, Any] = {"x0_shift_max": float(np.linalg.norm(offsets, axis=1).max()),
+                              "x0_min_separation": sep, "x0_redraws": attempt}
+    for k, (f, off) in enumerate(zip(followers, offsets)):
+        for comp, v in zip(_component_names(n), off):
+            values[f"dx0_{f.get('name', k + 1)}_{comp}"] = float(v)
+    return values
 
 
 def build_tasks(spec: SweepSpec, indices: Iterable[int] | None = None) -> list[RunTask]:
@@ -592,16 +519,15 @@ def run_ray(tasks: list[RunTask], address: str | None, workers: int | None,
     if address is not None:
         _probe(address)
     started_here = not ray.is_initialized()  # else: use the caller's connection as it is
-    try:
-        if not started_here:
-            pass
-        elif address is None:  # a fresh local instance, even where a cluster runs on this machine
-            ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
-    except Exception as exc:  # ConnectionError, ValueError, ...
-        where = f"--ray {address}" if address else "--ray"
-        raise InputError(f"{where}: cannot start or reach a Ray cluster: {exc}") from None
+    if started_here:
+        try:
+            if address is None:  # a fresh local instance, even where a cluster runs on this machine
+                ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            else:
+                ray.init(address=address, log_to_driver=False)
+        except Exception as exc:  # ConnectionError, ValueError, ...
+            where = f"--ray {address}" if address else "--ray"
+            raise InputError(f"{where}: cannot start or reach a Ray cluster: {exc}") from None
     rows: list[dict] = []
     try:
         remote = ray.remote(num_cpus=1, max_retries=0, runtime_env={"env_vars": WORKER_ENV})(execute)
@@ -670,11 +596,6 @@ def write_csv(path: Path, rows: list[dict]) -> None:
                 w.writerow([_cell(r.get(c)) for c in cols])
 
     _atomic_write(path, write)
-
-
-def read_csv(path: str | Path) -> list[dict[str, str]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
 
 
 def _finite(values: Iterable[Any]) -> np.ndarray:
@@ -871,25 +792,26 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path | None = None, workers: int |
     reporter = _Reporter(len(tasks), enabled=progress)
     csv_path = out_dir / "runs.csv"
     done_rows: list[dict] = []
-    last_write = [time.perf_counter()]
+    last_write = time.perf_counter()
 
     def on_row(row: dict) -> None:
+        nonlocal last_write
         done_rows.append(row)
         reporter(row)
-        if time.perf_counter() - last_write[0] > 30:  # checkpoint long sweeps
+        if time.perf_counter() - last_write > 30:  # checkpoint long sweeps
             write_csv(csv_path, done_rows)
-            last_write[0] = time.perf_counter()
+            last_write = time.perf_counter()
 
     origin = provenance()
     t0 = time.perf_counter()
     interrupted = False
-    backend = {"kind": "ray", "address": ray_address} if ray else \
-        {"kind": "process-pool", "workers": workers or os.cpu_count() or 1}
+    pool_workers = workers or os.cpu_count() or 1
+    backend = {"kind": "ray", "address": ray_address} if ray else {"kind": "process-pool", "workers": pool_workers}
     try:
         if ray:
             rows = run_ray(tasks, ray_address, workers, on_row)
         else:
-            rows = run_pool(tasks, workers or os.cpu_count() or 1, on_row)
+            rows = run_pool(tasks, pool_workers, on_row)
     except _Interrupted as exc:
         rows, interrupted = exc.rows, True
     finally:
@@ -902,10 +824,10 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path | None = None, workers: int |
         "spec": spec.to_json(), "backend": backend, "provenance": origin, "interrupted": interrupted, "wall_s": wall_s,
         "d_s_reference": d_s_reference, "aggregate": agg, "runs_csv": "runs.csv",
         "columns": columns(rows), "not_reproducible_columns": list(NOT_REPRODUCIBLE)})
-    title = (f"sweep {spec.name}: {len(rows)} runs, {spec.options().controller}"
+    options = spec.options()
+    title = (f"sweep {spec.name}: {len(rows)} runs, {options.controller}"
              f"{' no CBF' if spec.no_cbf else ''}, body {spec.body}")
-    cbf_on = spec.options().cbf
-    plot(out_dir / "sweep.png", rows, d_s, d_s_reference if cbf_on and spec.body != "none" else None, title)
+    plot(out_dir / "sweep.png", rows, d_s, d_s_reference if options.cbf and spec.body != "none" else None, title)
     return SweepResult(spec, rows, agg, out_dir, interrupted)
 
 
@@ -913,24 +835,23 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path | None = None, workers: int |
 # Command line
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return value
+def _int_arg(minimum: int, rule: str) -> Callable[[str], int]:
+    """An argparse type: an integer of at least ``minimum`` (``rule`` says so in the message)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{rule}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be non-negative, got {text!r}")
-    return value
+_positive_int = _int_arg(1, "must be at least 1")
+_nonneg_int = _int_arg(0, "must be non-negative")
 
 
 def _positive_float(text: str) -> float:
@@ -1012,9 +933,7 @@ def cmd_sweep(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m saar_mj.sweep SPEC ...``) until the CLI wires the subcommand."""
-    from .errors import SaarError
-
+    """Stand-alone entry ``python -m saar_mj.sweep SPEC ...`` (the same as ``saar-mj sweep``)."""
     parser = argparse.ArgumentParser(prog="saar-mj")
     add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
