@@ -19,7 +19,8 @@ the attacks, the digraph and the layout, all spawned from ``seed``), around the 
   1/4), or a near-identity ``I + E`` with entries of E in [-0.3, 0.3] (probability 1/4); redrawn
   until its condition number is at most ``cond_max`` (10).  B_i is square and invertible, so
   (A_i, B_i) is controllable and S = A_i + B_i Pi_i has the solution Pi_i = B_i^-1 (S - A_i).
-* ``Q_i = 3 I``, ``U_i = I``, ``q_i = 10``, ``alpha_i = 1``, ``c_i = 0.01``, ``delta = 5``,
+* ``Q_i = 3 I``, ``U_i = I``, ``q_i = 10 min(1, (1.2124 / R)^2)`` (the paper's 10 on the paper's
+  hull radius, scaled so that the observer adapts at the same pace on larger hulls), ``alpha_i = 1``, ``c_i = 0.01``, ``delta = 5``,
   ``c0 = 5`` and ``S`` as in the paper scene (S is skew-symmetric: the leaders rotate rigidly
   about the origin).
 * Attacks of the paper's family ``amp e^(rate t)`` from t = 3 s (``exponent = "t"``): |amp|
@@ -312,6 +313,9 @@ def _paper_tables() -> tuple[dict, dict]:
     return integration, margin
 
 
+PAPER_LEADER_RADIUS = 0.7 * 3 ** 0.5  # m, circumradius of the paper scene's leader tetrahedron
+
+
 def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     """A scene with N followers and M leaders drawn from ``seed`` (see the module docstring).
 
@@ -416,7 +420,10 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     R0 = round(R0, 3)
     x0 = np.round(R0 * U0, _DIGITS_STATE) + 0.0
 
-    # Followers' dynamics and attacks.
+    # Followers' dynamics and attacks.  The observer's adaptation rate dtheta_i = q_i |xi_i|^2 grows
+    # with the square of the hull's size (zeta_i(0) = 0): q_i = 10 (R_paper / R)^2 keeps it at the
+    # paper scene's pace, so a large hull does not make the observer gain exp(theta_i) explode.
+    q_i = round(10.0 * min(1.0, (PAPER_LEADER_RADIUS / R) ** 2), 4) if R > 0 else 10.0
     followers = []
     for i in range(N):
         A = _sample_A(rng_dyn)
@@ -426,7 +433,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
         followers.append({
             "name": str(i + 1), "A": _matrix(A), "B": _matrix(B),
             "Q": _matrix(3.0 * np.eye(3)), "U": _matrix(np.eye(3)), "x0": _vector(x0[i]),
-            "q": 10.0, "alpha": 1.0, "c": 0.01, "attack_a": att_a, "attack_ol": att_ol,
+            "q": q_i, "alpha": 1.0, "c": 0.01, "attack_a": att_a, "attack_ol": att_ol,
         })
 
     integration, margin = _paper_tables()

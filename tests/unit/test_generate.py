@@ -11,7 +11,8 @@ import scipy.linalg
 from scipy.spatial.distance import pdist
 
 from saar_mj.errors import InputError
-from saar_mj.generate import add_parser, cmd_scene, dumps_scene, generate_scene, min_target_distance, write_scene
+from saar_mj.generate import (PAPER_LEADER_RADIUS, add_parser, cmd_scene, dumps_scene, generate_scene,
+                              min_target_distance, write_scene)
 from saar_mj.graph import containment_weights
 from saar_mj.scenario import load_scene, parse_scene, reachable_followers
 
@@ -38,7 +39,9 @@ def test_generated_scene_is_valid_and_designed(scenes, case):
         assert np.linalg.cond(sc.B[i]) <= 10.0
         np.testing.assert_array_equal(sc.Q[i], 3 * np.eye(3))
         np.testing.assert_array_equal(sc.U[i], np.eye(3))
-    assert np.all(sc.q == 10) and np.all(sc.alpha == 1) and np.all(sc.c == 0.01)
+    R = np.linalg.norm(sc.leaders_x0, axis=1).max()
+    q_expected = round(10.0 * min(1.0, (PAPER_LEADER_RADIUS / R) ** 2), 4) if R > 0 else 10.0
+    assert np.all(sc.q == q_expected) and np.all(sc.alpha == 1) and np.all(sc.c == 0.01)
     assert np.all(sc.delta == 5) and sc.c0 == 5
     np.testing.assert_array_equal(sc.S, [[0, -2, 1], [2, 0, 1], [-1, -1, 0]])
 
