@@ -97,12 +97,14 @@ def run_case(case: str, duration: float | None = None) -> dict:
     total = run_wall + sum(v for k, v in extra.items() if k.endswith("_s"))
     return {
         "case": case, "N": result.scenario.N, "body": body, "status": s["status"], "simulated_s": s["simulated_s"],
+        "tight_status": ref.status,
         "run_wall_s": run_wall, "wall_s": total, "real_time_factor": s["simulated_s"] / total,
         "physics_wall_s": s.get("physics_wall_s"), "peak_rss_mb": peak_mb,
         "ec_tail": s["ec_norm_tail_max"], "ec_tail_tight": ec_tight, "min_d": s["min_pair_distance"],
         "min_d_tight": dmin_tight, "contacts_pairs": s["contacts_pairs"],
         "max_dx_tight": float(np.linalg.norm(result.trajectory["x"][:n] - ref.x[:n], axis=-1).max()),
-        "converged": bool(abs(s["ec_norm_tail_max"] - ec_tight) <= 0.02 * ec_tight
+        "converged": bool(s["status"] == ref.status == "completed"
+                          and abs(s["ec_norm_tail_max"] - ec_tight) <= 0.02 * ec_tight
                           and abs(s["min_pair_distance"] - dmin_tight) <= 1e-3),
         **extra,
     }
@@ -179,7 +181,7 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{r['case']:<28} {r['wall_s']:7.2f} {r['real_time_factor']:6.2f} {r['ec_tail_max']:15.6f} "
                   f"{r['min_pair_distance']:11.6f} {r['max_dx_vs_tight']:17.3g}", flush=True)
     print("\n## Whole loop per case (separate process each; accuracy against rtol/atol/max_step / 10)")
-    print(f"{'case':<17} {'N':>4} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
+    print(f"{'case':<17} {'N':>4} {'sim s':>6} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
           f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
     for case in cases:
         cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
@@ -189,10 +191,12 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             continue
         r = json.loads(proc.stdout.strip().splitlines()[-1])
         extra = r.get("rerun_s", r.get("video_s"))
-        print(f"{case:<17} {r['N']:>4} {r['wall_s']:7.2f} {r['real_time_factor']:7.2f} "
+        print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} {r['real_time_factor']:7.2f} "
               f"{_fmt(r['physics_wall_s'], '7.2f'):>7} {_fmt(extra, '8.2f'):>8} {r['peak_rss_mb']:8.0f} "
               f"{r['ec_tail']:10.4f} {r['ec_tail_tight']:8.4f} {r['min_d']:8.4f} {r['min_d_tight']:8.4f} "
               f"{r['max_dx_tight']:9.2g} {'yes' if r['converged'] else 'NO':>3}", flush=True)
+        if r["status"] != "completed" or r["tight_status"] != "completed":
+            print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
