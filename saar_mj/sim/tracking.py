@@ -244,6 +244,17 @@ class QuadrotorTracker(_Tracker):
         Rd[:, :, 2] = b3
         return Rd
 
+    def _measure(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the controller measures: positions [N, 3] and velocities [N, 6] (linear, world;
+        angular, body), with the measurement noise, and the exact attitudes R [N, 3, 3]."""
+        pos = data.xpos.take(self._xpos)
+        qv = data.qvel.take(self._qvel)
+        if self.noise is not None:
+            dp, dv = self.noise.draw()
+            pos += dp
+            qv[:, :3] += dv
+        return pos, qv, data.xmat.take(self._xmat).reshape(self.N, 3, 3)
+
     def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
         """Motor thrust commands for references ``x, v, a`` [N, 3]; True if any were cut.
 
@@ -252,26 +263,14 @@ class QuadrotorTracker(_Tracker):
         """
         if _se3_commands is None:
             return self.update_numpy(data, x, v, a)
-        pos = data.xpos.take(self._xpos)
-        qv = data.qvel.take(self._qvel)
-        if self.noise is not None:
-            dp, dv = self.noise.draw()
-            pos += dp
-            qv[:, :3] += dv
-        R = data.xmat.take(self._xmat).reshape(self.N, 3, 3)
+        pos, qv, R = self._measure(data)
         cut = _se3_commands(pos, qv, R, x, v, a, self._heading, self._params, self.mix, self._mix_t, self.ctrl)
         self._write(data)
         return bool(cut)
 
     def update_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
         """:meth:`update` written with numpy array operations (the plain definition)."""
-        pos = data.xpos.take(self._xpos)
-        qv = data.qvel.take(self._qvel)
-        if self.noise is not None:
-            dp, dv = self.noise.draw()
-            pos += dp
-            qv[:, :3] += dv
-        R = data.xmat.take(self._xmat).reshape(self.N, 3, 3)
+        pos, qv, R = self._measure(data)
 
         F = self.kx * (x - pos)
         F += self.kv * (v - qv[:, :3])
