@@ -13,6 +13,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -311,12 +312,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.skipif(shutil.which("rerun") is None, reason="the rerun executable is not on PATH")
+# the rerun-sdk wheel installs the viewer next to the interpreter (CI calls .venv/bin/python directly)
+RERUN_EXE = shutil.which("rerun") or shutil.which("rerun", path=str(Path(sys.executable).parent))
+
+
+@pytest.mark.skipif(RERUN_EXE is None, reason="the rerun executable is not installed")
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server's stream file, stopped by SIGINT
 def test_connect_streams_to_a_grpc_server(run, tmp_path):
     """``connect`` streams over gRPC: a headless ``rerun --save`` server receives the recording."""
     port, saved = _free_port(), tmp_path / "received.rrd"
-    server = subprocess.Popen(["rerun", "--port", str(port), "--save", str(saved)], stdout=subprocess.DEVNULL,
+    server = subprocess.Popen([RERUN_EXE, "--port", str(port), "--save", str(saved)], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 15
