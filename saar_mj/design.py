@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from .graph import containment_weights, laplacian
+from .graph import containment_weights
 from .scenario import Scenario, regulator_residual
 
 
@@ -25,7 +25,6 @@ class Design:
     H: np.ndarray  # [N, m, n]
     BtP: np.ndarray  # [N, m, n]  B_i^T P_i, used by the compensator
     W: np.ndarray  # [N, M] containment weights (convex combinations of the leaders)
-    L_plus_G: np.ndarray  # [N, N] sum_r Phi_r
     care_residual: np.ndarray  # [N] Frobenius norm of the CARE residual
     regulator_residual: np.ndarray  # [N] ||A_i + B_i Pi_i - S||
 
@@ -53,6 +52,5 @@ def design(sc: Scenario) -> Design:
         Pi=np.array(Pi), P=P, K=np.array(K), H=np.array(H),
         BtP=np.einsum("nji,njk->nik", sc.B, P),
         W=containment_weights(sc.adjacency, sc.pinning),
-        L_plus_G=laplacian(sc.adjacency) + np.diag(sc.pinning.sum(axis=1)),
         care_residual=np.array(care), regulator_residual=np.array(reg),
     )

@@ -30,9 +30,3 @@ class SceneError(InputError):
         self.message = message
         where = f"{self.path}: " if self.path is not None else ""
         super().__init__(f"{where}field '{field}': {message}")
-
-
-class NumericalGuardError(SaarError):
-    """The integration stopped because a numerical guard fired (exit status 3)."""
-
-    exit_status = 3

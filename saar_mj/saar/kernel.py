@@ -77,14 +77,6 @@ if AVAILABLE:
             out[r] = acc
         return out
 
-    @njit_inline
-    def _vm(v, M):
-        out = np.zeros(M.shape[1])
-        for k in range(M.shape[0]):
-            for c in range(M.shape[1]):
-                out[c] += v[k] * M[k, c]
-        return out
-
     @njit
     def _nnls(E, f, maxiter):
         """Lawson-Hanson NNLS: min ||E y - f|| subject to y >= 0."""
