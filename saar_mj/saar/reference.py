@@ -222,6 +222,23 @@ class ReferenceRun:
     def dt(self) -> float:
         return float(self.t[1] - self.t[0]) if len(self.t) > 1 else float("nan")
 
+    @classmethod
+    def hold(cls, sc: Scenario, seconds: float) -> "ReferenceRun":
+        """A reference that keeps every follower at its initial state and the leaders still, sampled
+        every control period for ``seconds`` (hover and fault experiments on the bodies)."""
+        T = round(seconds / sc.physics.control_period) + 1
+        x = np.broadcast_to(sc.x0, (T, sc.N, sc.n)).copy()
+
+        def zeros(*shape):
+            return np.zeros((T, *shape))
+
+        return cls(t=np.arange(T) * sc.physics.control_period, x=x, v=np.zeros_like(x),
+                   leaders=np.broadcast_to(sc.leaders_x0, (T, sc.M, sc.n)).copy(), zeta=zeros(sc.N, sc.n),
+                   theta=zeros(sc.N), rhohat=zeros(sc.N), u=zeros(sc.N, sc.m), ubar=zeros(sc.N, sc.m),
+                   gammahat=zeros(sc.N, sc.m), gamma_a=zeros(sc.N, sc.m), gamma_ol=zeros(sc.N, sc.n),
+                   cbf_active=np.zeros((T, sc.N, sc.N), bool), infeasible=np.zeros(T, int), status="completed",
+                   stopped_at=None, stop_reason=None, n_rhs=0, n_steps=0, wall_s=0.0)
+
 
 ProgressFn = Callable[[float], None]
 

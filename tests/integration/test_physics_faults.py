@@ -41,17 +41,7 @@ def _with(sc, **physics):
     return sc.with_(physics=replace(sc.physics, **physics))
 
 
-def _hold(sc, seconds: float) -> ReferenceRun:
-    """A reference that holds every follower at its initial state (leaders still) for ``seconds``."""
-    T = round(seconds / sc.physics.control_period) + 1
-    x = np.broadcast_to(sc.x0, (T, sc.N, 3)).copy()
-    zeros = lambda *shape: np.zeros((T, *shape))  # noqa: E731
-    return ReferenceRun(t=np.arange(T) * sc.physics.control_period, x=x, v=np.zeros_like(x),
-                        leaders=np.broadcast_to(sc.leaders_x0, (T, sc.M, 3)).copy(), zeta=zeros(sc.N, 3),
-                        theta=zeros(sc.N), rhohat=zeros(sc.N), u=zeros(sc.N, 3), ubar=zeros(sc.N, 3),
-                        gammahat=zeros(sc.N, 3), gamma_a=zeros(sc.N, 3), gamma_ol=zeros(sc.N, 3),
-                        cbf_active=np.zeros((T, sc.N, sc.N), bool), infeasible=np.zeros(T, int), status="completed",
-                        stopped_at=None, stop_reason=None, n_rhs=0, n_steps=0, wall_s=0.0)
+_hold = ReferenceRun.hold
 
 
 def _yaw_deg(q: np.ndarray) -> np.ndarray:
