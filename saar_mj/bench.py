@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .design import design
-from .metrics import containment_error, ec_norm, pair_distances, tail_max
+from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .runner import resolve_scene, run_scene
 from .saar.kernel import build_reference
 from .saar.reference import ControllerOptions, integrate
@@ -93,7 +93,7 @@ def run_case(case: str, duration: float | None = None) -> dict:
                     1.0 / tight.integration.output_rate)
     n = min(len(ref.t), len(result.trajectory["t"]))
     ec_tight = tail_max(ec_norm(containment_error(ref.x, ref.leaders, dz.W)), ref.t)
-    dmin_tight = float(pair_distances(ref.x).min())
+    dmin_tight = min_pair_distance(ref.x)
     total = run_wall + sum(v for k, v in extra.items() if k.endswith("_s"))
     return {
         "case": case, "N": result.scenario.N, "body": body, "status": s["status"], "simulated_s": s["simulated_s"],
@@ -133,7 +133,7 @@ def convergence_table(sc) -> list[dict]:
         n = min(len(ref.t), len(tight.t))
         rows.append(dict(case=name, status=ref.status, wall_s=wall, real_time_factor=float(ref.t[-1]) / wall,
                          ec_tail_max=tail_max(ec_norm(containment_error(ref.x, ref.leaders, dz.W)), ref.t),
-                         min_pair_distance=float(pair_distances(ref.x).min()),
+                         min_pair_distance=min_pair_distance(ref.x),
                          max_dx_vs_tight=float(np.linalg.norm(ref.x[:n] - tight.x[:n], axis=-1).max())))
     return rows
 

@@ -34,6 +34,16 @@ def pair_distances(x: np.ndarray) -> np.ndarray:
     return np.linalg.norm(x[:, i] - x[:, j], axis=-1)
 
 
+def min_pair_distance(x: np.ndarray) -> float | None:
+    """min over samples and pairs i < j of ||x_i - x_j|| for x [T, N, n], without forming every
+    pair's series (None for fewer than two followers)."""
+    best = np.inf
+    for i in range(x.shape[1] - 1):
+        d = x[:, i + 1:] - x[:, i:i + 1]
+        best = min(best, float(np.einsum("tjn,tjn->tj", d, d).min()))
+    return None if x.shape[1] < 2 else float(np.sqrt(best))
+
+
 def tail_mask(t: np.ndarray, t_end: float | None = None) -> np.ndarray:
     """Samples in the last quarter of [0, t_end] (t_end defaults to the last sample)."""
     t_end = float(t[-1]) if t_end is None else t_end

@@ -16,7 +16,7 @@ import numpy as np
 from . import __version__
 from .design import Design, design
 from .errors import InputError
-from .metrics import containment_error, ec_norm, pair_distances, tail_max
+from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
 from .saar.kernel import FastReferenceSystem, build_reference
@@ -113,7 +113,6 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
 
     e_c = containment_error(ref.x[:n_kept], ref.leaders[:n_kept], dz.W)
     ec_n = ec_norm(e_c)
-    d_pairs = pair_distances(ref.x[:n_kept])
     t = ref.t[:n_kept]
 
     traj: dict[str, Any] = {
@@ -127,7 +126,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "scene": sc.name, "controller": options.controller, "body": body, "duration_s": sc.duration,
         "wall_s": wall_s, "real_time_factor": float(t[-1]) / wall_s if wall_s > 0 else None,
         "ec_norm_final": float(ec_n[-1]), "ec_norm_tail_max": tail_max(ec_n, t),
-        "min_pair_distance": float(d_pairs.min()) if d_pairs.size else None,
+        "min_pair_distance": min_pair_distance(ref.x[:n_kept]),
         "min_pair_distance_body": None, "contacts_pairs": None, "contacts_floor": None,
         "max_tracking_error": None, "d_s": sc.d_s, "d_s_reference": d_s_reference, "cbf": options.cbf,
         "observer": options.observer, "compensation": options.compensation, "status": status,
@@ -135,8 +134,8 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "stop_reason": reason, "simulated_s": float(t[-1]), "tail_start_s": 0.75 * float(t[-1]),
         "qp_solver": sc.integration.qp_solver, "integrator": {
             "method": sc.integration.method, "rtol": sc.integration.rtol, "atol": sc.integration.atol,
-            "max_step": sc.integration.max_step, "steps": ref.n_steps, "rhs_evaluations": ref.n_rhs,
-            "wall_s": ref.wall_s},
+            "max_step": sc.integration.max_step, "step": sc.integration.step, "steps": ref.n_steps,
+            "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses, "wall_s": ref.wall_s},
         "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
         if sc.safety.scheme == "neighbourhood" else None,
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),

@@ -28,7 +28,7 @@ ASSETS_DIR = PROJECT_ROOT / "assets"
 PAPER_SCENE = SCENES_DIR / "paper.toml"
 
 BODY_TYPES = ("none", "pointmass", "quadrotor")
-INTEGRATION_METHODS = ("Radau", "BDF", "LSODA")
+INTEGRATION_METHODS = ("Radau", "BDF", "LSODA", "implicit-euler")
 ATTACK_EXPONENTS = ("t", "t-start")
 ATTACK_KINDS = ("exponential", "constant", "sinusoid", "ramp")
 
@@ -104,6 +104,7 @@ class IntegrationSettings:
     rtol: float = 1e-6
     atol: float = 1e-8
     max_step: float = 0.05  # s
+    step: float = 2.5e-4  # s, the fixed step of "implicit-euler" (a divisor of the output period)
     output_rate: float = 1000.0  # Hz, samples written to trajectory.npz
     wall_timeout: float = 900.0  # s of wall time before the run is stopped by the guard
     qp_solver: str = "exact"  # "exact" (active-set LDP) or "osqp"
@@ -125,6 +126,7 @@ class SafetySettings:
     scheme: str = "all-pairs"
     speed_bound: float = 20.0  # m/s
     refresh_period: float = 0.02  # s
+    input_bound: float | None = None  # |u_ik| <= input_bound in every CBF QP (None: the paper's QP)
 
     def radius(self, d_s_reference: float) -> float:
         return d_s_reference + 2.0 * self.speed_bound * self.refresh_period
@@ -470,13 +472,14 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     origin = scene.array("origin", (3,), default=[0.0, 0.0, 0.0])
 
     integ = root.table("integration", required=False)
-    integ.check_keys({"method", "rtol", "atol", "max_step", "output_rate", "wall_timeout", "qp_solver", "kernel"})
+    integ.check_keys({"method", "rtol", "atol", "max_step", "step", "output_rate", "wall_timeout", "qp_solver", "kernel"})
     d = IntegrationSettings()
     integration = IntegrationSettings(
         method=integ.string("method", d.method, INTEGRATION_METHODS),
         rtol=integ.number("rtol", d.rtol, positive=True),
         atol=integ.number("atol", d.atol, positive=True),
         max_step=integ.number("max_step", d.max_step, positive=True),
+        step=integ.number("step", d.step, positive=True),
         output_rate=integ.number("output_rate", d.output_rate, positive=True),
         wall_timeout=integ.number("wall_timeout", d.wall_timeout, positive=True),
         qp_solver=integ.string("qp_solver", d.qp_solver, ("exact", "osqp")),
@@ -492,6 +495,12 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     output_period = 1.0 / integration.output_rate
     _check_multiple(path, "integration.output_rate", output_period / control_period,
                     "the output period divided by physics.control_period")
+    if integration.method == "implicit-euler":
+        _check_multiple(path, "integration.step", output_period / integration.step,
+                        "the output period (1 / integration.output_rate) divided by integration.step")
+        if integration.kernel != "numba" or integration.qp_solver != "exact":
+            raise SceneError(path, "integration.method", '"implicit-euler" runs on the compiled kernel only '
+                             '(kernel = "numba", qp_solver = "exact")')
     margin_tab = phys.table("margin", required=False)
     margin_tab.check_keys(set(BODY_TYPES) - {"none"})
     margin = {k: margin_tab.number(k, nonneg=True) for k in margin_tab.data}
@@ -650,13 +659,14 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
             link_loss.append(LinkLoss(i, j, from_leader, start, end))
 
     ctrl = root.table("controller")
-    ctrl.check_keys({"c0", "delta", "layer_floor", "cbf_scheme", "speed_bound", "refresh_period"})
+    ctrl.check_keys({"c0", "delta", "layer_floor", "cbf_scheme", "speed_bound", "refresh_period", "input_bound"})
     c0 = ctrl.number("c0", positive=True)
     layer_floor = ctrl.number("layer_floor", 0.0, nonneg=True)
     sd = SafetySettings()
     safety = SafetySettings(scheme=ctrl.string("cbf_scheme", sd.scheme, ("all-pairs", "neighbourhood")),
                             speed_bound=ctrl.number("speed_bound", sd.speed_bound, positive=True),
-                            refresh_period=ctrl.number("refresh_period", sd.refresh_period, positive=True))
+                            refresh_period=ctrl.number("refresh_period", sd.refresh_period, positive=True),
+                            input_bound=ctrl.number("input_bound", positive=True) if ctrl.has("input_bound") else None)
     delta_raw = ctrl.raw("delta")
     if isinstance(delta_raw, list):
         delta = ctrl.array("delta", (N, N))

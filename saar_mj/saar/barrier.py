@@ -102,9 +102,13 @@ def _violation(G: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
     return (G @ u - h) / scale
 
 
-def project_exact(ubar: np.ndarray, G: np.ndarray, h: np.ndarray) -> Projection:
-    """Exact projection of ubar onto {u : G u <= h}, with the slack relaxation if empty."""
+def project_exact(ubar: np.ndarray, G: np.ndarray, h: np.ndarray, n_soft: int | None = None) -> Projection:
+    """Exact projection of ubar onto {u : G u <= h}, with the slack relaxation if empty.
+
+    Only the first ``n_soft`` rows (default: all) get the slack; the others (the input bound)
+    stay hard in the relaxation."""
     k = len(h)
+    n_soft = k if n_soft is None else n_soft
     lam = np.zeros(k)
     if k == 0:
         return Projection(ubar.copy(), lam, False, 0.0)
@@ -132,7 +136,7 @@ def project_exact(ubar: np.ndarray, G: np.ndarray, h: np.ndarray) -> Projection:
     m = G.shape[1]
     E = np.zeros((k + 1, m + 1))
     E[:k, :m] = -G
-    E[:k, m] = 1.0 / sw
+    E[:n_soft, m] = 1.0 / sw
     E[k, m] = 1.0
     f = np.concatenate([viol, [0.0]])
     sol = _ldp(E, f)
@@ -151,10 +155,13 @@ class OsqpProjector:
     call only updates q, the values of A and the upper bounds.
     """
 
-    def __init__(self, k: int, m: int, eps: float = 1e-9):
+    def __init__(self, k: int, m: int, n_hard: int = 0, eps: float = 1e-9):
+        """k CBF rows, followed by ``n_hard`` rows (the input bound) that the slack does not relax."""
         import osqp
 
-        self.k, self.m = k, m
+        k_soft = k
+        k = k + n_hard
+        self.k, self.m, self.k_soft = k, m, k_soft
         settings = dict(eps_abs=eps, eps_rel=eps, polishing=True, polish_refine_iter=10, verbose=False,
                         max_iter=100000)
         self._hard_pattern = sp.csc_matrix(np.ones((k, m)))
@@ -163,7 +170,7 @@ class OsqpProjector:
                         np.full(k, -np.inf), np.zeros(k), **settings)
         soft = np.zeros((k + 1, m + 1))
         soft[:k, :m] = 1.0
-        soft[:k, m] = -1.0
+        soft[:k_soft, m] = -1.0
         soft[k, m] = 1.0
         self._soft_pattern = sp.csc_matrix(soft)
         self.soft = osqp.OSQP()
@@ -184,7 +191,7 @@ class OsqpProjector:
             return Projection(res.x.copy(), np.maximum(res.y, 0.0), False, 0.0)
         soft = np.zeros((k + 1, m + 1))
         soft[:k, :m] = G
-        soft[:k, m] = -1.0
+        soft[:self.k_soft, m] = -1.0
         soft[k, m] = 1.0
         self.soft.update(q=np.r_[-2.0 * ubar, 0.0], Ax=_csc_values(soft, self._soft_pattern), u=np.r_[h, np.inf])
         res = self.soft.solve(raise_error=False)
@@ -200,21 +207,35 @@ def _csc_values(dense: np.ndarray, pattern: sp.csc_matrix) -> np.ndarray:
     return dense[rows, cols]
 
 
+def input_bound_rows(m: int, bound: float | None) -> Constraints:
+    """The input bound |u_ik| <= bound as rows [I; -I] u <= bound (none when ``bound`` is None)."""
+    if bound is None:
+        return Constraints(np.zeros((0, m)), np.zeros(0))
+    return Constraints(np.vstack([np.eye(m), -np.eye(m)]), np.full(2 * m, float(bound)))
+
+
 class SafetyFilter:
     """The paper's sequential backward scheme over all pairs (i, j), j > i.
 
     ``solver`` is "exact" or "osqp".  Calls return the filtered inputs, the active-constraint
     matrix ``active[i, j]`` (pair (i, j) active in agent i's QP) and the number of infeasible QPs.
+
+    ``input_bound`` (a deviation from the paper, after Wang, Ames and Egerstedt 2017) adds the hard
+    constraints |u_ik| <= input_bound to every agent's QP, the last one included; the infeasibility
+    slack relaxes only the CBF rows.
     """
 
-    def __init__(self, A: np.ndarray, B: np.ndarray, d_s: float, delta: np.ndarray, solver: str = "exact"):
+    def __init__(self, A: np.ndarray, B: np.ndarray, d_s: float, delta: np.ndarray, solver: str = "exact",
+                 input_bound: float | None = None):
         if solver not in ("exact", "osqp"):
             raise ValueError(f"unknown QP solver {solver!r}; choose exact or osqp")
         self.A, self.B, self.d_s = A, B, float(d_s)
         self.delta = np.broadcast_to(np.asarray(delta, dtype=float), (A.shape[0], A.shape[0]))
         self.solver = solver
         N, m = A.shape[0], B.shape[2]
-        self._osqp = [OsqpProjector(N - 1 - i, m) for i in range(N - 1)] if solver == "osqp" else None
+        self.box = input_bound_rows(m, input_bound)
+        nb = len(self.box.h)
+        self._osqp = [OsqpProjector(N - 1 - i, m, nb) for i in range(N - 1)] if solver == "osqp" else None
 
     def __call__(self, x: np.ndarray, ubar: np.ndarray, pairs: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -228,16 +249,21 @@ class SafetyFilter:
         xdot = Ax + np.einsum("nij,nj->ni", B, u)
         active = np.zeros((N, N), dtype=bool)
         infeasible = 0
+        box = self.box
+        if len(box.h):  # the last agent has no pair constraint, only the bound
+            u[N - 1] = np.clip(u[N - 1], -box.h[0], box.h[0])
+            xdot[N - 1] = Ax[N - 1] + B[N - 1] @ u[N - 1]
         for i in range(N - 2, -1, -1):  # u_N = ubar_N; then N-1, ..., 1
             js = np.arange(i + 1, N) if pairs is None else np.flatnonzero(pairs[i, i + 1:]) + i + 1
             con = pair_constraints(i, js, x, Ax, B, xdot[js], self.d_s, self.delta[i])
+            G, h = np.vstack([con.G, box.G]), np.concatenate([con.h, box.h])
             if self._osqp is None or len(js) != N - 1 - i:
-                res = project_exact(ubar[i], con.G, con.h)
+                res = project_exact(ubar[i], G, h, len(js))
             else:
-                res = self._osqp[i](ubar[i], con.G, con.h)
+                res = self._osqp[i](ubar[i], G, h)
             u[i] = res.u
             xdot[i] = Ax[i] + B[i] @ res.u
-            active[i, js] = res.lam > 1e-9
+            active[i, js] = res.lam[:len(js)] > 1e-9
             infeasible += int(res.infeasible)
         return u, active, infeasible
 
@@ -249,15 +275,16 @@ def neighbour_pairs(x: np.ndarray, radius: float) -> np.ndarray:
 
 
 def safety_filter(x: np.ndarray, ubar: np.ndarray, A: np.ndarray, B: np.ndarray, d_s: float,
-                  delta: float | np.ndarray, solver: str = "exact", radius: float | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, int]:
+                  delta: float | np.ndarray, solver: str = "exact", radius: float | None = None,
+                  input_bound: float | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Filter nominal inputs ``ubar`` [N, m] at positions ``x`` [N, n] (public one-shot form).
 
     With ``radius`` only pairs closer than it are constrained (neighbourhood scheme, after Wang,
-    Ames and Egerstedt 2017); otherwise all pairs (the paper's scheme).  Returns
+    Ames and Egerstedt 2017); otherwise all pairs (the paper's scheme).  ``input_bound`` adds
+    |u_ik| <= input_bound to every QP (see :class:`SafetyFilter`).  Returns
     ``(u, active, n_infeasible)``; see :class:`SafetyFilter`.
     """
     x = np.asarray(x, float)
     pairs = None if radius is None else neighbour_pairs(x, radius)
-    return SafetyFilter(np.asarray(A, float), np.asarray(B, float), d_s, delta, solver)(
+    return SafetyFilter(np.asarray(A, float), np.asarray(B, float), d_s, delta, solver, input_bound)(
         x, np.asarray(ubar, float), pairs)

@@ -40,9 +40,20 @@ _PARAM_ORDER = (
     ("ol_rate", lambda N, n, m, M: (N, n)), ("ol_omega", lambda N, n, m, M: (N, n)),
     ("ol_phase", lambda N, n, m, M: (N, n)), ("ol_start", lambda N, n, m, M: (N,)),
     ("ol_offset", lambda N, n, m, M: (N,)),
-    # scalars: layer_floor, c0, resilient, compensation, cbf, d_s
-    ("scalars", lambda N, n, m, M: (6,)),
+    # scalars: layer_floor, c0, resilient, compensation, cbf, d_s, input bound (inf: none)
+    ("scalars", lambda N, n, m, M: (7,)),
 )
+# positions in _PARAM_ORDER (compile-time constants of the kernel)
+(P_S, P_LAM_RE, P_LAM_IM, P_V_RE, P_V_IM, P_C_RE, P_C_IM, P_A, P_B, P_K, P_H, P_BTP, P_Q, P_ALPHA, P_C, P_DELTA,
+ P_A_KIND, P_A_AMP, P_A_RATE, P_A_OMEGA, P_A_PHASE, P_A_START, P_A_OFFSET, P_OL_KIND, P_OL_AMP, P_OL_RATE,
+ P_OL_OMEGA, P_OL_PHASE, P_OL_START, P_OL_OFFSET, P_SCALARS) = range(len(_PARAM_ORDER))
+assert len(_PARAM_ORDER) == P_SCALARS + 1 and _PARAM_ORDER[P_OL_OFFSET][0] == "ol_offset"
+
+
+def param_offsets(dims) -> np.ndarray:
+    """Start of every parameter in the flat array, and its end as the last entry."""
+    sizes = [int(np.prod(shape(*dims))) for _, shape in _PARAM_ORDER]
+    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
 
 
 def _pack(values: dict[str, np.ndarray], dims) -> np.ndarray:
@@ -181,13 +192,70 @@ if AVAILABLE:
         return True
 
     @njit
-    def _project(ubar, G, h, u_out, lam_out):
-        """Exact projection of ubar onto {G u <= h} (same algorithm as barrier.project_exact)."""
+    def _project_on(ubar, G, h, guess, u_out, lam_out):
+        """Try the active set ``guess`` (indices into the rows of G, at most m of them): the
+        projection onto {G_a u = h_a} is the answer of min ||u - ubar||^2 s.t. G u <= h exactly
+        when its multipliers are non-negative and it meets every constraint (KKT conditions of a
+        strictly convex programme).  Returns whether it did."""
+        k, m = G.shape
+        r = len(guess)
+        if r == 0 or r > m:
+            return False
+        Ga = np.empty((r, m))
+        ra = np.empty(r)
+        for a in range(r):
+            Ga[a] = G[guess[a]]
+            ra[a] = _dot(Ga[a], ubar) - h[guess[a]]
+        Gram = Ga @ Ga.T
+        # Cholesky of the Gram matrix; a (nearly) dependent guess is left to the general path
+        Lc = np.zeros((r, r))
+        for a in range(r):
+            for b in range(a + 1):
+                acc = Gram[a, b]
+                for c in range(b):
+                    acc -= Lc[a, c] * Lc[b, c]
+                if a == b:
+                    if acc <= 1e-12 * Gram[a, a]:
+                        return False
+                    Lc[a, a] = np.sqrt(acc)
+                else:
+                    Lc[a, b] = acc / Lc[b, b]
+        nu = ra.copy()  # solve Gram nu = ra; then u = ubar - G_a^T nu and lam = 2 nu
+        for a in range(r):
+            for c in range(a):
+                nu[a] -= Lc[a, c] * nu[c]
+            nu[a] /= Lc[a, a]
+        for a in range(r - 1, -1, -1):
+            for c in range(a + 1, r):
+                nu[a] -= Lc[c, a] * nu[c]
+            nu[a] /= Lc[a, a]
+        for a in range(r):
+            if nu[a] < 0.0:
+                return False
+        u = ubar.copy()
+        for a in range(r):
+            u -= nu[a] * Ga[a]
+        if not _feasible(G, h, u):
+            return False
+        u_out[:] = u
+        lam_out[:] = 0.0
+        for a in range(r):
+            lam_out[guess[a]] = 2.0 * nu[a]
+        return True
+
+    @njit
+    def _project(ubar, G, h, n_soft, u_out, lam_out, guess):
+        """Exact projection of ubar onto {G u <= h} (same algorithm as barrier.project_exact),
+        first trying the active set ``guess`` (the previous answer's) through its KKT check.  The
+        slack of the relaxation acts on the first ``n_soft`` rows only."""
         k, m = G.shape
         lam_out[:] = 0.0
         u_out[:] = ubar
         if k == 0 or _feasible(G, h, ubar):
             return 0
+        if _project_on(ubar, G, h, guess, u_out, lam_out):
+            return 0
+        u_out[:] = ubar
         viol = _mv(G, ubar) - h
         order = np.argsort(-viol)
         for jj in range(k):
@@ -210,7 +278,7 @@ if AVAILABLE:
         sw = np.sqrt(SLACK_WEIGHT)
         E = np.zeros((k + 1, m + 1))
         E[:k, :m] = -G
-        E[:k, m] = 1.0 / sw
+        E[:n_soft, m] = 1.0 / sw
         E[k, m] = 1.0
         f = np.zeros(k + 1)
         f[:k] = viol
@@ -241,14 +309,22 @@ if AVAILABLE:
                     out[i, k] = amp[i, k] + rate[i, k] * (t - start[i])
 
     @njit
-    def backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active):
+    def backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound):
         """The sequential backward CBF scheme (same as barrier.SafetyFilter), filling u and active.
 
+        ``hint`` [N, N + 2m] holds the active rows of the previous call (pairs, then the input
+        bound's rows u_ik <= bound and -u_ik <= bound) and is updated to this call's: each agent's
+        QP first tries that active set (exact when its KKT check passes), which saves the general
+        active-set solve while the active set does not change.  ``bound`` = inf: no input bound.
         Returns the number of infeasible QPs, or -1 when a relaxed QP could not be solved.
         """
         N, n = x.shape
         m = ubar.shape[1]
         u[:, :] = ubar
+        n_box = 2 * m if np.isfinite(bound) else 0
+        if n_box:
+            for c in range(m):
+                u[N - 1, c] = min(max(u[N - 1, c], -bound), bound)
         infeasible = 0
         xdot = np.empty((N, n))
         for i in range(N):
@@ -259,16 +335,17 @@ if AVAILABLE:
                 xdot[i, a] = acc
         u_i = np.empty(m)
         js = np.empty(N, dtype=np.int64)
-        G_buf = np.empty((N, m))
-        h_buf = np.empty(N)
-        lam_buf = np.empty(N)
+        G_buf = np.empty((N + n_box, m))
+        h_buf = np.empty(N + n_box)
+        lam_buf = np.empty(N + n_box)
+        guess_buf = np.empty(N + n_box, dtype=np.int64)
         for i in range(N - 2, -1, -1):  # u_N = ubar_N, then N-1, ..., 1
             k = 0
             for j in range(i + 1, N):
                 if pairs[i, j] > 0.5:
                     js[k] = j
                     k += 1
-            G, h, lam = G_buf[:k], h_buf[:k], lam_buf[:k]
+            G, h, lam = G_buf[:k + n_box], h_buf[:k + n_box], lam_buf[:k + n_box]
             for jj in range(k):  # eq: the safety constraints, G u_i <= h
                 j = js[jj]
                 dd = 0.0
@@ -284,7 +361,21 @@ if AVAILABLE:
                     for c in range(m):
                         G[jj, c] -= 2.0 * da * B[i, a, c]
                 h[jj] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dAx - 2.0 * dxd
-            status = _project(ubar[i], G, h, u_i, lam)
+            for r in range(n_box):  # the input bound, [I; -I] u_i <= bound
+                for c in range(m):
+                    G[k + r, c] = 0.0
+                G[k + r, r % m] = 1.0 if r < m else -1.0
+                h[k + r] = bound
+            n_guess = 0
+            for jj in range(k):
+                if hint[i, js[jj]] > 0.5:
+                    guess_buf[n_guess] = jj
+                    n_guess += 1
+            for r in range(n_box):
+                if hint[i, N + r] > 0.5:
+                    guess_buf[n_guess] = k + r
+                    n_guess += 1
+            status = _project(ubar[i], G, h, k, u_i, lam, guess_buf[:n_guess])
             if status < 0:
                 return -1
             infeasible += status
@@ -296,80 +387,24 @@ if AVAILABLE:
                     acc += B[i, a, c] * u_i[c]
                 xdot[i, a] = acc
             for jj in range(k):
-                if lam[jj] > 1e-9:
-                    active[i, js[jj]] = 1.0
+                on = 1.0 if lam[jj] > 1e-9 else 0.0
+                active[i, js[jj]] = on
+                hint[i, js[jj]] = on
+            for r in range(n_box):
+                hint[i, N + r] = 1.0 if lam[k + r] > 1e-9 else 0.0
         return infeasible
 
     @njit
-    def closed_loop(t, y, fp, dims, seg, out):
-        """Evaluate all signals into ``out``; returns the number of infeasible QPs (-1: failure).
+    def _param(fp, off, k):
+        return fp[off[k]:off[k + 1]]
 
-        seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M), CBF pairs (N*N)].
-        out = [dx, dzeta, dtheta, drhohat, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi].
-        """
+    @njit
+    def exogenous(t, fp, off, dims, seg, leaders, gamma_a, gamma_ol):
+        """The leaders x_r(t) = Re(V e^{lam t} c) (eq: leader dynamics) and both attack signals."""
         N, n, m, M = dims[0], dims[1], dims[2], dims[3]
-        o = 0
-        # unpack parameters (views)
-        S = fp[o:o + n * n].reshape(n, n); o += n * n
-        lam_re = fp[o:o + n]; o += n
-        lam_im = fp[o:o + n]; o += n
-        V_re = fp[o:o + n * n].reshape(n, n); o += n * n
-        V_im = fp[o:o + n * n].reshape(n, n); o += n * n
-        c_re = fp[o:o + n * M].reshape(n, M); o += n * M
-        c_im = fp[o:o + n * M].reshape(n, M); o += n * M
-        A = fp[o:o + N * n * n].reshape(N, n, n); o += N * n * n
-        B = fp[o:o + N * n * m].reshape(N, n, m); o += N * n * m
-        K = fp[o:o + N * m * n].reshape(N, m, n); o += N * m * n
-        H = fp[o:o + N * m * n].reshape(N, m, n); o += N * m * n
-        BtP = fp[o:o + N * m * n].reshape(N, m, n); o += N * m * n
-        q = fp[o:o + N]; o += N
-        alpha = fp[o:o + N]; o += N
-        c = fp[o:o + N]; o += N
-        delta = fp[o:o + N * N].reshape(N, N); o += N * N
-        a_kind = fp[o:o + N]; o += N
-        a_amp = fp[o:o + N * m].reshape(N, m); o += N * m
-        a_rate = fp[o:o + N * m].reshape(N, m); o += N * m
-        a_omega = fp[o:o + N * m].reshape(N, m); o += N * m
-        a_phase = fp[o:o + N * m].reshape(N, m); o += N * m
-        a_start = fp[o:o + N]; o += N
-        a_offset = fp[o:o + N]; o += N
-        ol_kind = fp[o:o + N]; o += N
-        ol_amp = fp[o:o + N * n].reshape(N, n); o += N * n
-        ol_rate = fp[o:o + N * n].reshape(N, n); o += N * n
-        ol_omega = fp[o:o + N * n].reshape(N, n); o += N * n
-        ol_phase = fp[o:o + N * n].reshape(N, n); o += N * n
-        ol_start = fp[o:o + N]; o += N
-        ol_offset = fp[o:o + N]; o += N
-        layer_floor, c0 = fp[o], fp[o + 1]
-        resilient, comp, cbf, d_s = fp[o + 2] > 0.5, fp[o + 3] > 0.5, fp[o + 4] > 0.5, fp[o + 5]
-
-        on_a = seg[0:N] > 0.5
-        on_ol = seg[N:2 * N] > 0.5
-        adj = seg[2 * N:2 * N + N * N].reshape(N, N)
-        pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
-        pairs = seg[2 * N + N * N + N * M:2 * N + 2 * N * N + N * M].reshape(N, N)
-
-        # output views
-        p = 0
-        dx = out[p:p + N * n].reshape(N, n); p += N * n
-        dzeta = out[p:p + N * n].reshape(N, n); p += N * n
-        dtheta = out[p:p + N]; p += N
-        drho = out[p:p + N]; p += N
-        leaders = out[p:p + M * n].reshape(M, n); p += M * n
-        u = out[p:p + N * m].reshape(N, m); p += N * m
-        ubar = out[p:p + N * m].reshape(N, m); p += N * m
-        gammahat = out[p:p + N * m].reshape(N, m); p += N * m
-        gamma_a = out[p:p + N * m].reshape(N, m); p += N * m
-        gamma_ol = out[p:p + N * n].reshape(N, n); p += N * n
-        active = out[p:p + N * N].reshape(N, N); p += N * N
-        xi = out[p:p + N * n].reshape(N, n); p += N * n
-
-        x = y[:N * n].reshape(N, n)
-        zeta = y[N * n:2 * N * n].reshape(N, n)
-        theta = y[2 * N * n:2 * N * n + N]
-        rho = y[2 * N * n + N:2 * N * n + 2 * N]
-
-        # leaders x_r(t) = Re(V e^{lam t} c)  (eq: leader dynamics)
+        lam_re, lam_im = _param(fp, off, P_LAM_RE), _param(fp, off, P_LAM_IM)
+        V_re, V_im = _param(fp, off, P_V_RE).reshape(n, n), _param(fp, off, P_V_IM).reshape(n, n)
+        c_re, c_im = _param(fp, off, P_C_RE).reshape(n, M), _param(fp, off, P_C_IM).reshape(n, M)
         wr = np.empty(n)
         wi = np.empty(n)
         for b in range(n):  # e^{lam_b t}
@@ -384,28 +419,58 @@ if AVAILABLE:
                     zi = wr[b] * c_im[b, r] + wi[b] * c_re[b, r]
                     acc += V_re[a, b] * zr - V_im[a, b] * zi
                 leaders[r, a] = acc
+        on_a, on_ol = seg[0:N] > 0.5, seg[N:2 * N] > 0.5
+        _attack(_param(fp, off, P_A_KIND), _param(fp, off, P_A_AMP).reshape(N, m),
+                _param(fp, off, P_A_RATE).reshape(N, m), _param(fp, off, P_A_OMEGA).reshape(N, m),
+                _param(fp, off, P_A_PHASE).reshape(N, m), _param(fp, off, P_A_START), _param(fp, off, P_A_OFFSET),
+                on_a, t, gamma_a)
+        _attack(_param(fp, off, P_OL_KIND), _param(fp, off, P_OL_AMP).reshape(N, n),
+                _param(fp, off, P_OL_RATE).reshape(N, n), _param(fp, off, P_OL_OMEGA).reshape(N, n),
+                _param(fp, off, P_OL_PHASE).reshape(N, n), _param(fp, off, P_OL_START), _param(fp, off, P_OL_OFFSET),
+                on_ol, t, gamma_ol)
 
-        _attack(a_kind, a_amp, a_rate, a_omega, a_phase, a_start, a_offset, on_a, t, gamma_a)
-        _attack(ol_kind, ol_amp, ol_rate, ol_omega, ol_phase, ol_start, ol_offset, on_ol, t, gamma_ol)
-
-        w = np.empty(m)
+    @njit
+    def observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta):
+        """xi_i (eq: containment information), dzeta_i (eq: single agent observer dynamics) and
+        dtheta_i (eq: adaptive gain theta_i dynamics)."""
+        N, n, M = dims[0], dims[1], dims[3]
+        S = _param(fp, off, P_S).reshape(n, n)
+        q = _param(fp, off, P_Q)
+        sc = _param(fp, off, P_SCALARS)
+        c0, resilient = sc[1], sc[2] > 0.5
+        adj = seg[2 * N:2 * N + N * N].reshape(N, N)
+        pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
         for i in range(N):
-            # containment information xi_i (eq: containment information)
-            for a in range(n):
-                acc = 0.0
-                for j in range(N):
-                    if adj[i, j] != 0.0:
-                        acc += adj[i, j] * (zeta[j, a] - zeta[i, a])
-                for r in range(M):
-                    if pin[i, r] != 0.0:
-                        acc += pin[i, r] * (leaders[r, a] - zeta[i, a])
-                xi[i, a] = acc
+            xi[i, :] = 0.0
+            for j in range(N):
+                a_ij = adj[i, j]
+                if a_ij != 0.0:
+                    for a in range(n):
+                        xi[i, a] += a_ij * (zeta[j, a] - zeta[i, a])
+            for r in range(M):
+                g_ir = pin[i, r]
+                if g_ir != 0.0:
+                    for a in range(n):
+                        xi[i, a] += g_ir * (leaders[r, a] - zeta[i, a])
             gain = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
             dtheta[i] = q[i] * _dot(xi[i], xi[i]) if resilient else 0.0
-            # observer (eq: single agent observer dynamics)
             for a in range(n):
                 dzeta[i, a] = _dot(S[a], zeta[i]) + gain * xi[i, a] + gamma_ol[i, a]
-            # compensator (eq: compensational signal, eq: adaptively tuned parameter)
+
+    @njit
+    def inputs(t, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar):
+        """gammahat_i (eq: compensational signal), drhohat_i (eq: adaptively tuned parameter) and
+        the corrupted input ubar_i = u^c_i - gammahat_i + gamma^a_i (eq: control input), with
+        u^c_i = K_i x_i + H_i zeta_i (eq: conventional control input)."""
+        N, n, m = dims[0], dims[1], dims[2]
+        K = _param(fp, off, P_K).reshape(N, m, n)
+        H = _param(fp, off, P_H).reshape(N, m, n)
+        BtP = _param(fp, off, P_BTP).reshape(N, m, n)
+        alpha, c = _param(fp, off, P_ALPHA), _param(fp, off, P_C)
+        sc = _param(fp, off, P_SCALARS)
+        layer_floor, comp = sc[0], sc[3] > 0.5
+        w = np.empty(m)
+        for i in range(N):
             wn2 = 0.0
             for k in range(m):  # w = B_i^T P_i eps_i, eps_i = x_i - zeta_i
                 acc = 0.0
@@ -423,16 +488,22 @@ if AVAILABLE:
             else:
                 gammahat[i, :] = 0.0
                 drho[i] = 0.0
-            # corrupted input ubar_i = u^c_i - gammahat_i + gamma^a_i (eq: control input)
             for k in range(m):
-                uc = 0.0  # u^c_i = K_i x_i + H_i zeta_i (eq: conventional control input)
+                uc = 0.0
                 for a in range(n):
                     uc += K[i, k, a] * x[i, a] + H[i, k, a] * zeta[i, a]
                 ubar[i, k] = uc - gammahat[i, k] + gamma_a[i, k]
-                u[i, k] = ubar[i, k]
 
+    @njit
+    def filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx):
+        """The CBF filter's u (or ubar when it is off) and dx_i = A_i x_i + B_i u_i
+        (eq: follower dynamics); returns the number of infeasible QPs (-1: failure)."""
+        N, n, m, M = dims[0], dims[1], dims[2], dims[3]
+        A = _param(fp, off, P_A).reshape(N, n, n)
+        B = _param(fp, off, P_B).reshape(N, n, m)
+        sc = _param(fp, off, P_SCALARS)
+        cbf, d_s, bound = sc[4] > 0.5, sc[5], sc[6]
         active[:, :] = 0.0
-        infeasible = 0
         Ax = np.empty((N, n))
         for i in range(N):
             for a in range(n):
@@ -440,11 +511,16 @@ if AVAILABLE:
                 for b in range(n):
                     acc += A[i, a, b] * x[i, b]
                 Ax[i, a] = acc
+        infeasible = 0
         if cbf:
-            infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active)
+            pairs = seg[2 * N + N * N + N * M:2 * N + 2 * N * N + N * M].reshape(N, N)
+            delta = _param(fp, off, P_DELTA).reshape(N, N)
+            infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
             if infeasible < 0:
                 return -1
-        for i in range(N):  # eq: follower dynamics
+        else:
+            u[:, :] = ubar
+        for i in range(N):
             for a in range(n):
                 acc = Ax[i, a]
                 for k in range(m):
@@ -452,15 +528,52 @@ if AVAILABLE:
                 dx[i, a] = acc
         return infeasible
 
+    @njit
+    def out_views(out, dims):
+        """Views of ``out`` = [dx, dzeta, dtheta, drhohat, leaders, u, ubar, gammahat, gamma_a,
+        gamma_ol, active, xi]."""
+        N, n, m, M = dims[0], dims[1], dims[2], dims[3]
+        p = 0
+        dx = out[p:p + N * n].reshape(N, n); p += N * n
+        dzeta = out[p:p + N * n].reshape(N, n); p += N * n
+        dtheta = out[p:p + N]; p += N
+        drho = out[p:p + N]; p += N
+        leaders = out[p:p + M * n].reshape(M, n); p += M * n
+        u = out[p:p + N * m].reshape(N, m); p += N * m
+        ubar = out[p:p + N * m].reshape(N, m); p += N * m
+        gammahat = out[p:p + N * m].reshape(N, m); p += N * m
+        gamma_a = out[p:p + N * m].reshape(N, m); p += N * m
+        gamma_ol = out[p:p + N * n].reshape(N, n); p += N * n
+        active = out[p:p + N * N].reshape(N, N); p += N * N
+        xi = out[p:p + N * n].reshape(N, n)
+        return dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi
+
+    @njit
+    def state_views(y, dims):
+        N, n = dims[0], dims[1]
+        return (y[:N * n].reshape(N, n), y[N * n:2 * N * n].reshape(N, n), y[2 * N * n:2 * N * n + N],
+                y[2 * N * n + N:2 * N * n + 2 * N])
+
+    @njit
+    def closed_loop(t, y, fp, off, dims, seg, out, hint):
+        """Evaluate all signals into ``out`` (see out_views); returns the number of infeasible QPs
+        (-1: failure).  seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M), CBF pairs (N*N)]."""
+        dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
+        x, zeta, theta, rho = state_views(y, dims)
+        exogenous(t, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
+        observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
+        inputs(t, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
+        return filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx)
+
 
 if AVAILABLE:
 
     @njit
-    def closed_loop_batch(ts, Y, fp, dims, seg, out):
+    def closed_loop_batch(ts, Y, fp, off, dims, seg, out, hint):
         """closed_loop at samples (ts[k], Y[k]) into out[k]; returns per-sample statuses."""
         status = np.empty(len(ts), dtype=np.int64)
         for k in range(len(ts)):
-            status[k] = closed_loop(ts[k], Y[k], fp, dims, seg, out[k])
+            status[k] = closed_loop(ts[k], Y[k], fp, off, dims, seg, out[k], hint)
         return status
 
 
@@ -480,17 +593,20 @@ class FastReferenceSystem(ReferenceSystem):
                   "c_re": cL.real, "c_im": cL.imag, "A": sc.A, "B": sc.B, "K": dz.K, "H": dz.H, "BtP": dz.BtP,
                   "q": sc.q, "alpha": sc.alpha, "c": sc.c, "delta": sc.delta,
                   "scalars": [sc.layer_floor, sc.c0, opt.observer == "resilient", opt.compensation, opt.cbf,
-                              self.d_s_reference]}
+                              self.d_s_reference,
+                              np.inf if sc.safety.input_bound is None else sc.safety.input_bound]}
         for layer, att in (("a", self.attacks.a), ("ol", self.attacks.ol)):
             values.update({f"{layer}_kind": att.kind[:, 0], f"{layer}_amp": att.amp, f"{layer}_rate": att.rate,
                            f"{layer}_omega": att.omega, f"{layer}_phase": att.phase, f"{layer}_start": att.start,
                            f"{layer}_offset": att.exp_offset[:, 0]})
         self.fp = _pack(values, (N, n, m, M))
+        self.off = param_offsets((N, n, m, M))
         self.ny = 2 * N * n + 2 * N
         self.n_out = self.ny + M * n + 4 * N * m + N * n + N * N + N * n
         self.out = np.empty(self.n_out)
         self._seg_cache: dict = {}
         self._all_pairs = np.triu(np.ones((N, N), dtype=bool), 1)
+        self.hint = np.zeros((N, N + 2 * m))  # the QP active rows of the last evaluation (a warm start)
 
     def _seg(self, segment) -> np.ndarray:
         on, adjacency, pinning = segment
@@ -513,7 +629,8 @@ class FastReferenceSystem(ReferenceSystem):
             seg = self._seg((self.attacks.onsets(t), *self.graph.at(t)))
         else:
             seg = self._segment_seg if segment is self.segment else self._seg(segment)
-        status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.dims, seg, self.out)
+        status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.off, self.dims, seg,
+                             self.out, self.hint)
         if status < 0:
             from .barrier import QPFailure
 
@@ -535,7 +652,7 @@ class FastReferenceSystem(ReferenceSystem):
             if k == K or keys[k] is not keys[start]:
                 status[start:k] = closed_loop_batch(np.ascontiguousarray(ts[start:k], dtype=float),
                                                     np.ascontiguousarray(Y[start:k], dtype=float), self.fp,
-                                                    self.dims, keys[start], out[start:k])
+                                                    self.off, self.dims, keys[start], out[start:k], self.hint)
                 start = k
         if np.any(status < 0):
             from .barrier import QPFailure
@@ -594,10 +711,11 @@ def build_reference(sc, dz, options, d_s_reference: float | None = None) -> Refe
     return ReferenceSystem(sc, dz, options, d_s_reference)
 
 
-def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None):
+def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None, input_bound=None):
     """The compiled backward scheme with the signature of :func:`barrier.safety_filter`'s core:
     positions x [N, n], nominal inputs ubar [N, m], A [N, n, n], B [N, n, m] -> (u, active, n_infeasible).
-    ``pairs`` [N, N] bool restricts the constraints (None: all pairs)."""
+    ``pairs`` [N, N] bool restricts the constraints (None: all pairs); ``input_bound`` as in
+    :class:`barrier.SafetyFilter`."""
     x = np.ascontiguousarray(x, float)
     ubar = np.ascontiguousarray(ubar, float)
     N = len(x)
@@ -606,7 +724,9 @@ def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None):
     mask = np.triu(np.ones((N, N)), 1) if pairs is None else np.asarray(pairs, float)
     u = np.empty_like(ubar)
     active = np.zeros((N, N))
-    status = backward_filter(x, Ax, np.ascontiguousarray(B, float), ubar, float(d_s), delta, mask, u, active)
+    m = ubar.shape[1]
+    status = backward_filter(x, Ax, np.ascontiguousarray(B, float), ubar, float(d_s), delta, mask, u, active,
+                             np.zeros((N, N + 2 * m)), np.inf if input_bound is None else float(input_bound))
     if status < 0:
         from .barrier import QPFailure
 

@@ -32,6 +32,7 @@ from .compensator import compensation
 from .observer import containment_information, observer_rates
 
 CONTROLLERS = ("saar", "standard")
+FIXED_STEP_METHOD = "implicit-euler"  # see stepper.py; the others are scipy's adaptive solvers
 OBSERVERS = ("resilient", "fixed")
 
 
@@ -105,8 +106,8 @@ class ReferenceSystem:
         self.leaders = LeaderGenerator(sc.S, sc.leaders_x0)
         self.attacks = Attacks(sc.attacks)
         self.graph = GraphSchedule(sc.adjacency, sc.pinning, sc.link_loss)
-        self.filter = SafetyFilter(sc.A, sc.B, self.d_s_reference, sc.delta, sc.integration.qp_solver) \
-            if options.cbf else None
+        self.filter = SafetyFilter(sc.A, sc.B, self.d_s_reference, sc.delta, sc.integration.qp_solver,
+                                   sc.safety.input_bound) if options.cbf else None
         self.n_rhs = 0
         self.segment: tuple | None = None  # (attack switches, adjacency, pinning) held over a segment
         self.neighbourhood = options.cbf and sc.safety.scheme == "neighbourhood"
@@ -217,6 +218,7 @@ class ReferenceRun:
     n_steps: int
     wall_s: float
     speed_bound_violations: int = 0  # samples faster than the neighbourhood scheme's speed bound
+    newton_misses: int = 0  # implicit-euler: follower Newton solves that reached the iteration limit
 
     @property
     def dt(self) -> float:
@@ -246,7 +248,7 @@ ProgressFn = Callable[[float], None]
 def integrate(system: ReferenceSystem, duration: float, sample_period: float,
               progress: ProgressFn | None = None, rtol: float | None = None, atol: float | None = None,
               method: str | None = None, max_step: float | None = None,
-              wall_timeout: float | None = None, min_step: float = 1e-10) -> ReferenceRun:
+              wall_timeout: float | None = None, min_step: float = 1e-10, step: float | None = None) -> ReferenceRun:
     """Integrate ``system`` on [0, duration] and sample it every ``sample_period`` seconds.
 
     The solver restarts at every attack switch (the right-hand side jumps there).  The run stops
@@ -261,7 +263,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     atol = atol or settings.atol
     max_step = max_step or settings.max_step
     wall_timeout = wall_timeout or settings.wall_timeout
-    solver_cls = getattr(scipy.integrate, method)
+    solver_cls = None if method == FIXED_STEP_METHOD else getattr(scipy.integrate, method)
 
     n_samples = int(math.floor(duration / sample_period + 1e-9)) + 1
     t_samples = np.arange(n_samples) * sample_period
@@ -309,9 +311,34 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     record(0, y[None, :])
     k_next = 1
     t_breaks = [0.0] + system.breakpoints(0.0, duration) + [duration]
+    fixed = None
+    if method == FIXED_STEP_METHOD:
+        from .stepper import ImplicitEuler, step_grid
+
+        fixed = ImplicitEuler(system)
     try:
         for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
             system.start_segment(t_a, y)
+            if fixed is not None:  # fixed steps, in chunks of at most 0.05 s for progress and guards
+                ts_all, keep_all = step_grid(t_a, t_b, step or settings.step, sample_period)
+                chunk = max(1, int(round(0.05 / (step or settings.step))))
+                for j0 in range(0, len(ts_all) - 1, chunk):
+                    ts, keep = ts_all[j0:j0 + chunk + 1], keep_all[j0:j0 + chunk + 1]
+                    Y, y, t_reached, bad = fixed.advance(ts, keep, y)
+                    n_steps += int(np.searchsorted(ts, t_reached))
+                    if len(Y):
+                        try:
+                            record(k_next, Y)
+                        except QPFailure as exc:
+                            raise _Stop(t_samples[k_next], str(exc)) from None
+                        k_next += len(Y)
+                        if progress is not None:
+                            progress(t_reached)
+                    if bad:
+                        raise _Stop(t_reached, bad)
+                    if time.perf_counter() - wall0 > wall_timeout:
+                        raise _Stop(t_reached, f"the wall-time limit of {wall_timeout:g} s was reached")
+                continue
             solver = solver_cls(system.rhs, t_a, y, t_b, rtol=rtol, atol=atol, max_step=max_step)
             while solver.status == "running":
                 try:
@@ -350,10 +377,11 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     except KeyboardInterrupt:
         status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
     system.segment = None
+    newton_misses = int(fixed.stats[:, 1].sum()) if fixed is not None else 0
     kept = k_next
     return ReferenceRun(t=t_samples[:kept].copy(), **{k: v[:kept].copy() for k, v in out.items()}, status=status,
                         stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
-                        speed_bound_violations=system.speed_bound_violations,
+                        speed_bound_violations=system.speed_bound_violations, newton_misses=newton_misses,
                         wall_s=time.perf_counter() - wall0)
 
 

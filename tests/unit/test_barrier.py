@@ -177,7 +177,7 @@ def test_badly_scaled_qps(seed, size):
     oracle = kkt_bruteforce(ubar / size, G, h / size)  # the same QP, rescaled
     got = project_exact(ubar, G, h)
     u, lam = np.empty(3), np.empty(k)
-    status = _project(ubar, G, h, u, lam)
+    status = _project(ubar, G, h, k, u, lam, np.zeros(0, dtype=np.int64))
     assert got.infeasible == (oracle is None) == (status == 1)
     np.testing.assert_allclose(u, got.u, rtol=1e-6, atol=1e-6 * size)
     if oracle is not None:

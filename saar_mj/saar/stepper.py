@@ -1,0 +1,429 @@
+"""Fixed-step extrapolated implicit Euler for the reference layer (``method = "implicit-euler"``).
+
+The adaptive implicit solvers (Radau, BDF) need the Jacobian of the whole closed loop, a dense
+matrix of size N (2n + 2) whose finite-difference estimate and LU factorisation grow as N^3, and
+their step-size control stalls where many CBF constraints switch at once.  This scheme keeps each
+step near the cost of a few right-hand-side evaluations by treating implicitly exactly the stiff
+parts of the loop, each of which has a cheap structure:
+
+* the observer layer is linear in zeta for frozen gains, so its consensus term is taken by
+  backward Euler, (I + h diag(g_i) (L + G)) (zeta_{k+1} - zeta_k) = h dzeta(t_{k+1}, zeta_k) with
+  g_i = exp(theta_i) (eq: single agent observer dynamics): forward substitution when the digraph
+  is acyclic (every generated scene), one N x N solve otherwise;
+* the compensator's boundary layer, a gain of exp(rhohat_i) / exp(-c_i t^2) on each follower's
+  own error eps_i (eq: compensational signal), is taken by backward Euler on each follower's
+  state x_i, solved by a damped Newton iteration with the analytic n x n Jacobian.  The CBF
+  filter enters linearised around its solution at the start of the step: with its active rows
+  (pairs and input bound) spanning a subspace, u_i = u_i(k) + Pi_i (ubar_i(x) - ubar_i(k)), Pi_i
+  the projector onto the orthogonal complement (eq: optimization problem to get u_i).
+
+The QP is thus solved once per implicit Euler step, at (t_{k+1}, x_k, zeta_{k+1}), as a
+sampled-data controller would; theta_i and rhohat_i follow from the new states (eq: adaptive gain
+theta_i dynamics, eq: adaptively tuned parameter).  Each step h is taken whole and as two halves
+and combined by Richardson extrapolation, 2 y_{h/2} - y_h, which is second order and L-stable; the
+whole step and the halves run on two threads.  The bench and the tests check the convergence as
+the step is tightened tenfold and the agreement with Radau on the paper scene.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .attacks import EXP_CAP
+from .kernel import AVAILABLE
+
+METHOD = "implicit-euler"
+
+# status codes of implicit_euler_steps (>= 0: steps completed without trouble)
+QP_FAILED, NON_FINITE, EXP_CAPPED = -1, -2, -3
+
+
+if AVAILABLE:
+    import numba
+
+    from .kernel import (P_A, P_ALPHA, P_B, P_BTP, P_C, P_K, P_SCALARS, _param, exogenous, filtered, inputs,
+                         observer, out_views, state_views)
+
+    njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
+
+    @njit
+    def _compensation(e, D, BtP_i, rho_i, layer, w, gh, Gam):
+        """gammahat_i = exp(rhohat_i) w / (||w|| + layer), w = B_i^T P_i (e + D), into gh [m], and
+        its Jacobian d gammahat_i / d D into Gam [m, n] (eq: compensational signal)."""
+        m, n = BtP_i.shape
+        wn2 = 0.0
+        for k in range(m):
+            acc = 0.0
+            for a in range(n):
+                acc += BtP_i[k, a] * (e[a] + D[a])
+            w[k] = acc
+            wn2 += acc * acc
+        wn = np.sqrt(wn2)
+        g = np.exp(min(rho_i, EXP_CAP)) / (wn + layer)
+        for k in range(m):
+            gh[k] = g * w[k]
+        # d/dw [g w] = g (I - w w^T / (||w|| (||w|| + layer)))
+        beta = g / (wn * (wn + layer)) if wn > 0.0 else 0.0
+        for k in range(m):
+            for a in range(n):
+                acc = g * BtP_i[k, a]
+                for l in range(m):
+                    acc -= beta * w[k] * w[l] * BtP_i[l, a]
+                Gam[k, a] = acc
+
+    @njit
+    def _solve_small(J, b, out, Mx):
+        """out = -J^-1 b by Gaussian elimination with partial pivoting (n x n, n small); Mx is
+        scratch of J's shape."""
+        n = len(b)
+        Mx[:, :] = J
+        for r in range(n):
+            out[r] = -b[r]
+        for col in range(n):
+            piv = col
+            for r in range(col + 1, n):
+                if abs(Mx[r, col]) > abs(Mx[piv, col]):
+                    piv = r
+            if piv != col:
+                for cc in range(n):
+                    Mx[col, cc], Mx[piv, cc] = Mx[piv, cc], Mx[col, cc]
+                out[col], out[piv] = out[piv], out[col]
+            for r in range(col + 1, n):
+                f = Mx[r, col] / Mx[col, col]
+                for cc in range(col, n):
+                    Mx[r, cc] -= f * Mx[col, cc]
+                out[r] -= f * out[col]
+        for r in range(n - 1, -1, -1):
+            acc = out[r]
+            for cc in range(r + 1, n):
+                acc -= Mx[r, cc] * out[cc]
+            out[r] = acc / Mx[r, r]
+
+    @njit
+    def _null_projector(G, k, Pi):
+        """Pi = I - Q^T Q with Q an orthonormal basis of the first k rows of G (Gram-Schmidt)."""
+        m = G.shape[1]
+        Q = Pi  # the basis is built in Pi's rows, then Pi is overwritten row by row from a copy
+        r = 0
+        for j in range(k):
+            if r == m:
+                break
+            norm0 = 0.0
+            for a in range(m):
+                Q[r, a] = G[j, a]
+                norm0 += G[j, a] * G[j, a]
+            if norm0 == 0.0:
+                continue
+            for _ in range(2):  # twice is enough for orthogonality to rounding
+                for b in range(r):
+                    dot = 0.0
+                    for a in range(m):
+                        dot += Q[b, a] * Q[r, a]
+                    for a in range(m):
+                        Q[r, a] -= dot * Q[b, a]
+            nv = 0.0
+            for a in range(m):
+                nv += Q[r, a] * Q[r, a]
+            if nv > 1e-18 * norm0:
+                nv = np.sqrt(nv)
+                for a in range(m):
+                    Q[r, a] /= nv
+                r += 1
+        Q = Q[:r].copy()
+        for a in range(m):
+            for b in range(m):
+                acc = 1.0 if a == b else 0.0
+                for c in range(r):
+                    acc -= Q[c, a] * Q[c, b]
+                Pi[a, b] = acc
+
+    @njit
+    def _residual(D, F, J, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, w, gh, Gam):
+        """F(D) = D - h (dx_k + A_i D + B_i Pi_i (K_i D - gammahat(e + D) + gammahat(e))) into F
+        and its Jacobian into J; returns max |F|."""
+        n, m = BPi.shape
+        if comp:
+            _compensation(e, D, BtP_i, rho_i, layer, w, gh, Gam)
+        res = 0.0
+        for a in range(n):
+            acc = dxk[a]
+            for b in range(n):
+                acc += A_i[a, b] * D[b]
+            for cc in range(m):
+                v = gh0[cc] - gh[cc] if comp else 0.0
+                for b in range(n):
+                    v += K_i[cc, b] * D[b]
+                acc += BPi[a, cc] * v
+            F[a] = D[a] - h * acc
+            res = max(res, abs(F[a]))
+        for a in range(n):
+            for b in range(n):
+                acc = A_i[a, b]
+                for cc in range(m):
+                    acc += BPi[a, cc] * (K_i[cc, b] - (Gam[cc, b] if comp else 0.0))
+                J[a, b] = (1.0 if a == b else 0.0) - h * acc
+        return res
+
+    @njit
+    def _follower_newton(D, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, tol, work, mwork, nwork):
+        """Damped Newton on F(D) = 0 from D = 0 (its first step is the linearly implicit Euler
+        step); returns whether |F| reached ``tol``."""
+        n = len(D)
+        F, Fn, step, d_try, w, gh = work[0], work[1], work[2], work[3], work[4], work[5]
+        J, Jn, Mx = nwork[0], nwork[1], nwork[2]
+        Gam = mwork
+        D[:] = 0.0
+        res = _residual(D, F, J, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, w, gh, Gam)
+        evals = 1
+        for _ in range(50):
+            if res <= tol:
+                return evals
+            _solve_small(J, F, step, Mx)
+            lam = 1.0
+            for _ in range(30):  # damping: accept the first step that lowers |F|
+                for a in range(n):
+                    d_try[a] = D[a] + lam * step[a]
+                res_try = _residual(d_try, Fn, Jn, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, w,
+                                    gh, Gam)
+                evals += 1
+                if res_try < res or lam < 1e-8:
+                    break
+                lam *= 0.5
+            D[:] = d_try
+            F[:] = Fn
+            J[:, :] = Jn
+            res = res_try
+        return evals if res <= tol else -evals
+
+    @njit
+    def _ie_step(t1, h, y, fp, off, dims, seg, order, out, hint, stats):
+        """One implicit Euler step of size h ending at t1, on y in place.  Adds the follower Newton
+        solves' residual evaluations to stats[0] and those that hit the iteration limit to
+        stats[1].  Returns 0, or QP_FAILED."""
+        N, n, m, M = dims[0], dims[1], dims[2], dims[3]
+        A = _param(fp, off, P_A).reshape(N, n, n)
+        B = _param(fp, off, P_B).reshape(N, n, m)
+        K = _param(fp, off, P_K).reshape(N, m, n)
+        BtP = _param(fp, off, P_BTP).reshape(N, m, n)
+        alpha, c = _param(fp, off, P_ALPHA), _param(fp, off, P_C)
+        sc = _param(fp, off, P_SCALARS)
+        layer_floor, c0 = sc[0], sc[1]
+        resilient, comp, cbf = sc[2] > 0.5, sc[3] > 0.5, sc[4] > 0.5
+        n_box = 2 * m if np.isfinite(sc[6]) else 0
+        adj = seg[2 * N:2 * N + N * N].reshape(N, N)
+        pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
+        dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
+        x, zeta, theta, rho = state_views(y, dims)
+        # 1. observer layer: backward Euler in zeta with the gains of step k
+        exogenous(t1, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
+        observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
+        zeta_step = np.empty((N, n))
+        if len(order) == N:  # acyclic digraph: forward substitution in a topological order
+            for ii in range(N):
+                i = order[ii]
+                g = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
+                deg = 0.0
+                for r in range(M):
+                    deg += pin[i, r]
+                for a in range(n):
+                    zeta_step[i, a] = h * dzeta[i, a]
+                for j in range(N):
+                    a_ij = adj[i, j]
+                    if a_ij != 0.0:
+                        deg += a_ij
+                        for a in range(n):
+                            zeta_step[i, a] += h * g * a_ij * zeta_step[j, a]
+                for a in range(n):
+                    zeta_step[i, a] /= 1.0 + h * g * deg
+        else:
+            Lg = np.empty((N, N))
+            for i in range(N):
+                g = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
+                deg = 0.0
+                for j in range(N):
+                    Lg[i, j] = -h * g * adj[i, j]
+                    deg += adj[i, j]
+                for r in range(M):
+                    deg += pin[i, r]
+                Lg[i, i] += 1.0 + h * g * deg
+            zeta_step[:, :] = np.linalg.solve(Lg, h * dzeta)
+        for i in range(N):
+            for a in range(n):
+                zeta[i, a] += zeta_step[i, a]
+        # 2. theta_{k+1} from xi(zeta_{k+1})
+        observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
+        for i in range(N):
+            theta[i] += h * dtheta[i]
+        # 3. the inputs at (t_{k+1}, x_k, zeta_{k+1}): ubar, the CBF filter and its active rows
+        inputs(t1, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
+        if filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx) < 0:
+            return QP_FAILED
+        # 4. each follower: backward Euler in x_i, Newton on F(D) = 0 with D = x_{k+1} - x_k,
+        #    F(D) = D - h (dx_k + A D + B Pi (K D - gammahat(e + D) + gammahat(e)))
+        G = np.empty((N + n_box, m))
+        Pi = np.empty((m, m))
+        BPi, Gam = np.empty((n, m)), np.empty((m, n))
+        work = np.empty((6, max(n, m)))
+        nwork = np.empty((3, n, n))
+        e, D = np.empty(n), np.empty(n)
+        for i in range(N):
+            layer = max(np.exp(-c[i] * t1 * t1), layer_floor)
+            k_act = 0
+            if cbf:
+                for j in range(N):
+                    if active[i, j] > 0.5:
+                        for cc in range(m):
+                            acc = 0.0
+                            for a in range(n):
+                                acc -= 2.0 * (x[i, a] - x[j, a]) * B[i, a, cc]
+                            G[k_act, cc] = acc
+                        k_act += 1
+                for r in range(n_box):
+                    if i < N - 1:
+                        on = hint[i, N + r] > 0.5
+                    else:  # the last agent's input is ubar clipped to the bound
+                        on = u[i, r % m] >= sc[6] if r < m else u[i, r % m] <= -sc[6]
+                    if on:
+                        G[k_act, :] = 0.0
+                        G[k_act, r % m] = 1.0
+                        k_act += 1
+            _null_projector(G, k_act, Pi)
+            for a in range(n):
+                for cc in range(m):
+                    acc = 0.0
+                    for l in range(m):
+                        acc += B[i, a, l] * Pi[l, cc]
+                    BPi[a, cc] = acc
+            scale = 1.0
+            for a in range(n):
+                e[a] = x[i, a] - zeta[i, a]
+                scale = max(scale, abs(x[i, a]))
+            tol = 1e-10 * scale  # metres; far below the local error h^2 |d2x/dt2| of any useful step
+            evals = _follower_newton(D, e, gammahat[i], dx[i], A[i], K[i], BPi, BtP[i], rho[i], layer, h, comp, tol,
+                                     work, Gam, nwork)
+            stats[0] += abs(evals)
+            if evals < 0:
+                stats[1] += 1
+            for a in range(n):
+                x[i, a] += D[a]
+        # 5. rhohat_{k+1} from eps_{k+1}
+        if comp:
+            for i in range(N):
+                wn2 = 0.0
+                for k in range(m):
+                    acc = 0.0
+                    for a in range(n):
+                        acc += BtP[i, k, a] * (x[i, a] - zeta[i, a])
+                    wn2 += acc * acc
+                rho[i] += h * alpha[i] * np.sqrt(wn2)
+        return 0
+
+    @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
+    def implicit_euler_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats):
+        """Advance y (in place) over the step times ts[1:] by extrapolated implicit Euler, storing y
+        into the next row of Y_out after every step j with keep[j].  Returns the number of steps
+        done (all of them when it succeeds) and a status: 0, or QP_FAILED / NON_FINITE /
+        EXP_CAPPED for the failing step.  out [2, n_out], hint [2, N, N + 2m] and stats [2, 2] hold one
+        copy for the whole step and one for the halves, which run on two threads when there are two.
+
+        Each step of size h is taken once whole (y_h) and as two halves (y_h/2); the result
+        2 y_h/2 - y_h is second order and keeps the L-stability of implicit Euler (its stability
+        function 2 / (1 - z/2)^2 - 1 / (1 - z) vanishes as z -> -inf)."""
+        N = dims[0]
+        Nn = N * dims[1]
+        row = 0
+        y_whole = np.empty_like(y)
+        status = np.zeros(2, dtype=np.int64)
+        for s in range(1, len(ts)):
+            t0, t1 = ts[s - 1], ts[s]
+            h = t1 - t0
+            y_whole[:] = y
+            for b in numba.prange(2):  # the whole step and the two halves are independent
+                if b == 0:
+                    status[0] = _ie_step(t1, h, y_whole, fp, off, dims, seg, order, out[0], hint[0], stats[0])
+                else:
+                    r = _ie_step(t0 + 0.5 * h, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1])
+                    if r >= 0:
+                        r = _ie_step(t1, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1])
+                    status[1] = r
+            if status[0] < 0 or status[1] < 0:
+                return s - 1, QP_FAILED
+            for v in range(len(y)):
+                y[v] = 2.0 * y[v] - y_whole[v]
+                if not np.isfinite(y[v]):
+                    return s - 1, NON_FINITE
+            for i in range(N):
+                if y[2 * Nn + i] >= EXP_CAP or y[2 * Nn + N + i] >= EXP_CAP:
+                    return s - 1, EXP_CAPPED
+            if keep[s]:
+                Y_out[row, :] = y
+                row += 1
+        return len(ts) - 1, 0
+
+
+STATUS_REASONS = {QP_FAILED: "the slack relaxation of a CBF QP could not be solved",
+                  NON_FINITE: "the state became non-finite",
+                  EXP_CAPPED: "an adaptive gain exponent (theta_i or rhohat_i) reached the overflow cap"}
+
+
+def step_grid(t_a: float, t_b: float, step: float, sample_period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Step times from t_a to t_b (both included) on the global grid of multiples of ``step``,
+    and which of them are samples (multiples of ``sample_period``)."""
+    ratio = sample_period / step
+    if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+        raise ValueError(f"the implicit-euler step {step:g} s must divide the sample period {sample_period:g} s")
+    k0, k1 = int(np.floor(t_a / step + 1e-9)) + 1, int(np.ceil(t_b / step - 1e-9))
+    ts = np.concatenate([[t_a], np.arange(k0, k1) * step, [t_b]])
+    ts = ts[np.concatenate([[True], np.diff(ts) > 1e-12])]
+    ratio = ts / sample_period
+    keep = np.abs(ratio - np.round(ratio)) < 1e-7
+    keep[0] = False
+    return ts, keep
+
+
+def topological_order(adjacency: np.ndarray) -> np.ndarray:
+    """Followers ordered so that each comes after every j it listens to (a_ij != 0), or an empty
+    array when the digraph has a cycle (Kahn's algorithm)."""
+    N = len(adjacency)
+    listens = adjacency != 0
+    np.fill_diagonal(listens, False)
+    waiting = listens.sum(axis=1)
+    order = []
+    ready = [i for i in range(N) if waiting[i] == 0]
+    while ready:
+        j = ready.pop()
+        order.append(j)
+        for i in np.flatnonzero(listens[:, j]):
+            waiting[i] -= 1
+            if waiting[i] == 0:
+                ready.append(int(i))
+    return np.array(order if len(order) == N else [], dtype=np.int64)
+
+
+class ImplicitEuler:
+    """Drives :func:`implicit_euler_steps` for a compiled reference system over its segments."""
+
+    def __init__(self, system):
+        if not AVAILABLE or not hasattr(system, "fp"):
+            raise ImportError(f'integration.method = "{METHOD}" needs the compiled kernel (numba)')
+        self.system = system
+        self.out = np.empty((2, system.n_out))
+        self.hint = np.zeros((2, *system.hint.shape))
+        self.stats = np.zeros((2, 2), dtype=np.int64)  # Newton residual evaluations, Newton misses
+        self._order: tuple | None = None
+
+    def advance(self, ts: np.ndarray, keep: np.ndarray, y: np.ndarray):
+        """Step y over ts within the current segment.  Returns (states at the kept steps,
+        new state, time reached, failure reason or None)."""
+        sysm = self.system
+        seg = sysm._segment_seg
+        if self._order is None or self._order[0] is not seg:
+            N = sysm.N
+            self._order = (seg, topological_order(seg[2 * N:2 * N + N * N].reshape(N, N)))
+        y = np.array(y, dtype=float)
+        Y = np.empty((int(keep.sum()), len(y)))
+        done, status = implicit_euler_steps(np.ascontiguousarray(ts, dtype=float), y, sysm.fp, sysm.off, sysm.dims,
+                                            seg, self._order[1], keep, Y, self.out, self.hint, self.stats)
+        sysm.n_rhs += 3 * done
+        kept = int(keep[1:done + 1].sum())
+        return Y[:kept], y, float(ts[done]), STATUS_REASONS.get(int(status))
