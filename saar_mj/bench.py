@@ -26,7 +26,7 @@ from .design import design
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .runner import resolve_scene, run_scene
 from .saar.kernel import build_reference
-from .saar.reference import ControllerOptions, integrate
+from .saar.reference import FIXED_STEP_METHOD, ControllerOptions, integrate
 
 from .cli import DEFAULT_CASES  # noqa: E402  (one list of cases for the CLI and this module)
 
@@ -35,29 +35,34 @@ from .cli import DEFAULT_CASES  # noqa: E402  (one list of cases for the CLI and
 # one case, run inside its own process
 
 
-# Simulated seconds of the scaled cases (the all-pairs reference layer slows down as N^2 and its
-# integrator takes many more steps when many CBF constraints are active at once).
-SCALED_DURATION = {10: 20.0, 30: 2.0, 100: 0.5}
+# Simulated seconds of the scaled cases: each runs past the attack onset at 3 s.
+SCALED_DURATION = {10: 20.0, 30: 10.0, 100: 5.0}
+# The neighbourhood scheme of the "+nb" cases: inputs reach about 90 m/s under the input bound,
+# so the speed bound is 100 m/s and the lists are refreshed every 4 ms (radius d_s + 0.8 m).
+NEIGHBOURHOOD = dict(scheme="neighbourhood", speed_bound=100.0, refresh_period=0.004)
 
 
 def _scene_for(case: str, duration: float | None):
     if case.startswith("N"):
         from .generate import generate_scene
-        from .scenario import SafetySettings, parse_scene
+        from .scenario import parse_scene
 
         N = int(case[1:].split("+")[0])
         sc = parse_scene(generate_scene(N, max(4, N // 5), seed=1))
-        if N >= 100:
-            sc = sc.with_(safety=SafetySettings("neighbourhood", speed_bound=20.0, refresh_period=0.02))
+        if "+nb" in case:
+            sc = sc.with_(safety=replace(sc.safety, **NEIGHBOURHOOD))
         if duration is None:
-            duration = SCALED_DURATION.get(N, 2.0)
+            duration = SCALED_DURATION.get(N, 5.0)
     else:
         sc = resolve_scene(None)
     return sc if duration is None else sc.with_(duration=duration)
 
 
 def _tight(sc):
+    """The same scene with its integrator's tolerances and step limits divided by ten."""
     ig = sc.integration
+    if ig.method == FIXED_STEP_METHOD:
+        return sc.with_(integration=replace(ig, step=ig.step / 10, step_tol=ig.step_tol / 10))
     return sc.with_(integration=replace(ig, rtol=ig.rtol / 10, atol=ig.atol / 10, max_step=ig.max_step / 10))
 
 
@@ -122,6 +127,9 @@ def convergence_table(sc) -> list[dict]:
     for other in ("Radau", "BDF", "LSODA"):
         if other != ig.method:
             cases[f"{other} rtol {ig.rtol:g}"] = sc.with_(integration=replace(ig, method=other))
+    for tol in (1e-3, 1e-4):
+        cases[f"{FIXED_STEP_METHOD} tol {tol:g}"] = sc.with_(
+            integration=replace(ig, method=FIXED_STEP_METHOD, step=1e-3, step_tol=tol))
     runs = {}
     for name, s in cases.items():
         t0 = time.perf_counter()
@@ -180,7 +188,7 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
         for r in convergence_table(sc if duration is None else sc.with_(duration=duration)):
             print(f"{r['case']:<28} {r['wall_s']:7.2f} {r['real_time_factor']:6.2f} {r['ec_tail_max']:15.6f} "
                   f"{r['min_pair_distance']:11.6f} {r['max_dx_vs_tight']:17.3g}", flush=True)
-    print("\n## Whole loop per case (separate process each; accuracy against rtol/atol/max_step / 10)")
+    print("\n## Whole loop per case (separate process each; accuracy against the integrator's tolerances / 10)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
           f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
     for case in cases:

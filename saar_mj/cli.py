@@ -82,8 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
     bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
-                       help=f"comma-separated cases (default {','.join(DEFAULT_CASES)}; also N100, the "
-                            "neighbourhood filter at 100 followers)")
+                       help=f"comma-separated cases (default {','.join(DEFAULT_CASES)}; also N100 and "
+                            "N<k>+nb, the neighbourhood filter at k followers)")
     bench.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per case")
     bench.add_argument("--no-convergence", action="store_true", help="skip the reference-layer convergence table")
 

@@ -72,9 +72,13 @@ Designed (the containment targets are fixed by construction, not sampled):
    takes reference states a few metres from the hull (up to 4 m from the centre in the paper
    scene).
 
-``[integration]`` and ``[physics.margin]`` are copied from ``scenes/paper.toml`` (the margins
-were measured on the paper scene; measure a generated scene with ``saar-mj margin`` before
-relying on them); ``[physics]`` timestep and control period are 1 ms.
+``[integration]`` is the fixed-step extrapolated implicit Euler with its error control (the
+adaptive Radau solver stalls on packed swarms, where many CBF constraints switch at once; see
+README "Numerics").  ``controller.input_bound`` (50 per component, about four times the largest
+input of the paper scene) bounds every CBF QP: without it, a packed swarm's infeasible QPs at the
+attack onset pass ever larger velocities down the backward scheme.  ``[physics.margin]`` is
+copied from ``scenes/paper.toml`` (measured on the paper scene; measure a generated scene with
+``saar-mj margin`` before relying on it); ``[physics]`` timestep and control period are 1 ms.
 """
 
 from __future__ import annotations
@@ -95,9 +99,8 @@ from .scenario import PAPER_SCENE, parse_scene, read_toml
 
 PAPER_S = [[0.0, -2.0, 1.0], [2.0, 0.0, 1.0], [-1.0, -1.0, 0.0]]
 
-# Used when scenes/paper.toml cannot be read (the values of the paper scene).
-_DEFAULT_INTEGRATION = {"method": "Radau", "rtol": 1e-6, "atol": 1e-8, "max_step": 0.05, "output_rate": 1000.0,
-                        "qp_solver": "exact"}
+GENERATED_INTEGRATION = {"method": "implicit-euler", "step": 0.001, "step_tol": 0.001, "output_rate": 1000.0,
+                         "qp_solver": "exact"}
 
 DEFAULTS: dict[str, Any] = {
     "d_s": 0.3,  # m
@@ -108,6 +111,7 @@ DEFAULTS: dict[str, Any] = {
     "shell_gap": 1.0,  # m between the leader radius and the initial shell
     "cond_max": 10.0,  # largest condition number of B_i
     "link_radius": 1.8,  # tree edges reach this many lattice spacings
+    "input_bound": 50.0,  # |u_ik| bound of the CBF QPs
 }
 ASSIGNMENTS = ("optimal", "random")  # which start on the shell each follower gets
 
@@ -302,15 +306,13 @@ def _check_count(value: Any, flag: str) -> int:
     return int(value)
 
 
-def _paper_tables() -> tuple[dict, dict]:
-    """([integration], [physics.margin]) of scenes/paper.toml (defaults when it cannot be read)."""
+def _paper_margin() -> dict:
+    """[physics.margin] of scenes/paper.toml (none when it cannot be read)."""
     try:
         paper = read_toml(PAPER_SCENE, "scene")
     except (OSError, SceneError):
-        return dict(_DEFAULT_INTEGRATION), {}
-    integration = dict(paper.get("integration", _DEFAULT_INTEGRATION))
-    margin = dict(paper.get("physics", {}).get("margin", {}))
-    return integration, margin
+        return {}
+    return dict(paper.get("physics", {}).get("margin", {}))
 
 
 PAPER_LEADER_RADIUS = 0.7 * 3 ** 0.5  # m, circumradius of the paper scene's leader tetrahedron
@@ -320,7 +322,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     """A scene with N followers and M leaders drawn from ``seed`` (see the module docstring).
 
     Options (defaults in :data:`DEFAULTS`): ``d_s``, ``duration``, ``spacing_factor``,
-    ``coupling``, ``pinning_gain``, ``shell_gap``, ``cond_max``, ``link_radius``, ``name`` and
+    ``coupling``, ``pinning_gain``, ``shell_gap``, ``cond_max``, ``link_radius``, ``input_bound``, ``name`` and
     ``assignment`` (one of :data:`ASSIGNMENTS`).
     Raises :class:`InputError` naming the command-line flag for a bad N, M, seed or option.
     """
@@ -436,7 +438,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
             "q": q_i, "alpha": 1.0, "c": 0.01, "attack_a": att_a, "attack_ol": att_ol,
         })
 
-    integration, margin = _paper_tables()
+    margin = _paper_margin()
     physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001}
     if margin:
         physics["margin"] = margin
@@ -457,11 +459,11 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
         "scene": {"name": name or f"gen-n{N}-m{M}-s{seed}", "description": description,
                   "duration": float(opt["duration"]), "d_s": d_s,
                   "origin": [0.0, 0.0, round(R0 + 5.0, 3)]},
-        "integration": integration,
+        "integration": dict(GENERATED_INTEGRATION),
         "physics": physics,
         "leaders": {"S": [row[:] for row in PAPER_S], "x0": _matrix(X0)},
         "graph": {"adjacency": _matrix(adjacency), "pinning": _matrix(pinning)},
-        "controller": {"c0": 5.0, "delta": 5.0},
+        "controller": {"c0": 5.0, "delta": 5.0, "input_bound": float(opt["input_bound"])},
         "attacks": {"start": 3.0, "exponent": "t"},
         "followers": followers,
     }

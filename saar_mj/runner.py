@@ -134,7 +134,8 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "stop_reason": reason, "simulated_s": float(t[-1]), "tail_start_s": 0.75 * float(t[-1]),
         "qp_solver": sc.integration.qp_solver, "integrator": {
             "method": sc.integration.method, "rtol": sc.integration.rtol, "atol": sc.integration.atol,
-            "max_step": sc.integration.max_step, "step": sc.integration.step, "steps": ref.n_steps,
+            "max_step": sc.integration.max_step, "step": sc.integration.step, "step_tol": sc.integration.step_tol,
+            "steps": ref.n_steps, "rejected_steps": ref.rejected_steps, "steps_at_min": ref.steps_at_min,
             "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses, "wall_s": ref.wall_s},
         "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
         if sc.safety.scheme == "neighbourhood" else None,

@@ -104,7 +104,8 @@ class IntegrationSettings:
     rtol: float = 1e-6
     atol: float = 1e-8
     max_step: float = 0.05  # s
-    step: float = 2.5e-4  # s, the fixed step of "implicit-euler" (a divisor of the output period)
+    step: float = 1e-3  # s, the largest step of "implicit-euler" (a divisor of the output period)
+    step_tol: float = 1e-5  # "implicit-euler": local error estimate allowed per step (relative to 1 + |y|)
     output_rate: float = 1000.0  # Hz, samples written to trajectory.npz
     wall_timeout: float = 900.0  # s of wall time before the run is stopped by the guard
     qp_solver: str = "exact"  # "exact" (active-set LDP) or "osqp"
@@ -472,7 +473,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     origin = scene.array("origin", (3,), default=[0.0, 0.0, 0.0])
 
     integ = root.table("integration", required=False)
-    integ.check_keys({"method", "rtol", "atol", "max_step", "step", "output_rate", "wall_timeout", "qp_solver", "kernel"})
+    integ.check_keys({"method", "rtol", "atol", "max_step", "step", "step_tol", "output_rate", "wall_timeout", "qp_solver", "kernel"})
     d = IntegrationSettings()
     integration = IntegrationSettings(
         method=integ.string("method", d.method, INTEGRATION_METHODS),
@@ -480,6 +481,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
         atol=integ.number("atol", d.atol, positive=True),
         max_step=integ.number("max_step", d.max_step, positive=True),
         step=integ.number("step", d.step, positive=True),
+        step_tol=integ.number("step_tol", d.step_tol, positive=True),
         output_rate=integ.number("output_rate", d.output_rate, positive=True),
         wall_timeout=integ.number("wall_timeout", d.wall_timeout, positive=True),
         qp_solver=integ.string("qp_solver", d.qp_solver, ("exact", "osqp")),

@@ -219,6 +219,8 @@ class ReferenceRun:
     wall_s: float
     speed_bound_violations: int = 0  # samples faster than the neighbourhood scheme's speed bound
     newton_misses: int = 0  # implicit-euler: follower Newton solves that reached the iteration limit
+    rejected_steps: int = 0  # implicit-euler: steps rejected by the error estimate and halved
+    steps_at_min: int = 0  # implicit-euler: steps accepted at the smallest size above the tolerance
 
     @property
     def dt(self) -> float:
@@ -325,7 +327,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
                 for j0 in range(0, len(ts_all) - 1, chunk):
                     ts, keep = ts_all[j0:j0 + chunk + 1], keep_all[j0:j0 + chunk + 1]
                     Y, y, t_reached, bad = fixed.advance(ts, keep, y)
-                    n_steps += int(np.searchsorted(ts, t_reached))
+                    n_steps = int(fixed.counts[0])
                     if len(Y):
                         try:
                             record(k_next, Y)
@@ -378,10 +380,12 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
         status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
     system.segment = None
     newton_misses = int(fixed.stats[:, 1].sum()) if fixed is not None else 0
+    rejected, at_min = (int(fixed.counts[1]), int(fixed.counts[2])) if fixed is not None else (0, 0)
     kept = k_next
     return ReferenceRun(t=t_samples[:kept].copy(), **{k: v[:kept].copy() for k, v in out.items()}, status=status,
                         stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
                         speed_bound_violations=system.speed_bound_violations, newton_misses=newton_misses,
+                        rejected_steps=rejected, steps_at_min=at_min,
                         wall_s=time.perf_counter() - wall0)
 
 

@@ -36,6 +36,7 @@ METHOD = "implicit-euler"
 
 # status codes of implicit_euler_steps (>= 0: steps completed without trouble)
 QP_FAILED, NON_FINITE, EXP_CAPPED = -1, -2, -3
+MAX_HALVINGS = 10  # the smallest step is the largest / 2^10
 
 
 if AVAILABLE:
@@ -196,7 +197,7 @@ if AVAILABLE:
         return evals if res <= tol else -evals
 
     @njit
-    def _ie_step(t1, h, y, fp, off, dims, seg, order, out, hint, stats):
+    def _ie_step(t1, h, y, fp, off, dims, seg, order, out, hint, stats, newton_tol):
         """One implicit Euler step of size h ending at t1, on y in place.  Adds the follower Newton
         solves' residual evaluations to stats[0] and those that hit the iteration limit to
         stats[1].  Returns 0, or QP_FAILED."""
@@ -298,7 +299,7 @@ if AVAILABLE:
             for a in range(n):
                 e[a] = x[i, a] - zeta[i, a]
                 scale = max(scale, abs(x[i, a]))
-            tol = 1e-10 * scale  # metres; far below the local error h^2 |d2x/dt2| of any useful step
+            tol = newton_tol * scale
             evals = _follower_newton(D, e, gammahat[i], dx[i], A[i], K[i], BPi, BtP[i], rho[i], layer, h, comp, tol,
                                      work, Gam, nwork)
             stats[0] += abs(evals)
@@ -319,42 +320,73 @@ if AVAILABLE:
         return 0
 
     @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
-    def implicit_euler_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats):
-        """Advance y (in place) over the step times ts[1:] by extrapolated implicit Euler, storing y
-        into the next row of Y_out after every step j with keep[j].  Returns the number of steps
-        done (all of them when it succeeds) and a status: 0, or QP_FAILED / NON_FINITE /
-        EXP_CAPPED for the failing step.  out [2, n_out], hint [2, N, N + 2m] and stats [2, 2] hold one
-        copy for the whole step and one for the halves, which run on two threads when there are two.
+    def implicit_euler_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts):
+        """Advance y (in place) over the intervals [ts[s-1], ts[s]] by extrapolated implicit Euler,
+        storing y into the next row of Y_out at every ts[s] with keep[s].  Returns the number of
+        intervals done (all of them when it succeeds) and a status: 0, or QP_FAILED / NON_FINITE /
+        EXP_CAPPED for the failing one.
 
-        Each step of size h is taken once whole (y_h) and as two halves (y_h/2); the result
+        A step of size h is taken once whole (y_h) and as two halves (y_h/2); the result
         2 y_h/2 - y_h is second order and keeps the L-stability of implicit Euler (its stability
-        function 2 / (1 - z/2)^2 - 1 / (1 - z) vanishes as z -> -inf)."""
+        function 2 / (1 - z/2)^2 - 1 / (1 - z) vanishes as z -> -inf).  The two run on two threads
+        (out [2, n_out], hint [2, N, N + 2m] and stats [2, 2] hold one copy for each).  Their
+        difference estimates the local error: a step with max_v |y_h/2 - y_h|_v / (tol (1 + |y_v|))
+        above one is rejected and halved (at most MAX_HALVINGS times below the interval), and the
+        step doubles again once the estimate falls below a quarter, on the dyadic grid of the
+        interval.  counts += [accepted steps, rejected steps, steps accepted at the smallest size]."""
         N = dims[0]
         Nn = N * dims[1]
+        newton_tol = 1e-3 * min(tol, 1e-3)  # the Newton residual stays far below the allowed local error
         row = 0
         y_whole = np.empty_like(y)
+        y_start = np.empty_like(y)
         status = np.zeros(2, dtype=np.int64)
+        full = 1 << MAX_HALVINGS
+        level = 0  # current step = interval / 2^level, kept from one interval to the next
         for s in range(1, len(ts)):
-            t0, t1 = ts[s - 1], ts[s]
-            h = t1 - t0
-            y_whole[:] = y
-            for b in numba.prange(2):  # the whole step and the two halves are independent
-                if b == 0:
-                    status[0] = _ie_step(t1, h, y_whole, fp, off, dims, seg, order, out[0], hint[0], stats[0])
-                else:
-                    r = _ie_step(t0 + 0.5 * h, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1])
-                    if r >= 0:
-                        r = _ie_step(t1, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1])
-                    status[1] = r
-            if status[0] < 0 or status[1] < 0:
-                return s - 1, QP_FAILED
-            for v in range(len(y)):
-                y[v] = 2.0 * y[v] - y_whole[v]
-                if not np.isfinite(y[v]):
-                    return s - 1, NON_FINITE
-            for i in range(N):
-                if y[2 * Nn + i] >= EXP_CAP or y[2 * Nn + N + i] >= EXP_CAP:
-                    return s - 1, EXP_CAPPED
+            t_a = ts[s - 1]
+            H = ts[s] - t_a
+            pos = 0
+            while pos < full:
+                size = full >> level
+                h = H * size / full
+                t0 = t_a + H * pos / full
+                y_start[:] = y
+                y_whole[:] = y
+                for b in numba.prange(2):  # the whole step and the two halves are independent
+                    if b == 0:
+                        status[0] = _ie_step(t0 + h, h, y_whole, fp, off, dims, seg, order, out[0], hint[0], stats[0],
+                                             newton_tol)
+                    else:
+                        r = _ie_step(t0 + 0.5 * h, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1],
+                                     newton_tol)
+                        if r >= 0:
+                            r = _ie_step(t0 + h, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1],
+                                         newton_tol)
+                        status[1] = r
+                if status[0] < 0 or status[1] < 0:
+                    return s - 1, QP_FAILED
+                err = 0.0
+                for v in range(len(y)):
+                    err = max(err, abs(y[v] - y_whole[v]) / (tol * (1.0 + abs(y[v]))))
+                if not err <= 1.0 and level < MAX_HALVINGS:
+                    y[:] = y_start  # reject: the same step in two halves
+                    level += 1
+                    counts[1] += 1
+                    continue
+                for v in range(len(y)):
+                    y[v] = 2.0 * y[v] - y_whole[v]
+                    if not np.isfinite(y[v]):
+                        return s - 1, NON_FINITE
+                for i in range(N):
+                    if y[2 * Nn + i] >= EXP_CAP or y[2 * Nn + N + i] >= EXP_CAP:
+                        return s - 1, EXP_CAPPED
+                counts[0] += 1
+                if not err <= 1.0:
+                    counts[2] += 1
+                pos += size
+                if err < 0.25 and level > 0 and pos % (2 * size) == 0:
+                    level -= 1
             if keep[s]:
                 Y_out[row, :] = y
                 row += 1
@@ -410,6 +442,8 @@ class ImplicitEuler:
         self.out = np.empty((2, system.n_out))
         self.hint = np.zeros((2, *system.hint.shape))
         self.stats = np.zeros((2, 2), dtype=np.int64)  # Newton residual evaluations, Newton misses
+        self.counts = np.zeros(3, dtype=np.int64)  # accepted, rejected, accepted at the smallest step
+        self.tol = float(system.sc.integration.step_tol)
         self._order: tuple | None = None
 
     def advance(self, ts: np.ndarray, keep: np.ndarray, y: np.ndarray):
@@ -422,8 +456,10 @@ class ImplicitEuler:
             self._order = (seg, topological_order(seg[2 * N:2 * N + N * N].reshape(N, N)))
         y = np.array(y, dtype=float)
         Y = np.empty((int(keep.sum()), len(y)))
+        before = int(self.counts[:2].sum())
         done, status = implicit_euler_steps(np.ascontiguousarray(ts, dtype=float), y, sysm.fp, sysm.off, sysm.dims,
-                                            seg, self._order[1], keep, Y, self.out, self.hint, self.stats)
-        sysm.n_rhs += 3 * done
+                                            seg, self._order[1], keep, Y, self.out, self.hint, self.stats,
+                                            self.tol, self.counts)
+        sysm.n_rhs += 3 * (int(self.counts[:2].sum()) - before)  # closed-loop evaluations, 3 per try
         kept = int(keep[1:done + 1].sum())
         return Y[:kept], y, float(ts[done]), STATUS_REASONS.get(int(status))

@@ -182,3 +182,38 @@ def test_badly_scaled_qps(seed, size):
     np.testing.assert_allclose(u, got.u, rtol=1e-6, atol=1e-6 * size)
     if oracle is not None:
         np.testing.assert_allclose(got.u / size, oracle, atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_input_bound(seed):
+    """The bound holds on every agent (the last one included) and costs nothing where it is slack;
+    numpy, OSQP and the compiled kernel give the same bounded answer; without the bound the same
+    swarm asks for more."""
+    from saar_mj.saar.kernel import compiled_safety_filter
+
+    x, ubar, A, B = crossing_swarm(6, seed=seed)
+    ubar = ubar * 3.0
+    free, _, _ = safety_filter(x, ubar, A, B, 0.5, 3.0)
+    bound = 0.5 * np.abs(free).max()
+    assert np.abs(free).max() > bound  # both ways: unbounded, the filter exceeds it
+    ue, ae, ne = safety_filter(x, ubar, A, B, 0.5, 3.0, input_bound=bound)
+    uo, ao, no = safety_filter(x, ubar, A, B, 0.5, 3.0, solver="osqp", input_bound=bound)
+    uc, ac, nc = compiled_safety_filter(x, ubar, A, B, 0.5, 3.0, input_bound=bound)
+    assert np.abs(ue).max() <= bound * (1 + 1e-9)
+    np.testing.assert_allclose(uo, ue, atol=1e-5 * bound)
+    np.testing.assert_allclose(uc, ue, rtol=1e-9, atol=1e-9 * bound)
+    assert ne == no == nc and np.array_equal(ac, ae)
+    np.testing.assert_array_equal(ue[-1], np.clip(ubar[-1], -bound, bound))  # u_N = ubar_N, clipped
+    loose, _, _ = safety_filter(x, ubar, A, B, 0.5, 3.0, input_bound=10.0 * np.abs(free).max())
+    np.testing.assert_allclose(loose, free, atol=1e-12)
+
+
+def test_input_bound_stays_hard_when_the_cbf_rows_conflict():
+    """Two agents closing head-on inside d_s with a tight bound: the CBF rows need the slack, the
+    bound does not move."""
+    x = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    ubar = np.array([[5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]])
+    A, B = np.zeros((2, 3, 3)), np.tile(np.eye(3), (2, 1, 1))
+    u, _, infeasible = safety_filter(x, ubar, A, B, 0.5, 3.0, input_bound=1.0)
+    assert infeasible == 1
+    assert np.abs(u).max() <= 1.0 + 1e-9 and u[0, 0] == pytest.approx(-1.0)

@@ -77,9 +77,10 @@ def test_generated_scene_is_valid_and_designed(scenes, case):
     for rate in (a.a_rate, a.ol_rate):
         assert np.all((rate >= 0.04) & (rate <= 0.17))
 
-    # Physics and integration as in the paper scene.
+    # Physics as in the paper scene; the fixed-step integrator with its error control; bounded QPs.
     assert sc.physics.timestep == 0.001 and sc.physics.control_period == 0.001
-    assert sc.integration.method == "Radau" and sc.integration.rtol == 1e-6
+    assert sc.integration.method == "implicit-euler" and sc.integration.step == 1e-3
+    assert sc.safety.input_bound == 50.0
 
 
 def test_deterministic_and_seed_dependent():

@@ -26,16 +26,22 @@ def faulty_scene():
     return parse_scene(data)
 
 
-@pytest.mark.parametrize("scene", ["paper", "faults"])
+def bounded_scene():
+    data = tomllib.loads(PAPER_SCENE.read_text())
+    data["controller"]["input_bound"] = 3.0  # binds often at these random states
+    return parse_scene(data)
+
+
+@pytest.mark.parametrize("scene", ["paper", "faults", "bounded"])
 @pytest.mark.parametrize("flags", [{}, {"controller": "standard"}, {"no_cbf": True}, {"observer": "fixed"}])
 def test_signals_match_the_plain_definition(scene, flags):
-    sc = load_scene(PAPER_SCENE) if scene == "paper" else faulty_scene()
+    sc = {"paper": lambda: load_scene(PAPER_SCENE), "faults": faulty_scene, "bounded": bounded_scene}[scene]()
     dz = design(sc)
     opts = ControllerOptions.from_flags(**flags)
     plain, fast = ReferenceSystem(sc, dz, opts, 0.35), FastReferenceSystem(sc, dz, opts, 0.35)
     rng = np.random.default_rng(0)
     y0 = plain.initial_state()
-    saw_active = False
+    saw_active = saw_bound = False
     for _ in range(200):
         y = y0 + rng.normal(size=y0.shape) * 0.7
         t = float(rng.uniform(0, 20))
@@ -44,8 +50,11 @@ def test_signals_match_the_plain_definition(scene, flags):
             np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=1e-10, atol=1e-10, err_msg=f)
         assert np.array_equal(a.active, b.active) and a.infeasible == b.infeasible
         saw_active |= a.active.any()
+        saw_bound |= bool(np.abs(a.u).max() >= 3.0 - 1e-9)
         np.testing.assert_allclose(fast.rhs(t, y), plain.rhs(t, y), rtol=1e-10, atol=1e-10)
     assert saw_active == opts.cbf
+    if scene == "bounded" and opts.cbf:
+        assert saw_bound
 
 
 def test_trajectories_agree():

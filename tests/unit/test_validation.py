@@ -169,3 +169,14 @@ def test_cli_reports_bad_scene_in_two_lines(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert 1 <= len(lines) <= 2 and "scene.d_s" in lines[0] and str(path) in lines[0]
     assert not out.exists()
+
+
+def test_fixed_step_needs_a_divisor_and_the_kernel(tmp_path):
+    expect_error(tmp_path, lambda d: d["integration"].update(method="implicit-euler", step=3e-4),
+                 "integration.step", ["whole number"])
+    expect_error(tmp_path, lambda d: d["integration"].update(method="implicit-euler", kernel="numpy"),
+                 "integration.method", ["compiled kernel"])
+
+
+def test_input_bound_must_be_positive(tmp_path):
+    expect_error(tmp_path, lambda d: d["controller"].update(input_bound=0.0), "controller.input_bound")

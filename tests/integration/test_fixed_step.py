@@ -1,0 +1,94 @@
+"""The extrapolated implicit Euler integrator (integration.method = "implicit-euler")."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from saar_mj.design import design
+from saar_mj.generate import generate_scene
+from saar_mj.metrics import containment_error, ec_norm, min_pair_distance, tail_max
+from saar_mj.runner import resolve_scene
+from saar_mj.saar import stepper
+from saar_mj.saar.kernel import build_reference
+from saar_mj.saar.reference import ControllerOptions, integrate
+from saar_mj.scenario import parse_scene
+
+
+def run(sc, duration, **integration):
+    sc = sc.with_(duration=duration, integration=replace(sc.integration, **integration))
+    dz = design(sc)
+    return integrate(build_reference(sc, dz, ControllerOptions()), duration, 1e-3), dz
+
+
+def fixed(sc, duration, h):
+    """Fixed steps of h: an error tolerance that never rejects."""
+    return run(sc, duration, method="implicit-euler", step=h, step_tol=1e9)[0]
+
+
+def ec_tail(r, dz):
+    return tail_max(ec_norm(containment_error(r.x, r.leaders, dz.W)), r.t)
+
+
+def test_second_order_in_the_step():
+    """Halving the fixed step divides the error by about four (paper scene, CBF active early)."""
+    sc = resolve_scene(None)
+    ref = fixed(sc, 2.5, 1.25e-4 / 2)
+    err = [np.abs(fixed(sc, 2.5, h).x - ref.x).max() for h in (1e-3, 5e-4, 2.5e-4)]
+    assert err[0] > 1e-6  # the steps do move the state
+    for coarse, fine in zip(err, err[1:]):
+        assert 3.0 < coarse / fine < 5.0, err
+
+
+def test_agrees_with_radau_through_the_attack_onset():
+    sc = resolve_scene(None)
+    radau, dz = run(sc, 6.0, method="Radau", rtol=1e-9, atol=1e-11)
+    ie, _ = run(sc, 6.0, method="implicit-euler", step=1e-3, step_tol=1e-4)
+    assert radau.status == ie.status == "completed"
+    assert np.abs(ie.x - radau.x).max() < 1e-3
+    assert abs(min_pair_distance(ie.x) - min_pair_distance(radau.x)) < 1e-4
+    assert abs(ec_tail(ie, dz) - ec_tail(radau, dz)) < 0.02 * ec_tail(radau, dz)
+    assert ie.rejected_steps > 0  # the error control refined somewhere (the onset)
+
+
+def test_packed_swarm_where_radau_stalls():
+    """A generated 10-follower scene without the input bound: Radau's step collapses at the onset;
+    implicit Euler completes, stays safe, and its tolerance tightened tenfold agrees."""
+    sc = parse_scene(generate_scene(10, 4, seed=2))
+    sc = sc.with_(safety=replace(sc.safety, input_bound=None))
+    radau, _ = run(sc, 3.5, method="Radau", rtol=1e-6, atol=1e-8, max_step=0.05)
+    assert radau.status == "non-finite" and "step size collapsed" in radau.stop_reason
+    assert radau.stopped_at == pytest.approx(3.0, abs=0.01)
+    a, dz = run(sc, 6.0, method="implicit-euler", step=1e-3, step_tol=1e-3)
+    b, _ = run(sc, 6.0, method="implicit-euler", step=1e-4, step_tol=1e-4)
+    assert a.status == b.status == "completed"
+    assert min_pair_distance(a.x) > sc.d_s
+    assert abs(min_pair_distance(a.x) - min_pair_distance(b.x)) < 1e-3
+    assert abs(ec_tail(a, dz) - ec_tail(b, dz)) < 0.02 * ec_tail(b, dz)
+
+
+def test_dense_observer_solve_matches_forward_substitution(monkeypatch):
+    """The generated digraphs are trees (forward substitution); a digraph with a cycle takes the
+    N x N solve.  Both answer the same backward Euler step."""
+    sc = parse_scene(generate_scene(6, 4, seed=0))
+    tree = fixed(sc, 3.2, 1e-3)
+    monkeypatch.setattr(stepper, "topological_order", lambda adjacency: np.zeros(0, dtype=np.int64))
+    dense = fixed(sc, 3.2, 1e-3)
+    np.testing.assert_allclose(dense.x, tree.x, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(dense.zeta, tree.zeta, rtol=0, atol=1e-11)
+
+
+def test_topological_order():
+    adjacency = np.zeros((4, 4))
+    adjacency[1, 0] = adjacency[2, 1] = adjacency[3, 1] = 0.5  # 1 listens to 0, 2 and 3 to 1
+    order = list(stepper.topological_order(adjacency))
+    assert sorted(order) == [0, 1, 2, 3] and order.index(0) < order.index(1) < min(order.index(2), order.index(3))
+    adjacency[0, 3] = 0.5  # 0 -> 3 -> 1 -> 0 is a cycle
+    assert len(stepper.topological_order(adjacency)) == 0
+
+
+def test_step_must_divide_the_sample_period():
+    with pytest.raises(ValueError, match="must divide the sample period"):
+        stepper.step_grid(0.0, 1.0, 3e-4, 1e-3)
+    ts, keep = stepper.step_grid(0.0, 0.01, 2.5e-4, 1e-3)
+    assert len(ts) == 41 and keep.sum() == 10 and np.allclose(ts[keep], np.arange(1, 11) * 1e-3)
