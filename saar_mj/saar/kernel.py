@@ -89,6 +89,35 @@ if AVAILABLE:
         return out
 
     @njit
+    def _lstsq(E, f):
+        """min ||E z - f|| for the small tall systems of NNLS: modified Gram-Schmidt QR, twice
+        orthogonalised; LAPACK's lstsq when the columns are (nearly) dependent."""
+        p, k = E.shape
+        if k > p:
+            return np.linalg.lstsq(E, f)[0]
+        Q = E.copy()
+        R = np.zeros((k, k))
+        for j in range(k):
+            norm0 = np.sqrt((Q[:, j] * Q[:, j]).sum())
+            for _ in range(2):
+                for i in range(j):
+                    r = (Q[:, i] * Q[:, j]).sum()
+                    R[i, j] += r
+                    Q[:, j] -= r * Q[:, i]
+            nj = np.sqrt((Q[:, j] * Q[:, j]).sum())
+            if not nj > 1e-10 * norm0:
+                return np.linalg.lstsq(E, f)[0]
+            R[j, j] = nj
+            Q[:, j] /= nj
+        z = np.empty(k)
+        for j in range(k - 1, -1, -1):
+            acc = (Q[:, j] * f).sum()
+            for i in range(j + 1, k):
+                acc -= R[j, i] * z[i]
+            z[j] = acc / R[j, j]
+        return z
+
+    @njit
     def _nnls(E, f, maxiter):
         """Lawson-Hanson NNLS: min ||E y - f|| subject to y >= 0."""
         p, k = E.shape
@@ -113,7 +142,7 @@ if AVAILABLE:
                 if len(idx) == 0:  # rounding dropped every index: stop, the caller checks the answer
                     return x
                 Ep = np.ascontiguousarray(E[:, idx])
-                zp = np.linalg.lstsq(Ep, f)[0]
+                zp = _lstsq(Ep, f)
                 if np.all(zp > tol):
                     x[:] = 0.0
                     x[idx] = zp
@@ -206,7 +235,10 @@ if AVAILABLE:
         for a in range(r):
             Ga[a] = G[guess[a]]
             ra[a] = _dot(Ga[a], ubar) - h[guess[a]]
-        Gram = Ga @ Ga.T
+        Gram = np.empty((r, r))
+        for a in range(r):
+            for b in range(a + 1):
+                Gram[a, b] = _dot(Ga[a], Ga[b])
         # Cholesky of the Gram matrix; a (nearly) dependent guess is left to the general path
         Lc = np.zeros((r, r))
         for a in range(r):
@@ -335,49 +367,107 @@ if AVAILABLE:
                 xdot[i, a] = acc
         u_i = np.empty(m)
         js = np.empty(N, dtype=np.int64)
+        d_buf = np.empty((N, n))
+        h_all = np.empty(N)
+        viol = np.empty(N)
+        cand = np.zeros(N, dtype=np.bool_)
+        rows = np.empty(N + n_box, dtype=np.int64)  # candidate pair positions jj (then -1 for the bound)
         G_buf = np.empty((N + n_box, m))
         h_buf = np.empty(N + n_box)
         lam_buf = np.empty(N + n_box)
         guess_buf = np.empty(N + n_box, dtype=np.int64)
+        Bub = np.empty(n)
         for i in range(N - 2, -1, -1):  # u_N = ubar_N, then N-1, ..., 1
             k = 0
             for j in range(i + 1, N):
                 if pairs[i, j] > 0.5:
                     js[k] = j
                     k += 1
-            G, h, lam = G_buf[:k + n_box], h_buf[:k + n_box], lam_buf[:k + n_box]
-            for jj in range(k):  # eq: the safety constraints, G u_i <= h
+            # eq: the safety constraints G_j u_i <= h_j, G_j = -2 d_j^T B_i, for every listed pair;
+            # viol_j = G_j ubar_i - h_j.  Only candidate rows (violated at ubar_i, or active last
+            # time) enter the QP; the others are checked against its answer (screening below).
+            for a in range(n):
+                acc = 0.0
+                for c in range(m):
+                    acc += B[i, a, c] * ubar[i, c]
+                Bub[a] = acc
+            for jj in range(k):
                 j = js[jj]
                 dd = 0.0
                 dAx = 0.0
                 dxd = 0.0
-                for c in range(m):
-                    G[jj, c] = 0.0
+                dBu = 0.0
                 for a in range(n):
                     da = x[i, a] - x[j, a]
+                    d_buf[jj, a] = da
                     dd += da * da
                     dAx += da * Ax[i, a]
                     dxd += da * xdot[j, a]
+                    dBu += da * Bub[a]
+                h_all[jj] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dAx - 2.0 * dxd
+                viol[jj] = -2.0 * dBu - h_all[jj]
+                cand[jj] = viol[jj] > 0.0 or hint[i, j] > 0.5
+            while True:
+                kc = 0
+                n_guess = 0
+                for jj in range(k):
+                    if cand[jj]:
+                        for c in range(m):
+                            acc = 0.0
+                            for a in range(n):
+                                acc -= 2.0 * d_buf[jj, a] * B[i, a, c]
+                            G_buf[kc, c] = acc
+                        h_buf[kc] = h_all[jj]
+                        rows[kc] = jj
+                        if hint[i, js[jj]] > 0.5:
+                            guess_buf[n_guess] = kc
+                            n_guess += 1
+                        kc += 1
+                for r in range(n_box):  # the input bound, [I; -I] u_i <= bound
                     for c in range(m):
-                        G[jj, c] -= 2.0 * da * B[i, a, c]
-                h[jj] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dAx - 2.0 * dxd
-            for r in range(n_box):  # the input bound, [I; -I] u_i <= bound
+                        G_buf[kc + r, c] = 0.0
+                    G_buf[kc + r, r % m] = 1.0 if r < m else -1.0
+                    h_buf[kc + r] = bound
+                    rows[kc + r] = -1
+                    if hint[i, N + r] > 0.5:
+                        guess_buf[n_guess] = kc + r
+                        n_guess += 1
+                G, h, lam = G_buf[:kc + n_box], h_buf[:kc + n_box], lam_buf[:kc + n_box]
+                status = _project(ubar[i], G, h, kc, u_i, lam, guess_buf[:n_guess])
+                if status < 0:
+                    return -1
+                # Screening: the left-out rows are checked at the answer, G_j u_i - h_j =
+                # -2 d_j^T B_i u_i - h_j, with the same relative tolerance as _feasible; when they all
+                # hold, the candidate QP's answer meets the full QP's constraints and is therefore its
+                # (unique) answer.  Otherwise the violated rows join and the QP is solved again.
+                umax = 0.0
                 for c in range(m):
-                    G[k + r, c] = 0.0
-                G[k + r, r % m] = 1.0 if r < m else -1.0
-                h[k + r] = bound
-            n_guess = 0
-            for jj in range(k):
-                if hint[i, js[jj]] > 0.5:
-                    guess_buf[n_guess] = jj
-                    n_guess += 1
-            for r in range(n_box):
-                if hint[i, N + r] > 0.5:
-                    guess_buf[n_guess] = k + r
-                    n_guess += 1
-            status = _project(ubar[i], G, h, k, u_i, lam, guess_buf[:n_guess])
-            if status < 0:
-                return -1
+                    umax = max(umax, abs(u_i[c]))
+                for a in range(n):
+                    acc = 0.0
+                    for c in range(m):
+                        acc += B[i, a, c] * u_i[c]
+                    Bub[a] = acc
+                grew = False
+                for jj in range(k):
+                    if cand[jj]:
+                        continue
+                    gu = 0.0
+                    for a in range(n):
+                        gu -= 2.0 * d_buf[jj, a] * Bub[a]
+                    if gu - h_all[jj] <= 0.0:
+                        continue
+                    gsum = 0.0
+                    for c in range(m):
+                        acc = 0.0
+                        for a in range(n):
+                            acc -= 2.0 * d_buf[jj, a] * B[i, a, c]
+                        gsum += abs(acc)
+                    if (gu - h_all[jj]) / (1.0 + abs(h_all[jj]) + gsum * (1.0 + umax)) > FEAS_TOL:
+                        cand[jj] = True
+                        grew = True
+                if not grew:
+                    break
             infeasible += status
             for c in range(m):
                 u[i, c] = u_i[c]
@@ -387,11 +477,14 @@ if AVAILABLE:
                     acc += B[i, a, c] * u_i[c]
                 xdot[i, a] = acc
             for jj in range(k):
-                on = 1.0 if lam[jj] > 1e-9 else 0.0
-                active[i, js[jj]] = on
-                hint[i, js[jj]] = on
+                active[i, js[jj]] = 0.0
+                hint[i, js[jj]] = 0.0
+            for r in range(kc):
+                on = 1.0 if lam[r] > 1e-9 else 0.0
+                active[i, js[rows[r]]] = on
+                hint[i, js[rows[r]]] = on
             for r in range(n_box):
-                hint[i, N + r] = 1.0 if lam[k + r] > 1e-9 else 0.0
+                hint[i, N + r] = 1.0 if lam[kc + r] > 1e-9 else 0.0
         return infeasible
 
     @njit

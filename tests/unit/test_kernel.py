@@ -46,12 +46,12 @@ def test_signals_match_the_plain_definition(scene, flags):
         y = y0 + rng.normal(size=y0.shape) * 0.7
         t = float(rng.uniform(0, 20))
         a, b = plain.signals(t, y), fast.signals(t, y)
-        for f in FIELDS:
-            np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=1e-10, atol=1e-10, err_msg=f)
+        for f in FIELDS:  # the kernel's NNLS solves its least squares by QR, scipy's by SVD: rounding
+            np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=1e-8, atol=1e-9, err_msg=f)
         assert np.array_equal(a.active, b.active) and a.infeasible == b.infeasible
         saw_active |= a.active.any()
         saw_bound |= bool(np.abs(a.u).max() >= 3.0 - 1e-9)
-        np.testing.assert_allclose(fast.rhs(t, y), plain.rhs(t, y), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(fast.rhs(t, y), plain.rhs(t, y), rtol=1e-8, atol=1e-9)
     assert saw_active == opts.cbf
     if scene == "bounded" and opts.cbf:
         assert saw_bound
