@@ -37,9 +37,13 @@ from .cli import DEFAULT_CASES  # noqa: E402  (one list of cases for the CLI and
 
 # Simulated seconds of the scaled cases: each runs past the attack onset at 3 s.
 SCALED_DURATION = {10: 20.0, 30: 10.0, 100: 5.0}
-# The neighbourhood scheme of the "+nb" cases: inputs reach about 90 m/s under the input bound,
-# so the speed bound is 100 m/s and the lists are refreshed every 4 ms (radius d_s + 0.8 m).
+# The neighbourhood scheme of the "+nb" cases: follower speeds reach about 90 m/s under the input
+# bound, so the speed bound is 100 m/s and the lists are refreshed every 4 ms (radius d_s + 0.8 m).
 NEIGHBOURHOOD = dict(scheme="neighbourhood", speed_bound=100.0, refresh_period=0.004)
+# Target spacing of the scaled scenes, in d_s: at 100 followers the attack onset makes many CBF QPs
+# infeasible at once, and with 2.2 d_s the neighbourhood scheme then lets pairs closer than d_s
+# (measured: 0.22 m at 3 d_s, none below d_s at 4 d_s).
+SPACING = {100: 4.0}
 
 
 def _scene_for(case: str, duration: float | None):
@@ -48,7 +52,8 @@ def _scene_for(case: str, duration: float | None):
         from .scenario import parse_scene
 
         N = int(case[1:].split("+")[0])
-        sc = parse_scene(generate_scene(N, max(4, N // 5), seed=1))
+        options = {"spacing_factor": SPACING[N]} if N in SPACING else {}
+        sc = parse_scene(generate_scene(N, max(4, N // 5), seed=1, **options))
         if "+nb" in case:
             sc = sc.with_(safety=replace(sc.safety, **NEIGHBOURHOOD))
         if duration is None:

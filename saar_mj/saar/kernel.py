@@ -670,6 +670,9 @@ if AVAILABLE:
         return status
 
 
+NOT_EVALUATED = -99  # status of a sample row whose signals are still to be computed
+
+
 class FastReferenceSystem(ReferenceSystem):
     """ReferenceSystem whose right-hand side and signals come from the compiled kernel."""
 
@@ -730,11 +733,8 @@ class FastReferenceSystem(ReferenceSystem):
             raise QPFailure("the slack relaxation of a CBF QP could not be solved")
         return status
 
-    def signals_batch(self, ts: np.ndarray, Y: np.ndarray) -> dict[str, np.ndarray]:
-        N, n, m, M = (int(v) for v in self.dims)
+    def _evaluate_rows(self, ts, Y, out, status) -> None:
         K = len(ts)
-        out = np.empty((K, self.n_out))
-        status = np.empty(K, dtype=np.int64)
         # samples share the switches of their time; group runs of equal switch state (a step
         # ends at a breakpoint at most, so usually the first and last sample agree)
         first, last = (self._seg((self.attacks.onsets(t), *self.graph.at(t))) for t in (ts[0], ts[-1]))
@@ -747,6 +747,20 @@ class FastReferenceSystem(ReferenceSystem):
                                                     np.ascontiguousarray(Y[start:k], dtype=float), self.fp,
                                                     self.off, self.dims, keys[start], out[start:k], self.hint)
                 start = k
+
+    def signals_batch(self, ts: np.ndarray, Y: np.ndarray, out: np.ndarray | None = None,
+                      status: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Signals at the samples (ts[k], Y[k]).  ``out`` [K, n_out] and ``status`` [K] may bring rows
+        the integrator evaluated already; rows with status NOT_EVALUATED are computed here."""
+        N, n, m, M = (int(v) for v in self.dims)
+        K = len(ts)
+        if out is None:
+            out = np.empty((K, self.n_out))
+            status = np.full(K, NOT_EVALUATED, dtype=np.int64)
+        todo = np.flatnonzero(status == NOT_EVALUATED)
+        for run in np.split(todo, np.flatnonzero(np.diff(todo) > 1) + 1) if len(todo) else ():
+            self._evaluate_rows(ts[run[0]:run[-1] + 1], Y[run[0]:run[-1] + 1], out[run[0]:run[-1] + 1],
+                                status[run[0]:run[-1] + 1])
         if np.any(status < 0):
             from .barrier import QPFailure
 

@@ -280,10 +280,11 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     }
     k_next = 0  # next sample to fill
 
-    def record(k0: int, Y: np.ndarray) -> None:
-        """Store samples k0, k0 + 1, ... from the states Y [K, ny]."""
+    def record(k0: int, Y: np.ndarray, *evaluated) -> None:
+        """Store samples k0, k0 + 1, ... from the states Y [K, ny] (and the closed-loop rows the
+        fixed-step integrator evaluated already)."""
         ks = slice(k0, k0 + len(Y))
-        s = system.signals_batch(t_samples[ks], Y)
+        s = system.signals_batch(t_samples[ks], Y, *evaluated)
         if system.neighbourhood:  # the neighbourhood radius argument needs the speed bound
             speed2 = np.einsum("kni,kni->kn", s["dx"], s["dx"]).max(axis=1)
             system.speed_bound_violations += int((speed2 > system.sc.safety.speed_bound ** 2).sum())
@@ -326,11 +327,11 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
                 chunk = max(1, int(round(0.05 / (step or settings.step))))
                 for j0 in range(0, len(ts_all) - 1, chunk):
                     ts, keep = ts_all[j0:j0 + chunk + 1], keep_all[j0:j0 + chunk + 1]
-                    Y, y, t_reached, bad = fixed.advance(ts, keep, y)
+                    Y, rows, row_status, y, t_reached, bad = fixed.advance(ts, keep, y, t_b)
                     n_steps = int(fixed.counts[0])
                     if len(Y):
                         try:
-                            record(k_next, Y)
+                            record(k_next, Y, rows, row_status)
                         except QPFailure as exc:
                             raise _Stop(t_samples[k_next], str(exc)) from None
                         k_next += len(Y)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from .attacks import EXP_CAP
-from .kernel import AVAILABLE
+from .kernel import AVAILABLE, NOT_EVALUATED
 
 METHOD = "implicit-euler"
 
@@ -42,8 +42,8 @@ MAX_HALVINGS = 10  # the smallest step is the largest / 2^10
 if AVAILABLE:
     import numba
 
-    from .kernel import (P_A, P_ALPHA, P_B, P_BTP, P_C, P_K, P_SCALARS, _param, exogenous, filtered, inputs,
-                         observer, out_views, state_views)
+    from .kernel import (P_A, P_ALPHA, P_B, P_BTP, P_C, P_K, P_SCALARS, _param, closed_loop, exogenous, filtered,
+                         inputs, observer, out_views, state_views)
 
     njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 
@@ -320,7 +320,8 @@ if AVAILABLE:
         return 0
 
     @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
-    def implicit_euler_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts):
+    def implicit_euler_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
+                             in_segment, rec_out, rec_status, hint_rec):
         """Advance y (in place) over the intervals [ts[s-1], ts[s]] by extrapolated implicit Euler,
         storing y into the next row of Y_out at every ts[s] with keep[s].  Returns the number of
         intervals done (all of them when it succeeds) and a status: 0, or QP_FAILED / NON_FINITE /
@@ -333,7 +334,11 @@ if AVAILABLE:
         difference estimates the local error: a step with max_v |y_h/2 - y_h|_v / (tol (1 + |y_v|))
         above one is rejected and halved (at most MAX_HALVINGS times below the interval), and the
         step doubles again once the estimate falls below a quarter, on the dyadic grid of the
-        interval.  counts += [accepted steps, rejected steps, steps accepted at the smallest size]."""
+        interval.  counts += [accepted steps, rejected steps, steps accepted at the smallest size].
+
+        The closed-loop signals of each stored sample s with in_segment[s] (its switches are the
+        segment's) go to rec_out/rec_status, evaluated by the whole-step thread, which the halves
+        keep waiting, during the next step (rows left out keep their status)."""
         N = dims[0]
         Nn = N * dims[1]
         newton_tol = 1e-3 * min(tol, 1e-3)  # the Newton residual stays far below the allowed local error
@@ -343,6 +348,8 @@ if AVAILABLE:
         status = np.zeros(2, dtype=np.int64)
         full = 1 << MAX_HALVINGS
         level = 0  # current step = interval / 2^level, kept from one interval to the next
+        pending = np.full(1, -1, dtype=np.int64)  # stored row whose signals are still to be evaluated
+        pending_t = np.zeros(1)
         for s in range(1, len(ts)):
             t_a = ts[s - 1]
             H = ts[s] - t_a
@@ -357,6 +364,10 @@ if AVAILABLE:
                     if b == 0:
                         status[0] = _ie_step(t0 + h, h, y_whole, fp, off, dims, seg, order, out[0], hint[0], stats[0],
                                              newton_tol)
+                        if pending[0] >= 0:
+                            rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
+                                                                 rec_out[pending[0]], hint_rec)
+                            pending[0] = -1
                     else:
                         r = _ie_step(t0 + 0.5 * h, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1],
                                      newton_tol)
@@ -389,7 +400,13 @@ if AVAILABLE:
                     level -= 1
             if keep[s]:
                 Y_out[row, :] = y
+                if in_segment[s]:
+                    pending[0] = row
+                    pending_t[0] = ts[s]
                 row += 1
+        if pending[0] >= 0:
+            rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
+                                                 rec_out[pending[0]], hint_rec)
         return len(ts) - 1, 0
 
 
@@ -441,25 +458,31 @@ class ImplicitEuler:
         self.system = system
         self.out = np.empty((2, system.n_out))
         self.hint = np.zeros((2, *system.hint.shape))
+        self.hint_rec = np.zeros(system.hint.shape)
         self.stats = np.zeros((2, 2), dtype=np.int64)  # Newton residual evaluations, Newton misses
         self.counts = np.zeros(3, dtype=np.int64)  # accepted, rejected, accepted at the smallest step
         self.tol = float(system.sc.integration.step_tol)
         self._order: tuple | None = None
 
-    def advance(self, ts: np.ndarray, keep: np.ndarray, y: np.ndarray):
-        """Step y over ts within the current segment.  Returns (states at the kept steps,
-        new state, time reached, failure reason or None)."""
+    def advance(self, ts: np.ndarray, keep: np.ndarray, y: np.ndarray, segment_end: float):
+        """Step y over ts within the current segment (which ends at ``segment_end``).  Returns (states
+        at the kept steps, their closed-loop rows and statuses, new state, time reached, failure
+        reason or None); rows with status NOT_EVALUATED are left to the caller."""
         sysm = self.system
         seg = sysm._segment_seg
         if self._order is None or self._order[0] is not seg:
             N = sysm.N
             self._order = (seg, topological_order(seg[2 * N:2 * N + N * N].reshape(N, N)))
         y = np.array(y, dtype=float)
-        Y = np.empty((int(keep.sum()), len(y)))
+        K = int(keep.sum())
+        Y = np.empty((K, len(y)))
+        rec_out = np.empty((K, sysm.n_out))
+        rec_status = np.full(K, NOT_EVALUATED, dtype=np.int64)
+        in_segment = ts < segment_end - 1e-12  # a sample on the segment's end takes the next switches
         before = int(self.counts[:2].sum())
         done, status = implicit_euler_steps(np.ascontiguousarray(ts, dtype=float), y, sysm.fp, sysm.off, sysm.dims,
                                             seg, self._order[1], keep, Y, self.out, self.hint, self.stats,
-                                            self.tol, self.counts)
+                                            self.tol, self.counts, in_segment, rec_out, rec_status, self.hint_rec)
         sysm.n_rhs += 3 * (int(self.counts[:2].sum()) - before)  # closed-loop evaluations, 3 per try
         kept = int(keep[1:done + 1].sum())
-        return Y[:kept], y, float(ts[done]), STATUS_REASONS.get(int(status))
+        return Y[:kept], rec_out[:kept], rec_status[:kept], y, float(ts[done]), STATUS_REASONS.get(int(status))
