@@ -37,11 +37,37 @@ def pair_distances(x: np.ndarray) -> np.ndarray:
 def min_pair_distance(x: np.ndarray) -> float | None:
     """min over samples and pairs i < j of ||x_i - x_j|| for x [T, N, n], without forming every
     pair's series (None for fewer than two followers)."""
+    if x.shape[1] < 2:
+        return None
+    return float(np.sqrt(_min_distance2(np.ascontiguousarray(x, dtype=float))))
+
+
+def _min_distance2_numpy(x: np.ndarray) -> float:
     best = np.inf
     for i in range(x.shape[1] - 1):
         d = x[:, i + 1:] - x[:, i:i + 1]
         best = min(best, float(np.einsum("tjn,tjn->tj", d, d).min()))
-    return None if x.shape[1] < 2 else float(np.sqrt(best))
+    return best
+
+
+try:  # a compiled loop: the numpy form streams [T, N - i, n] temporaries through memory
+    import numba
+
+    @numba.njit(cache=True)
+    def _min_distance2(x):
+        T, N, n = x.shape
+        best = np.inf
+        for t in range(T):
+            for i in range(N - 1):
+                for j in range(i + 1, N):
+                    acc = 0.0
+                    for a in range(n):
+                        d = x[t, i, a] - x[t, j, a]
+                        acc += d * d
+                    best = min(best, acc)
+        return best
+except ImportError:  # pragma: no cover - numba is a dependency
+    _min_distance2 = _min_distance2_numpy
 
 
 def tail_mask(t: np.ndarray, t_end: float | None = None) -> np.ndarray:

@@ -109,7 +109,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         n_kept = min(n_kept, len(bodies.body_pos))
         if status != "completed" and stopped_at is None:
             stopped_at = float(ref.t[n_kept - 1])
-    idx = np.arange(0, n_kept, decimate)
+    idx = slice(0, n_kept, decimate)  # a view where nothing is decimated or cut
 
     e_c = containment_error(ref.x[:n_kept], ref.leaders[:n_kept], dz.W)
     ec_n = ec_norm(e_c)

@@ -383,7 +383,10 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     newton_misses = int(fixed.stats[:, 1].sum()) if fixed is not None else 0
     rejected, at_min = (int(fixed.counts[1]), int(fixed.counts[2])) if fixed is not None else (0, 0)
     kept = k_next
-    return ReferenceRun(t=t_samples[:kept].copy(), **{k: v[:kept].copy() for k, v in out.items()}, status=status,
+    def trim(v):  # a run that stopped early keeps only its samples (no copy of a complete run)
+        return v if kept == len(v) else v[:kept].copy()
+
+    return ReferenceRun(t=trim(t_samples), **{k: trim(v) for k, v in out.items()}, status=status,
                         stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
                         speed_bound_violations=system.speed_bound_violations, newton_misses=newton_misses,
                         rejected_steps=rejected, steps_at_min=at_min,

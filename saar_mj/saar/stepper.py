@@ -48,9 +48,9 @@ if AVAILABLE:
     njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 
     @njit
-    def _compensation(e, D, BtP_i, rho_i, layer, w, gh, Gam):
-        """gammahat_i = exp(rhohat_i) w / (||w|| + layer), w = B_i^T P_i (e + D), into gh [m], and
-        its Jacobian d gammahat_i / d D into Gam [m, n] (eq: compensational signal)."""
+    def _compensation(e, D, BtP_i, g_rho, layer, w, gh):
+        """gammahat_i = exp(rhohat_i) w / (||w|| + layer) with w = B_i^T P_i (e + D), into gh [m]
+        (eq: compensational signal); ``g_rho`` = exp(rhohat_i).  Returns ||w||."""
         m, n = BtP_i.shape
         wn2 = 0.0
         for k in range(m):
@@ -60,10 +60,17 @@ if AVAILABLE:
             w[k] = acc
             wn2 += acc * acc
         wn = np.sqrt(wn2)
-        g = np.exp(min(rho_i, EXP_CAP)) / (wn + layer)
+        g = g_rho / (wn + layer)
         for k in range(m):
             gh[k] = g * w[k]
-        # d/dw [g w] = g (I - w w^T / (||w|| (||w|| + layer)))
+        return wn
+
+    @njit
+    def _compensation_jacobian(w, wn, BtP_i, g_rho, layer, Gam):
+        """d gammahat_i / d D [m, n] at the w of the last _compensation call:
+        g (I - w w^T / (||w|| (||w|| + layer))) B_i^T P_i with g = exp(rhohat_i) / (||w|| + layer)."""
+        m, n = BtP_i.shape
+        g = g_rho / (wn + layer)
         beta = g / (wn * (wn + layer)) if wn > 0.0 else 0.0
         for k in range(m):
             for a in range(n):
@@ -139,12 +146,11 @@ if AVAILABLE:
                 Pi[a, b] = acc
 
     @njit
-    def _residual(D, F, J, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, w, gh, Gam):
-        """F(D) = D - h (dx_k + A_i D + B_i Pi_i (K_i D - gammahat(e + D) + gammahat(e))) into F
-        and its Jacobian into J; returns max |F|."""
+    def _residual(D, F, e, gh0, dxk, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, w, gh):
+        """F(D) = D - h (dx_k + A_i D + B_i Pi_i (K_i D - gammahat(e + D) + gammahat(e))) into F;
+        returns (max |F|, ||w(e + D)||)."""
         n, m = BPi.shape
-        if comp:
-            _compensation(e, D, BtP_i, rho_i, layer, w, gh, Gam)
+        wn = _compensation(e, D, BtP_i, g_rho, layer, w, gh) if comp else 0.0
         res = 0.0
         for a in range(n):
             acc = dxk[a]
@@ -157,42 +163,54 @@ if AVAILABLE:
                 acc += BPi[a, cc] * v
             F[a] = D[a] - h * acc
             res = max(res, abs(F[a]))
+        return res, wn
+
+    @njit
+    def _jacobian(w, wn, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, Gam, J):
+        """dF/dD = I - h (A_i + B_i Pi_i (K_i - d gammahat / d D)) into J."""
+        n, m = BPi.shape
+        if comp:
+            _compensation_jacobian(w, wn, BtP_i, g_rho, layer, Gam)
         for a in range(n):
             for b in range(n):
                 acc = A_i[a, b]
                 for cc in range(m):
                     acc += BPi[a, cc] * (K_i[cc, b] - (Gam[cc, b] if comp else 0.0))
                 J[a, b] = (1.0 if a == b else 0.0) - h * acc
-        return res
 
     @njit
     def _follower_newton(D, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, tol, work, mwork, nwork):
-        """Damped Newton on F(D) = 0 from D = 0 (its first step is the linearly implicit Euler
-        step); returns whether |F| reached ``tol``."""
+        """Damped Newton on F(D) = 0 from D = 0, where F = -h dx_k (its first step is the linearly
+        implicit Euler step); the Jacobian is formed only where another step is needed.  Returns the
+        number of residual evaluations, negative when |F| did not reach ``tol``."""
         n = len(D)
         F, Fn, step, d_try, w, gh = work[0], work[1], work[2], work[3], work[4], work[5]
-        J, Jn, Mx = nwork[0], nwork[1], nwork[2]
+        J, Mx = nwork[0], nwork[1]
         Gam = mwork
+        g_rho = np.exp(min(rho_i, EXP_CAP))
         D[:] = 0.0
-        res = _residual(D, F, J, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, w, gh, Gam)
-        evals = 1
+        res = 0.0
+        for a in range(n):
+            F[a] = -h * dxk[a]
+            res = max(res, abs(F[a]))
+        wn = _compensation(e, D, BtP_i, g_rho, layer, w, gh) if comp else 0.0
+        evals = 0
         for _ in range(50):
             if res <= tol:
                 return evals
+            _jacobian(w, wn, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, Gam, J)
             _solve_small(J, F, step, Mx)
             lam = 1.0
             for _ in range(30):  # damping: accept the first step that lowers |F|
                 for a in range(n):
                     d_try[a] = D[a] + lam * step[a]
-                res_try = _residual(d_try, Fn, Jn, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, w,
-                                    gh, Gam)
+                res_try, wn = _residual(d_try, Fn, e, gh0, dxk, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, w, gh)
                 evals += 1
                 if res_try < res or lam < 1e-8:
                     break
                 lam *= 0.5
             D[:] = d_try
             F[:] = Fn
-            J[:, :] = Jn
             res = res_try
         return evals if res <= tol else -evals
 
@@ -288,13 +306,16 @@ if AVAILABLE:
                         G[k_act, :] = 0.0
                         G[k_act, r % m] = 1.0
                         k_act += 1
-            _null_projector(G, k_act, Pi)
-            for a in range(n):
-                for cc in range(m):
-                    acc = 0.0
-                    for l in range(m):
-                        acc += B[i, a, l] * Pi[l, cc]
-                    BPi[a, cc] = acc
+            if k_act == 0:  # no active row: Pi = I
+                BPi[:, :] = B[i]
+            else:
+                _null_projector(G, k_act, Pi)
+                for a in range(n):
+                    for cc in range(m):
+                        acc = 0.0
+                        for l in range(m):
+                            acc += B[i, a, l] * Pi[l, cc]
+                        BPi[a, cc] = acc
             scale = 1.0
             for a in range(n):
                 e[a] = x[i, a] - zeta[i, a]
