@@ -371,6 +371,8 @@ if AVAILABLE:
         h_all = np.empty(N)
         viol = np.empty(N)
         cand = np.zeros(N, dtype=np.bool_)
+        prev_active = np.zeros(N, dtype=np.bool_)
+        prev_box = np.zeros(max(n_box, 1), dtype=np.bool_)
         rows = np.empty(N + n_box, dtype=np.int64)  # candidate pair positions jj (then -1 for the bound)
         G_buf = np.empty((N + n_box, m))
         h_buf = np.empty(N + n_box)
@@ -407,6 +409,8 @@ if AVAILABLE:
                 h_all[jj] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dAx - 2.0 * dxd
                 viol[jj] = -2.0 * dBu - h_all[jj]
                 cand[jj] = viol[jj] > 0.0 or hint[i, j] > 0.5
+                prev_active[jj] = False
+            first_pass = True
             while True:
                 kc = 0
                 n_guess = 0
@@ -419,7 +423,7 @@ if AVAILABLE:
                             G_buf[kc, c] = acc
                         h_buf[kc] = h_all[jj]
                         rows[kc] = jj
-                        if hint[i, js[jj]] > 0.5:
+                        if prev_active[jj] or (first_pass and hint[i, js[jj]] > 0.5):
                             guess_buf[n_guess] = kc
                             n_guess += 1
                         kc += 1
@@ -429,13 +433,18 @@ if AVAILABLE:
                     G_buf[kc + r, r % m] = 1.0 if r < m else -1.0
                     h_buf[kc + r] = bound
                     rows[kc + r] = -1
-                    if hint[i, N + r] > 0.5:
+                    if (prev_box[r] if not first_pass else hint[i, N + r] > 0.5):
                         guess_buf[n_guess] = kc + r
                         n_guess += 1
                 G, h, lam = G_buf[:kc + n_box], h_buf[:kc + n_box], lam_buf[:kc + n_box]
                 status = _project(ubar[i], G, h, kc, u_i, lam, guess_buf[:n_guess])
                 if status < 0:
                     return -1
+                first_pass = False  # a further pass starts from this pass's active set
+                for r in range(kc):
+                    prev_active[rows[r]] = lam[r] > 1e-9
+                for r in range(n_box):
+                    prev_box[r] = lam[kc + r] > 1e-9
                 # Screening: the left-out rows are checked at the answer, G_j u_i - h_j =
                 # -2 d_j^T B_i u_i - h_j, with the same relative tolerance as _feasible; when they all
                 # hold, the candidate QP's answer meets the full QP's constraints and is therefore its
