@@ -1,3 +1,11 @@
 """saar-mj: safety-aware and attack-resilient (SAAR) containment control on MuJoCo bodies."""
 
+import os as _os
+
+# Every matrix here is small (3 x 3 up to N x N), so a threaded BLAS only adds worker threads that
+# spin against the compiled kernel's two, and its thread count changes results in the eighth
+# digit.  One BLAS thread unless the caller chose otherwise (it must be set before numpy loads).
+for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    _os.environ.setdefault(_var, "1")
+
 __version__ = "0.1.0"

@@ -88,6 +88,15 @@ if AVAILABLE:
             out[r] = acc
         return out
 
+    @njit_inline
+    def _mtv(M, v):
+        """M^T v as plain loops."""
+        out = np.zeros(M.shape[1])
+        for r in range(M.shape[0]):
+            for k in range(M.shape[1]):
+                out[k] += M[r, k] * v[r]
+        return out
+
     @njit
     def _lstsq(E, f):
         """min ||E z - f|| for the small tall systems of NNLS: modified Gram-Schmidt QR, twice
@@ -124,7 +133,7 @@ if AVAILABLE:
         x = np.zeros(k)
         passive = np.zeros(k, dtype=np.bool_)
         tol = 10.0 * 2.220446049250313e-16 * np.abs(E).sum() * max(p, k)
-        w = E.T @ (f - E @ x)
+        w = _mtv(E, f - _mv(E, x))
         it = 0
         while it < maxiter:
             j = -1
@@ -161,7 +170,7 @@ if AVAILABLE:
                     if x[idx[a]] <= tol:
                         x[idx[a]] = 0.0
                         passive[idx[a]] = False
-            w = E.T @ (f - E @ x)
+            w = _mtv(E, f - _mv(E, x))
         return x
 
     @njit
@@ -192,11 +201,11 @@ if AVAILABLE:
         rhs = np.zeros(m + 1)
         rhs[m] = 1.0
         y = _nnls(Ebig, rhs, 50 * (k + m + 1))
-        r = Ebig @ y - rhs
+        r = _mv(Ebig, y) - rhs
         if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12:
             return False, np.zeros(m), np.zeros(k)
         zn = -r[:m] / r[m]
-        if np.any(En @ zn - fn < -1e-9):
+        if np.any(_mv(En, zn) - fn < -1e-9):
             return False, np.zeros(m), np.zeros(k)
         mu = np.zeros(k)
         for j in range(k):

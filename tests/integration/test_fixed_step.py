@@ -92,3 +92,19 @@ def test_step_must_divide_the_sample_period():
         stepper.step_grid(0.0, 1.0, 3e-4, 1e-3)
     ts, keep = stepper.step_grid(0.0, 0.01, 2.5e-4, 1e-3)
     assert len(ts) == 41 and keep.sum() == 10 and np.allclose(ts[keep], np.arange(1, 11) * 1e-3)
+
+
+def test_signals_recorded_by_the_stepper_match_a_recomputation():
+    """The whole-step thread evaluates each stored sample's signals; the same rows computed
+    afresh from the stored states agree (the warm starts differ, the answers do not)."""
+    sc = parse_scene(generate_scene(10, 4, seed=1)).with_(duration=3.5)
+    dz = design(sc)
+    system = build_reference(sc, dz, ControllerOptions())
+    r = integrate(system, 3.5, 1e-3)
+    Y = np.concatenate([r.x.reshape(len(r.t), -1), r.zeta.reshape(len(r.t), -1), r.theta, r.rhohat], axis=1)
+    fresh = system.signals_batch(r.t, Y)
+    for name, field in (("u", "u"), ("ubar", "ubar"), ("gammahat", "gammahat"), ("gamma_a", "gamma_a"),
+                        ("dx", "v")):
+        np.testing.assert_allclose(getattr(r, field), fresh[name], rtol=1e-9, atol=1e-9, err_msg=name)
+    assert np.array_equal(r.cbf_active, fresh["active"]) and r.cbf_active.any()
+    assert np.array_equal(r.infeasible, fresh["infeasible"])
