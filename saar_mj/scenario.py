@@ -98,7 +98,9 @@ class LinkLoss:
 
 @dataclass(frozen=True)
 class IntegrationSettings:
-    """Reference-layer integrator (an implicit scipy solver; see README "Numerics")."""
+    """Reference-layer integrator (see README "Numerics"): an implicit scipy solver ("Radau",
+    "BDF", "LSODA") with rtol, atol and max_step, or the compiled fixed-step "implicit-euler"
+    with step and step_tol."""
 
     method: str = "Radau"
     rtol: float = 1e-6
@@ -473,7 +475,8 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     origin = scene.array("origin", (3,), default=[0.0, 0.0, 0.0])
 
     integ = root.table("integration", required=False)
-    integ.check_keys({"method", "rtol", "atol", "max_step", "step", "step_tol", "output_rate", "wall_timeout", "qp_solver", "kernel"})
+    integ.check_keys({"method", "rtol", "atol", "max_step", "step", "step_tol", "output_rate", "wall_timeout",
+                      "qp_solver", "kernel"})
     d = IntegrationSettings()
     integration = IntegrationSettings(
         method=integ.string("method", d.method, INTEGRATION_METHODS),

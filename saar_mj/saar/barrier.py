@@ -270,8 +270,14 @@ class SafetyFilter:
 
 def neighbour_pairs(x: np.ndarray, radius: float) -> np.ndarray:
     """[N, N] bool: pairs (i, j), i < j, closer than ``radius`` (the neighbourhood scheme's list)."""
-    d2 = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
-    return np.triu(d2 < radius * radius, 1)
+    from scipy.spatial.distance import pdist
+
+    N = len(x)
+    out = np.zeros((N, N), dtype=bool)
+    i, j = np.triu_indices(N, 1)
+    close = pdist(x, "sqeuclidean") < radius * radius
+    out[i[close], j[close]] = True
+    return out
 
 
 def safety_filter(x: np.ndarray, ubar: np.ndarray, A: np.ndarray, B: np.ndarray, d_s: float,

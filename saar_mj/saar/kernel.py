@@ -719,13 +719,21 @@ class FastReferenceSystem(ReferenceSystem):
         self.n_out = self.ny + M * n + 4 * N * m + N * n + N * N + N * n
         self.out = np.empty(self.n_out)
         self._seg_cache: dict = {}
+        self._seg_pairs: dict = {}  # id -> the pair mask the cache entries were built with
         self._all_pairs = np.triu(np.ones((N, N), dtype=bool), 1)
         self.hint = np.zeros((N, N + 2 * m))  # the QP active rows of the last evaluation (a warm start)
 
     def _seg(self, segment) -> np.ndarray:
         on, adjacency, pinning = segment
         pairs = self._all_pairs if self.pairs is None else self.pairs
-        key = (on[0].tobytes(), on[1].tobytes(), adjacency.tobytes(), pinning.tobytes(), pairs.tobytes())
+        # the nominal digraph is keyed by identity (GraphSchedule.at returns it unchanged), the
+        # neighbour list by the array the current segment holds
+        graph = "nominal" if adjacency is self.graph.adjacency and pinning is self.graph.pinning else \
+            (adjacency.tobytes(), pinning.tobytes())
+        key = (on[0].tobytes(), on[1].tobytes(), graph, id(pairs))
+        if self._seg_pairs.get(id(pairs)) is not pairs:  # a new neighbour list: the old entries go
+            self._seg_cache.clear()
+            self._seg_pairs = {id(pairs): pairs}
         seg = self._seg_cache.get(key)
         if seg is None:
             if len(self._seg_cache) > 64:

@@ -484,6 +484,7 @@ class ImplicitEuler:
         self.counts = np.zeros(3, dtype=np.int64)  # accepted, rejected, accepted at the smallest step
         self.tol = float(system.sc.integration.step_tol)
         self._order: tuple | None = None
+        self._orders: dict[bytes, np.ndarray] = {}  # adjacency -> its topological order
 
     def advance(self, ts: np.ndarray, keep: np.ndarray, y: np.ndarray, segment_end: float):
         """Step y over ts within the current segment (which ends at ``segment_end``).  Returns (states
@@ -493,7 +494,11 @@ class ImplicitEuler:
         seg = sysm._segment_seg
         if self._order is None or self._order[0] is not seg:
             N = sysm.N
-            self._order = (seg, topological_order(seg[2 * N:2 * N + N * N].reshape(N, N)))
+            adjacency = seg[2 * N:2 * N + N * N]
+            key = adjacency.tobytes()
+            if key not in self._orders:
+                self._orders[key] = topological_order(adjacency.reshape(N, N))
+            self._order = (seg, self._orders[key])
         y = np.array(y, dtype=float)
         K = int(keep.sum())
         Y = np.empty((K, len(y)))
