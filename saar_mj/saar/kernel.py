@@ -350,6 +350,18 @@ if AVAILABLE:
                     out[i, k] = amp[i, k] + rate[i, k] * (t - start[i])
 
     @njit
+    def _velocity(Ax, B, u, out):
+        """out_i = A_i x_i + B_i u_i (eq: follower dynamics), from Ax [N, n]."""
+        N, n = Ax.shape
+        m = u.shape[1]
+        for i in range(N):
+            for a in range(n):
+                acc = Ax[i, a]
+                for c in range(m):
+                    acc += B[i, a, c] * u[i, c]
+                out[i, a] = acc
+
+    @njit
     def backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound):
         """The sequential backward CBF scheme (same as barrier.SafetyFilter), filling u and active.
 
@@ -368,12 +380,7 @@ if AVAILABLE:
                 u[N - 1, c] = min(max(u[N - 1, c], -bound), bound)
         infeasible = 0
         xdot = np.empty((N, n))
-        for i in range(N):
-            for a in range(n):
-                acc = Ax[i, a]
-                for c in range(m):
-                    acc += B[i, a, c] * u[i, c]
-                xdot[i, a] = acc
+        _velocity(Ax, B, u, xdot)
         u_i = np.empty(m)
         js = np.empty(N, dtype=np.int64)
         d_buf = np.empty((N, n))
@@ -631,12 +638,7 @@ if AVAILABLE:
                 return -1
         else:
             u[:, :] = ubar
-        for i in range(N):
-            for a in range(n):
-                acc = Ax[i, a]
-                for k in range(m):
-                    acc += B[i, a, k] * u[i, k]
-                dx[i, a] = acc
+        _velocity(Ax, B, u, dx)
         return infeasible
 
     @njit
