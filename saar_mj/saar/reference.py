@@ -264,6 +264,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     rtol = rtol or settings.rtol
     atol = atol or settings.atol
     max_step = max_step or settings.max_step
+    step = step or settings.step
     wall_timeout = wall_timeout or settings.wall_timeout
     solver_cls = None if method == FIXED_STEP_METHOD else getattr(scipy.integrate, method)
 
@@ -323,8 +324,8 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
         for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
             system.start_segment(t_a, y)
             if fixed is not None:  # fixed steps, in chunks of at most 0.05 s for progress and guards
-                ts_all, keep_all = step_grid(t_a, t_b, step or settings.step, sample_period)
-                chunk = max(1, int(round(0.05 / (step or settings.step))))
+                ts_all, keep_all = step_grid(t_a, t_b, step, sample_period)
+                chunk = max(1, int(round(0.05 / step)))
                 for j0 in range(0, len(ts_all) - 1, chunk):
                     ts, keep = ts_all[j0:j0 + chunk + 1], keep_all[j0:j0 + chunk + 1]
                     Y, rows, row_status, y, t_reached, bad = fixed.advance(ts, keep, y, t_b)

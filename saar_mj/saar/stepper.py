@@ -31,8 +31,7 @@ import numpy as np
 
 from .attacks import EXP_CAP
 from .kernel import AVAILABLE, NOT_EVALUATED
-
-METHOD = "implicit-euler"
+from .reference import FIXED_STEP_METHOD
 
 # status codes of implicit_euler_steps (>= 0: steps completed without trouble)
 QP_FAILED, NON_FINITE, EXP_CAPPED = -1, -2, -3
@@ -475,7 +474,7 @@ class ImplicitEuler:
 
     def __init__(self, system):
         if not AVAILABLE or not hasattr(system, "fp"):
-            raise ImportError(f'integration.method = "{METHOD}" needs the compiled kernel (numba)')
+            raise ImportError(f'integration.method = "{FIXED_STEP_METHOD}" needs the compiled kernel (numba)')
         self.system = system
         self.out = np.empty((2, system.n_out))
         self.hint = np.zeros((2, *system.hint.shape))
