@@ -26,7 +26,8 @@ from .design import design
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .runner import resolve_scene, run_scene
 from .saar.kernel import build_reference
-from .saar.reference import FIXED_STEP_METHOD, ControllerOptions, integrate
+from .saar.reference import ControllerOptions, integrate
+from .scenario import FIXED_STEP_METHODS
 
 from .cli import DEFAULT_CASES  # noqa: E402  (one list of cases for the CLI and this module)
 
@@ -72,7 +73,7 @@ def _scene_for(case: str, duration: float | None):
 def _tight(sc):
     """The same scene with its integrator's tolerances and step limits divided by ten."""
     ig = sc.integration
-    if ig.method == FIXED_STEP_METHOD:
+    if ig.method in FIXED_STEP_METHODS:
         return sc.with_(integration=replace(ig, step=ig.step / 10, step_tol=ig.step_tol / 10))
     return sc.with_(integration=replace(ig, rtol=ig.rtol / 10, atol=ig.atol / 10, max_step=ig.max_step / 10))
 
@@ -138,9 +139,9 @@ def convergence_table(sc) -> list[dict]:
     for other in ("Radau", "BDF", "LSODA"):
         if other != ig.method:
             cases[f"{other} rtol {ig.rtol:g}"] = sc.with_(integration=replace(ig, method=other))
-    for tol in (1e-3, 1e-4):
-        cases[f"{FIXED_STEP_METHOD} tol {tol:g}"] = sc.with_(
-            integration=replace(ig, method=FIXED_STEP_METHOD, step=1e-3, step_tol=tol))
+    for method in FIXED_STEP_METHODS:
+        for tol in (1e-3, 1e-4):
+            cases[f"{method} tol {tol:g}"] = sc.with_(integration=replace(ig, method=method, step=1e-3, step_tol=tol))
     runs = {}
     for name, s in cases.items():
         t0 = time.perf_counter()

@@ -72,9 +72,10 @@ Designed (the containment targets are fixed by construction, not sampled):
    takes reference states a few metres from the hull (up to 4 m from the centre in the paper
    scene).
 
-``[integration]`` is the fixed-step extrapolated implicit Euler with its error control (the
-adaptive Radau solver stalls on packed swarms, where many CBF constraints switch at once; see
-README "Numerics").  ``controller.input_bound`` (50 per component, about four times the largest
+``[integration]`` is the compiled fixed-grid BDF2 with its error control, at step_tol 3e-4 (the
+adaptive Radau solver stalls on packed swarms, where many CBF constraints switch at once; at
+1e-3 the attack onset of a 30-follower swarm parts it from the run tightened tenfold by up to
+0.5 m, at 3e-4 by 18 mm; see README "Numerics").  ``controller.input_bound`` (50 per component, about four times the largest
 input of the paper scene) bounds every CBF QP: without it, a packed swarm's infeasible QPs at the
 attack onset pass ever larger velocities down the backward scheme.  ``[physics.margin]`` is
 copied from ``scenes/paper.toml`` (measured on the paper scene; measure a generated scene with
@@ -99,7 +100,7 @@ from .scenario import PAPER_SCENE, parse_scene, read_toml
 
 PAPER_S = [[0.0, -2.0, 1.0], [2.0, 0.0, 1.0], [-1.0, -1.0, 0.0]]
 
-GENERATED_INTEGRATION = {"method": "implicit-euler", "step": 0.001, "step_tol": 0.001, "output_rate": 1000.0,
+GENERATED_INTEGRATION = {"method": "bdf2", "step": 0.001, "step_tol": 0.0003, "output_rate": 1000.0,
                          "qp_solver": "exact"}
 
 DEFAULTS: dict[str, Any] = {

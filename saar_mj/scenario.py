@@ -28,7 +28,10 @@ ASSETS_DIR = PROJECT_ROOT / "assets"
 PAPER_SCENE = SCENES_DIR / "paper.toml"
 
 BODY_TYPES = ("none", "pointmass", "quadrotor")
-INTEGRATION_METHODS = ("Radau", "BDF", "LSODA", "implicit-euler")
+# the compiled fixed-grid integrators (saar_mj/saar/stepper.py); the others are scipy's adaptive ones
+IMPLICIT_EULER_METHOD, BDF2_METHOD = "implicit-euler", "bdf2"
+FIXED_STEP_METHODS = (IMPLICIT_EULER_METHOD, BDF2_METHOD)
+INTEGRATION_METHODS = ("Radau", "BDF", "LSODA") + FIXED_STEP_METHODS
 ATTACK_EXPONENTS = ("t", "t-start")
 ATTACK_KINDS = ("exponential", "constant", "sinusoid", "ramp")
 
@@ -99,15 +102,15 @@ class LinkLoss:
 @dataclass(frozen=True)
 class IntegrationSettings:
     """Reference-layer integrator (see README "Numerics"): an implicit scipy solver ("Radau",
-    "BDF", "LSODA") with rtol, atol and max_step, or the compiled fixed-step "implicit-euler"
-    with step and step_tol."""
+    "BDF", "LSODA") with rtol, atol and max_step, or a compiled fixed-grid one ("implicit-euler",
+    "bdf2") with step and step_tol."""
 
     method: str = "Radau"
     rtol: float = 1e-6
     atol: float = 1e-8
     max_step: float = 0.05  # s
-    step: float = 1e-3  # s, the largest step of "implicit-euler" (a divisor of the output period)
-    step_tol: float = 1e-5  # "implicit-euler": local error estimate allowed per step (relative to 1 + |y|)
+    step: float = 1e-3  # s, the largest step of the fixed-grid methods (a divisor of the output period)
+    step_tol: float = 1e-5  # fixed-grid methods: local error indicator allowed per step (relative to 1 + |y|)
     output_rate: float = 1000.0  # Hz, samples written to trajectory.npz
     wall_timeout: float = 900.0  # s of wall time before the run is stopped by the guard
     qp_solver: str = "exact"  # "exact" (active-set LDP) or "osqp"
@@ -500,12 +503,12 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     output_period = 1.0 / integration.output_rate
     _check_multiple(path, "integration.output_rate", output_period / control_period,
                     "the output period divided by physics.control_period")
-    if integration.method == "implicit-euler":
+    if integration.method in FIXED_STEP_METHODS:
         _check_multiple(path, "integration.step", output_period / integration.step,
                         "the output period (1 / integration.output_rate) divided by integration.step")
         if integration.kernel != "numba" or integration.qp_solver != "exact":
-            raise SceneError(path, "integration.method", '"implicit-euler" runs on the compiled kernel only '
-                             '(kernel = "numba", qp_solver = "exact")')
+            raise SceneError(path, "integration.method", f'"{integration.method}" runs on the compiled kernel '
+                             'only (kernel = "numba", qp_solver = "exact")')
     margin_tab = phys.table("margin", required=False)
     margin_tab.check_keys(set(BODY_TYPES) - {"none"})
     margin = {k: margin_tab.number(k, nonneg=True) for k in margin_tab.data}

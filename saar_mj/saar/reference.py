@@ -25,14 +25,13 @@ import scipy.linalg
 from ..design import Design
 from ..errors import InputError
 from ..graph import GraphSchedule
-from ..scenario import Scenario
+from ..scenario import FIXED_STEP_METHODS, Scenario
 from .attacks import EXP_CAP, Attacks
 from .barrier import QPFailure, SafetyFilter, neighbour_pairs
 from .compensator import compensation
 from .observer import containment_information, observer_rates
 
 CONTROLLERS = ("saar", "standard")
-FIXED_STEP_METHOD = "implicit-euler"  # see stepper.py; the others are scipy's adaptive solvers
 OBSERVERS = ("resilient", "fixed")
 
 
@@ -266,7 +265,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     max_step = max_step or settings.max_step
     step = step or settings.step
     wall_timeout = wall_timeout or settings.wall_timeout
-    solver_cls = None if method == FIXED_STEP_METHOD else getattr(scipy.integrate, method)
+    solver_cls = None if method in FIXED_STEP_METHODS else getattr(scipy.integrate, method)
 
     n_samples = int(math.floor(duration / sample_period + 1e-9)) + 1
     t_samples = np.arange(n_samples) * sample_period
@@ -316,14 +315,15 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     k_next = 1
     t_breaks = [0.0] + system.breakpoints(0.0, duration) + [duration]
     fixed = None
-    if method == FIXED_STEP_METHOD:
-        from .stepper import ImplicitEuler, step_grid
+    if method in FIXED_STEP_METHODS:
+        from .stepper import FixedGrid, step_grid
 
-        fixed = ImplicitEuler(system)
+        fixed = FixedGrid(system, method)
     try:
         for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
             system.start_segment(t_a, y)
             if fixed is not None:  # fixed steps, in chunks of at most 0.05 s for progress and guards
+                fixed.restart()
                 ts_all, keep_all = step_grid(t_a, t_b, step, sample_period)
                 chunk = max(1, int(round(0.05 / step)))
                 for j0 in range(0, len(ts_all) - 1, chunk):

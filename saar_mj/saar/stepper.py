@@ -31,7 +31,7 @@ import numpy as np
 
 from .attacks import EXP_CAP
 from .kernel import AVAILABLE, NOT_EVALUATED
-from .reference import FIXED_STEP_METHOD
+from ..scenario import BDF2_METHOD
 
 # status codes of implicit_euler_steps (>= 0: steps completed without trouble)
 QP_FAILED, NON_FINITE, EXP_CAPPED = -1, -2, -3
@@ -179,8 +179,8 @@ if AVAILABLE:
 
     @njit
     def _follower_newton(D, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, tol, work, mwork, nwork):
-        """Damped Newton on F(D) = 0 from D = 0, where F = -h dx_k (its first step is the linearly
-        implicit Euler step); the Jacobian is formed only where another step is needed.  Returns the
+        """Damped Newton on F(D) = 0 from D = 0 (its first step, always taken, is the linearly
+        implicit step); the Jacobian is formed only where another step is needed.  Returns the
         number of residual evaluations, negative when |F| did not reach ``tol``."""
         n = len(D)
         F, Fn, step, d_try, w, gh = work[0], work[1], work[2], work[3], work[4], work[5]
@@ -194,8 +194,8 @@ if AVAILABLE:
             res = max(res, abs(F[a]))
         wn = _compensation(e, D, BtP_i, g_rho, layer, w, gh) if comp else 0.0
         evals = 0
-        for _ in range(50):
-            if res <= tol:
+        for it in range(50):
+            if res <= tol and it > 0:  # at least one Newton step: BDF2 starts from a close predictor
                 return evals
             _jacobian(w, wn, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, Gam, J)
             _solve_small(J, F, step, Mx)
@@ -214,8 +214,11 @@ if AVAILABLE:
         return evals if res <= tol else -evals
 
     @njit
-    def _ie_step(t1, h, y, fp, off, dims, seg, order, out, hint, stats, newton_tol):
-        """One implicit Euler step of size h ending at t1, on y in place.  Adds the follower Newton
+    def _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton_tol):
+        """Solve y_new = y_c + h f(t1, y_new) into y, with the explicit parts of f (the S zeta_i term,
+        the gains exp(theta_i) and exp(rhohat_i), the CBF QP's rows) frozen at y's value on entry.
+        With y_c = y this is one implicit Euler step (y_c may alias y); BDF2 passes its history
+        combination as y_c, the extrapolated state as y, and gamma h as h.  Adds the follower Newton
         solves' residual evaluations to stats[0] and those that hit the iteration limit to
         stats[1].  Returns 0, or QP_FAILED."""
         N, n, m, M = dims[0], dims[1], dims[2], dims[3]
@@ -232,7 +235,8 @@ if AVAILABLE:
         pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
         dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
         x, zeta, theta, rho = state_views(y, dims)
-        # 1. observer layer: backward Euler in zeta with the gains of step k
+        cx, czeta, ctheta, crho = state_views(y_c, dims)
+        # 1. observer layer: backward Euler in zeta with the frozen gains
         exogenous(t1, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
         observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
         zeta_step = np.empty((N, n))
@@ -244,7 +248,7 @@ if AVAILABLE:
                 for r in range(M):
                     deg += pin[i, r]
                 for a in range(n):
-                    zeta_step[i, a] = h * dzeta[i, a]
+                    zeta_step[i, a] = h * dzeta[i, a] + (czeta[i, a] - zeta[i, a])
                 for j in range(N):
                     a_ij = adj[i, j]
                     if a_ij != 0.0:
@@ -264,14 +268,14 @@ if AVAILABLE:
                 for r in range(M):
                     deg += pin[i, r]
                 Lg[i, i] += 1.0 + h * g * deg
-            zeta_step[:, :] = np.linalg.solve(Lg, h * dzeta)
+            zeta_step[:, :] = np.linalg.solve(Lg, h * dzeta + (czeta - zeta))
         for i in range(N):
             for a in range(n):
                 zeta[i, a] += zeta_step[i, a]
-        # 2. theta_{k+1} from xi(zeta_{k+1})
+        # 2. theta_{k+1} from xi(zeta_{k+1}) (dtheta does not depend on theta)
         observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
         for i in range(N):
-            theta[i] += h * dtheta[i]
+            theta[i] = ctheta[i] + h * dtheta[i]
         # 3. the inputs at (t_{k+1}, x_k, zeta_{k+1}): ubar, the CBF filter and its active rows
         inputs(t1, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
         if filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx) < 0:
@@ -320,6 +324,8 @@ if AVAILABLE:
                 e[a] = x[i, a] - zeta[i, a]
                 scale = max(scale, abs(x[i, a]))
             tol = newton_tol * scale
+            for a in range(n):  # y_c enters F as a constant: F(D) = D - (y_c,i - x_i) - h (...)
+                dx[i, a] += (cx[i, a] - x[i, a]) / h
             evals = _follower_newton(D, e, gammahat[i], dx[i], A[i], K[i], BPi, BtP[i], rho[i], layer, h, comp, tol,
                                      work, Gam, nwork)
             stats[0] += abs(evals)
@@ -336,35 +342,48 @@ if AVAILABLE:
                     for a in range(n):
                         acc += BtP[i, k, a] * (x[i, a] - zeta[i, a])
                     wn2 += acc * acc
-                rho[i] += h * alpha[i] * np.sqrt(wn2)
+                rho[i] = crho[i] + h * alpha[i] * np.sqrt(wn2)
         return 0
 
     @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
-    def implicit_euler_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
-                             in_segment, rec_out, rec_status, hint_rec):
-        """Advance y (in place) over the intervals [ts[s-1], ts[s]] by extrapolated implicit Euler,
-        storing y into the next row of Y_out at every ts[s] with keep[s].  Returns the number of
-        intervals done (all of them when it succeeds) and a status: 0, or QP_FAILED / NON_FINITE /
-        EXP_CAPPED for the failing one.
+    def fixed_grid_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
+                         in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history):
+        """Advance y (in place) over the intervals [ts[s-1], ts[s]], storing y into the next row of
+        Y_out at every ts[s] with keep[s].  Returns the number of intervals done (all of them when it
+        succeeds) and a status: 0, or QP_FAILED / NON_FINITE / EXP_CAPPED for the failing one.
 
-        A step of size h is taken once whole (y_h) and as two halves (y_h/2); the result
-        2 y_h/2 - y_h is second order and keeps the L-stability of implicit Euler (its stability
-        function 2 / (1 - z/2)^2 - 1 / (1 - z) vanishes as z -> -inf).  The two run on two threads
-        (out [2, n_out], hint [2, N, N + 2m] and stats [2, 2] hold one copy for each).  Their
-        difference estimates the local error: a step with max_v |y_h/2 - y_h|_v / (tol (1 + |y_v|))
-        above one is rejected and halved (at most MAX_HALVINGS times below the interval), and the
-        step doubles again once the estimate falls below a quarter, on the dyadic grid of the
-        interval.  counts += [accepted steps, rejected steps, steps accepted at the smallest size].
+        Extrapolated implicit Euler: a step of size h is taken once whole (y_h) and as two halves
+        (y_h/2); the result 2 y_h/2 - y_h is second order and keeps the L-stability of implicit Euler
+        (its stability function 2 / (1 - z/2)^2 - 1 / (1 - z) vanishes as z -> -inf).  The two run
+        on two threads (out [2, n_out], hint [2, N, N + 2m] and stats [2, 2] hold one copy for each).
+        The local error indicator is e = |y_h/2 - y_h| (about h^2 |y''| / 4).
+
+        BDF2 (``bdf2``): once a step has been accepted, the next ones solve the variable-step
+        BDF2 formula y_new = c + gamma h f(y_new), with omega = h / h_prev,
+        c = ((1 + omega)^2 y_n - omega^2 y_prev) / (1 + 2 omega) and gamma = (1 + omega) / (1 + 2 omega),
+        and with the explicit parts of f frozen at the linear extrapolation
+        y~ = y_n + omega (y_n - y_prev), whose O(h^2) error keeps the scheme second order; it is
+        A-stable and its stability function vanishes as z -> -inf.  One implicit solve per step
+        instead of three halves the critical path.  The indicator is e = |y_new - y~| h / (2 (h + h_prev)),
+        the same h^2 |y''| / 4 as above.  A rejected step drops the history, so the retry (and the
+        first step after every restart) is an extrapolated implicit Euler step.  y_prev and
+        history = [h_prev, has history] carry it from one call to the next.
+
+        A step with max_v e_v / (tol (1 + |y_v|)) above one is rejected and halved (at most
+        MAX_HALVINGS times below the interval), and the step doubles again once the estimate falls
+        below a quarter, on the dyadic grid of the interval.  counts += [accepted steps, rejected
+        steps, steps accepted at the smallest size, implicit solves].
 
         The closed-loop signals of each stored sample s with in_segment[s] (its switches are the
-        segment's) go to rec_out/rec_status, evaluated by the whole-step thread, which the halves
-        keep waiting, during the next step (rows left out keep their status)."""
+        segment's) go to rec_out/rec_status, evaluated on the other thread during the next step
+        (rows left out keep their status)."""
         N = dims[0]
         Nn = N * dims[1]
         newton_tol = 1e-3 * min(tol, 1e-3)  # the Newton residual stays far below the allowed local error
         row = 0
         y_whole = np.empty_like(y)
         y_start = np.empty_like(y)
+        c_hist = np.empty_like(y)
         status = np.zeros(2, dtype=np.int64)
         full = 1 << MAX_HALVINGS
         level = 0  # current step = interval / 2^level, kept from one interval to the next
@@ -379,39 +398,63 @@ if AVAILABLE:
                 h = H * size / full
                 t0 = t_a + H * pos / full
                 y_start[:] = y
-                y_whole[:] = y
-                for b in numba.prange(2):  # the whole step and the two halves are independent
-                    if b == 0:
-                        status[0] = _ie_step(t0 + h, h, y_whole, fp, off, dims, seg, order, out[0], hint[0], stats[0],
-                                             newton_tol)
-                        if pending[0] >= 0:
-                            rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
-                                                                 rec_out[pending[0]], hint_rec)
-                            pending[0] = -1
-                    else:
-                        r = _ie_step(t0 + 0.5 * h, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1],
-                                     newton_tol)
+                omega, den = (h / history[0] if history[1] > 0.5 else 0.0), 1.0
+                multistep = bdf2 and 0.0 < omega <= 2.0 + 1e-9  # zero-stable up to 1 + sqrt(2)
+                if not multistep:
+                    y_whole[:] = y
+                else:
+                    den = 1.0 + 2.0 * omega
+                    for v in range(len(y)):
+                        c_hist[v] = ((1.0 + omega) ** 2 * y[v] - omega * omega * y_prev[v]) / den
+                        y_whole[v] = y[v] + omega * (y[v] - y_prev[v])  # y~, the frozen point
+                        y[v] = y_whole[v]
+                for b in numba.prange(2):
+                    if b == 0 and multistep:  # y = c + gamma h f(y), frozen at y~
+                        status[0] = _implicit_step(t0 + h, h * (1.0 + omega) / den, y, c_hist, fp, off, dims, seg,
+                                                   order, out[0], hint[0], stats[0], newton_tol)
+                    elif b == 0:  # the whole implicit Euler step
+                        status[0] = _implicit_step(t0 + h, h, y_whole, y_whole, fp, off, dims, seg, order, out[0],
+                                                   hint[0], stats[0], newton_tol)
+                    elif not multistep:  # the two halves
+                        r = _implicit_step(t0 + 0.5 * h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
+                                           stats[1], newton_tol)
                         if r >= 0:
-                            r = _ie_step(t0 + h, 0.5 * h, y, fp, off, dims, seg, order, out[1], hint[1], stats[1],
-                                         newton_tol)
+                            r = _implicit_step(t0 + h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
+                                               stats[1], newton_tol)
                         status[1] = r
+                    else:
+                        status[1] = 0
+                    if pending[0] >= 0 and b == (1 if multistep else 0):  # the thread with time to spare
+                        rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
+                                                             rec_out[pending[0]], hint_rec)
+                        pending[0] = -1
+                counts[3] += 1 if multistep else 3
                 if status[0] < 0 or status[1] < 0:
                     return s - 1, QP_FAILED
+                scale = 1.0
+                if multistep:
+                    scale = h / (2.0 * (h + history[0]))
                 err = 0.0
                 for v in range(len(y)):
-                    err = max(err, abs(y[v] - y_whole[v]) / (tol * (1.0 + abs(y[v]))))
+                    err = max(err, scale * abs(y[v] - y_whole[v]) / (tol * (1.0 + abs(y[v]))))
                 if not err <= 1.0 and level < MAX_HALVINGS:
-                    y[:] = y_start  # reject: the same step in two halves
+                    y[:] = y_start  # reject: the same step in two halves, without history
+                    history[1] = 0.0
                     level += 1
                     counts[1] += 1
                     continue
+                if not multistep:
+                    for v in range(len(y)):
+                        y[v] = 2.0 * y[v] - y_whole[v]
                 for v in range(len(y)):
-                    y[v] = 2.0 * y[v] - y_whole[v]
                     if not np.isfinite(y[v]):
                         return s - 1, NON_FINITE
                 for i in range(N):
                     if y[2 * Nn + i] >= EXP_CAP or y[2 * Nn + N + i] >= EXP_CAP:
                         return s - 1, EXP_CAPPED
+                y_prev[:] = y_start
+                history[0] = h
+                history[1] = 1.0
                 counts[0] += 1
                 if not err <= 1.0:
                     counts[2] += 1
@@ -469,21 +512,29 @@ def topological_order(adjacency: np.ndarray) -> np.ndarray:
     return np.array(order if len(order) == N else [], dtype=np.int64)
 
 
-class ImplicitEuler:
-    """Drives :func:`implicit_euler_steps` for a compiled reference system over its segments."""
+class FixedGrid:
+    """Drives :func:`fixed_grid_steps` for a compiled reference system over its segments
+    (``method`` "implicit-euler" or "bdf2")."""
 
-    def __init__(self, system):
+    def __init__(self, system, method: str):
         if not AVAILABLE or not hasattr(system, "fp"):
-            raise ImportError(f'integration.method = "{FIXED_STEP_METHOD}" needs the compiled kernel (numba)')
+            raise ImportError(f'integration.method = "{method}" needs the compiled kernel (numba)')
         self.system = system
         self.out = np.empty((2, system.n_out))
         self.hint = np.zeros((2, *system.hint.shape))
         self.hint_rec = np.zeros(system.hint.shape)
         self.stats = np.zeros((2, 2), dtype=np.int64)  # Newton residual evaluations, Newton misses
-        self.counts = np.zeros(3, dtype=np.int64)  # accepted, rejected, accepted at the smallest step
+        self.counts = np.zeros(4, dtype=np.int64)  # accepted, rejected, accepted at the smallest step, solves
         self.tol = float(system.sc.integration.step_tol)
+        self.bdf2 = method == BDF2_METHOD
+        self.y_prev = np.empty(system.N * (2 * system.n + 2))
+        self.history = np.zeros(2)  # [h_prev, has history]
         self._order: tuple | None = None
         self._orders: dict[bytes, np.ndarray] = {}  # adjacency -> its topological order
+
+    def restart(self) -> None:
+        """Forget the multistep history (the right-hand side may jump here)."""
+        self.history[1] = 0.0
 
     def advance(self, ts: np.ndarray, keep: np.ndarray, y: np.ndarray, segment_end: float):
         """Step y over ts within the current segment (which ends at ``segment_end``).  Returns (states
@@ -504,10 +555,11 @@ class ImplicitEuler:
         rec_out = np.empty((K, sysm.n_out))
         rec_status = np.full(K, NOT_EVALUATED, dtype=np.int64)
         in_segment = ts < segment_end - 1e-12  # a sample on the segment's end takes the next switches
-        before = int(self.counts[:2].sum())
-        done, status = implicit_euler_steps(np.ascontiguousarray(ts, dtype=float), y, sysm.fp, sysm.off, sysm.dims,
-                                            seg, self._order[1], keep, Y, self.out, self.hint, self.stats,
-                                            self.tol, self.counts, in_segment, rec_out, rec_status, self.hint_rec)
-        sysm.n_rhs += 3 * (int(self.counts[:2].sum()) - before)  # closed-loop evaluations, 3 per try
+        before = int(self.counts[3])
+        done, status = fixed_grid_steps(np.ascontiguousarray(ts, dtype=float), y, sysm.fp, sysm.off, sysm.dims, seg,
+                                        self._order[1], keep, Y, self.out, self.hint, self.stats, self.tol,
+                                        self.counts, in_segment, rec_out, rec_status, self.hint_rec, self.bdf2,
+                                        self.y_prev, self.history)
+        sysm.n_rhs += int(self.counts[3]) - before  # closed-loop evaluations, one per implicit solve
         kept = int(keep[1:done + 1].sum())
         return Y[:kept], rec_out[:kept], rec_status[:kept], y, float(ts[done]), STATUS_REASONS.get(int(status))

@@ -1,4 +1,5 @@
-"""The extrapolated implicit Euler integrator (integration.method = "implicit-euler")."""
+"""The compiled fixed-grid integrators: extrapolated implicit Euler (integration.method =
+"implicit-euler") and BDF2 started by it ("bdf2")."""
 
 from dataclasses import replace
 
@@ -21,59 +22,88 @@ def run(sc, duration, **integration):
     return integrate(build_reference(sc, dz, ControllerOptions()), duration, 1e-3), dz
 
 
-def fixed(sc, duration, h):
+METHODS = ("implicit-euler", "bdf2")
+
+
+def fixed(sc, duration, h, method="implicit-euler"):
     """Fixed steps of h: an error tolerance that never rejects."""
-    return run(sc, duration, method="implicit-euler", step=h, step_tol=1e9)[0]
+    return run(sc, duration, method=method, step=h, step_tol=1e9)[0]
 
 
 def ec_tail(r, dz):
     return tail_max(ec_norm(containment_error(r.x, r.leaders, dz.W)), r.t)
 
 
-def test_second_order_in_the_step():
+@pytest.mark.parametrize("method", METHODS)
+def test_second_order_in_the_step(method):
     """Halving the fixed step divides the error by about four (paper scene, CBF active early)."""
     sc = resolve_scene(None)
-    ref = fixed(sc, 2.5, 1.25e-4 / 2)
-    err = [np.abs(fixed(sc, 2.5, h).x - ref.x).max() for h in (1e-3, 5e-4, 2.5e-4)]
+    ref = fixed(sc, 2.5, 1.25e-4 / 2, method)
+    err = [np.abs(fixed(sc, 2.5, h, method).x - ref.x).max() for h in (1e-3, 5e-4, 2.5e-4)]
     assert err[0] > 1e-6  # the steps do move the state
     for coarse, fine in zip(err, err[1:]):
         assert 3.0 < coarse / fine < 5.0, err
 
 
-def test_agrees_with_radau_through_the_attack_onset():
-    sc = resolve_scene(None)
-    radau, dz = run(sc, 6.0, method="Radau", rtol=1e-9, atol=1e-11)
-    ie, _ = run(sc, 6.0, method="implicit-euler", step=1e-3, step_tol=1e-4)
+@pytest.fixture(scope="module")
+def radau_paper():
+    return run(resolve_scene(None), 6.0, method="Radau", rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_agrees_with_radau_through_the_attack_onset(method, radau_paper):
+    radau, dz = radau_paper
+    ie, _ = run(resolve_scene(None), 6.0, method=method, step=1e-3, step_tol=1e-4)
     assert radau.status == ie.status == "completed"
     assert np.abs(ie.x - radau.x).max() < 1e-3
     assert abs(min_pair_distance(ie.x) - min_pair_distance(radau.x)) < 1e-4
     assert abs(ec_tail(ie, dz) - ec_tail(radau, dz)) < 0.02 * ec_tail(radau, dz)
-    assert ie.rejected_steps > 0  # the error control refined somewhere (the onset)
 
 
-def test_packed_swarm_where_radau_stalls():
-    """A generated 10-follower scene without the input bound: Radau's step collapses at the onset;
-    implicit Euler completes, stays safe, and its tolerance tightened tenfold agrees."""
+def test_error_control_refines_at_the_onset():
+    """Both methods halve steps where the attack switches on; BDF2 then takes one implicit solve
+    per step, the extrapolated implicit Euler three."""
+    sc = resolve_scene(None)
+    for method, solves in (("implicit-euler", 3.0), ("bdf2", 1.0)):
+        r, _ = run(sc, 3.5, method=method, step=1e-3, step_tol=1e-5)
+        assert r.status == "completed" and r.rejected_steps > 0, method
+        per_step = r.n_rhs / (r.n_steps + r.rejected_steps)
+        assert solves <= per_step < solves + 0.2, (method, per_step)
+
+
+@pytest.fixture(scope="module")
+def packed_n10():
     sc = parse_scene(generate_scene(10, 4, seed=2))
-    sc = sc.with_(safety=replace(sc.safety, input_bound=None))
-    radau, _ = run(sc, 3.5, method="Radau", rtol=1e-6, atol=1e-8, max_step=0.05)
+    return sc.with_(safety=replace(sc.safety, input_bound=None))
+
+
+def test_radau_stalls_on_the_packed_swarm(packed_n10):
+    radau, _ = run(packed_n10, 3.5, method="Radau", rtol=1e-6, atol=1e-8, max_step=0.05)
     assert radau.status == "non-finite" and "step size collapsed" in radau.stop_reason
     assert radau.stopped_at == pytest.approx(3.0, abs=0.01)
-    a, dz = run(sc, 6.0, method="implicit-euler", step=1e-3, step_tol=1e-3)
-    b, _ = run(sc, 6.0, method="implicit-euler", step=1e-4, step_tol=1e-4)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_packed_swarm_where_radau_stalls(method, packed_n10):
+    """A generated 10-follower scene without the input bound, where Radau's step collapses at the
+    onset: the fixed-grid methods complete, stay safe, and their tolerance tightened tenfold agrees."""
+    sc = packed_n10
+    a, dz = run(sc, 6.0, method=method, step=1e-3, step_tol=1e-3)
+    b, _ = run(sc, 6.0, method=method, step=1e-4, step_tol=1e-4)
     assert a.status == b.status == "completed"
     assert min_pair_distance(a.x) > sc.d_s
     assert abs(min_pair_distance(a.x) - min_pair_distance(b.x)) < 1e-3
     assert abs(ec_tail(a, dz) - ec_tail(b, dz)) < 0.02 * ec_tail(b, dz)
 
 
-def test_dense_observer_solve_matches_forward_substitution(monkeypatch):
+@pytest.mark.parametrize("method", METHODS)
+def test_dense_observer_solve_matches_forward_substitution(method, monkeypatch):
     """The generated digraphs are trees (forward substitution); a digraph with a cycle takes the
     N x N solve.  Both answer the same backward Euler step."""
     sc = parse_scene(generate_scene(6, 4, seed=0))
-    tree = fixed(sc, 3.2, 1e-3)
+    tree = fixed(sc, 3.2, 1e-3, method)
     monkeypatch.setattr(stepper, "topological_order", lambda adjacency: np.zeros(0, dtype=np.int64))
-    dense = fixed(sc, 3.2, 1e-3)
+    dense = fixed(sc, 3.2, 1e-3, method)
     np.testing.assert_allclose(dense.x, tree.x, rtol=0, atol=1e-11)
     np.testing.assert_allclose(dense.zeta, tree.zeta, rtol=0, atol=1e-11)
 
@@ -94,10 +124,12 @@ def test_step_must_divide_the_sample_period():
     assert len(ts) == 41 and keep.sum() == 10 and np.allclose(ts[keep], np.arange(1, 11) * 1e-3)
 
 
-def test_signals_recorded_by_the_stepper_match_a_recomputation():
-    """The whole-step thread evaluates each stored sample's signals; the same rows computed
-    afresh from the stored states agree (the warm starts differ, the answers do not)."""
+@pytest.mark.parametrize("method", METHODS)
+def test_signals_recorded_by_the_stepper_match_a_recomputation(method):
+    """The thread with time to spare evaluates each stored sample's signals; the same rows
+    computed afresh from the stored states agree (the warm starts differ, the answers do not)."""
     sc = parse_scene(generate_scene(10, 4, seed=1)).with_(duration=3.5)
+    sc = sc.with_(integration=replace(sc.integration, method=method))
     dz = design(sc)
     system = build_reference(sc, dz, ControllerOptions())
     r = integrate(system, 3.5, 1e-3)

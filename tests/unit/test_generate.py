@@ -79,7 +79,7 @@ def test_generated_scene_is_valid_and_designed(scenes, case):
 
     # Physics as in the paper scene; the fixed-step integrator with its error control; bounded QPs.
     assert sc.physics.timestep == 0.001 and sc.physics.control_period == 0.001
-    assert sc.integration.method == "implicit-euler" and sc.integration.step == 1e-3
+    assert sc.integration.method == "bdf2" and sc.integration.step == 1e-3
     assert sc.safety.input_bound == 50.0
 
 

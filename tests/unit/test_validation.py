@@ -171,11 +171,12 @@ def test_cli_reports_bad_scene_in_two_lines(tmp_path):
     assert not out.exists()
 
 
-def test_fixed_step_needs_a_divisor_and_the_kernel(tmp_path):
-    expect_error(tmp_path, lambda d: d["integration"].update(method="implicit-euler", step=3e-4),
+@pytest.mark.parametrize("method", ["implicit-euler", "bdf2"])
+def test_fixed_step_needs_a_divisor_and_the_kernel(tmp_path, method):
+    expect_error(tmp_path, lambda d: d["integration"].update(method=method, step=3e-4),
                  "integration.step", ["whole number"])
-    expect_error(tmp_path, lambda d: d["integration"].update(method="implicit-euler", kernel="numpy"),
-                 "integration.method", ["compiled kernel"])
+    expect_error(tmp_path, lambda d: d["integration"].update(method=method, kernel="numpy"),
+                 "integration.method", ["compiled kernel", method])
 
 
 def test_input_bound_must_be_positive(tmp_path):
