@@ -288,7 +288,7 @@ def _free_port() -> int:
 def ray_head(tmp_path, monkeypatch):
     """A real local Ray head node (its own process group, stopped by terminating it; ``ray stop``
     would also stop every other Ray node of this user on the machine).  Token authentication is
-    off for the head and this driver, so that the machine-wide token file (~/.ray, which a local
+    off for the head and the sweep process, so that the machine-wide token file (~/.ray, which a local
     ``ray.init()`` creates and other Ray users may rewrite) does not matter."""
     pytest.importorskip("ray", reason="Ray is not installed (pip install 'saar-mj[ray]')")
     monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
@@ -320,8 +320,12 @@ def ray_head(tmp_path, monkeypatch):
 
 
 def test_ray_sweep_against_a_head_node(ray_head, tmp_path, small_saar):
+    """The sweep command in its own process, as a user runs it: Ray reads RAY_AUTH_MODE once per
+    process (Ray 2.61), and this test process may have imported Ray before the fixture set it."""
     out = tmp_path / "ray"
-    assert sweep(str(SMALL), "--runs", "2", "--ray", ray_head, "--out", str(out), "--quiet") == 0
+    proc = subprocess.run([sys.executable, "-m", "saar_mj", "sweep", str(SMALL), "--runs", "2", "--ray", ray_head,
+                           "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     table = rows(out)
     assert [int(r["run"]) for r in table] == [0, 1]
     assert all(r["status"] == "completed" and int(r["contacts_pairs"]) == 0 for r in table)
