@@ -3,8 +3,9 @@
 For every case the benchmark prints the wall time and real-time factor of the whole loop (after a
 warm-up that loads the compiled kernel), the peak resident memory of its process (``ru_maxrss``,
 C allocations included) and an accuracy check against the same case integrated with rtol, atol
-and max_step tightened tenfold: the tail bound of ||e_c|| must agree within 2 % and the minimum
-pair distance within 1 mm; max_t ||x - x_tight|| is printed.  It also times the safety filter
+and max_step (or, for the fixed-grid methods, step and step_tol) tightened tenfold: the tail bound
+of ||e_c|| must agree within 2 % and the minimum pair distance within 1 mm; max_t ||x - x_tight||
+is printed.  It also times the safety filter
 alone on single integrators and prints the reference layer's convergence table.
 """
 
@@ -45,10 +46,6 @@ NEIGHBOURHOOD = dict(scheme="neighbourhood", speed_bound=100.0, refresh_period=0
 # infeasible at once, and with 2.2 d_s the neighbourhood scheme then lets pairs closer than d_s
 # (measured: 0.22 m at 3 d_s, none below d_s at 4 d_s).
 SPACING = {100: 4.0}
-# implicit-euler step_tol of the scaled scenes where the generated 1e-3 does not converge: at 100
-# followers the onset's many infeasible QPs part the runs at 1e-3 and 1e-4 by 20 mm in the minimum
-# distance, those at 1e-4 and 1e-5 (step 1e-4) by 0.1 mm.
-STEP_TOL = {100: 1e-4}
 
 
 def _scene_for(case: str, duration: float | None):
@@ -61,8 +58,6 @@ def _scene_for(case: str, duration: float | None):
         sc = parse_scene(generate_scene(N, max(4, N // 5), seed=1, **options))
         if "+nb" in case:
             sc = sc.with_(safety=replace(sc.safety, **NEIGHBOURHOOD))
-        if N in STEP_TOL:
-            sc = sc.with_(integration=replace(sc.integration, step_tol=STEP_TOL[N]))
         if duration is None:
             duration = SCALED_DURATION.get(N, 5.0)
     else:

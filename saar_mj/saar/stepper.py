@@ -1,28 +1,32 @@
-"""Fixed-step extrapolated implicit Euler for the reference layer (``method = "implicit-euler"``).
+"""Compiled fixed-grid integrators for the reference layer: extrapolated implicit Euler
+(``method = "implicit-euler"``) and BDF2 (``method = "bdf2"``).
 
 The adaptive implicit solvers (Radau, BDF) need the Jacobian of the whole closed loop, a dense
 matrix of size N (2n + 2) whose finite-difference estimate and LU factorisation grow as N^3, and
-their step-size control stalls where many CBF constraints switch at once.  This scheme keeps each
+their step-size control stalls where many CBF constraints switch at once.  These schemes keep each
 step near the cost of a few right-hand-side evaluations by treating implicitly exactly the stiff
 parts of the loop, each of which has a cheap structure:
 
-* the observer layer is linear in zeta for frozen gains, so its consensus term is taken by
-  backward Euler, (I + h diag(g_i) (L + G)) (zeta_{k+1} - zeta_k) = h dzeta(t_{k+1}, zeta_k) with
+* the observer layer is linear in zeta for frozen gains, so its consensus term is taken
+  implicitly, (I + h diag(g_i) (L + G)) (zeta_{k+1} - zeta_k) = h dzeta(t_{k+1}, zeta_k) with
   g_i = exp(theta_i) (eq: single agent observer dynamics): forward substitution when the digraph
   is acyclic (every generated scene), one N x N solve otherwise;
 * the compensator's boundary layer, a gain of exp(rhohat_i) / exp(-c_i t^2) on each follower's
-  own error eps_i (eq: compensational signal), is taken by backward Euler on each follower's
-  state x_i, solved by a damped Newton iteration with the analytic n x n Jacobian.  The CBF
-  filter enters linearised around its solution at the start of the step: with its active rows
-  (pairs and input bound) spanning a subspace, u_i = u_i(k) + Pi_i (ubar_i(x) - ubar_i(k)), Pi_i
-  the projector onto the orthogonal complement (eq: optimization problem to get u_i).
+  own error eps_i (eq: compensational signal), is taken implicitly in each follower's state x_i,
+  solved by a damped Newton iteration with the analytic n x n Jacobian.  The CBF filter enters
+  linearised around its solution at the frozen state: with its active rows (pairs and input
+  bound) spanning a subspace, u_i = u_i(k) + Pi_i (ubar_i(x) - ubar_i(k)), Pi_i the projector onto
+  the orthogonal complement (eq: optimization problem to get u_i).
 
-The QP is thus solved once per implicit Euler step, at (t_{k+1}, x_k, zeta_{k+1}), as a
-sampled-data controller would; theta_i and rhohat_i follow from the new states (eq: adaptive gain
-theta_i dynamics, eq: adaptively tuned parameter).  Each step h is taken whole and as two halves
-and combined by Richardson extrapolation, 2 y_{h/2} - y_h, which is second order and L-stable; the
-whole step and the halves run on two threads.  The bench and the tests check the convergence as
-the step is tightened tenfold and the agreement with Radau on the paper scene.
+The QP is thus solved once per implicit solve, as a sampled-data controller would; theta_i and
+rhohat_i follow from the new states (eq: adaptive gain theta_i dynamics, eq: adaptively tuned
+parameter).  "implicit-euler" takes each step whole and as two halves (on two threads) and
+combines them by Richardson extrapolation.  "bdf2" solves the two-step BDF formula with the
+frozen parts taken at the linear extrapolation of the last two states, one implicit solve per
+step; it starts, restarts at every segment and retries every rejected step with the extrapolated
+implicit Euler step.  Both are second order and L-stable.  The bench and the tests check the
+order, the convergence as the step is tightened tenfold and the agreement with Radau on the
+paper scene.
 """
 
 from __future__ import annotations
