@@ -268,8 +268,8 @@ def min_distance2(pos: np.ndarray, best: float = math.inf, block: int = _DIST_BL
 class _StepLog:
     """Per-physics-step contacts and body poses, buffered and reduced in chunks.
 
-    ``push`` records the current state into preallocated buffers: the body centres and the
-    z-axis tilt cosines (two ``take`` calls), and the contacts.  With the sensors (scene mode
+    ``push`` records the current state into preallocated buffers: the body centres and, for
+    quadrotors, the z-axis tilt cosines (one ``take`` call each), and the contacts.  With the sensors (scene mode
     "sensors") it copies their ``found`` values (one more ``take``); with the contact list it
     reads ``mjData.ncon`` and, only when MuJoCo found contacts, maps them to pairs and
     followers (:func:`~saar_mj.sim.scene.listed_contacts`).  A chunk holds at most ``_CHUNK``
@@ -285,6 +285,7 @@ class _StepLog:
         self.sample_floor = np.zeros(T, dtype=int)
         self._xpos = (scene.follower_body[:, None] * 3 + np.arange(3)).ravel()
         self._cos_tilt = scene.follower_body * 9 + 8  # R_zz in data.xmat
+        self.tilt = scene.body == "quadrotor"  # a point mass is never turned
         self.sensors = scene.contact_check == "sensors"
         if self.sensors:
             self.chunk = max(16, min(_CHUNK, _SENSOR_BUFFER // max(1, P + N)))
@@ -310,7 +311,8 @@ class _StepLog:
         n = self.n
         data.sensordata.take(self._found, out=self.found[n])
         data.xpos.take(self._xpos, out=self.pos[n].reshape(-1))
-        data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
+        if self.tilt:
+            data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
         self.n = n + 1
         if self.n == self.chunk:
             self.flush()
@@ -322,7 +324,8 @@ class _StepLog:
             self.step_pairs[n], self.step_floor[n] = len(pairs), len(floor)
             self.pair_steps[pairs] += 1
         data.xpos.take(self._xpos, out=self.pos[n].reshape(-1))
-        data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
+        if self.tilt:
+            data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
         self.n = n + 1
         if self.n == self.chunk:
             self.flush()
@@ -345,6 +348,7 @@ class _StepLog:
         self.any_pair_steps += int((pairs > 0).sum())
         self.floor_steps += int((floor > 0).sum())
         self.min_d2 = min_distance2(self.pos[:n], self.min_d2)
-        self.min_cos_tilt = min(self.min_cos_tilt, float(self.cos_tilt[:n].min()))
+        if self.tilt:
+            self.min_cos_tilt = min(self.min_cos_tilt, float(self.cos_tilt[:n].min()))
         self.steps += n
         self.n = 0

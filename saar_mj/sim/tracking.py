@@ -105,6 +105,7 @@ class _Tracker:
         self._vel = scene.qvel_adr[:, None] + np.arange(3)  # world-frame linear velocity
         self._ctrl = scene.actuators
         self.ctrl = np.zeros(scene.actuators.shape)
+        self._no_noise = np.zeros((self.N, 3))
 
     def _write(self, data: mujoco.MjData) -> None:
         data.ctrl[self._ctrl] = self.ctrl
@@ -126,6 +127,22 @@ class PointMassTracker(_Tracker):
     zeta = 1.0
 
     def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
+        """Force commands for references ``x, v, a`` [N, 3] (never cut).
+
+        Runs the compiled :func:`_point_mass_forces` when numba is available (one call instead
+        of a dozen small array operations per control step); :meth:`update_numpy` is the same
+        law in numpy, the definition the compiled one is tested against.
+        """
+        if _point_mass_forces is None:
+            return self.update_numpy(data, x, v, a)
+        dp, dv = self.noise.draw() if self.noise is not None else (self._no_noise, self._no_noise)
+        _point_mass_forces(data.xpos.reshape(-1), data.qvel, self._xpos, self._vel, dp, dv, x, v, a,
+                           self.omega**2, 2 * self.zeta * self.omega, self.gravity, self.mass, self._ctrl,
+                           self.ctrl, data.ctrl)
+        return False
+
+    def update_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
+        """:meth:`update` written with numpy array operations (the plain definition)."""
         pos = data.xpos.take(self._xpos)
         vel = data.qvel.take(self._vel)
         if self.noise is not None:
@@ -338,7 +355,20 @@ try:
 except ImportError:  # pragma: no cover
     numba = None
 
+_point_mass_forces = _se3_commands = None
 if numba is not None:
+
+    @numba.njit(cache=True)
+    def _point_mass_forces(xpos, qvel, ix, iv, dp, dv, x, v, a, w2, c, g, mass, act, ctrl, data_ctrl):
+        """PointMassTracker.update_numpy's law: ctrl = m (a + w2 (x - pos) + c (v - vel) + g e_z) with
+        pos = xpos[ix] + dp and vel = qvel[iv] + dv, written to ctrl and to data_ctrl[act]."""
+        for i in range(x.shape[0]):
+            for k in range(3):
+                acc = a[i, k] + w2 * (x[i, k] - (xpos[ix[i, k]] + dp[i, k])) + c * (v[i, k] - (qvel[iv[i, k]] + dv[i, k]))
+                if k == 2:
+                    acc += g
+                ctrl[i, k] = mass * acc
+                data_ctrl[act[i, k]] = ctrl[i, k]
 
     @numba.njit(cache=True)
     def _fit_row(base, delta, f_max):
@@ -410,8 +440,6 @@ if numba is not None:
                     u[mtr] = min(max(base[mtr], 0.0), f_max)
             u_out[i] = u
         return cut
-else:  # pragma: no cover
-    _se3_commands = None
 
 
 def make_tracker(scene: SceneModel, noise: MeasurementNoise | None = None) -> PointMassTracker | QuadrotorTracker:

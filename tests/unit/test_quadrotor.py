@@ -161,3 +161,30 @@ def test_compiled_control_law_matches_the_numpy_definition():
         np.testing.assert_allclose(u, tracker.ctrl, rtol=0, atol=1e-12)
         seen.add(cut)
     assert seen == {True, False}
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_compiled_point_mass_law_matches_the_numpy_definition(noisy):
+    """The point mass's compiled PD law and its numpy definition write the same forces, with the
+    measurement noise drawn in the same order (two trackers on the same seed)."""
+    import mujoco
+
+    from saar_mj.scenario import PAPER_SCENE, load_scene
+    from saar_mj.sim.scene import build_model
+    from saar_mj.sim.tracking import MeasurementNoise, make_tracker
+
+    scene = build_model(load_scene(PAPER_SCENE), "pointmass")
+    data = mujoco.MjData(scene.model)
+    fast, plain = (make_tracker(scene, MeasurementNoise(4, 0.01, 0.05, seed=3) if noisy else None) for _ in range(2))
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        data.qpos[:] = rng.normal(size=data.qpos.shape)
+        data.qvel[:] = rng.normal(size=data.qvel.shape)
+        mujoco.mj_forward(scene.model, data)
+        x, v, a = (rng.normal(size=(4, 3)) for _ in range(3))
+        assert fast.update(data, x, v, a) is False
+        got = data.ctrl[scene.actuators].copy()
+        np.testing.assert_array_equal(got, fast.ctrl)
+        plain.update_numpy(data, x, v, a)
+        np.testing.assert_allclose(fast.ctrl, plain.ctrl, rtol=1e-13, atol=1e-12)
+        assert np.abs(fast.ctrl).max() > 0.1
