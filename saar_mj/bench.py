@@ -44,7 +44,7 @@ SCALED_DURATION = {10: 20.0, 30: 10.0, 100: 5.0}
 NEIGHBOURHOOD = dict(scheme="neighbourhood", speed_bound=100.0, refresh_period=0.004)
 # Target spacing of the scaled scenes, in d_s: at 100 followers the attack onset makes many CBF QPs
 # infeasible at once, and with 2.2 d_s the neighbourhood scheme then lets pairs closer than d_s
-# (measured: 0.22 m at 3 d_s, none below d_s at 4 d_s).
+# (measured: 0.069 m at 2.2 d_s, 0.234 m at 3 d_s, none below d_s at 4 d_s).
 SPACING = {100: 4.0}
 
 

@@ -282,7 +282,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
 
     def record(k0: int, Y: np.ndarray, *evaluated) -> None:
         """Store samples k0, k0 + 1, ... from the states Y [K, ny] (and the closed-loop rows the
-        fixed-step integrator evaluated already)."""
+        fixed-grid integrator evaluated already)."""
         ks = slice(k0, k0 + len(Y))
         s = system.signals_batch(t_samples[ks], Y, *evaluated)
         if system.neighbourhood:  # the neighbourhood radius argument needs the speed bound
