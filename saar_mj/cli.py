@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from .errors import InputError, SaarError
-from .scenario import BODY_TYPES, PAPER_SCENE
+from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE
 
 DEFAULT_CASES = ("reference", "pointmass", "quadrotor", "pointmass+rerun", "pointmass+video", "N10", "N30",
                  "N100+nb")
@@ -118,6 +118,10 @@ def cmd_run(args) -> int:
     if args.qp:
         from dataclasses import replace
 
+        if args.qp != "exact" and sc.integration.method in FIXED_STEP_METHODS:
+            raise InputError(f"--qp {args.qp}: {sc.path or 'the scene'} integrates with integration.method = "
+                             f'"{sc.integration.method}", which solves its QPs on the compiled kernel only '
+                             f'(--qp exact); the scipy methods (Radau, BDF, LSODA) take either solver')
         sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
     if args.layer_floor is not None:
         sc = sc.with_(layer_floor=args.layer_floor)

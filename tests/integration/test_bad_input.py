@@ -85,6 +85,21 @@ def test_bad_command_line(case, tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "out").exists()
 
 
+def test_osqp_with_a_fixed_grid_scene(tmp_path, capsys):
+    """The fixed-grid integrators solve their QPs on the compiled kernel: --qp osqp is refused
+    before anything runs, naming the scene and its method; the scipy methods take it."""
+    from saar_mj.generate import dumps_scene, generate_scene
+
+    path = tmp_path / "gen.toml"
+    path.write_text(dumps_scene(generate_scene(4, 4, seed=0)))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--qp", "osqp", "--body", "none", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--qp osqp" in err[0] and str(path) in err[0] and '"bdf2"' in err[0], err
+    assert not out.exists()
+    assert main(["run", "--qp", "osqp", "--body", "none", "--duration", "0.2", "--out", str(out), "--quiet"]) == 0
+
+
 def test_unwritable_output_folder(tmp_path, capsys):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
