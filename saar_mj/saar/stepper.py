@@ -37,7 +37,7 @@ from .attacks import EXP_CAP
 from .kernel import AVAILABLE, NOT_EVALUATED
 from ..scenario import BDF2_METHOD
 
-# status codes of implicit_euler_steps (>= 0: steps completed without trouble)
+# status codes of fixed_grid_steps (>= 0: steps completed without trouble)
 QP_FAILED, NON_FINITE, EXP_CAPPED = -1, -2, -3
 MAX_HALVINGS = 10  # the smallest step is the largest / 2^10
 
@@ -240,7 +240,7 @@ if AVAILABLE:
         dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
         x, zeta, theta, rho = state_views(y, dims)
         cx, czeta, ctheta, crho = state_views(y_c, dims)
-        # 1. observer layer: backward Euler in zeta with the frozen gains
+        # 1. observer layer: implicit in zeta's consensus term, with the frozen gains
         exogenous(t1, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
         observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
         zeta_step = np.empty((N, n))
@@ -280,12 +280,12 @@ if AVAILABLE:
         observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
         for i in range(N):
             theta[i] = ctheta[i] + h * dtheta[i]
-        # 3. the inputs at (t_{k+1}, x_k, zeta_{k+1}): ubar, the CBF filter and its active rows
+        # 3. the inputs at (t_{k+1}, frozen x, zeta_{k+1}): ubar, the CBF filter and its active rows
         inputs(t1, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
         if filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx) < 0:
             return QP_FAILED
-        # 4. each follower: backward Euler in x_i, Newton on F(D) = 0 with D = x_{k+1} - x_k,
-        #    F(D) = D - h (dx_k + A D + B Pi (K D - gammahat(e + D) + gammahat(e)))
+        # 4. each follower: implicit in x_i, Newton on F(D) = 0 with D = x_{k+1} - x (x frozen),
+        #    F(D) = D - (y_c,x_i - x_i) - h (dx + A D + B Pi (K D - gammahat(e + D) + gammahat(e)))
         G = np.empty((N + n_box, m))
         Pi = np.empty((m, m))
         BPi, Gam = np.empty((n, m)), np.empty((m, n))
