@@ -269,10 +269,10 @@ class _StepLog:
     """Per-physics-step contacts and body poses, buffered and reduced in chunks.
 
     ``push`` records the current state into preallocated buffers: the body centres and, for
-    quadrotors, the z-axis tilt cosines (one ``take`` call each), and the contacts.  With the sensors (scene mode
-    "sensors") it copies their ``found`` values (one more ``take``); with the contact list it
-    reads ``mjData.ncon`` and, only when MuJoCo found contacts, maps them to pairs and
-    followers (:func:`~saar_mj.sim.scene.listed_contacts`).  A chunk holds at most ``_CHUNK``
+    quadrotors, the z-axis tilt cosines (one ``take`` call each), and the contacts.  With the
+    sensors (scene mode "sensors") it copies their ``found`` values (one more ``take``); with the
+    contact list it reads ``mjData.ncon`` and, only when MuJoCo found contacts, maps them to pairs
+    and followers (:func:`~saar_mj.sim.scene.listed_contacts`).  A chunk holds at most ``_CHUNK``
     steps, fewer when the sensor values would exceed ``_SENSOR_BUFFER`` (large N).  Physics
     state number s belongs to control sample ``s // substeps`` (T samples).
     """

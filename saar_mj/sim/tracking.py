@@ -105,7 +105,6 @@ class _Tracker:
         self._vel = scene.qvel_adr[:, None] + np.arange(3)  # world-frame linear velocity
         self._ctrl = scene.actuators
         self.ctrl = np.zeros(scene.actuators.shape)
-        self._no_noise = np.zeros((self.N, 3))
 
     def _write(self, data: mujoco.MjData) -> None:
         data.ctrl[self._ctrl] = self.ctrl
@@ -126,6 +125,10 @@ class PointMassTracker(_Tracker):
     omega = 40.0  # rad/s, error natural frequency
     zeta = 1.0
 
+    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None):
+        super().__init__(scene, noise)
+        self._zero = np.zeros((self.N, 3))  # the measurement error without noise
+
     def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
         """Force commands for references ``x, v, a`` [N, 3] (never cut).
 
@@ -135,7 +138,7 @@ class PointMassTracker(_Tracker):
         """
         if _point_mass_forces is None:
             return self.update_numpy(data, x, v, a)
-        dp, dv = self.noise.draw() if self.noise is not None else (self._no_noise, self._no_noise)
+        dp, dv = self.noise.draw() if self.noise is not None else (self._zero, self._zero)
         _point_mass_forces(data.xpos.reshape(-1), data.qvel, self._xpos, self._vel, dp, dv, x, v, a,
                            self.omega**2, 2 * self.zeta * self.omega, self.gravity, self.mass, self._ctrl,
                            self.ctrl, data.ctrl)
