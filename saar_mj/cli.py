@@ -1,7 +1,8 @@
 """Command line: ``saar-mj run | figures | bench | margin | scene generate | sweep``.
 
-Exit status: 0 completed, 2 bad input (nothing written), 3 stopped by a numerical guard and
-130 interrupted (both with the outputs up to that time).
+Exit status: 0 completed, 2 bad input (nothing written), 3 stopped by a numerical guard or
+inaccurate (the run reached its end, but its integrator or the neighbourhood scheme's speed bound
+says its numbers are not to be trusted) and 130 interrupted (all with the outputs written).
 """
 
 from __future__ import annotations
@@ -157,10 +158,17 @@ def cmd_run(args) -> int:
     if not args.quiet:
         keys = ("status", "controller", "body", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance",
                 "min_pair_distance_body", "contacts_pairs", "contacts_floor", "max_tracking_error",
-                "qp_infeasible", "wall_s", "real_time_factor")
-        print(json.dumps({k: s[k] for k in keys}, indent=1))
+                "qp_infeasible", "speed_bound_violations", "wall_s", "real_time_factor")
+        counters = ("method", "steps", "rejected_steps", "steps_at_min", "newton_misses", "newton_unresolved",
+                    "rhs_evaluations")
+        shown = {k: s[k] for k in keys}
+        shown["integrator"] = {k: s["integrator"][k] for k in counters}
+        print(json.dumps(shown, indent=1))
         print(f"wrote {result.out_dir}/summary.json and trajectory.npz")
-    if s["status"] != "completed":
+    if s["stopped_at"] is None and s["status"] != "completed":
+        print(f"saar-mj: run {s['status']} (it reached t = {s['simulated_s']:.3f} s): {s['stop_reason']}",
+              file=sys.stderr)
+    elif s["status"] != "completed":
         print(f"saar-mj: run stopped at t = {s['stopped_at']:.3f} s: {s['stop_reason']}", file=sys.stderr)
     return result.exit_status
 

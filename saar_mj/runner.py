@@ -21,9 +21,11 @@ from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
 from .saar.kernel import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
-from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
+from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, check_sample_period, load_scene, scenario_arrays
 
-EXIT_STATUS = {"completed": 0, "non-finite": 3, "interrupted": 130}
+# "inaccurate": the run reached its end, but its integrator or the neighbourhood scheme's speed bound
+# says the numbers are not to be trusted (stop_reason says why)
+EXIT_STATUS = {"completed": 0, "inaccurate": 3, "non-finite": 3, "interrupted": 130}
 
 
 @dataclass
@@ -69,6 +71,8 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
                 raise InputError(f"{sc.path or 'scene'}: field 'physics.weak_motor': a point mass has actuators "
                                  f"1..3 (forces x, y, z), got motor {weak.motor}")
 
+    check_sample_period(sc, body)
+
     wall0 = time.perf_counter()
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
@@ -103,7 +107,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
               d_s_reference: float, decimate: int, wall_s: float) -> tuple[dict, dict]:
     status, stopped_at, reason = ref.status, ref.stopped_at, ref.stop_reason
     n_kept = len(ref.t)
-    if bodies is not None and bodies.status != "completed" and status == "completed":
+    if bodies is not None and bodies.status != "completed" and status in ("completed", "inaccurate"):
         status, reason = bodies.status, "interrupted by the user"
     if bodies is not None:
         n_kept = min(n_kept, len(bodies.body_pos))
@@ -136,7 +140,8 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             "method": sc.integration.method, "rtol": sc.integration.rtol, "atol": sc.integration.atol,
             "max_step": sc.integration.max_step, "step": sc.integration.step, "step_tol": sc.integration.step_tol,
             "steps": ref.n_steps, "rejected_steps": ref.rejected_steps, "steps_at_min": ref.steps_at_min,
-            "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses, "wall_s": ref.wall_s},
+            "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses,
+            "newton_unresolved": ref.newton_unresolved, "wall_s": ref.wall_s},
         "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
         if sc.safety.scheme == "neighbourhood" else None,
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),

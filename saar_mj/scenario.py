@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from .errors import SceneError
+from .graph import GraphSchedule
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 SCENES_DIR = PROJECT_ROOT / "scenes"
@@ -665,6 +666,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
             if end <= start:
                 raise lt.error("end", f"must be later than start = {start}")
             link_loss.append(LinkLoss(i, j, from_leader, start, end))
+        _check_link_loss_reach(graph, adjacency, pinning, link_loss, names)
 
     ctrl = root.table("controller")
     ctrl.check_keys({"c0", "delta", "layer_floor", "cbf_scheme", "speed_bound", "refresh_period", "input_bound"})
@@ -711,6 +713,35 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
         attacks=attacks, d_s=d_s, duration=duration, origin=origin, integration=integration, physics=physics,
         link_loss=tuple(link_loss), safety=safety,
     )
+
+
+def _check_link_loss_reach(graph: "TomlTable", adjacency: np.ndarray, pinning: np.ndarray, losses: list,
+                           names: list[str]) -> None:
+    """Assumption 1 on every interval of the link-loss schedule: each follower keeps a directed path
+    from a leader while links are down."""
+    schedule = GraphSchedule(adjacency, pinning, losses)
+    switches = schedule.switch_times(0.0, math.inf)
+    for t, t_next in zip([0.0] + switches, switches + [math.inf]):
+        reached = reachable_followers(*schedule.at(t))
+        if not reached.all():
+            bad = [names[i] for i in np.flatnonzero(~reached)]
+            down = [k for k, loss in enumerate(losses) if loss.start <= t < loss.end]
+            raise graph.error("link_loss", f"while entries {down} are down (t in [{t:g}, {t_next:g}) s), followers "
+                                           f"{bad} have no directed path from any leader (Assumption 1)")
+
+
+def check_sample_period(sc: Scenario, body: str) -> None:
+    """The fixed-grid step must divide the period at which the reference is sampled: the output
+    period for the reference layer alone (checked when the scene is read), physics.control_period
+    when bodies follow it.  Raises SceneError naming both fields."""
+    if body == "none" or sc.integration.method not in FIXED_STEP_METHODS:
+        return
+    ratio = sc.physics.control_period / sc.integration.step
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise SceneError(sc.path, "integration.step",
+                         f"{sc.integration.step:g} s must divide physics.control_period = "
+                         f"{sc.physics.control_period:g} s, the period at which bodies (--body {body}) sample "
+                         f"the reference (integration.method = \"{sc.integration.method}\")")
 
 
 def _check_multiple(path: Path | None, field_name: str, ratio: float, what: str) -> None:

@@ -49,20 +49,26 @@ d_s are redrawn (from the same stream, so deterministically).
 
 Outputs: ``runs.csv`` (one row per run, sorted by run index: ``run``, ``seed``, ``kappa``, the
 drawn values, ``x0_shift_max``/``x0_min_separation``/``x0_redraws`` and the per-follower offsets
-``dx0_<follower>_<axis>``, then the run's summary fields, ``stopped_at``, ``max_theta``,
-``max_rhohat``, ``max_input_norm`` and ``error``; ``status`` is ``error`` when the run raised);
-``sweep.json`` (``spec``, ``backend``, ``aggregate``); ``sweep.png``.  Files are written to a
-temporary name and renamed, and ``runs.csv`` is checkpointed every 30 s during a long sweep.  The
-aggregate counts runs by status, runs with follower-follower contacts (``runs_with_contacts``)
-and floor contacts, runs below d_s (reference and bodies), runs with a relaxed QP; it gives the
-max and percentiles of ``ec_norm_tail_max`` over completed runs (a stopped run has no tail), the
-minimum of the minimum distances over every run (up to its stop), and with ``ec_tail_bound`` the
-number of completed runs above it.  ``wall_s`` is the only column that differs between two
-identical sweeps.
+``dx0_<follower>_<axis>``, then the run's summary fields, ``speed_bound_violations``, the
+integrator's counters ``steps``, ``rejected_steps``, ``steps_at_min``, ``newton_misses`` and
+``newton_unresolved``, ``stopped_at``, ``max_theta``, ``max_rhohat``, ``max_input_norm`` and
+``error``; ``status`` is ``error`` when the run raised); ``sweep.json`` (``spec``, ``backend``,
+``aggregate``); ``sweep.png``.  Files are written to a temporary name and renamed, and
+``runs.csv`` is checkpointed every 30 s during a long sweep.  The aggregate counts runs by status
+(``inaccurate`` among them), runs with follower-follower contacts (``runs_with_contacts``) and
+floor contacts, runs below d_s (reference and bodies), runs with a relaxed QP, runs with each
+integrator counter above zero and the rejected steps of all runs.  ``ec_norm_tail_max`` holds the
+max and percentiles (values of actual runs) of the tail bound over every run, a run that did not
+complete entering as unbounded (+inf, written null: a percentile is null once that share of the
+runs did not complete); ``ec_norm_tail_max_completed`` the same over completed runs alone.  The
+minimum of the minimum distances is over every run (up to its stop); with ``ec_tail_bound`` the
+aggregate counts the runs not shown to be under it (``runs_over_ec_tail_bound``: every run that did
+not complete, and completed runs above it) and the completed runs above it.  ``wall_s`` is the only
+column that differs between two identical sweeps.
 
 Exit status: 0 every run completed; 2 bad SPEC or option (nothing run); 3 some run stopped by a
-numerical guard or failed (its row says why; all outputs written); 130 interrupted (the rows done
-so far are written).  Contacts do not change the exit status: they are a result.
+numerical guard, inaccurate or failed (its row says why; all outputs written); 130 interrupted
+(the rows done so far are written).  Contacts do not change the exit status: they are a result.
 """
 
 from __future__ import annotations
@@ -94,7 +100,10 @@ MAX_REDRAWS = 1000  # attempts at initial positions at least d_s apart
 
 SUMMARY_COLUMNS = ("status", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance", "min_pair_distance_body",
                    "contacts_pairs", "contacts_floor", "max_tracking_error", "qp_infeasible", "wall_s")
-EXTRA_COLUMNS = ("stopped_at", "max_theta", "max_rhohat", "max_input_norm", "error")
+# the integrator's counters (summary.json "integrator") and the neighbourhood scheme's speed-bound checks
+COUNTER_COLUMNS = ("steps", "rejected_steps", "steps_at_min", "newton_misses", "newton_unresolved")
+EXTRA_COLUMNS = ("speed_bound_violations", *COUNTER_COLUMNS, "stopped_at", "max_theta", "max_rhohat",
+                 "max_input_norm", "error")
 NOT_REPRODUCIBLE = ("wall_s",)  # columns that differ between two identical sweeps
 
 # Every worker runs single-threaded BLAS: one run per core, and the rows do not depend on the back
@@ -373,6 +382,7 @@ def execute(task: RunTask) -> dict[str, Any]:
         return error_row(task, f"{type(exc).__name__}: {exc}{_where(exc)}", time.perf_counter() - t0)
     row = _row_base(task)
     row.update({k: summary.get(k) for k in SUMMARY_COLUMNS + EXTRA_COLUMNS if k != "error"})
+    row.update({k: summary["integrator"].get(k) for k in COUNTER_COLUMNS})
     finite = all(v is None or math.isfinite(v) for k, v in row.items() if isinstance(v, float))
     if row["status"] == "completed" and not finite:
         row["status"] = "non-finite"
@@ -607,8 +617,11 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
     """Counts and statistics over the rows (see ``saar-mj sweep --help``)."""
     status = [r["status"] for r in rows]
     completed = [r for r in rows if r["status"] == "completed"]
-    # the tail of a run stopped early is not the tail of the scene: completed runs only
+    # the tail of a run that did not complete is not a trusted tail of the scene: over every run it
+    # counts as unbounded (+inf, so a percentile is null once that share of runs did not complete);
+    # the same statistics over completed runs alone are given beside
     tail = _finite(r["ec_norm_tail_max"] for r in completed)
+    tail_all = np.concatenate([tail, np.full(len(rows) - len(completed), np.inf)])
     dmin = _finite(r["min_pair_distance"] for r in rows)
     dbody = _finite(r["min_pair_distance_body"] for r in rows)
     kappa = _finite(r["kappa"] for r in rows)
@@ -616,21 +629,32 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
     def stat(arr, fn):
         return float(fn(arr)) if arr.size else None
 
+    def stats(arr):  # percentiles are values of actual runs (the empirical distribution's quantiles)
+        return {"max": stat(arr, np.max), **{f"p{q}": stat(arr, lambda a: np.percentile(a, q, method="inverted_cdf"))
+                                             for q in (50, 90, 95, 99)}, "min": stat(arr, np.min)}
+
+    def runs_with(key):
+        return sum(1 for r in rows if (r.get(key) or 0) > 0)
+
     agg: dict[str, Any] = {
         "runs": len(rows), "runs_planned": runs_planned,
-        "completed": status.count("completed"), "non_finite": status.count("non-finite"),
-        "errors": status.count("error"), "interrupted": status.count("interrupted"),
+        "completed": status.count("completed"), "inaccurate": status.count("inaccurate"),
+        "non_finite": status.count("non-finite"), "errors": status.count("error"),
+        "interrupted": status.count("interrupted"),
         "runs_with_contacts": sum(1 for r in rows if (r["contacts_pairs"] or 0) > 0),
         "runs_with_floor_contacts": sum(1 for r in rows if (r["contacts_floor"] or 0) > 0),
         "runs_below_d_s": sum(1 for r in rows if r["min_pair_distance"] is not None and r["min_pair_distance"] < d_s),
         "runs_below_d_s_body": sum(1 for r in rows if r["min_pair_distance_body"] is not None
                                    and r["min_pair_distance_body"] < d_s),
         "runs_with_qp_infeasible": sum(1 for r in rows if (r["qp_infeasible"] or 0) > 0),
+        "runs_with_steps_at_min": runs_with("steps_at_min"),
+        "runs_with_newton_misses": runs_with("newton_misses"),
+        "runs_with_newton_unresolved": runs_with("newton_unresolved"),
+        "runs_with_speed_bound_violations": runs_with("speed_bound_violations"),
+        "rejected_steps_total": sum(int(r.get("rejected_steps") or 0) for r in rows),
         "d_s": d_s,
-        "ec_norm_tail_max_completed": {"max": stat(tail, np.max), "p50": stat(tail, np.median),
-                             "p90": stat(tail, lambda a: np.percentile(a, 90)),
-                             "p95": stat(tail, lambda a: np.percentile(a, 95)),
-                             "p99": stat(tail, lambda a: np.percentile(a, 99)), "min": stat(tail, np.min)},
+        "ec_norm_tail_max": {**stats(tail_all), "runs_not_completed": len(rows) - len(completed)},
+        "ec_norm_tail_max_completed": stats(tail),
         "min_pair_distance_min": stat(dmin, np.min),
         "min_pair_distance_body_min": stat(dbody, np.min),
         "max_tracking_error_max": stat(_finite(r["max_tracking_error"] for r in rows), np.max),
@@ -639,6 +663,7 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
     if ec_tail_bound is not None:
         agg["ec_tail_bound"] = ec_tail_bound
         agg["completed_over_ec_tail_bound"] = sum(1 for r in completed if not r["ec_norm_tail_max"] <= ec_tail_bound)
+        agg["runs_over_ec_tail_bound"] = len(rows) - sum(1 for r in completed if r["ec_norm_tail_max"] <= ec_tail_bound)
     failed = [{"run": r["run"], "seed": r["seed"], "status": r["status"], "error": r["error"]}
               for r in sorted(rows, key=lambda r: r["run"]) if r["status"] != "completed"]
     agg["not_completed"] = failed[:20]
@@ -880,7 +905,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "summary fields), DIR/sweep.json (spec and aggregate) and DIR/sweep.png, and prints the\n"
             "aggregate.  Every run has its own seed from the sweep seed (numpy SeedSequence), so rows\n"
             "do not depend on --workers or on the back end."),
-        epilog=("exit status: 0 every run completed; 2 bad SPEC or option; 3 some run non-finite or failed\n"
+        epilog=("exit status: 0 every run completed; 2 bad SPEC or option; 3 some run non-finite, inaccurate\n"
+                "or failed "
                 "(rows written); 130 interrupted (rows done so far written)."))
     p.add_argument("spec", type=Path, help="sweep spec file (TOML), e.g. scenes/sweep_paper.toml")
     p.add_argument("--runs", type=_positive_int, default=None, help="number of runs (default: the SPEC's sweep.runs)")

@@ -26,11 +26,16 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import scipy.linalg
 import scipy.optimize
 import scipy.sparse as sp
 
 SLACK_WEIGHT = 1e4  # weight w of the infeasibility slack (cost w s^2)
 FEAS_TOL = 1e-10  # relative tolerance on constraint satisfaction
+LDP_TOL = 1e-9  # NNLS answer check: allowed shortfall per unit row, relative to 1 + the answer's norm
+ACTIVE_RANK_TOL = 1e-10  # an active row whose part orthogonal to the others is smaller (relative) is dependent
+RELAXATION_MESSAGE = "the slack relaxation of a CBF QP could not be solved"
+NNLS_LIMIT_MESSAGE = "NNLS reached its iteration limit on a CBF QP"
 
 
 class QPFailure(ArithmeticError):
@@ -73,7 +78,9 @@ def _ldp(E: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     Returns z and the multipliers mu >= 0 of the KKT condition z = E^T mu.  Rows are scaled to
     unit norm and the right-hand side to at most one before NNLS (the feasible set does not
     change), so that its tolerances hold for inputs of any size; the answer is then checked
-    against the unscaled constraints and rejected (None) if it does not meet them.
+    against the scaled constraints with a tolerance relative to its own size (z comes from a
+    residual divided by a small number, so its rounding grows with ||z||) and rejected (None) if it
+    does not meet them.  Raises QPFailure when NNLS does not converge.
     """
     k, m = E.shape
     norm = np.sqrt(np.einsum("km,km->k", E, E))
@@ -87,14 +94,40 @@ def _ldp(E: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     Ebig = np.vstack([En.T, fn[None, :]])  # [m+1, k]
     rhs = np.zeros(m + 1)
     rhs[m] = 1.0
-    y, _ = scipy.optimize.nnls(Ebig, rhs, maxiter=50 * (k + m + 1))
+    try:
+        y, _ = scipy.optimize.nnls(Ebig, rhs, maxiter=50 * (k + m + 1))
+    except RuntimeError as exc:  # scipy: "Maximum number of iterations reached."
+        raise QPFailure(f"{NNLS_LIMIT_MESSAGE} ({exc})") from None
     r = Ebig @ y - rhs
-    if np.linalg.norm(r) <= 1e-12 or r[m] >= -1e-12:
+    if np.linalg.norm(r) <= 1e-12 or r[m] >= -1e-12 * (1.0 + np.abs(y).sum()):
         return None
     zn = -r[:m] / r[m]
-    if np.any(En @ zn - fn < -1e-9):
+    if np.any(En @ zn - fn < -LDP_TOL * (1.0 + np.linalg.norm(zn))):
         return None
     return scale * zn, np.where(zero, 0.0, scale * y / (-r[m]) / norm)
+
+
+def _project_on(ubar: np.ndarray, G: np.ndarray, h: np.ndarray, act: np.ndarray) -> Projection | None:
+    """The projection of ubar onto {G_a u = h_a} for the rows ``act``, when it is the answer of the
+    whole QP (multipliers >= 0, every row met), else None.  Solved by QR of G_a^T, so that its
+    rounding grows with cond(G_a) and not with the Gram matrix's cond(G_a)^2: the polish of the
+    NNLS answer (NNLS works on the normal equations), which matters for nearly parallel rows."""
+    r, m = len(act), G.shape[1]
+    if r == 0 or r > m:
+        return None
+    Ga = G[act]
+    Q, R = np.linalg.qr(Ga.T)  # Ga^T = Q R
+    diag = np.abs(np.diag(R))
+    if np.any(diag <= ACTIVE_RANK_TOL * np.linalg.norm(Ga, axis=1)):
+        return None
+    w = scipy.linalg.solve_triangular(R, Ga @ ubar - h[act], trans="T")
+    nu = scipy.linalg.solve_triangular(R, w)
+    u = ubar - Q @ w
+    if np.any(nu < 0.0) or not np.all(_violation(G, h, u) <= FEAS_TOL):
+        return None
+    lam = np.zeros(len(h))
+    lam[act] = 2.0 * nu
+    return Projection(u, lam, False, 0.0)
 
 
 def _violation(G: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -130,7 +163,8 @@ def project_exact(ubar: np.ndarray, G: np.ndarray, h: np.ndarray, n_soft: int | 
     sol = _ldp(-G, viol)
     if sol is not None:
         z, mu = sol
-        return Projection(ubar + z, 2.0 * mu, False, 0.0)
+        polished = _project_on(ubar, G, h, np.flatnonzero(mu > 0.0))
+        return polished if polished is not None else Projection(ubar + z, 2.0 * mu, False, 0.0)
     # Infeasible: variables (z, s~) with s = s~ / sqrt(w), constraints -G z + s~/sqrt(w) >= viol, s~ >= 0.
     sw = np.sqrt(SLACK_WEIGHT)
     m = G.shape[1]
@@ -140,8 +174,8 @@ def project_exact(ubar: np.ndarray, G: np.ndarray, h: np.ndarray, n_soft: int | 
     E[k, m] = 1.0
     f = np.concatenate([viol, [0.0]])
     sol = _ldp(E, f)
-    if sol is None:  # cannot happen: the relaxation is always feasible
-        raise QPFailure("the slack relaxation of a CBF QP could not be solved")
+    if sol is None:  # the relaxation is always feasible: only rounding gets here
+        raise QPFailure(RELAXATION_MESSAGE)
     z, mu = sol
     return Projection(ubar + z[:m], 2.0 * mu[:k], True, float(z[m] / sw))
 

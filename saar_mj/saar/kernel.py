@@ -17,10 +17,18 @@ except ImportError:  # pragma: no cover - numba is a dependency, but keep the pl
     numba = None
 
 from .attacks import EXP_CAP
-from .barrier import FEAS_TOL, SLACK_WEIGHT
+from .barrier import ACTIVE_RANK_TOL, FEAS_TOL, LDP_TOL, NNLS_LIMIT_MESSAGE, RELAXATION_MESSAGE, SLACK_WEIGHT, QPFailure
 from .reference import ReferenceSystem, Signals
 
 AVAILABLE = numba is not None
+# negative statuses of the compiled CBF filter, and what each means
+QP_RELAXATION_FAILED, QP_NNLS_LIMIT = -1, -2
+QP_FAILURES = {QP_RELAXATION_FAILED: RELAXATION_MESSAGE, QP_NNLS_LIMIT: NNLS_LIMIT_MESSAGE}
+
+
+def qp_failure(status: int) -> QPFailure:
+    """The QPFailure of a negative status of the compiled filter."""
+    return QPFailure(QP_FAILURES.get(int(status), f"the compiled CBF filter failed (status {int(status)})"))
 
 # name -> shape as a function of (N, n, m, M)
 _PARAM_ORDER = (
@@ -128,7 +136,8 @@ if AVAILABLE:
 
     @njit
     def _nnls(E, f, maxiter):
-        """Lawson-Hanson NNLS: min ||E y - f|| subject to y >= 0."""
+        """Lawson-Hanson NNLS: min ||E y - f|| subject to y >= 0.  Returns (y, converged); converged
+        is False when the iteration limit was reached (the answer is then not to be used)."""
         p, k = E.shape
         x = np.zeros(k)
         passive = np.zeros(k, dtype=np.bool_)
@@ -149,7 +158,7 @@ if AVAILABLE:
                 it += 1
                 idx = np.flatnonzero(passive)
                 if len(idx) == 0:  # rounding dropped every index: stop, the caller checks the answer
-                    return x
+                    return x, True
                 Ep = np.ascontiguousarray(E[:, idx])
                 zp = _lstsq(Ep, f)
                 if np.all(zp > tol):
@@ -171,11 +180,12 @@ if AVAILABLE:
                         x[idx[a]] = 0.0
                         passive[idx[a]] = False
             w = _mtv(E, f - _mv(E, x))
-        return x
+        return x, it < maxiter
 
     @njit
     def _ldp(E, f):
-        """min ||z|| s.t. E z >= f; returns (ok, z, mu).  Same scaling and check as barrier._ldp."""
+        """min ||z|| s.t. E z >= f; returns (status, z, mu) with status 1 (solved), 0 (infeasible) or
+        QP_NNLS_LIMIT.  Same scaling and checks as barrier._ldp."""
         k, m = E.shape
         norm = np.empty(k)
         En = np.empty((k, m))
@@ -185,7 +195,7 @@ if AVAILABLE:
             nj = np.sqrt((E[j] * E[j]).sum())
             if nj <= 1e-300:
                 if f[j] > 0:
-                    return False, np.zeros(m), np.zeros(k)
+                    return 0, np.zeros(m), np.zeros(k)
                 norm[j] = 0.0
                 En[j] = 0.0
                 fn[j] = 0.0
@@ -200,18 +210,22 @@ if AVAILABLE:
         Ebig[m, :] = fn
         rhs = np.zeros(m + 1)
         rhs[m] = 1.0
-        y = _nnls(Ebig, rhs, 50 * (k + m + 1))
+        y, converged = _nnls(Ebig, rhs, 50 * (k + m + 1))
+        if not converged:
+            return QP_NNLS_LIMIT, np.zeros(m), np.zeros(k)
         r = _mv(Ebig, y) - rhs
-        if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12:
-            return False, np.zeros(m), np.zeros(k)
+        if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12 * (1.0 + np.abs(y).sum()):
+            return 0, np.zeros(m), np.zeros(k)
         zn = -r[:m] / r[m]
-        if np.any(_mv(En, zn) - fn < -1e-9):
-            return False, np.zeros(m), np.zeros(k)
+        # feasibility relative to the size of the answer (rows have unit norm, |fn| <= 1)
+        slack = LDP_TOL * (1.0 + np.sqrt((zn * zn).sum()))
+        if np.any(_mv(En, zn) - fn < -slack):
+            return 0, np.zeros(m), np.zeros(k)
         mu = np.zeros(k)
         for j in range(k):
             if norm[j] > 0:
                 mu[j] = scale * y[j] / (-r[m]) / norm[j]
-        return True, scale * zn, mu
+        return 1, scale * zn, mu
 
     @njit
     def _feasible(G, h, u):
@@ -234,48 +248,46 @@ if AVAILABLE:
         """Try the active set ``guess`` (indices into the rows of G, at most m of them): the
         projection onto {G_a u = h_a} is the answer of min ||u - ubar||^2 s.t. G u <= h exactly
         when its multipliers are non-negative and it meets every constraint (KKT conditions of a
-        strictly convex programme).  Returns whether it did."""
+        strictly convex programme).  Same algorithm as barrier._project_on (QR of G_a^T by
+        Gram-Schmidt, twice orthogonalised: rounding of eps cond(G_a), not the Gram matrix's
+        eps cond(G_a)^2).  Returns whether it did."""
         k, m = G.shape
         r = len(guess)
         if r == 0 or r > m:
             return False
-        Ga = np.empty((r, m))
-        ra = np.empty(r)
+        Q = np.empty((r, m))  # rows: orthonormal basis of the rows G_a
+        R = np.zeros((r, r))  # G_a^T = Q^T R
         for a in range(r):
-            Ga[a] = G[guess[a]]
-            ra[a] = _dot(Ga[a], ubar) - h[guess[a]]
-        Gram = np.empty((r, r))
+            Q[a] = G[guess[a]]
+            norm0 = np.sqrt(_dot(Q[a], Q[a]))
+            for _ in range(2):
+                for b in range(a):
+                    d = _dot(Q[b], Q[a])
+                    R[b, a] += d
+                    Q[a] -= d * Q[b]
+            nrm = np.sqrt(_dot(Q[a], Q[a]))
+            if not nrm > ACTIVE_RANK_TOL * norm0:  # (nearly) dependent rows: the general path decides
+                return False
+            R[a, a] = nrm
+            Q[a] /= nrm
+        w = np.empty(r)  # R^T w = G_a ubar - h_a; then u = ubar - Q^T w and nu = R^-1 w
         for a in range(r):
-            for b in range(a + 1):
-                Gram[a, b] = _dot(Ga[a], Ga[b])
-        # Cholesky of the Gram matrix; a (nearly) dependent guess is left to the general path
-        Lc = np.zeros((r, r))
-        for a in range(r):
-            for b in range(a + 1):
-                acc = Gram[a, b]
-                for c in range(b):
-                    acc -= Lc[a, c] * Lc[b, c]
-                if a == b:
-                    if acc <= 1e-12 * Gram[a, a]:
-                        return False
-                    Lc[a, a] = np.sqrt(acc)
-                else:
-                    Lc[a, b] = acc / Lc[b, b]
-        nu = ra.copy()  # solve Gram nu = ra; then u = ubar - G_a^T nu and lam = 2 nu
-        for a in range(r):
+            acc = _dot(G[guess[a]], ubar) - h[guess[a]]
             for c in range(a):
-                nu[a] -= Lc[a, c] * nu[c]
-            nu[a] /= Lc[a, a]
+                acc -= R[c, a] * w[c]
+            w[a] = acc / R[a, a]
+        nu = np.empty(r)
         for a in range(r - 1, -1, -1):
+            acc = w[a]
             for c in range(a + 1, r):
-                nu[a] -= Lc[c, a] * nu[c]
-            nu[a] /= Lc[a, a]
+                acc -= R[a, c] * nu[c]
+            nu[a] = acc / R[a, a]
         for a in range(r):
             if nu[a] < 0.0:
                 return False
         u = ubar.copy()
         for a in range(r):
-            u -= nu[a] * Ga[a]
+            u -= w[a] * Q[a]
         if not _feasible(G, h, u):
             return False
         u_out[:] = u
@@ -312,9 +324,13 @@ if AVAILABLE:
                 lam_out[j] = viol[j] / gg * 2.0
                 return 0
         ok, z, mu = _ldp(-G, viol)
+        if ok < 0:
+            return ok
         if ok:
             u_out[:] = ubar + z
             lam_out[:] = 2.0 * mu
+            # polish on the active set NNLS found (its normal equations square the rounding)
+            _project_on(ubar, G, h, np.flatnonzero(mu > 0.0), u_out, lam_out)
             return 0
         sw = np.sqrt(SLACK_WEIGHT)
         E = np.zeros((k + 1, m + 1))
@@ -324,9 +340,9 @@ if AVAILABLE:
         f = np.zeros(k + 1)
         f[:k] = viol
         ok, z, mu = _ldp(E, f)
-        if not ok:
+        if ok <= 0:
             u_out[:] = np.nan
-            return -1
+            return ok if ok < 0 else QP_RELAXATION_FAILED
         u_out[:] = ubar + z[:m]
         lam_out[:] = 2.0 * mu[:k]
         return 1
@@ -369,7 +385,7 @@ if AVAILABLE:
         bound's rows u_ik <= bound and -u_ik <= bound) and is updated to this call's: each agent's
         QP first tries that active set (exact when its KKT check passes), which saves the general
         active-set solve while the active set does not change.  ``bound`` = inf: no input bound.
-        Returns the number of infeasible QPs, or -1 when a relaxed QP could not be solved.
+        Returns the number of infeasible QPs, or a negative status of QP_FAILURES.
         """
         N, n = x.shape
         m = ubar.shape[1]
@@ -455,7 +471,7 @@ if AVAILABLE:
                 G, h, lam = G_buf[:kc + n_box], h_buf[:kc + n_box], lam_buf[:kc + n_box]
                 status = _project(ubar[i], G, h, kc, u_i, lam, guess_buf[:n_guess])
                 if status < 0:
-                    return -1
+                    return status
                 first_pass = False  # a further pass starts from this pass's active set
                 for r in range(kc):
                     prev_active[rows[r]] = lam[r] > 1e-9
@@ -615,7 +631,7 @@ if AVAILABLE:
     @njit
     def filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx):
         """The CBF filter's u (or ubar when it is off) and dx_i = A_i x_i + B_i u_i
-        (eq: follower dynamics); returns the number of infeasible QPs (-1: failure)."""
+        (eq: follower dynamics); returns the number of infeasible QPs (negative: QP_FAILURES)."""
         N, n, m, M = dims[0], dims[1], dims[2], dims[3]
         A = _param(fp, off, P_A).reshape(N, n, n)
         B = _param(fp, off, P_B).reshape(N, n, m)
@@ -635,7 +651,7 @@ if AVAILABLE:
             delta = _param(fp, off, P_DELTA).reshape(N, N)
             infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
             if infeasible < 0:
-                return -1
+                return infeasible
         else:
             u[:, :] = ubar
         _velocity(Ax, B, u, dx)
@@ -670,7 +686,7 @@ if AVAILABLE:
     @njit
     def closed_loop(t, y, fp, off, dims, seg, out, hint):
         """Evaluate all signals into ``out`` (see out_views); returns the number of infeasible QPs
-        (-1: failure).  seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M), CBF pairs (N*N)]."""
+        (negative: QP_FAILURES).  seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M), CBF pairs (N*N)]."""
         dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
         x, zeta, theta, rho = state_views(y, dims)
         exogenous(t, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
@@ -756,9 +772,7 @@ class FastReferenceSystem(ReferenceSystem):
         status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.off, self.dims, seg,
                              self.out, self.hint)
         if status < 0:
-            from .barrier import QPFailure
-
-            raise QPFailure("the slack relaxation of a CBF QP could not be solved")
+            raise qp_failure(status)
         return status
 
     def _evaluate_rows(self, ts, Y, out, status) -> None:
@@ -790,9 +804,7 @@ class FastReferenceSystem(ReferenceSystem):
             self._evaluate_rows(ts[run[0]:run[-1] + 1], Y[run[0]:run[-1] + 1], out[run[0]:run[-1] + 1],
                                 status[run[0]:run[-1] + 1])
         if np.any(status < 0):
-            from .barrier import QPFailure
-
-            raise QPFailure("the slack relaxation of a CBF QP could not be solved")
+            raise qp_failure(status.min())
         res = {"dx": out[:, :N * n].reshape(K, N, n)}
         p = self.ny
         for name, size, shape in (("leaders", M * n, (M, n)), ("u", N * m, (N, m)), ("ubar", N * m, (N, m)),
@@ -807,8 +819,6 @@ class FastReferenceSystem(ReferenceSystem):
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         self.n_rhs += 1
         if not np.all(np.isfinite(y)):
-            from .barrier import QPFailure
-
             raise QPFailure("the CBF QP received a non-finite state or input")
         self._eval(t, y, self.segment)
         return self.out[:self.ny].copy()
@@ -863,7 +873,5 @@ def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None, input_bound=No
     status = backward_filter(x, Ax, np.ascontiguousarray(B, float), ubar, float(d_s), delta, mask, u, active,
                              np.zeros((N, N + 2 * m)), np.inf if input_bound is None else float(input_bound))
     if status < 0:
-        from .barrier import QPFailure
-
-        raise QPFailure("the slack relaxation of a CBF QP could not be solved")
+        raise qp_failure(status)
     return u, active.astype(bool), int(status)

@@ -210,16 +210,17 @@ class ReferenceRun:
     gamma_ol: np.ndarray
     cbf_active: np.ndarray
     infeasible: np.ndarray  # [T] number of infeasible QPs at each sample
-    status: str  # completed | interrupted | non-finite
+    status: str  # completed | inaccurate (reached the end, see stop_reason) | interrupted | non-finite
     stopped_at: float | None
     stop_reason: str | None
     n_rhs: int
     n_steps: int
     wall_s: float
-    speed_bound_violations: int = 0  # samples faster than the neighbourhood scheme's speed bound
-    newton_misses: int = 0  # implicit-euler: follower Newton solves that reached the iteration limit
-    rejected_steps: int = 0  # implicit-euler: steps rejected by the error estimate and halved
-    steps_at_min: int = 0  # implicit-euler: steps accepted at the smallest size above the tolerance
+    speed_bound_violations: int = 0  # samples (and fixed-grid steps) faster than the neighbourhood speed bound
+    newton_misses: int = 0  # fixed grid: follower Newton solves that missed their tolerance (the step is halved)
+    newton_unresolved: int = 0  # fixed grid: steps kept at the smallest size with a Newton miss
+    rejected_steps: int = 0  # fixed grid: steps rejected by the error indicators or a Newton miss, and halved
+    steps_at_min: int = 0  # fixed grid: steps accepted at the smallest size above the tolerance
 
     @property
     def dt(self) -> float:
@@ -256,7 +257,11 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     early, keeping the samples computed so far, when the state turns non-finite or an adaptive
     exponent reaches the overflow cap (status "non-finite"), when the step size collapses below
     ``min_step`` or the wall time exceeds ``wall_timeout`` (status "non-finite" with the reason),
-    or on Ctrl-C (status "interrupted").
+    or on Ctrl-C (status "interrupted").  A run that reaches the end is "inaccurate" rather than
+    "completed" when a fixed-grid integrator kept a step at its smallest size above its tolerance
+    or with a follower Newton solve that missed, or when a follower broke the neighbourhood
+    scheme's speed bound (at a sample, or at a fixed-grid step); ``stop_reason`` says which, how
+    often and when first.
     """
     settings = system.sc.integration
     method = method or settings.method
@@ -279,6 +284,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
         "infeasible": np.empty(n_samples, int),
     }
     k_next = 0  # next sample to fill
+    speed_first = [math.nan]  # first sample time faster than the neighbourhood speed bound
 
     def record(k0: int, Y: np.ndarray, *evaluated) -> None:
         """Store samples k0, k0 + 1, ... from the states Y [K, ny] (and the closed-loop rows the
@@ -287,7 +293,10 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
         s = system.signals_batch(t_samples[ks], Y, *evaluated)
         if system.neighbourhood:  # the neighbourhood radius argument needs the speed bound
             speed2 = np.einsum("kni,kni->kn", s["dx"], s["dx"]).max(axis=1)
-            system.speed_bound_violations += int((speed2 > system.sc.safety.speed_bound ** 2).sum())
+            fast = np.flatnonzero(speed2 > system.sc.safety.speed_bound ** 2)
+            system.speed_bound_violations += len(fast)
+            if len(fast) and math.isnan(speed_first[0]):
+                speed_first[0] = float(t_samples[k0 + fast[0]])
         N2n = N * n
         out["x"][ks] = Y[:, :N2n].reshape(-1, N, n)
         out["zeta"][ks] = Y[:, N2n:2 * N2n].reshape(-1, N, n)
@@ -381,16 +390,44 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     except KeyboardInterrupt:
         status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
     system.segment = None
-    newton_misses = int(fixed.stats[:, 1].sum()) if fixed is not None else 0
-    rejected, at_min = (int(fixed.counts[1]), int(fixed.counts[2])) if fixed is not None else (0, 0)
+    counters = dict(newton_misses=0, newton_unresolved=0, rejected_steps=0, steps_at_min=0)
+    events = {}  # what kept the run from being accurate: count and first time
+    if fixed is not None:
+        from .stepper import ABOVE_TOL, MAX_HALVINGS, NEWTON_UNRESOLVED, REJECTED, SPEED_BOUND
+
+        counters = dict(newton_misses=int(fixed.stats[:, 1].sum()),
+                        newton_unresolved=int(fixed.counts[NEWTON_UNRESOLVED]),
+                        rejected_steps=int(fixed.counts[REJECTED]), steps_at_min=int(fixed.counts[ABOVE_TOL]))
+        for e, k in enumerate((ABOVE_TOL, NEWTON_UNRESOLVED, SPEED_BOUND)):
+            if fixed.counts[k]:
+                events[k] = (int(fixed.counts[k]), float(fixed.events[e]))
+        if SPEED_BOUND in events:
+            system.speed_bound_violations += events[SPEED_BOUND][0]
+            speed_first[0] = np.fmin(speed_first[0], events[SPEED_BOUND][1])
+    if status == "completed":
+        problems = []
+        if counters["steps_at_min"]:
+            n, t = events[ABOVE_TOL]
+            problems.append(f"the {method} integrator kept {n} step(s) at its smallest size "
+                            f"(step / 2^{MAX_HALVINGS}) with an error indicator above step_tol = "
+                            f"{settings.step_tol:g} (first at t = {t:.4f} s)")
+        if counters["newton_unresolved"]:
+            n, t = events[NEWTON_UNRESOLVED]
+            problems.append(f"{n} step(s) at the smallest size kept a follower Newton solve that missed its "
+                            f"tolerance (first at t = {t:.4f} s)")
+        if system.speed_bound_violations:
+            problems.append(f"a follower moved faster than the neighbourhood scheme's speed_bound = "
+                            f"{system.sc.safety.speed_bound:g} m/s at {system.speed_bound_violations} check(s) "
+                            f"(first at t = {speed_first[0]:.4f} s), so the pair lists do not certify the run")
+        if problems:
+            status, reason = "inaccurate", "; ".join(problems)
     kept = k_next
     def trim(v):  # a run that stopped early keeps only its samples (no copy of a complete run)
         return v if kept == len(v) else v[:kept].copy()
 
     return ReferenceRun(t=trim(t_samples), **{k: trim(v) for k, v in out.items()}, status=status,
                         stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
-                        speed_bound_violations=system.speed_bound_violations, newton_misses=newton_misses,
-                        rejected_steps=rejected, steps_at_min=at_min,
+                        speed_bound_violations=system.speed_bound_violations, **counters,
                         wall_s=time.perf_counter() - wall0)
 
 

@@ -34,12 +34,17 @@ from __future__ import annotations
 import numpy as np
 
 from .attacks import EXP_CAP
-from .kernel import AVAILABLE, NOT_EVALUATED
+from .kernel import AVAILABLE, NOT_EVALUATED, QP_FAILURES
 from ..scenario import BDF2_METHOD
 
-# status codes of fixed_grid_steps (>= 0: steps completed without trouble)
-QP_FAILED, NON_FINITE, EXP_CAPPED = -1, -2, -3
+# status codes of fixed_grid_steps (>= 0: steps completed without trouble); the kernel's QP
+# failures (QP_FAILURES, -1 and -2) pass through unchanged
+NON_FINITE, EXP_CAPPED = -10, -11
 MAX_HALVINGS = 10  # the smallest step is the largest / 2^10
+# FixedGrid.counts: accepted, rejected, accepted at the smallest step above the tolerance, implicit
+# solves, accepted at the smallest step with a Newton miss, faster than the speed bound, frozen checks
+(ACCEPTED, REJECTED, ABOVE_TOL, SOLVES, NEWTON_UNRESOLVED, SPEED_BOUND, CHECKS) = range(7)
+EVENT_COUNTS = (ABOVE_TOL, NEWTON_UNRESOLVED, SPEED_BOUND)  # the counts whose first time is kept
 
 
 if AVAILABLE:
@@ -218,13 +223,15 @@ if AVAILABLE:
         return evals if res <= tol else -evals
 
     @njit
-    def _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton_tol):
+    def _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton_tol, Jf):
         """Solve y_new = y_c + h f(t1, y_new) into y, with the explicit parts of f (the S zeta_i term,
         the gains exp(theta_i) and exp(rhohat_i), the CBF QP's rows) frozen at y's value on entry.
         With y_c = y this is one implicit Euler step (y_c may alias y); BDF2 passes its history
         combination as y_c, the extrapolated state as y, and gamma h as h.  Adds the follower Newton
         solves' residual evaluations to stats[0] and those that hit the iteration limit to
-        stats[1].  Returns 0, or QP_FAILED."""
+        stats[1], and leaves each follower's Newton matrix dF/dD in Jf [N, n, n].  Returns the number
+        of follower Newton solves that missed their tolerance (0 when all converged), or the
+        negative status of a failed CBF QP."""
         N, n, m, M = dims[0], dims[1], dims[2], dims[3]
         A = _param(fp, off, P_A).reshape(N, n, n)
         B = _param(fp, off, P_B).reshape(N, n, m)
@@ -282,8 +289,9 @@ if AVAILABLE:
             theta[i] = ctheta[i] + h * dtheta[i]
         # 3. the inputs at (t_{k+1}, frozen x, zeta_{k+1}): ubar, the CBF filter and its active rows
         inputs(t1, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
-        if filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx) < 0:
-            return QP_FAILED
+        qp = filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx)
+        if qp < 0:
+            return qp
         # 4. each follower: implicit in x_i, Newton on F(D) = 0 with D = x_{k+1} - x (x frozen),
         #    F(D) = D - (y_c,x_i - x_i) - h (dx + A D + B Pi (K D - gammahat(e + D) + gammahat(e)))
         G = np.empty((N + n_box, m))
@@ -292,6 +300,7 @@ if AVAILABLE:
         work = np.empty((6, max(n, m)))
         nwork = np.empty((3, n, n))
         e, D = np.empty(n), np.empty(n)
+        misses = 0
         for i in range(N):
             layer = max(np.exp(-c[i] * t1 * t1), layer_floor)
             k_act = 0
@@ -332,9 +341,11 @@ if AVAILABLE:
                 dx[i, a] += (cx[i, a] - x[i, a]) / h
             evals = _follower_newton(D, e, gammahat[i], dx[i], A[i], K[i], BPi, BtP[i], rho[i], layer, h, comp, tol,
                                      work, Gam, nwork)
+            Jf[i] = nwork[0]
             stats[0] += abs(evals)
             if evals < 0:
                 stats[1] += 1
+                misses += 1
             for a in range(n):
                 x[i, a] += D[a]
         # 5. rhohat_{k+1} from eps_{k+1}
@@ -347,20 +358,61 @@ if AVAILABLE:
                         acc += BtP[i, k, a] * (x[i, a] - zeta[i, a])
                     wn2 += acc * acc
                 rho[i] = crho[i] + h * alpha[i] * np.sqrt(wn2)
-        return 0
+        return misses
+
+    @njit
+    def _frozen_defect(t1, h, y, y_c, fp, off, dims, seg, out, hint, r):
+        """r = h f(t1, y) - (y - y_c): the residual of the implicit equation y = y_c + h f(t1, y) that
+        _implicit_step solved with the explicit parts frozen, now with f evaluated afresh at its
+        answer (the CBF QPs re-solved, the higher-index followers' inputs and the gains taken at the
+        new state).  What the frozen parts got wrong over the step, plus the Newton residual.
+        Returns the number of infeasible QPs, or a negative status."""
+        status = closed_loop(t1, y, fp, off, dims, seg, out, hint)
+        for v in range(len(y)):
+            r[v] = h * out[v] - (y[v] - y_c[v])
+        return status
+
+    @njit
+    def _filter_defect(r, Jf, dims):
+        """r_x,i <- (dF/dD)_i^-1 r_x,i for every follower: the state error that the defect r causes
+        through the follower's own implicit loop (I - h J_i), whose compensator gain damps what
+        enters through its input channel (the filtered estimate of stiff solvers, e.g. Hairer and
+        Wanner, Solving ODEs II, IV.8).  The observer, theta and rhohat parts stay as they are."""
+        N, n = dims[0], dims[1]
+        out, b = np.empty(n), np.empty(n)
+        Mx = np.empty((n, n))
+        for i in range(N):
+            for a in range(n):
+                b[a] = -r[i * n + a]
+            _solve_small(Jf[i], b, out, Mx)  # out = -J^-1 b = J^-1 r
+            for a in range(n):
+                r[i * n + a] = out[a]
+
+    @njit
+    def _max_speed2(out, dims):
+        """max_i ||dx_i||^2 of an evaluated closed loop (the neighbourhood scheme's speed bound)."""
+        N, n = dims[0], dims[1]
+        best = 0.0
+        for i in range(N):
+            acc = 0.0
+            for a in range(n):
+                acc += out[i * n + a] * out[i * n + a]
+            best = max(best, acc)
+        return best
 
     @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
     def fixed_grid_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
-                         in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history):
+                         in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history, speed2, events):
         """Advance y (in place) over the intervals [ts[s-1], ts[s]], storing y into the next row of
         Y_out at every ts[s] with keep[s].  Returns the number of intervals done (all of them when it
-        succeeds) and a status: 0, or QP_FAILED / NON_FINITE / EXP_CAPPED for the failing one.
+        succeeds) and a status: 0, or a negative code (NON_FINITE, EXP_CAPPED or one of the kernel's
+        QP_FAILURES) for the failing one.
 
         Extrapolated implicit Euler: a step of size h is taken once whole (y_h) and as two halves
         (y_h/2); the result 2 y_h/2 - y_h is second order and keeps the L-stability of implicit Euler
         (its stability function 2 / (1 - z/2)^2 - 1 / (1 - z) vanishes as z -> -inf).  The two run
         on two threads (out [2, n_out], hint [2, N, N + 2m] and stats [2, 2] hold one copy for each).
-        The local error indicator is e = |y_h/2 - y_h| (about h^2 |y''| / 4).
+        Its curvature indicator is |y_h/2 - y_h| (about h^2 |y''| / 4).
 
         BDF2 (``bdf2``): once a step has been accepted, the next ones solve the variable-step
         BDF2 formula y_new = c + gamma h f(y_new), with omega = h / h_prev,
@@ -368,15 +420,25 @@ if AVAILABLE:
         and with the explicit parts of f frozen at the linear extrapolation
         y~ = y_n + omega (y_n - y_prev), whose O(h^2) error keeps the scheme second order; it is
         A-stable and its stability function vanishes as z -> -inf.  One implicit solve per step
-        instead of three halves the critical path.  The indicator is e = |y_new - y~| h / (2 (h + h_prev)),
-        the same h^2 |y''| / 4 as above.  A rejected step drops the history, so the retry (and the
-        first step after every restart) is an extrapolated implicit Euler step.  y_prev and
-        history = [h_prev, has history] carry it from one call to the next.
+        instead of three halves the critical path.  The curvature indicator is
+        |y_new - y~| h / (2 (h + h_prev)), the same h^2 |y''| / 4 as above.  A rejected step drops the
+        history, so the retry (and the first step after every restart) is an extrapolated implicit
+        Euler step.  y_prev and history = [h_prev, has history] carry it from one call to the next.
 
-        A step with max_v e_v / (tol (1 + |y_v|)) above one is rejected and halved (at most
-        MAX_HALVINGS times below the interval), and the step doubles again once the estimate falls
-        below a quarter, on the dyadic grid of the interval.  counts += [accepted steps, rejected
-        steps, steps accepted at the smallest size, implicit solves].
+        The frozen parts (the CBF QPs with the higher-index followers' inputs, the gains exp(theta_i)
+        and exp(rhohat_i)) are checked after every implicit solve: the closed loop is evaluated afresh
+        at its answer, the residual r of the implicit equation with that f (_frozen_defect) is mapped
+        to the state error it causes through each follower's own implicit loop (_filter_defect), and
+        the frozen indicator is |r| for BDF2 and |2 (r_1 + r_2) - r_h| for the extrapolated implicit
+        Euler (the residuals combined as the step combines its solves).  A step whose larger indicator has
+        max_v e_v / (tol (1 + |y_v|)) above one, or in which a follower Newton solve missed its
+        tolerance, is rejected and halved (at most MAX_HALVINGS times below the interval); the step
+        doubles again once the estimate falls below a quarter, on the dyadic grid of the interval.
+        counts += [accepted steps, rejected steps, steps accepted at the smallest size above the
+        tolerance, implicit solves, steps accepted at the smallest size with a Newton miss, steps
+        at which a follower was faster than sqrt(speed2) (the neighbourhood scheme's bound; inf:
+        unchecked), closed-loop evaluations of the frozen check]; events[k] is the end time of the
+        first step counted in counts[EVENT_COUNTS[k]] (left as it is when none).
 
         The closed-loop signals of each stored sample s with in_segment[s] (its switches are the
         segment's) go to rec_out/rec_status, evaluated on the other thread during the next step
@@ -387,8 +449,13 @@ if AVAILABLE:
         row = 0
         y_whole = np.empty_like(y)
         y_start = np.empty_like(y)
+        y_mid = np.empty_like(y)
         c_hist = np.empty_like(y)
+        r_w, r_1, r_2 = np.zeros_like(y), np.zeros_like(y), np.zeros_like(y)
+        Jf = np.empty((2, dims[0], dims[1], dims[1]))  # each thread's follower Newton matrices
         status = np.zeros(2, dtype=np.int64)
+        misses = np.zeros(2, dtype=np.int64)
+        fast = np.zeros(2)  # max_i ||dx_i||^2 at the solves' answers, per thread
         full = 1 << MAX_HALVINGS
         level = 0  # current step = interval / 2^level, kept from one interval to the next
         pending = np.full(1, -1, dtype=np.int64)  # stored row whose signals are still to be evaluated
@@ -412,40 +479,71 @@ if AVAILABLE:
                         c_hist[v] = ((1.0 + omega) ** 2 * y[v] - omega * omega * y_prev[v]) / den
                         y_whole[v] = y[v] + omega * (y[v] - y_prev[v])  # y~, the frozen point
                         y[v] = y_whole[v]
+                gh = h * (1.0 + omega) / den  # BDF2's gamma h
                 for b in numba.prange(2):
                     if b == 0 and multistep:  # y = c + gamma h f(y), frozen at y~
-                        status[0] = _implicit_step(t0 + h, h * (1.0 + omega) / den, y, c_hist, fp, off, dims, seg,
-                                                   order, out[0], hint[0], stats[0], newton_tol)
+                        r = _implicit_step(t0 + h, gh, y, c_hist, fp, off, dims, seg, order, out[0], hint[0],
+                                           stats[0], newton_tol, Jf[0])
+                        if r >= 0:
+                            misses[0] = r
+                            r = _frozen_defect(t0 + h, gh, y, c_hist, fp, off, dims, seg, out[0], hint[0], r_w)
+                            _filter_defect(r_w, Jf[0], dims)
+                            fast[0] = _max_speed2(out[0], dims)
+                        status[0] = r
                     elif b == 0:  # the whole implicit Euler step
-                        status[0] = _implicit_step(t0 + h, h, y_whole, y_whole, fp, off, dims, seg, order, out[0],
-                                                   hint[0], stats[0], newton_tol)
+                        r = _implicit_step(t0 + h, h, y_whole, y_whole, fp, off, dims, seg, order, out[0],
+                                           hint[0], stats[0], newton_tol, Jf[0])
+                        if r >= 0:
+                            misses[0] = r
+                            r = _frozen_defect(t0 + h, h, y_whole, y_start, fp, off, dims, seg, out[0], hint[0],
+                                               r_w)
+                            _filter_defect(r_w, Jf[0], dims)
+                            fast[0] = _max_speed2(out[0], dims)
+                        status[0] = r
                     elif not multistep:  # the two halves
                         r = _implicit_step(t0 + 0.5 * h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
-                                           stats[1], newton_tol)
+                                           stats[1], newton_tol, Jf[1])
                         if r >= 0:
+                            misses[1] = r
+                            r = _frozen_defect(t0 + 0.5 * h, 0.5 * h, y, y_start, fp, off, dims, seg, out[1],
+                                               hint[1], r_1)
+                            _filter_defect(r_1, Jf[1], dims)
+                            fast[1] = _max_speed2(out[1], dims)
+                        if r >= 0:
+                            y_mid[:] = y
                             r = _implicit_step(t0 + h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
-                                               stats[1], newton_tol)
+                                               stats[1], newton_tol, Jf[1])
+                        if r >= 0:
+                            misses[1] += r
+                            r = _frozen_defect(t0 + h, 0.5 * h, y, y_mid, fp, off, dims, seg, out[1], hint[1], r_2)
+                            _filter_defect(r_2, Jf[1], dims)
+                            fast[1] = max(fast[1], _max_speed2(out[1], dims))
                         status[1] = r
                     else:
                         status[1] = 0
+                        misses[1] = 0
+                        fast[1] = 0.0
                     if pending[0] >= 0 and b == (1 if multistep else 0):  # the thread with time to spare
                         rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
                                                              rec_out[pending[0]], hint_rec)
                         pending[0] = -1
-                counts[3] += 1 if multistep else 3
+                counts[SOLVES] += 1 if multistep else 3
+                counts[CHECKS] += 1 if multistep else 3
                 if status[0] < 0 or status[1] < 0:
-                    return s - 1, QP_FAILED
+                    return s - 1, min(status[0], status[1])
                 scale = 1.0
                 if multistep:
                     scale = h / (2.0 * (h + history[0]))
                 err = 0.0
                 for v in range(len(y)):
-                    err = max(err, scale * abs(y[v] - y_whole[v]) / (tol * (1.0 + abs(y[v]))))
-                if not err <= 1.0 and level < MAX_HALVINGS:
+                    frozen = abs(r_w[v]) if multistep else abs(2.0 * (r_1[v] + r_2[v]) - r_w[v])
+                    err = max(err, max(scale * abs(y[v] - y_whole[v]), frozen) / (tol * (1.0 + abs(y[v]))))
+                newton_miss = misses[0] + misses[1] > 0
+                if (newton_miss or not err <= 1.0) and level < MAX_HALVINGS:
                     y[:] = y_start  # reject: the same step in two halves, without history
                     history[1] = 0.0
                     level += 1
-                    counts[1] += 1
+                    counts[REJECTED] += 1
                     continue
                 if not multistep:
                     for v in range(len(y)):
@@ -459,9 +557,13 @@ if AVAILABLE:
                 y_prev[:] = y_start
                 history[0] = h
                 history[1] = 1.0
-                counts[0] += 1
-                if not err <= 1.0:
-                    counts[2] += 1
+                counts[ACCEPTED] += 1
+                flags = (not err <= 1.0, newton_miss, max(fast[0], fast[1]) > speed2)
+                for e in range(3):  # events[e] and counts[EVENT_COUNTS[e]]
+                    if flags[e]:
+                        if counts[EVENT_COUNTS[e]] == 0:
+                            events[e] = t0 + h
+                        counts[EVENT_COUNTS[e]] += 1
                 pos += size
                 if err < 0.25 and level > 0 and pos % (2 * size) == 0:
                     level -= 1
@@ -477,8 +579,7 @@ if AVAILABLE:
         return len(ts) - 1, 0
 
 
-STATUS_REASONS = {QP_FAILED: "the slack relaxation of a CBF QP could not be solved",
-                  NON_FINITE: "the state became non-finite",
+STATUS_REASONS = {**QP_FAILURES, NON_FINITE: "the state became non-finite",
                   EXP_CAPPED: "an adaptive gain exponent (theta_i or rhohat_i) reached the overflow cap"}
 
 
@@ -487,7 +588,7 @@ def step_grid(t_a: float, t_b: float, step: float, sample_period: float) -> tupl
     and which of them are samples (multiples of ``sample_period``)."""
     ratio = sample_period / step
     if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
-        raise ValueError(f"the implicit-euler step {step:g} s must divide the sample period {sample_period:g} s")
+        raise ValueError(f"the fixed-grid step {step:g} s must divide the sample period {sample_period:g} s")
     k0, k1 = int(np.floor(t_a / step + 1e-9)) + 1, int(np.ceil(t_b / step - 1e-9))
     ts = np.concatenate([[t_a], np.arange(k0, k1) * step, [t_b]])
     ts = ts[np.concatenate([[True], np.diff(ts) > 1e-12])]
@@ -528,7 +629,10 @@ class FixedGrid:
         self.hint = np.zeros((2, *system.hint.shape))
         self.hint_rec = np.zeros(system.hint.shape)
         self.stats = np.zeros((2, 2), dtype=np.int64)  # Newton residual evaluations, Newton misses
-        self.counts = np.zeros(4, dtype=np.int64)  # accepted, rejected, accepted at the smallest step, solves
+        self.counts = np.zeros(7, dtype=np.int64)  # see ACCEPTED ... CHECKS
+        self.events = np.full(3, np.nan)  # first times of the counts EVENT_COUNTS
+        safety = system.sc.safety
+        self.speed2 = safety.speed_bound ** 2 if system.neighbourhood else np.inf
         self.tol = float(system.sc.integration.step_tol)
         self.bdf2 = method == BDF2_METHOD
         self.y_prev = np.empty(system.N * (2 * system.n + 2))
@@ -559,11 +663,12 @@ class FixedGrid:
         rec_out = np.empty((K, sysm.n_out))
         rec_status = np.full(K, NOT_EVALUATED, dtype=np.int64)
         in_segment = ts < segment_end - 1e-12  # a sample on the segment's end takes the next switches
-        before = int(self.counts[3])
+        before = int(self.counts[SOLVES] + self.counts[CHECKS])
         done, status = fixed_grid_steps(np.ascontiguousarray(ts, dtype=float), y, sysm.fp, sysm.off, sysm.dims, seg,
                                         self._order[1], keep, Y, self.out, self.hint, self.stats, self.tol,
                                         self.counts, in_segment, rec_out, rec_status, self.hint_rec, self.bdf2,
-                                        self.y_prev, self.history)
-        sysm.n_rhs += int(self.counts[3]) - before  # closed-loop evaluations, one per implicit solve
+                                        self.y_prev, self.history, self.speed2, self.events)
+        # closed-loop evaluations: one per implicit solve and one per frozen check
+        sysm.n_rhs += int(self.counts[SOLVES] + self.counts[CHECKS]) - before
         kept = int(keep[1:done + 1].sum())
         return Y[:kept], rec_out[:kept], rec_status[:kept], y, float(ts[done]), STATUS_REASONS.get(int(status))

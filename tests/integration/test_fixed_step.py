@@ -140,3 +140,60 @@ def test_signals_recorded_by_the_stepper_match_a_recomputation(method):
         np.testing.assert_allclose(getattr(r, field), fresh[name], rtol=1e-9, atol=1e-9, err_msg=name)
     assert np.array_equal(r.cbf_active, fresh["active"]) and r.cbf_active.any()
     assert np.array_equal(r.infeasible, fresh["infeasible"])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_step_kept_above_tolerance_is_not_completed(method):
+    """At step_tol 1e-15 no step can meet the tolerance, and the Newton tolerance (1e-3 step_tol)
+    is below rounding: every step is halved down to the smallest size and kept there.  The run
+    reaches its end but says "inaccurate", with the counters and the first time in its reason;
+    the same run at step_tol 1e-4 is "completed"."""
+    sc = resolve_scene(None)
+    bad, _ = run(sc, 0.004, method=method, step=1e-3, step_tol=1e-15)
+    assert bad.status == "inaccurate" and bad.stopped_at is None and len(bad.t) == 5
+    assert bad.steps_at_min > 0 and bad.newton_unresolved > 0 and bad.newton_misses >= bad.newton_unresolved
+    assert bad.rejected_steps >= stepper.MAX_HALVINGS
+    assert "step_tol = 1e-15" in bad.stop_reason and "Newton" in bad.stop_reason and "first at t =" in bad.stop_reason
+    good, _ = run(sc, 0.004, method=method, step=1e-3, step_tol=1e-4)
+    assert good.status == "completed" and good.stop_reason is None
+    assert good.steps_at_min == good.newton_unresolved == 0
+
+
+@pytest.mark.parametrize("method", ["Radau", "bdf2"])
+def test_speed_bound_broken_is_not_completed(method):
+    """The neighbourhood scheme's pair lists certify a run only while every follower stays under
+    speed_bound: at 1 m/s the paper scene's followers break it within 0.2 s (checked at the samples
+    and, for the fixed-grid methods, at every step); at the default 20 m/s they do not."""
+    sc = resolve_scene(None)
+    for bound, status in ((1.0, "inaccurate"), (20.0, "completed")):
+        s = sc.with_(safety=replace(sc.safety, scheme="neighbourhood", speed_bound=bound))
+        r, _ = run(s, 0.2, method=method)
+        assert r.status == status, (bound, r.stop_reason)
+        assert (r.speed_bound_violations > 0) == (status == "inaccurate")
+        assert status == "completed" or "speed_bound = 1 m/s" in r.stop_reason
+
+
+def test_cli_inaccurate_run_exits_3_with_its_outputs(tmp_path, capsys):
+    """The command line: exit 3, summary.json and trajectory.npz written, the reason on stderr and
+    the integrator's counters in the printed summary."""
+    import json
+    import tomllib
+
+    import tomli_w
+
+    from saar_mj.cli import main
+    from saar_mj.scenario import PAPER_SCENE
+
+    data = tomllib.loads(PAPER_SCENE.read_text())
+    data["integration"].update(method="bdf2", step=1e-3, step_tol=1e-15)
+    path = tmp_path / "tight.toml"
+    path.write_text(tomli_w.dumps(data))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--body", "none", "--duration", "0.004", "--out", str(out)]) == 3
+    captured = capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "inaccurate" and (out / "trajectory.npz").exists()
+    assert summary["integrator"]["steps_at_min"] > 0 and summary["stop_reason"] in captured.err
+    shown = json.loads(captured.out[:captured.out.rindex("}") + 1])
+    assert shown["integrator"]["steps_at_min"] == summary["integrator"]["steps_at_min"]
+    assert shown["integrator"]["newton_unresolved"] == summary["integrator"]["newton_unresolved"] > 0

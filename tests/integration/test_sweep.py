@@ -73,6 +73,11 @@ def test_small_sweep_rows_and_safety(small_saar):
     agg = meta["aggregate"]
     assert agg["runs"] == spec.runs and agg["completed"] == spec.runs
     assert agg["runs_with_contacts"] == 0 and agg["non_finite"] == 0 and agg["errors"] == 0
+    assert agg["inaccurate"] == 0 and agg["runs_with_steps_at_min"] == agg["runs_with_newton_unresolved"] == 0
+    assert agg["ec_norm_tail_max"] == {**agg["ec_norm_tail_max_completed"], "runs_not_completed": 0}
+    for r in table:  # the integrator's counters are columns (the paper family integrates with Radau)
+        assert int(r["steps"]) > 0 and int(r["steps_at_min"]) == int(r["newton_unresolved"]) == 0
+        assert r["speed_bound_violations"] == "0"
     assert agg["min_pair_distance_min"] >= D_S
     assert meta["spec"]["runs"] == spec.runs and meta["backend"]["kind"] == "process-pool"
     assert meta["provenance"]["saar_mj_version"] and meta["provenance"]["started"]
@@ -344,3 +349,30 @@ def test_ray_address_without_a_head_node_fails_fast(tmp_path):
         sweep(str(SMALL), "--ray", f"127.0.0.1:{_free_port()}", "--out", str(tmp_path / "o"), "--quiet")
     assert time.monotonic() - t0 < 30
     assert not (tmp_path / "o").exists()
+
+
+def test_aggregate_counts_every_run():
+    """Runs that did not complete enter the tail statistics as unbounded: with 1 of 4 runs inaccurate
+    the p50 is a completed run's value and the max is unbounded (null in JSON); the counters of
+    every row are summed up."""
+    from saar_mj.sweep import aggregate
+
+    def row(run, status, tail, **counters):
+        base = dict(run=run, seed=run, status=status, ec_norm_tail_max=tail, min_pair_distance=0.4,
+                    min_pair_distance_body=None, contacts_pairs=None, contacts_floor=None, max_tracking_error=None,
+                    qp_infeasible=0, kappa=0.1, error=None if status == "completed" else "why",
+                    steps=10, rejected_steps=0, steps_at_min=0, newton_misses=0, newton_unresolved=0,
+                    speed_bound_violations=0)
+        return {**base, **counters}
+
+    rows_ = [row(0, "completed", 0.1), row(1, "completed", 0.2), row(2, "completed", 0.3, rejected_steps=4),
+             row(3, "inaccurate", 0.9, steps_at_min=2, newton_misses=3, newton_unresolved=1, rejected_steps=30)]
+    agg = aggregate(rows_, 0.3, 4, ec_tail_bound=0.25)
+    assert agg["completed"] == 3 and agg["inaccurate"] == 1
+    assert agg["runs_with_steps_at_min"] == agg["runs_with_newton_unresolved"] == agg["runs_with_newton_misses"] == 1
+    assert agg["rejected_steps_total"] == 34 and agg["runs_with_speed_bound_violations"] == 0
+    every, completed = agg["ec_norm_tail_max"], agg["ec_norm_tail_max_completed"]
+    assert every["runs_not_completed"] == 1 and every["max"] == float("inf") and every["p50"] == 0.2
+    assert every["min"] == completed["min"] == 0.1 and completed["max"] == 0.3
+    assert agg["completed_over_ec_tail_bound"] == 1 and agg["runs_over_ec_tail_bound"] == 2
+    assert agg["not_completed"] == [{"run": 3, "seed": 3, "status": "inaccurate", "error": "why"}]

@@ -217,3 +217,74 @@ def test_input_bound_stays_hard_when_the_cbf_rows_conflict():
     u, _, infeasible = safety_filter(x, ubar, A, B, 0.5, 3.0, input_bound=1.0)
     assert infeasible == 1
     assert np.abs(u).max() <= 1.0 + 1e-9 and u[0, 0] == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("phi", [1e-2, 1e-3, 1e-4])
+def test_thin_wedge_far_answer(phi):
+    """Rows (+-cos phi, sin phi, 0) z >= 1: the answer z = (0, 1 / sin phi, 0) is 1 / sin phi times
+    the violation.  Both exact paths find it (not the slack relaxation), however small phi."""
+    from saar_mj.saar.kernel import _project
+
+    G = -np.array([[np.cos(phi), np.sin(phi), 0.0], [-np.cos(phi), np.sin(phi), 0.0]])
+    h = -np.ones(2)
+    ubar = np.zeros(3)
+    exact = np.array([0.0, 1.0 / np.sin(phi), 0.0])
+    got = project_exact(ubar, G, h)
+    u, lam = np.empty(3), np.empty(2)
+    status = _project(ubar, G, h, 2, u, lam, np.zeros(0, dtype=np.int64))
+    assert not got.infeasible and status == 0
+    # NNLS on the normal equations: rounding of about eps / phi^2 relative to the answer
+    np.testing.assert_allclose(got.u, exact, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(u, exact, rtol=1e-6, atol=1e-6)
+
+
+def collinear_trio(offset, d, v):
+    """Follower 1 between followers 2 and 3 (at -d and d on the x axis), ``offset`` metres off the
+    line joining them, both neighbours closing in at v: follower 1 must leave sideways, with an
+    input of the order of the violation times d / offset."""
+    x = np.array([[0.0, offset, 0.0], [-d, 0.0, 0.0], [d, 0.0, 0.0]])
+    ubar = np.array([[0.0, 0.0, 0.0], [v, 0.0, 0.0], [-v, 0.0, 0.0]])
+    return x, ubar, np.zeros((3, 3, 3)), np.tile(np.eye(3), (3, 1, 1))
+
+
+@pytest.mark.parametrize("offset", [1e-2, 1e-5, 3e-6, 1e-6])
+@pytest.mark.parametrize("d, v", [(0.31, 0.5), (0.4, 5.0), (1.0, 50.0)])
+def test_collinear_trio_same_answer_numpy_and_compiled(offset, d, v):
+    """Nearly antiparallel rows: both exact paths give the same, feasible answer, with no slack
+    (the feasible set is not empty), however far it lies from ubar."""
+    from saar_mj.saar.kernel import compiled_safety_filter
+
+    x, ubar, A, B = collinear_trio(offset, d, v)
+    un, an, nn = safety_filter(x, ubar, A, B, 0.3, 5.0)
+    uc, ac, nc = compiled_safety_filter(x, ubar, A, B, 0.3, 5.0)
+    assert nn == nc == 0
+    np.testing.assert_allclose(uc, un, rtol=1e-9, atol=1e-9 * np.abs(un).max())
+    assert np.array_equal(an, ac) and an[0, 1] and an[0, 2]
+    assert abs(un[0, 1]) > 1e-3 / offset  # far from ubar_1 = 0, sideways
+    xdot = np.einsum("nij,nj->ni", B, un)  # both of follower 1's constraints hold (eq: the safety constraints)
+    G, h = pair_constraints(0, np.array([1, 2]), x, np.zeros_like(x), B, xdot[[1, 2]], 0.3, np.full(3, 5.0))
+    assert np.all(G @ un[0] - h <= 1e-9 * (1 + np.abs(h) + np.abs(G).sum(axis=1) * np.abs(un[0]).max()))
+
+
+def test_nnls_iteration_limit_is_a_qp_failure(monkeypatch):
+    """scipy's NNLS raises RuntimeError at its iteration limit; the filter turns it into a QPFailure
+    with a message, as the compiled path does with its own limit."""
+    import scipy.optimize
+
+    from saar_mj.saar import barrier
+    from saar_mj.saar.kernel import QP_NNLS_LIMIT, _nnls, qp_failure
+
+    def stuck(*args, **kwargs):
+        raise RuntimeError("Maximum number of iterations reached.")
+
+    monkeypatch.setattr(scipy.optimize, "nnls", stuck)
+    G = -np.array([[1.0, 0.1, 0.0], [-1.0, 0.1, 0.0]])
+    with pytest.raises(barrier.QPFailure, match="NNLS reached its iteration limit"):
+        project_exact(np.zeros(3), G, -np.ones(2))
+    E = np.vstack([np.eye(3), np.ones((1, 3))])
+    _, converged = _nnls(E, np.array([1.0, -1.0, 2.0, 0.5]), 1)
+    assert not converged  # one iteration is not enough here
+    _, converged = _nnls(E, np.array([1.0, -1.0, 2.0, 0.5]), 50)
+    assert converged
+    err = qp_failure(QP_NNLS_LIMIT)
+    assert isinstance(err, barrier.QPFailure) and "iteration limit" in str(err)

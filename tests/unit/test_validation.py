@@ -181,3 +181,37 @@ def test_fixed_step_needs_a_divisor_and_the_kernel(tmp_path, method):
 
 def test_input_bound_must_be_positive(tmp_path):
     expect_error(tmp_path, lambda d: d["controller"].update(input_bound=0.0), "controller.input_bound")
+
+
+def test_link_loss_that_cuts_a_follower_off(tmp_path):
+    """Assumption 1 on every interval of the schedule: follower 1 hears only follower 2 and leader 1
+    (the paper's ring); losing both at once cuts it off, losing them at different times does not."""
+    def both(d):
+        d["graph"]["link_loss"] = [{"receiver": "1", "leader": 1, "start": 4.0, "end": 8.0},
+                                   {"receiver": "1", "sender": "2", "start": 6.0, "end": 9.0}]
+    expect_error(tmp_path, both, "graph.link_loss", ["Assumption 1", "'1'", "[6, 8)", "[0, 1]"])
+
+    def apart(d):
+        d["graph"]["link_loss"] = [{"receiver": "1", "leader": 1, "start": 4.0, "end": 6.0},
+                                   {"receiver": "1", "sender": "2", "start": 6.0, "end": 9.0}]
+    assert len(load_scene(broken(tmp_path, apart)).link_loss) == 2
+
+
+@pytest.mark.parametrize("method", ["implicit-euler", "bdf2"])
+def test_fixed_step_must_divide_the_control_period_with_bodies(tmp_path, method):
+    """step 0.002 divides the output period 0.002 (fine for --body none) but not the control
+    period 0.001 at which bodies sample the reference: exit 2 naming both fields, nothing written."""
+    from saar_mj.runner import run_scene
+
+    def mutate(d):
+        d["integration"].update(method=method, step=0.002, step_tol=1e-3, output_rate=500.0)
+    path = broken(tmp_path, mutate)
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "saar_mj", "run", str(path), "--body", "pointmass", "--duration",
+                           "0.01", "--out", str(out), "--quiet"], capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    for words in ("integration.step", "physics.control_period", str(path), method):
+        assert words in proc.stderr, proc.stderr
+    assert not out.exists()
+    assert run_scene(path, body="none", duration=0.01, progress=False).summary["status"] == "completed"
