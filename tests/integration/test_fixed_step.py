@@ -62,13 +62,14 @@ def test_agrees_with_radau_through_the_attack_onset(method, radau_paper):
 
 def test_error_control_refines_at_the_onset():
     """Both methods halve steps where the attack switches on; BDF2 then takes one implicit solve
-    per step, the extrapolated implicit Euler three."""
+    per step, the extrapolated implicit Euler three, and each solve is checked by one closed-loop
+    evaluation at its answer."""
     sc = resolve_scene(None)
     for method, solves in (("implicit-euler", 3.0), ("bdf2", 1.0)):
         r, _ = run(sc, 3.5, method=method, step=1e-3, step_tol=1e-5)
         assert r.status == "completed" and r.rejected_steps > 0, method
         per_step = r.n_rhs / (r.n_steps + r.rejected_steps)
-        assert solves <= per_step < solves + 0.2, (method, per_step)
+        assert 2 * solves <= per_step < 2 * solves + 0.4, (method, per_step)
 
 
 @pytest.fixture(scope="module")
