@@ -1,8 +1,9 @@
 """Low-level tracking loops: reference position, velocity and acceleration in, actuator commands out.
 
 Both trackers work on all N followers at once (arrays [N, 3], world frame, SI units) and read
-the physical parameters they need (mass, inertia, rotor layout, thrust range, motor lag) from
-the compiled model, so the model files in ``assets/`` are their only source.  The interface::
+the physical parameters they need (mass, inertia, rotor layout, thrust range, the actuators'
+gain and the motors' lag, see :func:`motor_model`) from the compiled model, so the model files
+in ``assets/`` are their only source.  The interface::
 
     tracker = make_tracker(scene)
     tracker.reset(data, a0)                   # initial attitude and actuator states
@@ -21,19 +22,82 @@ derivative of the reference velocity through a first-order low-pass of time cons
 ``accel_tau`` (see :func:`filtered_acceleration`), because the SAAR reference contains the
 derivative of a QP output with a high-gain boundary layer, which finite differences amplify.
 The point mass uses 5 ms (its forces are unbounded, so a short filter keeps the feed-forward
-in step with the reference), the quadrotor 20 ms (the motors' own time constant: anything
-faster only feeds single-sample spikes into a saturated mixer).
+in step with the reference), the quadrotor its motors' time constant (20 ms in
+``assets/quadrotor.xml``: anything faster only feeds single-sample spikes into a saturated mixer).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 import scipy.signal
 
+from ..errors import InputError
 from .scene import SceneModel
+
+_LAGS = (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))  # first-order lags, tau = dynprm[0]
+
+
+@dataclass(frozen=True)
+class MotorModel:
+    """One follower's actuators as the compiled model states them.
+
+    Actuator k applies the force ``gain[k] * s_k`` along its transmission (the gear), where
+    ``s_k`` is its control ``ctrl_k`` itself, or, for a motor with a first-order lag (dyntype
+    ``filter`` or ``filterexact``), its state ``tau ds_k/dt = ctrl_k - s_k``.  The controls are
+    limited to ``[ctrl_min[k], ctrl_max[k]]`` (+-inf where not limited).  Every follower's
+    actuators are the same (checked by :func:`motor_model`).
+    """
+
+    gain: np.ndarray  # [nu] force per unit of control (actuator_gainprm[:, 0]), N (or N m) per unit
+    tau: float  # s, the motors' common time constant (actuator_dynprm[:, 0]); 0 without dynamics
+    ctrl_min: np.ndarray  # [nu] lower end of each control's range
+    ctrl_max: np.ndarray  # [nu] upper end
+
+
+def motor_model(scene: SceneModel) -> MotorModel:
+    """Read the actuators' gain, lag and control range from ``scene.model`` (see :class:`MotorModel`).
+
+    InputError, naming the actuator and the model field, where an actuator is not of the form
+    the trackers invert (a fixed gain, no bias, no dynamics or a first-order lag), the motors'
+    lags differ, or one follower's actuators differ from another's.  The trackers, and anything
+    else that needs the motors' figures, read them here, so the model file is their only source.
+    """
+    model = scene.model
+    acts = scene.actuators
+
+    def bad(a: int, field: str, what: str) -> InputError:
+        return InputError(f"the {scene.body} model ({scene.body}.xml in assets/): actuator "
+                          f"{model.actuator(int(a)).name!r}, field {field}: {what}")
+
+    for a in acts.ravel():
+        if int(model.actuator_gaintype[a]) != int(mujoco.mjtGain.mjGAIN_FIXED):
+            raise bad(a, "gaintype", "must be fixed (force = gain x control)")
+        if int(model.actuator_biastype[a]) != int(mujoco.mjtBias.mjBIAS_NONE):
+            raise bad(a, "biastype", "must be none")
+        if int(model.actuator_dyntype[a]) not in (int(mujoco.mjtDyn.mjDYN_NONE), *_LAGS):
+            raise bad(a, "dyntype", "must be none, filter or filterexact")
+        if model.actuator_gainprm[a, 0] == 0:
+            raise bad(a, "gainprm", "a zero gain cannot be inverted")
+    first = acts[0]
+    lag = np.isin(model.actuator_dyntype[first], _LAGS)
+    taus = np.where(lag, model.actuator_dynprm[first, 0], 0.0)
+    if np.ptp(taus) > 0:
+        raise bad(first[int(np.argmax(taus))], "dynprm", f"the motors' time constants differ: {taus.tolist()} s")
+    limited = model.actuator_ctrllimited[first].astype(bool)
+    lo = np.where(limited, model.actuator_ctrlrange[first, 0], -np.inf)
+    hi = np.where(limited, model.actuator_ctrlrange[first, 1], np.inf)
+    for row in acts[1:]:
+        for field, value in (("gainprm", model.actuator_gainprm[:, 0]), ("dynprm", model.actuator_dynprm[:, 0]),
+                             ("dyntype", model.actuator_dyntype), ("ctrlrange", model.actuator_ctrlrange),
+                             ("ctrllimited", model.actuator_ctrllimited)):
+            if not np.array_equal(value[row], value[first]):
+                k = int(np.flatnonzero(np.any((value[row] != value[first]).reshape(len(row), -1), axis=1))[0])
+                raise bad(row[k], field, f"differs from {model.actuator(int(first[k])).name!r} (followers must be alike)")
+    return MotorModel(gain=model.actuator_gainprm[first, 0].copy(), tau=float(taus[0]), ctrl_min=lo, ctrl_max=hi)
 
 
 def filtered_acceleration(v: np.ndarray, dt: float, tau: float) -> np.ndarray:
@@ -92,10 +156,12 @@ class _Tracker:
     """State access shared by the trackers (index arrays into qpos, qvel, xpos, xmat, ctrl)."""
 
     accel_tau: float  # s, time constant of the acceleration feed-forward filter
+    motors: MotorModel  # the actuators' gain, lag and control range, from the model
 
-    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None):
+    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None, motors: MotorModel | None = None):
         self.scene = scene
         self.noise = noise  # added to the measured position and linear velocity at every update
+        self.motors = motor_model(scene) if motors is None else motors  # what the law inverts
         model = scene.model
         self.N = scene.N
         self.gravity = float(-model.opt.gravity[2])  # m/s^2
@@ -118,15 +184,18 @@ class PointMassTracker(_Tracker):
 
     ``F = m (a_ref + w^2 (x_ref - x) + 2 zeta w (v_ref - v) + g e_z)``: a critically damped
     error of natural frequency ``w`` (rad/s).  The forces are unbounded (an ideal body): the
-    point mass measures how well tracking *can* go, the quadrotor how well it does.
+    point mass measures how well tracking *can* go, the quadrotor how well it does.  The
+    control of axis k is ``F_k / (gain_k gear_k)``, the model's force per unit of control.
     """
 
     accel_tau = 0.005  # s
     omega = 40.0  # rad/s, error natural frequency
     zeta = 1.0
 
-    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None):
-        super().__init__(scene, noise)
+    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None, motors: MotorModel | None = None):
+        super().__init__(scene, noise, motors)
+        gear = scene.model.actuator_gear[scene.actuators[0], np.arange(3)]  # force_k on world axis k
+        self._m_per_ctrl = self.mass / (self.motors.gain * gear)  # [3] kg per unit of control
         self._zero = np.zeros((self.N, 3))  # the measurement error without noise
 
     def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
@@ -140,7 +209,7 @@ class PointMassTracker(_Tracker):
             return self.update_numpy(data, x, v, a)
         dp, dv = self.noise.draw() if self.noise is not None else (self._zero, self._zero)
         _point_mass_forces(data.xpos.reshape(-1), data.qvel, self._xpos, self._vel, dp, dv, x, v, a,
-                           self.omega**2, 2 * self.zeta * self.omega, self.gravity, self.mass, self._ctrl,
+                           self.omega**2, 2 * self.zeta * self.omega, self.gravity, self._m_per_ctrl, self._ctrl,
                            self.ctrl, data.ctrl)
         return False
 
@@ -154,7 +223,7 @@ class PointMassTracker(_Tracker):
             vel += dv
         acc = a + self.omega**2 * (x - pos) + 2 * self.zeta * self.omega * (v - vel)
         acc[:, 2] += self.gravity
-        np.multiply(acc, self.mass, out=self.ctrl)
+        np.multiply(acc, self._m_per_ctrl, out=self.ctrl)
         self._write(data)
         return False
 
@@ -172,36 +241,51 @@ class QuadrotorTracker(_Tracker):
     ``M = -kR e_R - kW W + W x J W`` (the desired angular velocity is taken as zero), and
     collective thrust ``f = F . R e_z``.
 
-    Gains: the attitude loop is a PD on a plant with the motors' first-order lag tau, with
-    closed-loop polynomial ``tau s^3 + s^2 + 2 zeta w s + w^2``; ``w = 12`` rad/s,
-    ``zeta = 0.9`` give poles near -11 and -19 +- 16j for tau = 0.02 s (faster ``w`` loses
-    damping quickly: 0.5 at 20 rad/s).  The position loop runs about three times slower.
+    Gains: the attitude loop is a PD on a plant with the motors' first-order lag tau (read from
+    the model, :func:`motor_model`), with closed-loop polynomial ``tau s^3 + s^2 + 2 zeta w s +
+    w^2``.  In ``s tau`` it reads ``(s tau)^3 + (s tau)^2 + 2 zeta (w tau) (s tau) + (w tau)^2``:
+    the product ``w tau`` alone sets the pole pattern.  ``w tau = ATT_BANDWIDTH = 0.24`` and
+    ``zeta = 0.9`` give poles near -11 and -19 +- 16j rad/s for tau = 0.02 s (w = 12 rad/s; a
+    faster ``w`` loses damping quickly: 0.5 at 20 rad/s, and the loop is unstable beyond
+    ``w = 2 zeta / tau``).  Slower motors get a proportionally slower loop with the same pattern;
+    faster ones keep ``OMEGA_ATT_MAX``.  Yaw runs at half, the position loop at a third of ``w``,
+    and the acceleration feed-forward is filtered with the motors' time constant.
 
-    Mixer: ``(f, M)`` map to the four motor thrusts by the inverse of the allocation matrix
-    built from the rotor sites and gears.  Where a motor would leave ``[0, f_max]``, the
-    roll-pitch moments are scaled down first around the collective thrust, then the yaw
-    moment: collective thrust keeps priority, then roll-pitch, then yaw.
+    Mixer: ``(f, M)`` map to the four motor controls by the inverse of the allocation matrix
+    built from the rotor sites, the gears and the actuators' gain (thrust = gain x control).
+    Where a control would leave ``[0, ctrl_max]``, the roll-pitch moments are scaled down first
+    around the collective thrust, then the yaw moment: collective thrust keeps priority, then
+    roll-pitch (its direction kept), then yaw.
     """
 
-    accel_tau = 0.02  # s
-    omega_pos, zeta_pos = 4.0, 0.9  # rad/s: position error loop
-    omega_att, zeta_att = 12.0, 0.9  # rad/s: roll and pitch
-    omega_yaw, zeta_yaw = 6.0, 1.0  # rad/s
+    ATT_BANDWIDTH = 0.24  # w_att tau of the attitude loop (see the class docstring)
+    OMEGA_ATT_MAX = 12.0  # rad/s, roll-pitch loop for motors of 20 ms or faster
+    zeta_pos, zeta_att, zeta_yaw = 0.9, 0.9, 1.0
     TILT_MAX = math.radians(60.0)
     THRUST_SHARE = 0.9
     MIN_LIFT = 0.3
 
-    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None):
-        super().__init__(scene, noise)
+    def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None, motors: MotorModel | None = None):
+        super().__init__(scene, noise, motors)
         model = scene.model
         acts = scene.actuators[0]
         if len(acts) != 4:
             raise ValueError(f"a quadrotor needs 4 actuators per follower, got {len(acts)}")
+        m = self.motors
+        if not (np.all(m.ctrl_min == 0.0) and np.all(np.isfinite(m.ctrl_max)) and np.all(m.ctrl_max > 0)):
+            raise InputError(f"the quadrotor model (quadrotor.xml in assets/): field ctrlrange: the mixer needs "
+                             f"motor controls limited to [0, ctrl_max], got {np.c_[m.ctrl_min, m.ctrl_max].tolist()}")
+        tau = m.tau
+        self.omega_att = min(self.OMEGA_ATT_MAX, self.ATT_BANDWIDTH / tau) if tau > 0 else self.OMEGA_ATT_MAX
+        self.omega_yaw = self.omega_att / 2
+        self.omega_pos = self.omega_att / 3
+        self.accel_tau = tau if tau > 0 else PointMassTracker.accel_tau
         J = model.body_inertia[scene.follower_body[0]].copy()  # kg m^2, principal axes = body axes
-        self.f_max = float(model.actuator_ctrlrange[acts, 1].min())  # N per motor
         rotor = model.site_pos[model.actuator_trnid[acts, 0]]  # [4, 3] rotor positions, body frame
-        gear = model.actuator_gear[acts]
-        # (f, Mx, My, Mz) = alloc @ motor thrusts, each thrust along the body z axis.
+        gear = model.actuator_gear[acts] * m.gain[:, None]  # wrench per unit of control
+        self.ctrl_max = float(m.ctrl_max.min())  # per-motor control limit, the mixer's bound
+        self.f_max = float((gear[:, 2] * m.ctrl_max).min())  # N, the weakest motor's largest thrust
+        # (f, Mx, My, Mz) = alloc @ motor controls, each thrust along the body z axis.
         alloc = np.stack([gear[:, 2], rotor[:, 1] * gear[:, 2], -rotor[:, 0] * gear[:, 2], gear[:, 5]])
         self.mix = np.linalg.inv(alloc)  # [4 motors, (f, Mx, My, Mz)]
         self._mix_t = self.mix.T.copy()
@@ -223,7 +307,7 @@ class QuadrotorTracker(_Tracker):
         self._Rd = np.empty((self.N, 3, 3))
         self._wrench = np.empty((self.N, 4))
         self._params = np.array([self.mass, self.kx, self.kv, self.weight, self._lift_min, self.thrust_cap,
-                                 self._cap2, self._tan2_tilt, self._sec2_tilt, self.f_max, *self.kR, *self.kW,
+                                 self._cap2, self._tan2_tilt, self._sec2_tilt, self.ctrl_max, *self.kR, *self.kW,
                                  *self._gyro])
 
     @property
@@ -249,7 +333,7 @@ class QuadrotorTracker(_Tracker):
         Rd = self._desired_rotation(F, np.einsum("ni,ni->n", F, F))
         for i in range(self.N):
             mujoco.mju_mat2Quat(data.qpos[self.scene.qpos_adr[i] + 3:self.scene.qpos_adr[i] + 7], Rd[i].ravel())
-        self.ctrl[:] = (np.linalg.norm(F, axis=1) / 4)[:, None]
+        self.ctrl[:] = np.linalg.norm(F, axis=1)[:, None] * self.mix[:, 0]
         data.act[self.scene.model.actuator_actadr[self._ctrl]] = self.ctrl
         self._write(data)
 
@@ -312,10 +396,10 @@ class QuadrotorTracker(_Tracker):
         wrench[:, 0] = np.einsum("ni,ni->n", F, R[:, :, 2])
         np.maximum(wrench[:, 0], 0.0, out=wrench[:, 0])  # at most the cap: F was limited
         u = wrench @ self._mix_t
-        if u.min() < 0.0 or u.max() > self.f_max:
-            # Only the rows that leave [0, f_max]: the others keep the exact same numbers, so
+        if u.min() < 0.0 or u.max() > self.ctrl_max:
+            # Only the rows that leave [0, ctrl_max]: the others keep the exact same numbers, so
             # one follower's saturation never touches another's commands, not even in rounding.
-            bad = (u.min(axis=1) < 0.0) | (u.max(axis=1) > self.f_max)
+            bad = (u.min(axis=1) < 0.0) | (u.max(axis=1) > self.ctrl_max)
             u[bad] = self._desaturate(wrench[bad])
             cut = True
         self.ctrl[:] = u
@@ -323,13 +407,13 @@ class QuadrotorTracker(_Tracker):
         return cut
 
     def _desaturate(self, wrench: np.ndarray) -> np.ndarray:
-        """Motor thrusts in [0, f_max]: roll-pitch moments scaled first, then yaw."""
+        """Motor controls in [0, ctrl_max]: roll-pitch moments scaled first, then yaw."""
         base = wrench[:, :1] * self.mix[:, 0]
         rp = wrench[:, 1:3] @ self._mix_t[1:3]
-        base += _fit(base, rp, self.f_max)[:, None] * rp
+        base += _fit(base, rp, self.ctrl_max)[:, None] * rp
         yaw = wrench[:, 3:] * self.mix[:, 3]
-        base += _fit(base, yaw, self.f_max)[:, None] * yaw
-        return np.clip(base, 0.0, self.f_max, out=base)
+        base += _fit(base, yaw, self.ctrl_max)[:, None] * yaw
+        return np.clip(base, 0.0, self.ctrl_max, out=base)
 
     def _limit_force(self, F: np.ndarray) -> None:
         """Weight support first, then the tilt and thrust-cap limits on the horizontal part."""
@@ -346,10 +430,10 @@ _P, _Q = np.array([1, 2, 0]), np.array([2, 0, 1])  # a x b = a[_P] b[_Q] - a[_Q]
 _VEE_A, _VEE_B = np.array([7, 2, 3]), np.array([5, 6, 1])
 
 
-def _fit(base: np.ndarray, delta: np.ndarray, f_max: float) -> np.ndarray:
-    """Largest ``lam`` in [0, 1] per row with ``base + lam * delta`` inside ``[0, f_max]``."""
+def _fit(base: np.ndarray, delta: np.ndarray, u_max: float) -> np.ndarray:
+    """Largest ``lam`` in [0, 1] per row with ``base + lam * delta`` inside ``[0, u_max]``."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        room = np.where(delta > 0, (f_max - base) / delta, np.where(delta < 0, -base / delta, np.inf))
+        room = np.where(delta > 0, (u_max - base) / delta, np.where(delta < 0, -base / delta, np.inf))
     return np.clip(room.min(axis=1), 0.0, 1.0)
 
 
@@ -362,23 +446,24 @@ _point_mass_forces = _se3_commands = None
 if numba is not None:
 
     @numba.njit(cache=True)
-    def _point_mass_forces(xpos, qvel, ix, iv, dp, dv, x, v, a, w2, c, g, mass, act, ctrl, data_ctrl):
-        """PointMassTracker.update_numpy's law: ctrl = m (a + w2 (x - pos) + c (v - vel) + g e_z) with
-        pos = xpos[ix] + dp and vel = qvel[iv] + dv, written to ctrl and to data_ctrl[act]."""
+    def _point_mass_forces(xpos, qvel, ix, iv, dp, dv, x, v, a, w2, c, g, m_ctrl, act, ctrl, data_ctrl):
+        """PointMassTracker.update_numpy's law: ctrl = m_ctrl (a + w2 (x - pos) + c (v - vel) + g e_z) with
+        pos = xpos[ix] + dp and vel = qvel[iv] + dv (m_ctrl [3]: mass per unit of control on each
+        axis), written to ctrl and to data_ctrl[act]."""
         for i in range(x.shape[0]):
             for k in range(3):
                 acc = a[i, k] + w2 * (x[i, k] - (xpos[ix[i, k]] + dp[i, k])) + c * (v[i, k] - (qvel[iv[i, k]] + dv[i, k]))
                 if k == 2:
                     acc += g
-                ctrl[i, k] = mass * acc
+                ctrl[i, k] = m_ctrl[k] * acc
                 data_ctrl[act[i, k]] = ctrl[i, k]
 
     @numba.njit(cache=True)
-    def _fit_row(base, delta, f_max):
+    def _fit_row(base, delta, u_max):
         lam = np.inf
         for k in range(base.shape[0]):
             if delta[k] > 0:
-                lam = min(lam, (f_max - base[k]) / delta[k])
+                lam = min(lam, (u_max - base[k]) / delta[k])
             elif delta[k] < 0:
                 lam = min(lam, -base[k] / delta[k])
         return min(max(lam, 0.0), 1.0)
@@ -386,7 +471,7 @@ if numba is not None:
     @numba.njit(cache=True)
     def _se3_commands(pos, qv, R, x, v, a, heading, prm, mix, mix_t, u_out):
         """QuadrotorTracker.update_numpy's control law, one follower at a time; returns cut."""
-        mass, kx, kv, weight, lift_min, cap, cap2, tan2, sec2, f_max = (prm[0], prm[1], prm[2], prm[3], prm[4],
+        mass, kx, kv, weight, lift_min, cap, cap2, tan2, sec2, u_max = (prm[0], prm[1], prm[2], prm[3], prm[4],
                                                                        prm[5], prm[6], prm[7], prm[8], prm[9])
         kR, kW, gyro = prm[10:13], prm[13:16], prm[16:19]
         N = pos.shape[0]
@@ -432,19 +517,24 @@ if numba is not None:
             for mtr in range(4):
                 for k in range(4):
                     u[mtr] += wrench[k] * mix_t[k, mtr]
-            if u.min() < 0.0 or u.max() > f_max:  # _desaturate: roll-pitch first, then yaw
+            if u.min() < 0.0 or u.max() > u_max:  # _desaturate: roll-pitch first, then yaw
                 cut = True
                 base = wrench[0] * mix[:, 0]
                 rp = wrench[1] * mix_t[1] + wrench[2] * mix_t[2]
-                base = base + _fit_row(base, rp, f_max) * rp
+                base = base + _fit_row(base, rp, u_max) * rp
                 yaw = wrench[3] * mix[:, 3]
-                base = base + _fit_row(base, yaw, f_max) * yaw
+                base = base + _fit_row(base, yaw, u_max) * yaw
                 for mtr in range(4):
-                    u[mtr] = min(max(base[mtr], 0.0), f_max)
+                    u[mtr] = min(max(base[mtr], 0.0), u_max)
             u_out[i] = u
         return cut
 
 
-def make_tracker(scene: SceneModel, noise: MeasurementNoise | None = None) -> PointMassTracker | QuadrotorTracker:
-    """The tracking loop of the scene's body type, measuring through ``noise`` when given."""
-    return {"pointmass": PointMassTracker, "quadrotor": QuadrotorTracker}[scene.body](scene, noise)
+def make_tracker(scene: SceneModel, noise: MeasurementNoise | None = None,
+                 motors: MotorModel | None = None) -> PointMassTracker | QuadrotorTracker:
+    """The tracking loop of the scene's body type, measuring through ``noise`` when given.
+
+    ``motors`` (default: :func:`motor_model` of ``scene``) is what the law assumes of the
+    actuators; tests pass another model's figures to show what a mismatch does.
+    """
+    return {"pointmass": PointMassTracker, "quadrotor": QuadrotorTracker}[scene.body](scene, noise, motors)

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from saar_mj.scenario import ASSETS_DIR, PAPER_SCENE, PROJECT_ROOT, load_scene
-from saar_mj.sim.scene import build_model
-from saar_mj.sim.tracking import QuadrotorTracker, filtered_acceleration
+from saar_mj.errors import InputError
+from saar_mj.sim.scene import build_model, build_spec, resolve
+from saar_mj.sim.tracking import QuadrotorTracker, filtered_acceleration, make_tracker, motor_model
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,7 @@ def test_desaturation_keeps_thrust_and_bounds(scene):
     collective = 2.0 * tracker.weight
     wrench = np.tile([collective, 5e-3, -4e-3, 2e-3], (scene.N, 1))  # far beyond the motors
     u = tracker._desaturate(wrench)
-    assert u.min() >= 0.0 and u.max() <= tracker.f_max
+    assert u.min() >= 0.0 and u.max() <= tracker.ctrl_max
     np.testing.assert_allclose(u.sum(axis=1), collective, rtol=1e-9)
 
 
@@ -188,3 +189,84 @@ def test_compiled_point_mass_law_matches_the_numpy_definition(noisy):
         plain.update_numpy(data, x, v, a)
         np.testing.assert_allclose(fast.ctrl, plain.ctrl, rtol=1e-13, atol=1e-12)
         assert np.abs(fast.ctrl).max() > 0.1
+
+
+def _edited(body: str, tau: float | None = None, gain: float = 1.0):
+    """The paper scene's model with every actuator's gain (and motor time constant) edited; the
+    control range shrinks with the gain so that the largest force stays the same."""
+    sc = load_scene(PAPER_SCENE)
+    spec = build_spec(sc, body)
+    for act in spec.actuators:
+        act.gainprm[0] = gain
+        if tau is not None:
+            act.dynprm[0] = tau
+        if act.ctrllimited:
+            act.ctrlrange = [0.0, act.ctrlrange[1] / gain]
+    return resolve(spec.compile(), sc, body)
+
+
+def _step(scene, motors=None, seconds: float = 6.0, dx=(0.3, 0.0, 0.0)) -> np.ndarray:
+    """Command every follower ``dx`` away from its start; the largest position error per step, m."""
+    model = scene.model
+    data = mujoco.MjData(model)
+    tracker = make_tracker(scene, motors=motors)
+    tracker.reset(data)
+    mujoco.mj_forward(model, data)
+    x = data.xpos[scene.follower_body] + dx
+    zero = np.zeros_like(x)
+    err = np.empty(round(seconds / model.opt.timestep))
+    for k in range(len(err)):
+        mujoco.mj_step1(model, data)
+        tracker.update(data, x, zero, zero)
+        mujoco.mj_step2(model, data)
+        err[k] = np.linalg.norm(data.xpos[scene.follower_body] - x, axis=1).max()
+    return err
+
+
+def test_motor_model_reads_the_model_file(scene):
+    motors = motor_model(scene)
+    np.testing.assert_array_equal(motors.gain, 1.0)
+    assert motors.tau == pytest.approx(0.02)
+    np.testing.assert_array_equal(motors.ctrl_max, 0.18)
+    edited = _edited("quadrotor", tau=0.05, gain=2.0)
+    motors = motor_model(edited)
+    assert motors.tau == pytest.approx(0.05) and np.all(motors.gain == 2.0)
+    tracker = make_tracker(edited)
+    assert tracker.accel_tau == pytest.approx(0.05)
+    assert tracker.omega_att * 0.05 == pytest.approx(QuadrotorTracker.ATT_BANDWIDTH)
+    assert tracker.f_max == pytest.approx(0.18)  # N: gain 2 times the halved range
+
+
+@pytest.mark.parametrize("tau, gain", [(None, 2.0), (0.15, 1.0)], ids=["gain", "lag"])
+def test_quadrotor_tracker_follows_an_edited_motor_model(tau, gain):
+    """A 0.3 m position step on a model whose actuator gain (or motor lag) was edited: the tracker
+    built from that model settles; the same law with the stock model's figures is off by 0.3 m
+    (it commands twice the thrust it means) or goes unstable (gains tuned for 20 ms motors on
+    150 ms ones)."""
+    edited = _edited("quadrotor", tau=tau, gain=gain)
+    err = _step(edited)
+    assert err[-1] < 0.01 and err.max() < 0.5
+    stock = motor_model(build_model(load_scene(PAPER_SCENE), "quadrotor"))
+    assert _step(edited, motors=stock)[-1] > 0.25
+
+
+def test_point_mass_tracker_divides_by_the_actuator_gain():
+    edited = _edited("pointmass", gain=4.0)
+    err = _step(edited, seconds=1.0, dx=(0.0, 0.0, 0.0))
+    assert err.max() < 1e-6
+    stock = motor_model(build_model(load_scene(PAPER_SCENE), "pointmass"))
+    # Four times the force: the PD settles where 4 m (w^2 e + g) = m g, e = -3 g / (4 w^2).
+    expected = 3 * 9.81 / (4 * 40.0**2)
+    assert _step(edited, motors=stock, seconds=1.0, dx=(0.0, 0.0, 0.0))[-1] == pytest.approx(expected, rel=0.05)
+
+
+def test_motor_model_refuses_what_the_trackers_cannot_invert():
+    sc = load_scene(PAPER_SCENE)
+    spec = build_spec(sc, "quadrotor")
+    spec.actuators[1].dynprm[0] = 0.05  # one motor of follower 1 slower than the others
+    with pytest.raises(InputError, match="f1/motor2.*dynprm.*differ"):
+        motor_model(resolve(spec.compile(), sc, "quadrotor"))
+    spec = build_spec(sc, "quadrotor")
+    spec.actuators[4].gainprm[0] = 2.0  # follower 2's first motor unlike follower 1's
+    with pytest.raises(InputError, match="f2/motor1.*gainprm.*differs"):
+        motor_model(resolve(spec.compile(), sc, "quadrotor"))
