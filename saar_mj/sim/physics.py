@@ -110,88 +110,137 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     docstring) are applied; a weak motor is switched on at the first control sample at or
     after its ``start``.
     """
-    substeps = substeps_per_control(sc)
+    substeps_per_control(sc)
     T = len(ref.t)
     if T < 1:
         raise InputError("the reference run has no samples")
     if T > 1 and not math.isclose(ref.dt, sc.physics.control_period, rel_tol=1e-9):
         raise InputError(f"the reference is sampled every {ref.dt:g} s; the physics needs one sample per "
                          f"control period ({sc.physics.control_period:g} s)")
-    scene = scene if scene is not None else build_model(sc, body)
-    if scene.body != body:
-        raise InputError(f"the scene model has {scene.body} followers, not {body}")
-    model = scene.model
-    data = mujoco.MjData(model)
-    N = sc.N
-    tracker = make_tracker(scene, MeasurementNoise.from_settings(sc.physics.noise, N))
-    faults = weak_motor_schedule(sc, scene)  # [(control sample, actuator id, factor)], by sample
-    fault_next = faults[0][0] if faults else T  # next control sample at which a fault switches on
-    fault_acts = [a for _, a, _ in faults]
-    healthy_gain = model.actuator_gainprm[fault_acts].copy()
-
+    bodies = BodyLoop(sc, body, T, scene)
     x_ref = sc.origin + ref.x  # [T, N, 3] world frame
-    a_ref = filtered_acceleration(ref.v, sc.physics.control_period, tracker.accel_tau)
+    a_ref = filtered_acceleration(ref.v, sc.physics.control_period, bodies.tracker.accel_tau)
     leaders = sc.origin + ref.leaders
-    pos_idx = scene.qpos_adr[:, None] + np.arange(3)
-    quat_idx = scene.qpos_adr[:, None] + 3 + np.arange(4)
-    data.qpos[pos_idx] = x_ref[0]
-    data.qpos[quat_idx] = (1.0, 0.0, 0.0, 0.0)
-    data.qvel[scene.qvel_adr[:, None] + np.arange(3)] = ref.v[0]
-    tracker.reset(data, a_ref[0])
-
-    body_pos = np.empty((T, N, 3))
-    body_quat = np.empty((T, N, 4))
-    log = _StepLog(scene, T, substeps)
-    saturated = 0
+    bodies.place(x_ref[0], ref.v[0], a_ref[0])
     every = max(1, round(PROGRESS_EVERY / sc.physics.control_period))
-    status, kept = "completed", 0  # kept: control samples recorded
-    wall0 = time.perf_counter()
+    status = "completed"
     try:
         for k in range(T):
-            if k >= fault_next:
-                for kf, a, factor in faults:
-                    if kf == k:
-                        model.actuator_gainprm[a, 0] *= factor
-                fault_next = next((kf for kf, _, _ in faults if kf > k), T)
-            data.mocap_pos[scene.leader_mocap] = leaders[k]
-            mujoco.mj_step1(model, data)
-            data.qpos.take(pos_idx, out=body_pos[k])
-            data.qpos.take(quat_idx, out=body_quat[k])
-            log.push(data)
-            kept = k + 1
-            if kept == T:
+            bodies.sense(k, leaders[k])
+            if k == T - 1:
                 break
-            saturated += tracker.update(data, x_ref[k], ref.v[k], a_ref[k])
-            mujoco.mj_step2(model, data)
-            for _ in range(substeps - 1):
-                mujoco.mj_step1(model, data)
-                log.push(data)
-                mujoco.mj_step2(model, data)
+            bodies.act(x_ref[k], ref.v[k], a_ref[k])
             if progress is not None and k % every == 0:
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
         status = "interrupted"
     finally:
-        model.actuator_gainprm[fault_acts] = healthy_gain
-    wall = time.perf_counter() - wall0
-    log.flush()
+        bodies.restore()
+    return bodies.result(ref.t, x_ref, status)
 
-    body_pos, body_quat = body_pos[:kept], body_quat[:kept]
-    err = np.linalg.norm(body_pos - x_ref[:kept], axis=2)
-    per_pair = np.zeros((N, N), dtype=int)
-    per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
-    per_pair += per_pair.T
-    tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
-    return BodyRun(
-        t=ref.t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
-        contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
-        contacts_pair_steps=log.sample_pairs[:kept], contacts_floor_steps=log.sample_floor[:kept],
-        min_pair_distance_body=math.sqrt(log.min_d2) if N > 1 else math.inf,
-        max_tracking_error=float(err.max()) if err.size else 0.0,
-        max_tilt_deg=tilt,
-        saturated_s=saturated * sc.physics.control_period, status=status, physics_wall_s=wall,
-        physics_steps=log.steps, contact_check=scene.contact_check,
-    )
+
+class BodyLoop:
+    """The followers' bodies, their trackers and the contact log, advanced one control period at a time.
+
+    One period k is :meth:`sense` (the weak-motor switches due at k, the leaders' mocap bodies
+    moved to ``leaders`` [M, 3] (world), ``mj_step1`` and the record of sample k), then,
+    optionally, :meth:`measured` (what the trackers measure of the bodies this period), then
+    :meth:`act` (the trackers' update for the targets to follow, held over the period, and the
+    period's physics steps).  :func:`simulate_bodies` drives it from a precomputed reference;
+    :mod:`saar_mj.sim.closed_loop` from the SAAR controller running on the measurements.  Call
+    :meth:`restore` when the run ends (it gives the model its healthy actuator gains back), then
+    :meth:`result`.
+    """
+
+    def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None):
+        self.sc = sc
+        self.substeps = substeps_per_control(sc)
+        scene = scene if scene is not None else build_model(sc, body)
+        if scene.body != body:
+            raise InputError(f"the scene model has {scene.body} followers, not {body}")
+        self.scene, self.model = scene, scene.model
+        self.data = mujoco.MjData(self.model)
+        N = sc.N
+        self.tracker = make_tracker(scene, MeasurementNoise.from_settings(sc.physics.noise, N))
+        self.faults = weak_motor_schedule(sc, scene)  # [(control sample, actuator id, factor)], by sample
+        self.fault_next = self.faults[0][0] if self.faults else T  # next sample at which a fault switches on
+        self.fault_acts = [a for _, a, _ in self.faults]
+        self.healthy_gain = self.model.actuator_gainprm[self.fault_acts].copy()
+        self.pos_idx = scene.qpos_adr[:, None] + np.arange(3)
+        self.quat_idx = scene.qpos_adr[:, None] + 3 + np.arange(4)
+        self.body_pos = np.empty((T, N, 3))
+        self.body_quat = np.empty((T, N, 4))
+        self.log = _StepLog(scene, T, self.substeps)
+        self.saturated = 0  # control periods with any motor saturated
+        self.kept = 0  # control samples recorded
+        self.wall = 0.0  # s in sense and act
+
+    def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
+        """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
+        trim the trackers for the acceleration ``a`` (see the trackers' ``reset``)."""
+        data = self.data
+        data.qpos[self.pos_idx] = x
+        data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
+        data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
+        self.tracker.reset(data, a)
+
+    def sense(self, k: int, leaders: np.ndarray) -> None:
+        """Start control period k: faults due, leaders at ``leaders`` [M, 3], kinematics, sample k."""
+        wall0 = time.perf_counter()
+        model, data = self.model, self.data
+        if k >= self.fault_next:
+            for kf, a, factor in self.faults:
+                if kf == k:
+                    model.actuator_gainprm[a, 0] *= factor
+            self.fault_next = next((kf for kf, _, _ in self.faults if kf > k), len(self.body_pos))
+        data.mocap_pos[self.scene.leader_mocap] = leaders
+        mujoco.mj_step1(model, data)
+        data.qpos.take(self.pos_idx, out=self.body_pos[k])
+        data.qpos.take(self.quat_idx, out=self.body_quat[k])
+        self.log.push(data)
+        self.kept = k + 1
+        self.wall += time.perf_counter() - wall0
+
+    def measured(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and linear velocities [N, 3] (world) as the trackers measure them this period
+        (measurement noise included); the next :meth:`act` uses the same measurement."""
+        return self.tracker.measure(self.data)
+
+    def act(self, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
+        """Track position ``x``, velocity ``v`` and acceleration ``a`` [N, 3] (world) over the period."""
+        wall0 = time.perf_counter()
+        model, data = self.model, self.data
+        self.saturated += self.tracker.update(data, x, v, a)
+        mujoco.mj_step2(model, data)
+        for _ in range(self.substeps - 1):
+            mujoco.mj_step1(model, data)
+            self.log.push(data)
+            mujoco.mj_step2(model, data)
+        self.wall += time.perf_counter() - wall0
+
+    def restore(self) -> None:
+        self.model.actuator_gainprm[self.fault_acts] = self.healthy_gain
+
+    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str) -> BodyRun:
+        """The run so far; ``x_followed`` [>= kept, N, 3] the positions the trackers were handed (world)."""
+        self.log.flush()
+        log, scene, kept, N = self.log, self.scene, self.kept, self.sc.N
+        body_pos, body_quat = self.body_pos[:kept], self.body_quat[:kept]
+        err = np.linalg.norm(body_pos - x_followed[:kept], axis=2)
+        per_pair = np.zeros((N, N), dtype=int)
+        per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
+        per_pair += per_pair.T
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
+        return BodyRun(
+            t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
+            contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
+            contacts_pair_steps=log.sample_pairs[:kept], contacts_floor_steps=log.sample_floor[:kept],
+            min_pair_distance_body=math.sqrt(log.min_d2) if N > 1 else math.inf,
+            max_tracking_error=float(err.max()) if err.size else 0.0,
+            max_tilt_deg=tilt,
+            saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
+            physics_steps=log.steps, contact_check=scene.contact_check,
+        )
 
 
 def weak_motor_schedule(sc: Scenario, scene: SceneModel) -> list[tuple[int, int, float]]:

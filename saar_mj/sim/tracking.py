@@ -105,6 +105,23 @@ class _Tracker:
         self._vel = scene.qvel_adr[:, None] + np.arange(3)  # world-frame linear velocity
         self._ctrl = scene.actuators
         self.ctrl = np.zeros(scene.actuators.shape)
+        self._drawn = None  # the noise draw measure() took for the next update
+
+    def _noise(self) -> tuple[np.ndarray, np.ndarray]:
+        """This update's measurement error (dp, dv) [N, 3]: the draw :meth:`measure` took, else a new one."""
+        drawn, self._drawn = self._drawn, None
+        return drawn if drawn is not None else self.noise.draw()
+
+    def measure(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and linear velocities [N, 3] (world) as the tracker measures them, noise
+        included; the next :meth:`update` measures through the same noise draw (one measurement
+        per control period, shared by the caller and the tracker)."""
+        pos, vel = data.xpos.take(self._xpos), data.qvel.take(self._vel)
+        if self.noise is not None:
+            self._drawn = self._noise()
+            pos += self._drawn[0]
+            vel += self._drawn[1]
+        return pos, vel
 
     def _write(self, data: mujoco.MjData) -> None:
         data.ctrl[self._ctrl] = self.ctrl
@@ -138,7 +155,7 @@ class PointMassTracker(_Tracker):
         """
         if _point_mass_forces is None:
             return self.update_numpy(data, x, v, a)
-        dp, dv = self.noise.draw() if self.noise is not None else (self._zero, self._zero)
+        dp, dv = self._noise() if self.noise is not None else (self._zero, self._zero)
         _point_mass_forces(data.xpos.reshape(-1), data.qvel, self._xpos, self._vel, dp, dv, x, v, a,
                            self.omega**2, 2 * self.zeta * self.omega, self.gravity, self.mass, self._ctrl,
                            self.ctrl, data.ctrl)
@@ -149,7 +166,7 @@ class PointMassTracker(_Tracker):
         pos = data.xpos.take(self._xpos)
         vel = data.qvel.take(self._vel)
         if self.noise is not None:
-            dp, dv = self.noise.draw()
+            dp, dv = self._noise()
             pos += dp
             vel += dv
         acc = a + self.omega**2 * (x - pos) + 2 * self.zeta * self.omega * (v - vel)
@@ -270,7 +287,7 @@ class QuadrotorTracker(_Tracker):
         pos = data.xpos.take(self._xpos)
         qv = data.qvel.take(self._qvel)
         if self.noise is not None:
-            dp, dv = self.noise.draw()
+            dp, dv = self._noise()
             pos += dp
             qv[:, :3] += dv
         return pos, qv, data.xmat.take(self._xmat).reshape(self.N, 3, 3)
