@@ -21,6 +21,10 @@ class InputError(SaarError):
     exit_status = 2
 
 
+class EngineError(SaarError):
+    """The installed physics engine does not behave as the check needs (exit status 1)."""
+
+
 class SceneError(InputError):
     """A scene file is malformed; names the file and the offending field."""
 

@@ -23,7 +23,7 @@ from .saar.kernel import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
 from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
 
-EXIT_STATUS = {"completed": 0, "non-finite": 3, "interrupted": 130}
+EXIT_STATUS = {"completed": 0, "non-finite": 3, "physics-fault": 3, "interrupted": 130}
 
 
 @dataclass
@@ -103,8 +103,9 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
               d_s_reference: float, decimate: int, wall_s: float) -> tuple[dict, dict]:
     status, stopped_at, reason = ref.status, ref.stopped_at, ref.stop_reason
     n_kept = len(ref.t)
-    if bodies is not None and bodies.status != "completed" and status == "completed":
-        status, reason = bodies.status, "interrupted by the user"
+    if bodies is not None and bodies.status != "completed" and (status == "completed"
+                                                               or len(bodies.body_pos) < n_kept):
+        status, stopped_at, reason = bodies.status, None, bodies.stop_reason  # the bodies stopped first
     if bodies is not None:
         n_kept = min(n_kept, len(bodies.body_pos))
         if status != "completed" and stopped_at is None:
@@ -148,8 +149,9 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
                     tracking_error=bodies.tracking_error[idx])
         for key in ("contacts_pair_steps", "contacts_floor_steps"):
-            if hasattr(bodies, key):
-                traj[key] = getattr(bodies, key)[idx]
+            # Counts are the most over each output sample's window (to the next output sample), so
+            # an output rate below the control rate loses no contact.
+            traj[key] = np.maximum.reduceat(getattr(bodies, key)[:n_kept], np.arange(0, n_kept, decimate))
         summary.update(
             min_pair_distance_body=float(bodies.min_pair_distance_body), contacts_pairs=int(bodies.contacts_pairs),
             contacts_floor=int(bodies.contacts_floor), max_tracking_error=float(bodies.max_tracking_error),

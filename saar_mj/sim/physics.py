@@ -77,10 +77,39 @@ class BodyRun:
     max_tracking_error: float  # m
     max_tilt_deg: float  # largest angle of a body z axis from the vertical (0 for point masses)
     saturated_s: float  # s of control periods with any motor saturated (0 for point masses)
-    status: str  # "completed" or "interrupted"
+    status: str  # "completed", "interrupted" or "physics-fault" (a MuJoCo warning stopped the run)
     physics_wall_s: float  # s of wall time in the stepping loop
     physics_steps: int  # physics states checked: the steps taken plus the final state
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
+    stop_reason: str | None = None  # why the run stopped early (None when completed)
+
+
+# MuJoCo's warnings that stop a run (mjData.warning): each means the physics can no longer be
+# trusted.  A bad qpos, qvel or qacc makes MuJoCo reset mjData (every body back at its start,
+# time 0); a bad control zeroes every control of that step; a full contact or constraint buffer
+# drops contacts, so the check would miss some.  mjWARN_INERTIA (a singular mass matrix) is
+# an instability too.  Only mjWARN_VGEOMFULL (visualisation) is left out.
+FAULT_WARNINGS = {
+    mujoco.mjtWarning.mjWARN_BADQPOS: "instability (bad qpos; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQVEL: "instability (bad qvel; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQACC: "instability (bad qacc; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADCTRL: "bad control (MuJoCo zeroed every control of the step)",
+    mujoco.mjtWarning.mjWARN_CONTACTFULL: "contact buffer full (contacts were dropped)",
+    mujoco.mjtWarning.mjWARN_CNSTRFULL: "constraint buffer full",
+    mujoco.mjtWarning.mjWARN_INERTIA: "singular mass matrix",
+}
+
+
+class PhysicsFault(Exception):
+    """A MuJoCo warning in ``FAULT_WARNINGS`` was raised; the state it concerns is not recorded.
+
+    ``reason`` names the warning, MuJoCo's own text and the follower concerned where the
+    warning's index points to one; ``t`` is the simulated time of the last recorded state.
+    """
+
+    def __init__(self, reason: str, t: float):
+        super().__init__(reason)
+        self.reason, self.t = reason, t
 
 
 ProgressFn = Callable[[float], None]
@@ -106,9 +135,10 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     :class:`SceneModel` of ``sc`` and ``body`` (built here when None; tests pass edited
     ones; it is left as it was given).  ``progress(t)`` is called every ``PROGRESS_EVERY`` s of
     simulated time.  Ctrl-C stops the run with status "interrupted" and the samples computed so
-    far.  The faults in ``sc.physics`` (measurement noise, weakened motors; see the module
-    docstring) are applied; a weak motor is switched on at the first control sample at or
-    after its ``start``.
+    far; a MuJoCo warning of ``FAULT_WARNINGS`` (or a MuJoCo error) with status "physics-fault",
+    the samples before it and the reason in ``stop_reason``.  The faults in ``sc.physics``
+    (measurement noise, weakened motors; see the module docstring) are applied; a weak motor is
+    switched on at the first control sample at or after its ``start``.
     """
     substeps_per_control(sc)
     T = len(ref.t)
@@ -123,7 +153,7 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     leaders = sc.origin + ref.leaders
     bodies.place(x_ref[0], ref.v[0], a_ref[0])
     every = max(1, round(PROGRESS_EVERY / sc.physics.control_period))
-    status = "completed"
+    status, reason = "completed", None
     try:
         for k in range(T):
             bodies.sense(k, leaders[k])
@@ -133,10 +163,15 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
             if progress is not None and k % every == 0:
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
-        status = "interrupted"
+        status, reason = "interrupted", "interrupted by the user"
+    except PhysicsFault as fault:
+        status, reason = "physics-fault", fault.reason
+    except mujoco.FatalError as err:  # e.g. MuJoCo's stack ran out of arena memory
+        status = "physics-fault"
+        reason = f"MuJoCo {mujoco.__version__} error after t = {ref.t[max(0, bodies.kept - 1)]:.6g} s: {err}"
     finally:
         bodies.restore()
-    return bodies.result(ref.t, x_ref, status)
+    return bodies.result(ref.t, x_ref, status, reason)
 
 
 class BodyLoop:
@@ -150,6 +185,10 @@ class BodyLoop:
     :mod:`saar_mj.sim.closed_loop` from the SAAR controller running on the measurements.  Call
     :meth:`restore` when the run ends (it gives the model its healthy actuator gains back), then
     :meth:`result`.
+
+    After every ``mj_step1`` MuJoCo's warning counters are read (one byte comparison); a warning
+    of ``FAULT_WARNINGS`` raises :class:`PhysicsFault` from :meth:`sense` or :meth:`act` before
+    the state it concerns is recorded, so what was recorded is the run up to that time.
     """
 
     def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None):
@@ -174,6 +213,8 @@ class BodyLoop:
         self.saturated = 0  # control periods with any motor saturated
         self.kept = 0  # control samples recorded
         self.wall = 0.0  # s in sense and act
+        self._warnings = self.data.warning.number  # a view of MuJoCo's warning counters
+        self._no_warnings = self._warnings.tobytes()
 
     def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
         """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
@@ -195,6 +236,8 @@ class BodyLoop:
             self.fault_next = next((kf for kf, _, _ in self.faults if kf > k), len(self.body_pos))
         data.mocap_pos[self.scene.leader_mocap] = leaders
         mujoco.mj_step1(model, data)
+        if self._warnings.tobytes() != self._no_warnings:
+            self._fault()
         data.qpos.take(self.pos_idx, out=self.body_pos[k])
         data.qpos.take(self.quat_idx, out=self.body_quat[k])
         self.log.push(data)
@@ -214,14 +257,41 @@ class BodyLoop:
         mujoco.mj_step2(model, data)
         for _ in range(self.substeps - 1):
             mujoco.mj_step1(model, data)
+            if self._warnings.tobytes() != self._no_warnings:
+                self._fault()
             self.log.push(data)
             mujoco.mj_step2(model, data)
         self.wall += time.perf_counter() - wall0
 
+    def _fault(self) -> None:
+        """Raise :class:`PhysicsFault` for the first warning of ``FAULT_WARNINGS`` that was counted."""
+        number = self._warnings
+        for kind, what in FAULT_WARNINGS.items():
+            if number[int(kind)]:
+                info = int(self.data.warning[int(kind)].lastinfo)
+                where = self._owner(kind, info)
+                t = self.sc.physics.control_period * max(0, self.kept - 1)
+                raise PhysicsFault(f"MuJoCo warning after t = {t:.6g} s: {what}{where}; MuJoCo {mujoco.__version__}: "
+                                   f"{mujoco.mju_warningText(kind, info)}", t)
+        self._no_warnings = number.tobytes()  # only warnings that do not stop the run
+
+    def _owner(self, kind, info: int) -> str:
+        """", follower fK" where the warning's index (a dof or an actuator) belongs to follower K."""
+        scene = self.scene
+        if kind == mujoco.mjtWarning.mjWARN_BADQPOS:  # a qpos index: 7 per free joint
+            hit = np.nonzero((scene.qpos_adr <= info) & (info < scene.qpos_adr + 7))[0]
+        elif kind in (mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC):  # a dof: 6 per joint
+            hit = np.nonzero((scene.qvel_adr <= info) & (info < scene.qvel_adr + 6))[0]
+        elif kind == mujoco.mjtWarning.mjWARN_BADCTRL:
+            hit = np.nonzero(np.any(scene.actuators == info, axis=1))[0]
+        else:
+            return ""
+        return f", follower f{hit[0] + 1}" if len(hit) else ""
+
     def restore(self) -> None:
         self.model.actuator_gainprm[self.fault_acts] = self.healthy_gain
 
-    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str) -> BodyRun:
+    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str, stop_reason: str | None = None) -> BodyRun:
         """The run so far; ``x_followed`` [>= kept, N, 3] the positions the trackers were handed (world)."""
         self.log.flush()
         log, scene, kept, N = self.log, self.scene, self.kept, self.sc.N
@@ -239,7 +309,7 @@ class BodyLoop:
             max_tracking_error=float(err.max()) if err.size else 0.0,
             max_tilt_deg=tilt,
             saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
-            physics_steps=log.steps, contact_check=scene.contact_check,
+            physics_steps=log.steps, contact_check=scene.contact_check, stop_reason=stop_reason,
         )
 
 

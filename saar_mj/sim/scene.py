@@ -13,35 +13,47 @@ share a bit):
 =================  =======  ===========  ==============================================
 geom               contype  conaffinity  collides with
 =================  =======  ===========  ==============================================
-floor              1        1 | 2        body geoms (with force), shells (report only)
-body collision     1        1            floor and other bodies' collision geoms
-shell              2        2            other shells and the floor (report only)
+floor              1        1            body geoms (with force)
+body collision     1        1            floor and other bodies' collision geoms (with force)
+shell              2        2            other shells (report only)
 visual, leaders    0        0            nothing
 =================  =======  ===========  ==============================================
 
-Shells only report, they never push: their ``margin`` is ``-gap`` (MuJoCo >= 4.0 semantics:
-contacts are created for ``dist < margin + gap`` and generate force only for ``dist < margin``;
-both are summed over the two geoms).  So a shell contact appears in ``mjData.contact`` the
-moment the shells overlap (``dist < 0``), with no constraint force, and the ``contact``
-sensors, which also match such inactive contacts, see it.  ``gap`` is ``2 d_s`` per shell,
-more than any overlap two shells of diameter ``d_s`` (or a shell and the floor, while the body's
-own collision geom rests on it) can reach.  Physical pushing would hide the very violations
-the shells are there to count and would add forces that the tracking model does not know.
+and one explicit contact pair (``<pair>``, named ``shell_floor_K``) per shell and the floor.
+
+Shells only report, they never push.  MuJoCo (>= 3.9) creates a contact for ``dist < margin +
+gap`` and gives it constraint rows, and so force, only for ``dist < margin`` (both summed over
+the two geoms, or the pair's own values).  A shell has ``margin = -2 d_s`` and ``gap = 2 d_s``:
+two shells' contact appears in ``mjData.contact`` the moment they overlap (``dist < 0``) and
+would need an overlap of ``4 d_s`` to push, while two spheres of diameter ``d_s`` overlap by
+``d_s`` at most.  Against the floor, whose overlap has no such bound (a body driven below the
+floor), the shell-floor pair has ``margin = -FLOOR_REACH`` and ``gap = FLOOR_REACH`` (1000 km).
+The ``contact`` sensors and the contact list also match such inactive contacts.  Physical
+pushing would hide the very violations the shells are there to count and would add forces that
+the tracking model does not know.  Releases before 3.9 created contacts only for ``dist <
+margin``: shells there would never report, and "zero contacts" would hold trivially.  So
+:func:`build_spec` first runs :func:`check_shells_report_only` (once per process and d_s): two
+overlapping shells and a shell deep below the floor must give exactly one contact each and no
+constraint rows, or the build stops with an error naming the installed MuJoCo version.
+
+Follower-follower contacts are those between any geoms of two followers' bodies: shells, and
+the bodies' collision geoms, which collide with force (with a d_s below the body size the
+bodies would touch before their shells); both are counted for the pair.
 
 Two ways to count the shells' contacts (``[physics] contact_check``), which read the same list:
 
 * ``"sensors"``: ``contact`` sensors (``data="found dist"``, ``num=1``, ``reduce="mindist"``),
-  ``pair_i_j`` between the shells of followers i < j and ``floor_i`` between follower i's body
-  and the floor; ``found`` (first value) is the number of matching contacts.  Each sensor scans
+  ``pair_i_j`` between the bodies of followers i < j (every geom: shells and collision geoms)
+  and ``floor_i`` between follower i's body and the floor; ``found`` (first value) is the number of matching contacts.  Each sensor scans
   ``mjData.contact`` on its own, so the P = N (N - 1) / 2 pair sensors cost little at N = 10
   (about 1 us of a 15 us point-mass step) but make a step 2.6 times slower at N = 100 when no
   shells touch, and 19 times slower when many do (each sensor scans every contact).
 * ``"contact-list"``: no sensors; the contacts MuJoCo found (``mjData.ncon``,
   ``mjData.contact.geom``, after the same contype/conaffinity filtering the sensors see) are
-  mapped through lookup tables from geom id to follower (``SceneModel.shell_owner``,
-  ``body_owner``) and from follower pair to pair number (``pair_index``).  A shell-shell contact
-  counts for its pair, a contact between the floor and any geom of a follower's body for that
-  follower, exactly what the sensors match.  A step without contacts costs one integer read.
+  mapped through lookup tables from geom id to follower (``SceneModel.body_owner``) and from
+  follower pair to pair number (``pair_index``).  A contact between geoms of two followers'
+  bodies counts for their pair, a contact between the floor and any geom of a follower's body
+  for that follower, exactly what the sensors match.  A step without contacts costs one integer read.
 
 ``"auto"`` (the default) takes the sensors up to ``AUTO_SENSORS_MAX_N`` followers and the
 contact list above.  Either way the check depends on the shells' collision bits: shells with
@@ -50,11 +62,13 @@ contact list above.  Either way the check depends on the shells' collision bits:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
-from ..errors import InputError
+from ..errors import EngineError, InputError
 from ..scenario import ASSETS_DIR, SCENES_DIR, Scenario
 
 ARENA = SCENES_DIR / "arena.xml"
@@ -64,6 +78,7 @@ LEADER_MODEL = ASSETS_DIR / "leader.xml"
 BODY_BIT, SHELL_BIT = 1, 2  # contact bits, see the module docstring
 SHELL_RGBA = (0.2, 0.8, 0.3, 0.15)
 SHELL_GROUP = 4  # geom group of the shells: hidden unless mjvOption.geomgroup[4] is set
+FLOOR_REACH = 1e6  # m: a shell would push against the floor only this far below it
 
 # Contact sensor parameters: intprm = (data fields bit mask, reduce mode, num).
 _CONTACT_DATA = (1 << int(mujoco.mjtConDataField.mjCONDATA_FOUND)) | (1 << int(mujoco.mjtConDataField.mjCONDATA_DIST))
@@ -107,10 +122,11 @@ def build_spec(sc: Scenario, body: str, contact_check: str | None = None) -> muj
     if body not in BODY_MODELS:
         raise InputError(f"body: must be one of {', '.join(BODY_MODELS)}; got {body!r}")
     mode = contact_mode(sc, contact_check)
+    check_shells_report_only(sc.d_s)
     spec = mujoco.MjSpec.from_file(str(ARENA))
     spec.option.timestep = sc.physics.timestep
     floor = spec.geom("floor")
-    floor.contype, floor.conaffinity = BODY_BIT, BODY_BIT | SHELL_BIT
+    floor.contype, floor.conaffinity = BODY_BIT, BODY_BIT
     spec.frame("stage").pos = sc.origin
 
     for i in range(sc.N):
@@ -120,9 +136,7 @@ def build_spec(sc: Scenario, body: str, contact_check: str | None = None) -> muj
         for g in b.geoms:
             if g.contype or g.conaffinity:  # the model's collision geoms
                 g.contype, g.conaffinity = BODY_BIT, BODY_BIT
-        b.add_geom(name=f"{follower_prefix(i)}shell", type=mujoco.mjtGeom.mjGEOM_SPHERE,
-                   size=[sc.d_s / 2, 0, 0], contype=SHELL_BIT, conaffinity=SHELL_BIT,
-                   margin=-2 * sc.d_s, gap=2 * sc.d_s, density=0, group=SHELL_GROUP, rgba=SHELL_RGBA)
+        _add_shell(spec, b, f"{follower_prefix(i)}shell", sc.d_s, f"shell_floor_{i + 1}")
 
     for r in range(sc.M):
         child = mujoco.MjSpec.from_file(str(LEADER_MODEL))
@@ -131,11 +145,55 @@ def build_spec(sc: Scenario, body: str, contact_check: str | None = None) -> muj
 
     for i in range(sc.N if mode == "sensors" else 0):
         for j in range(i + 1, sc.N):
-            _contact_sensor(spec, f"pair_{i + 1}_{j + 1}", mujoco.mjtObj.mjOBJ_GEOM, f"{follower_prefix(i)}shell",
-                            mujoco.mjtObj.mjOBJ_GEOM, f"{follower_prefix(j)}shell")
+            _contact_sensor(spec, f"pair_{i + 1}_{j + 1}", mujoco.mjtObj.mjOBJ_BODY, f"{follower_prefix(i)}{body}",
+                            mujoco.mjtObj.mjOBJ_BODY, f"{follower_prefix(j)}{body}")
         _contact_sensor(spec, f"floor_{i + 1}", mujoco.mjtObj.mjOBJ_BODY, f"{follower_prefix(i)}{body}",
                         mujoco.mjtObj.mjOBJ_GEOM, "floor")
     return spec
+
+
+def _add_shell(spec: mujoco.MjSpec, body, name: str, d_s: float, floor_pair: str,
+               margin: float | None = None, gap: float | None = None) -> None:
+    """Give ``body`` a report-only shell of diameter ``d_s`` named ``name``, and its explicit
+    contact pair ``floor_pair`` with the geom "floor" (see the module docstring).  ``margin``
+    and ``gap``, where given, replace both the shell's (-2 d_s, 2 d_s) and the pair's
+    (-FLOOR_REACH, FLOOR_REACH): the self-test's failing cases."""
+    body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[d_s / 2, 0, 0], contype=SHELL_BIT,
+                  conaffinity=SHELL_BIT, margin=-2 * d_s if margin is None else margin,
+                  gap=2 * d_s if gap is None else gap, density=0, group=SHELL_GROUP, rgba=SHELL_RGBA)
+    spec.add_pair(name=floor_pair, geomname1=name, geomname2="floor",
+                  margin=-FLOOR_REACH if margin is None else margin, gap=FLOOR_REACH if gap is None else gap)
+
+
+@functools.cache
+def check_shells_report_only(d_s: float, margin: float | None = None, gap: float | None = None) -> None:
+    """The installed MuJoCo's contact rule as the shells rely on it, on a model of three shells.
+
+    Two shells of diameter ``d_s`` overlapping by half a diameter must give exactly one contact,
+    and a shell ``1000 d_s`` below the floor exactly one with the floor, and neither any
+    constraint row (so no force).  EngineError otherwise, naming the MuJoCo version.  ``margin``
+    and ``gap`` override the shells' values (tests use them to show what a different rule does).
+    Cached: it runs once per process and set of arguments.
+    """
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1],
+                            contype=BODY_BIT, conaffinity=BODY_BIT)
+    for k, pos in enumerate([(0, 0, 2 * d_s), (0, 0.5 * d_s, 2 * d_s), (10 * d_s, 0, -1000 * d_s)]):
+        b = spec.worldbody.add_body(name=f"b{k}", pos=pos)
+        b.add_freejoint()
+        b.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01 * d_s, 0, 0], mass=1.0, contype=0, conaffinity=0)
+        _add_shell(spec, b, f"shell{k}", d_s, f"shell_floor_{k}", margin, gap)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    names = sorted(tuple(sorted(model.geom(int(g)).name for g in pair)) for pair in data.contact.geom[:data.ncon])
+    expected = [("floor", "shell2"), ("shell0", "shell1")]
+    if names != expected or data.nefc != 0:
+        raise EngineError(
+            f"MuJoCo {mujoco.__version__} does not create the shells' report-only contacts as saar-mj needs "
+            f"(a contact for dist < margin + gap, force only for dist < margin; MuJoCo >= 3.9): two overlapping "
+            f"shells and a shell below the floor gave the contacts {names or 'none'} with {data.nefc} constraint "
+            f"rows, expected {expected} with none.  Install a MuJoCo release in the range pyproject.toml allows.")
 
 
 def _contact_sensor(spec: mujoco.MjSpec, name: str, type1, name1: str, type2, name2: str) -> None:
@@ -241,11 +299,12 @@ def build_model(sc: Scenario, body: str, contact_check: str | None = None) -> Sc
 def listed_contacts(scene: SceneModel, geom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pairs and followers in contact among the contacts ``geom`` [ncon, 2] (``mjData.contact.geom``).
 
-    Returns ``(pair numbers, follower indices)``: the rows of ``scene.pairs`` whose shells
-    touch, and the followers whose body touches the floor, each sorted and without repeats.
+    Returns ``(pair numbers, follower indices)``: the rows of ``scene.pairs`` whose bodies
+    touch (shells or collision geoms), and the followers whose body touches the floor, each
+    sorted and without repeats.
     """
-    owner = scene.shell_owner[geom]
-    both = (owner[:, 0] >= 0) & (owner[:, 1] >= 0)
+    owner = scene.body_owner[geom]
+    both = (owner[:, 0] >= 0) & (owner[:, 1] >= 0) & (owner[:, 0] != owner[:, 1])
     pairs = np.unique(scene.pair_index[owner[both, 0], owner[both, 1]]) if both.any() else _NONE
     on_floor = geom == scene.floor_geom
     if not on_floor.any():

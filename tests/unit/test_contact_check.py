@@ -228,3 +228,25 @@ def test_min_distance_is_exact(N):
     assert min_distance2(pos) == 0.0
     assert min_distance2(pos[:, :1]) == math.inf and min_distance2(pos[:0]) == math.inf
     assert min_distance2(np.ones((3, N, 3)) * np.arange(N)[:, None], best=0.25) == 0.25  # a running minimum
+
+
+# ----------------------------------------------------------------------------------------
+# The engine's contact rule, checked when a scene is built
+
+
+def test_the_installed_mujoco_creates_report_only_shell_contacts():
+    from saar_mj.sim.scene import check_shells_report_only
+
+    check_shells_report_only(0.3)  # passes here: the pinned range has the rule
+
+
+@pytest.mark.parametrize("margin, gap, what", [
+    (-0.6, 0.0, "a release before 3.9: contacts only for dist < margin, so shells never report"),
+    (0.0, 0.0, "shells that push: every contact has constraint rows"),
+])
+def test_a_different_contact_rule_stops_the_build_naming_the_mujoco_version(margin, gap, what):
+    from saar_mj.errors import EngineError
+    from saar_mj.sim.scene import check_shells_report_only
+
+    with pytest.raises(EngineError, match=f"MuJoCo {mujoco.__version__.replace('.', '[.]')} does not create"):
+        check_shells_report_only(0.3, margin, gap)
