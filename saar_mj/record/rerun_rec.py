@@ -28,9 +28,14 @@ path                                 what it shows
 ``world/contacts/floor``             floor points below the followers touching the floor
 ``series/containment/norm``          norm of the stacked containment error e_c
 ``series/containment/followers``     ||e_c,i|| per follower
-``series/ec_components/f<i>``        components x, y, z of e_c,i (one entity per follower)
-``series/distance/reference``        d_ij = ||x_i - x_j|| per pair (reference states)
+``series/ec_components/f<i>``        components x, y, z of e_c,i (one entity per follower; up to
+                                     ``COMPONENT_SERIES_MAX_N`` followers)
+``series/distance/reference``        d_ij = ||x_i - x_j|| per pair (reference states); above
+                                     ``PAIR_SERIES_MAX`` pairs each follower's nearest-neighbour
+                                     distance min_j d_ij instead, one line per follower
 ``series/distance/body``             the same for the body centres (bodies only)
+``series/distance/min``              the smallest pair distance of the swarm (reference; and
+                                     bodies with bodies), one or two lines
 ``series/distance/d_s``              the safety distance d_s (constant line)
 ``series/distance/d_s_reference``    the distance the CBF enforced (constant line)
 ``series/gains/theta``               observer gains theta_i
@@ -38,7 +43,9 @@ path                                 what it shows
 ``series/attack/gamma_a``            ||gamma^a_i|| (actuator attack)
 ``series/attack/gamma_ol``           ||gamma^ol_i|| (observer-layer attack)
 ``series/attack/gammahat``           ||gammahat_i|| (compensational signal)
-``series/cbf/active``                1 where the CBF constraint of pair fi-fj is active, else 0
+``series/cbf/active``                1 where the CBF constraint of pair fi-fj is active, else 0;
+                                     above ``PAIR_SERIES_MAX`` pairs the number of active pair
+                                     constraints of each follower
 ``series/contacts/pairs``            follower pairs in contact per sample (bodies only)
 ``series/contacts/floor``            followers touching the floor per sample (bodies only)
 ``series/tracking/error``            body tracking error per follower, m (bodies only)
@@ -51,12 +58,22 @@ path                                 what it shows
 A multi-column series is one entity (``Scalars`` with one column per follower or pair); its
 line names ("f1", "f1-f2", ...) and colours are in the entity's static ``SeriesLines``.
 Follower colours are the same in the 3D view and in the series.
+
+Size at scale.  The series share a budget of ``SERIES_SCALARS_PER_S`` scalars per simulated
+second: where all their columns at the sample rate would exceed it (at 1 kHz, from about a
+dozen followers on), every series is reduced to windows of equal length, each window one point
+that keeps what matters in it: the smallest value for distances, the largest for norms, gains,
+counts and errors, and the first sample for signed components.  Pair panels grow as N^2, so
+above ``PAIR_SERIES_MAX`` pairs they show per-follower reductions.  The 3D trails hold at most
+``TRAIL_POINTS`` points per frame for the whole swarm.  So a recording grows with N and the run
+length, not with N^2 or the sample rate (sizes measured by ``saar-mj bench``, see the README).
 """
 
 from __future__ import annotations
 
 import colorsys
 import json
+import math
 import socket
 import time
 import urllib.parse
@@ -76,6 +93,10 @@ from ..errors import SaarError
 TIMELINE = "sim_time"
 DEFAULT_PORT = 9876
 TRAIL_S = 2.0  # length of the 3D trails, s
+TRAIL_POINTS = 1200  # points of all followers' trails together in one 3D frame, at most
+SERIES_SCALARS_PER_S = 1e5  # scalars per simulated second of all time series together, at most
+PAIR_SERIES_MAX = 45  # pair panels show every pair up to this many (N = 10), per-follower reductions above
+COMPONENT_SERIES_MAX_N = 10  # the e_c component panel (3 lines per follower) up to this many followers
 PANELS = ("containment", "distance", "gains", "attack")  # the panels that mark the attack onset
 
 _LEADER_COLOR = (40, 40, 40)
@@ -116,6 +137,38 @@ def frame_indices(t: np.ndarray, hz: float) -> np.ndarray:
     step = max(1, int(round(1.0 / (hz * float(t[1] - t[0])))))
     k = np.arange(0, T, step)
     return k if k[-1] == T - 1 else np.append(k, T - 1)
+
+
+def series_windows(T: int, dt: float, columns: int, hz: float | None = None) -> np.ndarray:
+    """First sample of each series window: every sample where ``columns`` series columns at the
+    sample period ``dt`` fit ``SERIES_SCALARS_PER_S``, else windows of equal length that do;
+    ``hz`` > 0 asks for about that many windows per second, 0 for every sample."""
+    if hz is None:
+        rate = 1.0 / dt if T > 1 and dt > 0 else 1.0
+        step = max(1, math.ceil(columns * rate / SERIES_SCALARS_PER_S)) if columns else 1
+    else:
+        step = 1 if hz <= 0 or T < 2 else max(1, int(round(1.0 / (hz * dt))))
+    return np.arange(0, T, step)
+
+
+def reduce_windows(values: np.ndarray, starts: np.ndarray, how: str) -> np.ndarray:
+    """``values`` [T, ...] as one row per window (windows begin at ``starts``, the last one runs
+    to the end): "min" or "max" of the window (NaN ignored), or its "first" sample."""
+    if len(starts) == len(values):
+        return values
+    if how == "first":
+        return values[starts]
+    return (np.fmin if how == "min" else np.fmax).reduceat(values, starts, axis=0)
+
+
+def nearest_neighbour(p: np.ndarray) -> np.ndarray:
+    """Each follower's distance to its nearest other follower, ``min_{j != i} ||p_i - p_j||``
+    [T, N], for positions ``p`` [T, N, 3] (inf for a single follower): a k-d tree per sample
+    (scipy), N log N instead of the N^2 pair distances."""
+    T, N = p.shape[:2]
+    if N < 2:
+        return np.full((T, N), np.inf)
+    return np.array([scipy.spatial.cKDTree(q).query(q, k=2)[0][:, 1] for q in p]).reshape(T, N)
 
 
 def hull_triangles(points: np.ndarray) -> np.ndarray:
@@ -318,7 +371,7 @@ def _scalar(traj: Mapping, summary: Mapping, key: str, default=None) -> float | 
 def record_rerun(traj: Mapping[str, Any], summary: Mapping[str, Any] | None = None, *,
                  rrd_path: str | Path | None = None, spawn: bool = False, connect: str | None = None,
                  application_id: str = "saar_mj", decimate_3d_hz: float = 30.0,
-                 blueprint: bool = True) -> dict:
+                 series_hz: float | None = None, blueprint: bool = True) -> dict:
     """Log a finished run into a rerun recording.
 
     ``traj`` maps the names of ``trajectory.npz`` to arrays (``dict(np.load(path))`` works);
@@ -333,11 +386,15 @@ def record_rerun(traj: Mapping[str, Any], summary: Mapping[str, Any] | None = No
     ``spawn=True`` starts a viewer (port 9876; an existing one there is reused) and streams to
     it; ``connect`` streams to a running viewer at a gRPC URL
     (``rerun+http://127.0.0.1:9876/proxy``) or ``host:port``.  The 3D content is sampled at
-    about ``decimate_3d_hz`` frames per second of simulated time; series keep every sample.
-    ``blueprint`` sends :func:`default_blueprint` as the default layout.
+    about ``decimate_3d_hz`` frames per second of simulated time.  The series keep every sample
+    while their columns fit ``SERIES_SCALARS_PER_S``, else they are reduced over windows (see
+    the module docstring); ``series_hz`` > 0 asks for about that many windows per second instead,
+    0 for every sample.  ``blueprint`` sends :func:`default_blueprint` as the default layout.
 
-    Returns ``{"entities", "samples", "frames_3d", "seconds", "rrd_path", "recording_id"}``, where
-    ``seconds`` is the wall time spent, flushing the sinks included.  Raises ``ValueError``
+    Returns ``{"entities", "samples", "frames_3d", "series_points", "series_columns", "seconds",
+    "rrd_path", "recording_id"}``: ``series_points`` is the number of points per series,
+    ``series_columns`` the number of series columns, ``seconds`` the wall time spent, flushing the
+    sinks included.  Raises ``ValueError``
     without a sink and :class:`ViewerUnreachable` when a gRPC sink never connects.
     """
     if rrd_path is None and not spawn and not connect:
@@ -360,7 +417,7 @@ def record_rerun(traj: Mapping[str, Any], summary: Mapping[str, Any] | None = No
     log = _Logger(rec)
     try:
         _log_world(log, run, k3)
-        _log_series(log, run)
+        points, columns = _log_series(log, run, series_hz)
         _log_events(log, run)
         rec.flush(timeout_sec=120.0)
     except RuntimeError as err:  # rerun raises this when a gRPC sink never connects
@@ -369,8 +426,8 @@ def record_rerun(traj: Mapping[str, Any], summary: Mapping[str, Any] | None = No
         raise ViewerUnreachable(f"rerun: could not stream the recording to {', '.join(urls)}: {err}") from err
     finally:
         rec.disconnect()
-    return {"entities": len(log.paths), "samples": len(run.t), "frames_3d": len(k3),
-            "seconds": time.perf_counter() - wall0, "rrd_path": None if rrd_path is None else str(rrd_path),
+    return {"entities": len(log.paths), "samples": len(run.t), "frames_3d": len(k3), "series_points": points,
+            "series_columns": columns, "seconds": time.perf_counter() - wall0, "rrd_path": None if rrd_path is None else str(rrd_path),
             "recording_id": rec.get_recording_id()}
 
 
@@ -423,7 +480,9 @@ def _log_world(log: _Logger, run: _Run, k3: np.ndarray) -> None:
         *rr.Mesh3D.columns(triangle_indices=tri_idx).partition(ntri)])
 
     start = np.searchsorted(t3, t3 - TRAIL_S - 1e-9)
-    strips = [shown[start[f]:f + 1, i] for f in range(len(k3)) for i in range(N)]
+    every = max(1, math.ceil(N * (int(np.max(np.arange(len(k3)) - start, initial=0)) + 1) / TRAIL_POINTS))
+    # each trail: every ``every``-th frame back from the current one (which it always ends at)
+    strips = [shown[f - (f - start[f]) // every * every:f + 1:every, i] for f in range(len(k3)) for i in range(N)]
     log.columns("world/followers/trails", t3, rr.LineStrips3D.columns(strips=strips).partition([N] * len(k3)))
 
     _log_graph(log, run, shown, leaders, t3, shell_r)
@@ -499,47 +558,74 @@ def _log_contacts(log: _Logger, run: _Run) -> None:
                     .partition([len(p) for p in pts]))
 
 
-def _log_series(log: _Logger, run: _Run) -> None:
-    """Every time series at the full sample rate, one ``send_columns`` call each."""
-    t, fnames, fcol, T = run.t, run.fnames, run.fcol, len(run.t)
+def _log_series(log: _Logger, run: _Run, hz: float | None) -> tuple[int, int]:
+    """Every time series, one ``send_columns`` call each, reduced over windows where the budget
+    asks for it (see the module docstring); returns (points per series, columns)."""
+    t, fnames, fcol, T, N = run.t, run.fnames, run.fcol, len(run.t), run.x.shape[1]
+    todo = []  # (path, values [T, k], names, how, style)
+
+    def add(path, values, names, how, **style):
+        todo.append((path, np.asarray(values, dtype=float).reshape(T, -1), names, how, style))
+
     e_c = run.array("e_c")
     if e_c is not None:
-        log.series("series/containment/norm", t, np.linalg.norm(e_c.reshape(T, -1), axis=1), "||e_c||",
-                   colors=[(0, 0, 0)], width=2.5)
-        log.series("series/containment/followers", t, np.linalg.norm(e_c, axis=-1), fnames, colors=fcol)
-        for i, name in enumerate(fnames):
-            log.series(f"series/ec_components/{name}", t, e_c[:, i], [f"{name} {c}" for c in "xyz"],
-                       colors=[fcol[i]] * 3)
+        add("series/containment/norm", np.linalg.norm(e_c.reshape(T, -1), axis=1), "||e_c||", "max",
+            colors=[(0, 0, 0)], width=2.5)
+        add("series/containment/followers", np.linalg.norm(e_c, axis=-1), fnames, "max", colors=fcol)
+        for i, name in enumerate(fnames if N <= COMPONENT_SERIES_MAX_N else ()):
+            add(f"series/ec_components/{name}", e_c[:, i], [f"{name} {c}" for c in "xyz"], "first",
+                colors=[fcol[i]] * 3)
+    every_pair = len(run.pairs) <= PAIR_SERIES_MAX
+    positions = [("reference", run.x, "", 1.5)] + ([] if run.body_pos is None else [("body", run.body_pos, " body", 1.0)])
     if run.pairs:
-        log.series("series/distance/reference", t, run.pair_distances(run.x), run.pnames, colors=run.pcol)
-        if run.body_pos is not None:
-            log.series("series/distance/body", t, run.pair_distances(run.body_pos),
-                       [f"{p} body" for p in run.pnames], colors=run.pcol, width=1.0)
+        lowest = []
+        for key, p, suffix, width in positions:
+            if every_pair:
+                d = run.pair_distances(p)
+                add(f"series/distance/{key}", d, [f"{q}{suffix}" for q in run.pnames], "min", colors=run.pcol,
+                    width=width)
+            else:
+                d = nearest_neighbour(p)
+                add(f"series/distance/{key}", d, [f"{n} nearest{suffix}" for n in fnames], "min", colors=fcol,
+                    width=width)
+            lowest.append(d.min(axis=1))
+        add("series/distance/min", np.stack(lowest, axis=1), ["min d_ij", "min d_ij body"][:len(lowest)], "min",
+            colors=[(0, 0, 0), (90, 90, 90)][:len(lowest)], width=2.0)
+    for key in ("theta", "rhohat"):
+        if run.array(key) is not None:
+            add(f"series/gains/{key}", run.array(key), [f"{key} {n}" for n in fnames], "max", colors=fcol)
+    for key, label in (("gamma_a", "|gamma^a|"), ("gamma_ol", "|gamma^ol|"), ("gammahat", "|gammahat|")):
+        if run.array(key) is not None:
+            add(f"series/attack/{key}", np.linalg.norm(run.array(key), axis=-1), [f"{label} {n}" for n in fnames],
+                "max", colors=fcol, width=1.0 if key == "gammahat" else 1.5)
+    active = run.array("cbf_active")
+    if active is not None and run.pairs:
+        active = active.astype(bool)
+        if every_pair:
+            i, j = np.array(run.pairs).T
+            add("series/cbf/active", active[:, i, j] | active[:, j, i], run.pnames, "max", colors=run.pcol,
+                interpolation_mode="StepAfter")
+        else:
+            add("series/cbf/active", (active | active.transpose(0, 2, 1)).sum(axis=2), fnames, "max", colors=fcol,
+                interpolation_mode="StepAfter")
+    for key, path, label in (("contacts_pair_steps", "series/contacts/pairs", "pairs in contact"),
+                             ("contacts_floor_steps", "series/contacts/floor", "followers on the floor")):
+        if run.array(key) is not None:
+            add(path, run.array(key), label, "max", interpolation_mode="StepAfter")
+    if run.array("tracking_error") is not None:
+        add("series/tracking/error", run.array("tracking_error"), fnames, "max", colors=fcol)
+
+    columns = sum(v.shape[1] for _, v, _, _, _ in todo)
+    starts = series_windows(T, float(t[1] - t[0]) if T > 1 else 0.0, columns, hz)
+    for path, values, names, how, style in todo:
+        log.series(path, t[starts], reduce_windows(values, starts, how), names, **style)
     ends = t[[0, -1]]
     if run.d_s is not None:
         log.series("series/distance/d_s", ends, [run.d_s] * 2, "d_s", colors=[_DS_COLOR], width=2.0)
     if run.d_s_reference is not None:
         log.series("series/distance/d_s_reference", ends, [run.d_s_reference] * 2, "d_s reference (CBF)",
                    colors=[_DS_REF_COLOR], width=1.0)
-    for key in ("theta", "rhohat"):
-        if run.array(key) is not None:
-            log.series(f"series/gains/{key}", t, run.array(key), [f"{key} {n}" for n in fnames], colors=fcol)
-    for key, label in (("gamma_a", "|gamma^a|"), ("gamma_ol", "|gamma^ol|"), ("gammahat", "|gammahat|")):
-        if run.array(key) is not None:
-            log.series(f"series/attack/{key}", t, np.linalg.norm(run.array(key), axis=-1),
-                       [f"{label} {n}" for n in fnames], colors=fcol, width=1.0 if key == "gammahat" else 1.5)
-    active = run.array("cbf_active")
-    if active is not None and run.pairs:
-        i, j = np.array(run.pairs).T
-        active = active.astype(bool)
-        log.series("series/cbf/active", t, (active[:, i, j] | active[:, j, i]).astype(float), run.pnames,
-                   colors=run.pcol, interpolation_mode="StepAfter")
-    for key, path, label in (("contacts_pair_steps", "series/contacts/pairs", "pairs in contact"),
-                             ("contacts_floor_steps", "series/contacts/floor", "followers on the floor")):
-        if run.array(key) is not None:
-            log.series(path, t, run.array(key), label, interpolation_mode="StepAfter")
-    if run.array("tracking_error") is not None:
-        log.series("series/tracking/error", t, run.array("tracking_error"), fnames, colors=fcol)
+    return len(starts), columns
 
 
 def _log_events(log: _Logger, run: _Run) -> None:
