@@ -5,8 +5,9 @@ warm-up that loads the compiled kernel), the peak resident memory of its process
 C allocations included) and an accuracy check against the same case integrated with rtol, atol
 and max_step (or, for the fixed-grid methods, step and step_tol) tightened tenfold: the tail bound
 of ||e_c|| must agree within 2 % and the minimum pair distance within 1 mm; max_t ||x - x_tight||
-is printed.  It also times the safety filter
-alone on single integrators and prints the reference layer's convergence table.
+is printed.  It also sizes and times the rerun recording at N = 4, 30 and 100
+(``RERUN_CASES``), times the safety filter alone on single integrators and prints the reference
+layer's convergence table.
 """
 
 from __future__ import annotations
@@ -122,6 +123,30 @@ def run_case(case: str, duration: float | None = None) -> dict:
     }
 
 
+RERUN_CASES = ("pointmass", "N30", "N100+nb")  # the recording's size and time at N = 4, 30, 100
+
+
+def record_case(case: str, duration: float | None = None) -> dict:
+    """Run one case in this process (after a warm-up), record it to an .rrd file and return the
+    file's size and the recording's wall time (the run is not timed)."""
+    from .record.rerun_rec import record_rerun
+
+    sc = _scene_for(case, duration)
+    run_scene(sc, body="pointmass", duration=0.05, progress=False)  # warm-up
+    result = run_scene(sc, body="pointmass", progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "run.rrd"
+        t0 = time.perf_counter()
+        stats = record_rerun(result.trajectory, result.summary, rrd_path=path)
+        wall = time.perf_counter() - t0
+        size = path.stat().st_size
+    simulated = result.summary["simulated_s"]
+    return {"case": case, "N": result.scenario.N, "simulated_s": simulated, "samples": stats["samples"],
+            "rerun_s": wall, "rrd_mb": size / 1e6, "mb_per_simulated_s": size / 1e6 / simulated,
+            "series_points": stats["series_points"], "series_columns": stats["series_columns"],
+            "frames_3d": stats["frames_3d"]}
+
+
 # ------------------------------------------------------------------------------------------------
 # tables
 
@@ -214,6 +239,19 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
+    print("\n## Rerun recording of a point-mass run (separate process each; the recording alone is timed)")
+    print(f"{'case':<17} {'N':>4} {'sim s':>6} {'samples':>8} {'series pts':>10} {'columns':>8} {'record s':>9} "
+          f"{'rrd MB':>8} {'MB per sim s':>13}")
+    for case in RERUN_CASES:
+        cmd = [sys.executable, "-m", "saar_mj.bench", "--record", case] + ([] if duration is None else [str(duration)])
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['samples']:>8} {r['series_points']:>10} "
+              f"{r['series_columns']:>8} {r['rerun_s']:9.2f} {r['rrd_mb']:8.2f} {r['mb_per_simulated_s']:13.3f}",
+              flush=True)
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
     print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
     for r in filter_table():
@@ -223,7 +261,8 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m saar_mj.bench", description="run one benchmark case")
+    p.add_argument("--record", action="store_true", help="time and size the rerun recording of the case")
     p.add_argument("case")
     p.add_argument("duration", nargs="?", type=float, default=None)
     a = p.parse_args()
-    print(json.dumps(run_case(a.case, a.duration)))
+    print(json.dumps((record_case if a.record else run_case)(a.case, a.duration)))

@@ -117,6 +117,16 @@ def test_without_the_cbf_the_sensors_report_contacts(sc, references):
     assert (run.contacts_pair_steps > 0).sum() == run.contacts_pairs  # one physics step per sample here
     assert run.contacts_pair_steps.max() <= len(run.contact_steps_per_pair) * (sc.N - 1) // 2
     np.testing.assert_array_equal(run.contact_steps_per_pair, run.contact_steps_per_pair.T)
+    # Matched step by step (one physics step per sample, body_pos the state the check saw): the
+    # pairs in contact are exactly the pairs whose body centres are closer than d_s.
+    i, j = np.triu_indices(sc.N, 1)
+    d = np.linalg.norm(run.body_pos[:, i] - run.body_pos[:, j], axis=-1)  # [T, P]
+    clear = np.abs(d - sc.d_s).min(axis=1) > 1e-9  # no pair within rounding of the boundary
+    assert clear.mean() > 0.99
+    close = d < sc.d_s
+    assert close.any(axis=1).sum() > 10
+    np.testing.assert_array_equal(run.contacts_pair_steps[clear], close[clear].sum(axis=1))
+    np.testing.assert_array_equal(run.contact_steps_per_pair[i, j], close.sum(axis=0))
 
 
 def test_without_shell_bits_the_same_run_reports_none(sc, references):

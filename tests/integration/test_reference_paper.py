@@ -38,8 +38,27 @@ def test_saar_contains_and_keeps_distance(paper_runs):
     assert traj["cbf_active"].any()  # the filter really acted
 
 
+def _tail_growth(run) -> tuple[float, list[float]]:
+    """Over the last quarter of the run: the slope of log ||e_c|| (1/s, least squares) and the
+    maxima of ||e_c|| over the tail's four successive quarters."""
+    t, e = run.trajectory["t"], ec_norm(run.trajectory["e_c"])
+    tail = t >= 0.75 * t[-1]
+    t, e = t[tail], e[tail]
+    q = len(t) // 4
+    return float(np.polyfit(t, np.log(e), 1)[0]), [float(e[k * q:(k + 1) * q].max()) for k in range(4)]
+
+
 def test_standard_diverges(paper_runs):
+    """The standard controller's error keeps growing through the tail at about the attacks' own
+    exponential rates (0.04 to 0.17 1/s in the scene): each quarter of the tail peaks higher
+    than the last, 30 % and more from the first to the last.  An error that stayed bounded at
+    an offset, however large, fails this; SAAR's own error over the same tail does not grow."""
     assert paper_runs["standard"].summary["ec_norm_final"] > 10 * paper_runs["saar"].summary["ec_norm_tail_max"]
+    rate, peaks = _tail_growth(paper_runs["standard"])
+    assert 0.03 < rate < 0.2
+    assert all(b > a for a, b in zip(peaks, peaks[1:])) and peaks[-1] > 1.3 * peaks[0]
+    rate, peaks = _tail_growth(paper_runs["saar"])
+    assert rate < 0.01 and peaks[-1] <= peaks[0]
 
 
 def test_cbf_is_needed(paper_runs):

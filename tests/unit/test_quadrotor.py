@@ -270,3 +270,42 @@ def test_motor_model_refuses_what_the_trackers_cannot_invert():
     spec.actuators[4].gainprm[0] = 2.0  # follower 2's first motor unlike follower 1's
     with pytest.raises(InputError, match="f2/motor1.*gainprm.*differs"):
         motor_model(resolve(spec.compile(), sc, "quadrotor"))
+
+
+@pytest.mark.parametrize("dx", [(0.3, 0.0, 0.0), (0.0, -0.3, 0.0), (0.2, 0.2, 0.1)], ids=["x", "y", "xyz"])
+def test_position_step_settles(scene, dx):
+    """A 0.3 m step needs the attitude loop: an x step pitches, a y step rolls the body.  The
+    body reaches the target within 1 cm in 4 s, overshooting by less than 10 %; a flipped roll
+    or pitch sign in the attitude error or the moment (which hover and yaw tests do not see)
+    makes it diverge."""
+    err = _step(scene, seconds=4.0, dx=dx)
+    size = float(np.linalg.norm(dx))
+    assert err[-1] < 0.01
+    assert err.max() <= size + 1e-3  # it never moves away from the target ...
+    settled = err[np.argmax(err < 0.02 * size):]
+    assert settled.max() < 0.1 * size  # ... and once there stays close
+
+
+def test_mixer_saturation_priority(scene):
+    """Collective thrust first, then roll-pitch with its direction kept, then yaw.  A request whose
+    roll-pitch part fits but whose yaw does not gets its roll-pitch moment exactly and a smaller
+    yaw moment of the same sign; one whose roll-pitch part does not fit gets that moment scaled
+    down along its own direction.  (Scaling all moments together, or clipping the motors, fails
+    the first or the second.)"""
+    tracker = QuadrotorTracker(scene)
+    alloc = np.linalg.inv(tracker.mix)  # (f, Mx, My, Mz) from the four motor controls
+    f = 2.0 * tracker.weight
+    fits = np.array([f, 2.0e-3, -1.5e-3, 0.0])
+    assert tracker.mix @ fits == pytest.approx(np.clip(tracker.mix @ fits, 0.0, tracker.ctrl_max))  # roll-pitch fits
+    requests = np.array([fits + [0, 0, 0, 5e-3], [f, 2.0e-2, -1.5e-2, 1e-3]])
+    u = tracker._desaturate(requests)
+    assert u.min() >= 0.0 and u.max() <= tracker.ctrl_max + 1e-12
+    got = u @ alloc.T
+    np.testing.assert_allclose(got[:, 0], f, rtol=1e-9)  # collective thrust kept
+    np.testing.assert_allclose(got[0, 1:3], requests[0, 1:3], rtol=1e-9)  # roll-pitch in full ...
+    assert 0.0 < got[0, 3] < requests[0, 3]  # ... yaw cut, same sign
+    scale = got[1, 1:3] / requests[1, 1:3]
+    assert 0.0 < scale[0] < 1.0 and scale[0] == pytest.approx(scale[1], rel=1e-9)  # direction kept
+    assert 0.0 <= got[1, 3] <= requests[1, 3]
+    # (the compiled control law's desaturation is checked against this one in
+    # test_compiled_control_law_matches_the_numpy_definition, which reaches saturation)
