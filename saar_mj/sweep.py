@@ -620,6 +620,7 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
         "runs": len(rows), "runs_planned": runs_planned,
         "completed": status.count("completed"), "non_finite": status.count("non-finite"),
         "errors": status.count("error"), "interrupted": status.count("interrupted"),
+        "physics_fault": status.count("physics-fault"),
         "runs_with_contacts": sum(1 for r in rows if (r["contacts_pairs"] or 0) > 0),
         "runs_with_floor_contacts": sum(1 for r in rows if (r["contacts_floor"] or 0) > 0),
         "runs_below_d_s": sum(1 for r in rows if r["min_pair_distance"] is not None and r["min_pair_distance"] < d_s),

@@ -11,6 +11,10 @@ then the control update when one is due, the per-step log, and ``mj_step2`` (act
 integration), so the contacts and the distances of a step describe the same state the
 controller sees.  The final state is checked too.
 
+After every ``mj_step1`` MuJoCo's warning counters are read; an instability, a bad control or
+a full contact buffer (``FAULT_WARNINGS``) stops the run with status "physics-fault" and the
+states before it (see :class:`BodyLoop`).
+
 Contacts are counted from the pair sensors or from MuJoCo's contact list, as the scene model
 was built (:mod:`saar_mj.sim.scene`, ``[physics] contact_check``); both read the same list
 and give the same counts.  The smallest body-centre distance over all steps is exact and
@@ -68,7 +72,7 @@ class BodyRun:
     body_pos: np.ndarray  # [T, N, 3] body centres, world frame, m
     body_quat: np.ndarray  # [T, N, 4] orientation (w, x, y, z)
     tracking_error: np.ndarray  # [T, N] m
-    contacts_pairs: int  # physics steps with any follower-follower shell contact
+    contacts_pairs: int  # physics steps with any follower-follower contact (shells or body geoms)
     contacts_floor: int  # physics steps with any follower-floor contact
     contact_steps_per_pair: np.ndarray  # [N, N] physics steps with contact, per pair (symmetric)
     contacts_pair_steps: np.ndarray  # [T] pairs in contact, most in any physics step of sample k's period
