@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from .errors import InputError, SaarError
-from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE
+from .scenario import BODY_TYPES, FIXED_STEP_METHODS, LOOPS, PAPER_SCENE
 
 DEFAULT_CASES = ("reference", "pointmass", "quadrotor", "pointmass+rerun", "pointmass+video", "N10", "N30",
                  "N100+nb")
@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds (default: the scene's)")
     run.add_argument("--qp", choices=("exact", "osqp"), default=None,
                      help="CBF QP solver (default: the scene's integration.qp_solver)")
+    run.add_argument("--loop", choices=LOOPS, default=None,
+                     help="reference: the bodies follow the integrated SAAR reference; closed: the SAAR controller "
+                          "runs every control period on the measured body states (default: the scene's physics.loop)")
     _add_controller_flags(run)
     rec = run.add_argument_group("recorders")
     rec.add_argument("--rrd", type=Path, default=None, help="write a rerun recording to FILE")
@@ -125,6 +128,10 @@ def cmd_run(args) -> int:
         sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
     if args.layer_floor is not None:
         sc = sc.with_(layer_floor=args.layer_floor)
+    if args.loop is not None:
+        from dataclasses import replace
+
+        sc = sc.with_(physics=replace(sc.physics, loop=args.loop))
     if args.video is not None:
         from .record.video import check_video_options
 

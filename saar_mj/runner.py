@@ -61,6 +61,9 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
         if not duration > 0 or not np.isfinite(duration):
             raise InputError(f"--duration: must be a positive number of seconds, got {duration}")
         sc = sc.with_(duration=float(duration))
+    if sc.physics.loop == "closed" and body == "none":
+        raise InputError(f'{sc.path or "scene"}: physics.loop = "closed" runs the controller on measured bodies; '
+                         "choose --body pointmass or quadrotor")
     if out_dir is not None:
         check_output_dir(out_dir)
     if body == "pointmass":
@@ -77,13 +80,19 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
 
-    bar = Progress("reference", sc.duration, enabled=progress)
-    ref = integrate(system, sc.duration, sample_period, progress=bar)
-    bar(ref.t[-1])
-    bar.close()
+    bodies = x_cmd = None
+    if sc.physics.loop == "closed":
+        from .sim.closed_loop import simulate_closed_loop
 
-    bodies = None
-    if body != "none":
+        bar = Progress(f"{body} closed loop", sc.duration, enabled=progress)
+        ref, bodies, x_cmd = simulate_closed_loop(sc, system, body, progress=bar)
+        bar.close()
+    else:
+        bar = Progress("reference", sc.duration, enabled=progress)
+        ref = integrate(system, sc.duration, sample_period, progress=bar)
+        bar(ref.t[-1])
+        bar.close()
+    if body != "none" and bodies is None:
         from .sim.physics import simulate_bodies
 
         bar = Progress(body, float(ref.t[-1]), enabled=progress)
@@ -92,6 +101,8 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     wall_s = time.perf_counter() - wall0
 
     summary, trajectory = _assemble(sc, options, body, dz, ref, bodies, d_s_reference, decimate, wall_s)
+    if x_cmd is not None:
+        _closed_loop_outputs(summary, trajectory, x_cmd, decimate)
     summary["kernel"] = "numba" if isinstance(system, FastReferenceSystem) else "numpy"
     result = RunResult(sc, options, body, dz, ref, bodies, summary, trajectory)
     if out_dir is not None:
@@ -142,7 +153,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
         "max_rhohat": float(ref.rhohat[:n_kept].max()), "max_input_norm": float(
             np.linalg.norm(ref.u[:n_kept], axis=-1).max()),
-        "scene_path": str(sc.path) if sc.path else None, "saar_mj_version": __version__,
+        "scene_path": str(sc.path) if sc.path else None, "saar_mj_version": __version__, "loop": sc.physics.loop,
     }
     if bodies is not None:
         traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
@@ -158,3 +169,15 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             physics_wall_s=float(bodies.physics_wall_s), contact_check=bodies.contact_check,
             measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor])
     return summary, traj
+
+
+def _closed_loop_outputs(summary: dict, traj: dict, x_cmd: np.ndarray, decimate: int) -> None:
+    """What changes in the closed loop: ``x`` holds the measured states (set by _assemble from
+    the controller's record), ``x_cmd`` the positions the trackers followed, ``v`` the commanded
+    velocities; the controller takes one implicit step per control period instead of an integrator."""
+    n_kept = len(traj["t"]) * decimate
+    traj["x_cmd"] = x_cmd[:n_kept:decimate]
+    integ = summary["integrator"]
+    summary["integrator"] = {key: None for key in integ} | {
+        "method": "sampled", "step": summary["control_period"], "steps": integ["steps"],
+        "newton_misses": integ["newton_misses"], "wall_s": integ["wall_s"]}

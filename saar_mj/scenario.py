@@ -139,6 +139,7 @@ class SafetySettings:
 
 
 CONTACT_CHECKS = ("auto", "sensors", "contact-list")
+LOOPS = ("reference", "closed")  # physics.loop: bodies follow the integrated reference, or SAAR runs on them
 
 
 @dataclass(frozen=True)
@@ -181,6 +182,10 @@ class PhysicsSettings:
     ``contact_check``: "sensors" (a MuJoCo contact sensor per follower pair and per follower
     and the floor), "contact-list" (the same contacts read from ``mjData.contact``, no
     sensors) or "auto" (sensors up to ``saar_mj.sim.scene.AUTO_SENSORS_MAX_N`` followers).
+
+    ``loop``: "reference" (the SAAR reference is integrated first and the bodies follow it) or
+    "closed" (the SAAR controller runs every control period on the measured body states;
+    :mod:`saar_mj.sim.closed_loop`).
     """
 
     timestep: float = 0.001  # s
@@ -189,6 +194,7 @@ class PhysicsSettings:
     noise: MeasurementNoise = MeasurementNoise()
     weak_motor: tuple[WeakMotor, ...] = ()
     contact_check: str = "auto"
+    loop: str = "reference"
 
     def __post_init__(self) -> None:
         # Accept the plain dicts and lists of the JSON stored in trajectory.npz (physics_json).
@@ -495,7 +501,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     )
 
     phys = root.table("physics", required=False)
-    phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check"})
+    phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check", "loop"})
     pd = PhysicsSettings()
     timestep = phys.number("timestep", pd.timestep, positive=True)
     control_period = phys.number("control_period", pd.control_period, positive=True)
@@ -544,7 +550,8 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
             weak_motor.append(entry)
     physics = PhysicsSettings(timestep=timestep, control_period=control_period, margin=margin, noise=noise,
                               weak_motor=tuple(weak_motor),
-                              contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS))
+                              contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS),
+                              loop=phys.string("loop", pd.loop, LOOPS))
 
     leaders = root.table("leaders")
     leaders.check_keys({"S", "x0"})
