@@ -42,20 +42,73 @@ import numpy as np
 
 from ..errors import InputError
 from ..saar.attacks import EXP_CAP
-from ..saar.kernel import FastReferenceSystem, out_views
+from ..saar.kernel import AVAILABLE, FastReferenceSystem, out_views
 from ..saar.reference import ReferenceRun
-from ..saar.stepper import QP_FAILED, STATUS_REASONS, _implicit_step, topological_order
+from ..saar.stepper import EXP_CAPPED, NON_FINITE, STATUS_REASONS, topological_order
 from ..scenario import Scenario
 from .physics import PROGRESS_EVERY, BodyLoop, BodyRun, ProgressFn
 
 NEWTON_TOL = 1e-10  # the follower Newton solves' residual, relative to max(1, |x_i|)
+
+if AVAILABLE:
+    from ..saar.stepper import _implicit_step
+
+
+if AVAILABLE:
+    import numba
+
+    @numba.njit(cache=True, fastmath=False, error_model="numpy")
+    def _control_period(t, T, x, y, fp, off, dims, seg, order, out, hint, stats, BtP, alpha, B_pinv, A, comp, v, u):
+        """One controller period from the measured states x [N, n]: y = [x, zeta, theta, rhohat]
+        advanced over [t, t + T] (steps 2 and 3 of the module docstring), the commanded velocity
+        into v and its input into u (least squares through B_pinv = B_i^+).  Returns the number of
+        infeasible QPs, or a negative stepper status."""
+        N, n, m = dims[0], dims[1], dims[2]
+        Nn = N * n
+        rho0 = y[2 * Nn + N:].copy()
+        for i in range(N):
+            for a in range(n):
+                y[i * n + a] = x[i, a]
+        status = _implicit_step(t + T, T, y, y, fp, off, dims, seg, order, out, hint, stats, NEWTON_TOL)
+        if status < 0:
+            return status
+        for i in range(N):
+            for a in range(n):
+                v[i, a] = (y[i * n + a] - x[i, a]) / T
+            if comp:  # (eq: adaptively tuned parameter) with x held at the measurement
+                wn2 = 0.0
+                for k in range(m):
+                    acc = 0.0
+                    for a in range(n):
+                        acc += BtP[i, k, a] * (x[i, a] - y[Nn + i * n + a])
+                    wn2 += acc * acc
+                y[2 * Nn + N + i] = rho0[i] + T * alpha[i] * np.sqrt(wn2)
+            for k in range(m):
+                acc = 0.0
+                for a in range(n):
+                    r = v[i, a]
+                    for b in range(n):
+                        r -= A[i, a, b] * x[i, b]
+                    acc += B_pinv[i, k, a] * r
+                u[i, k] = acc
+        for j in range(len(y)):
+            if not np.isfinite(y[j]):
+                return NON_FINITE
+        for i in range(N):
+            for a in range(n):
+                if not np.isfinite(v[i, a]):
+                    return NON_FINITE
+        for j in range(2 * Nn, len(y)):
+            if y[j] >= EXP_CAP:
+                return EXP_CAPPED
+        return status
 
 
 class SampledController:
     """The SAAR controller of a compiled reference system as a sampled-data controller of period T."""
 
     def __init__(self, system: FastReferenceSystem, period: float):
-        if not isinstance(system, FastReferenceSystem):
+        if not AVAILABLE or not isinstance(system, FastReferenceSystem):
             raise InputError('physics.loop = "closed" runs the controller on the compiled kernel: it needs numba, '
                              'integration.kernel = "numba" and integration.qp_solver = "exact"')
         self.system, self.T = system, float(period)
@@ -66,55 +119,37 @@ class SampledController:
         self.views = out_views(self.out, system.dims)
         self.hint = np.zeros_like(system.hint)
         self.stats = np.zeros(2, dtype=np.int64)  # Newton residual evaluations, Newton misses
-        self.B_pinv = np.linalg.pinv(sc.B)  # [N, m, n]
-        self.BtP = system.dz.BtP
-        self.alpha = np.asarray(sc.alpha, float)
-        self.compensation = system.options.compensation
+        self.B_pinv = np.ascontiguousarray(np.linalg.pinv(sc.B))  # [N, m, n]
+        self.A = np.ascontiguousarray(sc.A, dtype=float)
+        self.BtP = np.ascontiguousarray(system.dz.BtP, dtype=float)
+        self.alpha = np.ascontiguousarray(sc.alpha, dtype=float)
+        self.compensation = bool(system.options.compensation)
+        self.v = np.empty((self.N, self.n))
+        self.u = np.empty((self.N, self.m))
         self._orders: dict[bytes, np.ndarray] = {}
-        self._seg_at: float | None = None
+        self._seg = self._order = None
 
-    def _segment(self, t: float):
-        """The switches (attack onsets, digraph, CBF pairs) in force over the period from ``t``."""
+    def step(self, t: float, x: np.ndarray, new_segment: bool) -> int:
+        """Advance the controller over [t, t + T] from the measured states ``x`` [N, n] into
+        ``self.v`` (commanded velocity) and ``self.u``; returns the number of infeasible QPs.
+        ``new_segment``: the switches (attack onsets, digraph, CBF pairs) may have changed since
+        the last call.  Raises _Stop on a failure."""
         sysm = self.system
-        sysm.start_segment(t, self.y)
-        seg = sysm._segment_seg
-        N = self.N
-        key = seg[2 * N:2 * N + N * N].tobytes()
-        if key not in self._orders:
-            self._orders[key] = topological_order(seg[2 * N:2 * N + N * N].reshape(N, N))
-        return seg, self._orders[key]
-
-    def step(self, t: float, x: np.ndarray, new_segment: bool) -> tuple[np.ndarray, int]:
-        """Advance the controller over [t, t + T] from the measured states ``x`` [N, n]; returns the
-        commanded velocity [N, n] and the number of infeasible QPs.  ``new_segment``: the switches
-        may have changed since the last call.  Raises _Stop on a failure."""
-        N, n = self.N, self.n
-        y = self.y
-        Nn = N * n
-        y[:Nn] = x.ravel()
-        if new_segment or self._seg_at is None:
-            self._seg, self._order = self._segment(t)
-            self._seg_at = t
-        rho = y[2 * Nn + N:].copy()
-        status = _implicit_step(t + self.T, self.T, y, y, self.system.fp, self.system.off, self.system.dims,
-                                self._seg, self._order, self.out, self.hint, self.stats, NEWTON_TOL)
-        if status == QP_FAILED:
-            raise _Stop(t, STATUS_REASONS[QP_FAILED])
-        v = (y[:Nn].reshape(N, n) - x) / self.T
-        zeta = y[Nn:2 * Nn].reshape(N, n)
-        if self.compensation:  # (eq: adaptively tuned parameter) with x held at the measurement
-            w = np.einsum("imn,in->im", self.BtP, x - zeta)
-            y[2 * Nn + N:] = rho + self.T * self.alpha * np.sqrt(np.einsum("im,im->i", w, w))
-        if not np.all(np.isfinite(y)) or not np.all(np.isfinite(v)):
-            raise _Stop(t, STATUS_REASONS[-2])
-        if y[2 * Nn:].max() >= EXP_CAP:
-            raise _Stop(t, STATUS_REASONS[-3])
-        return v, int(status)
-
-    def applied_input(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """u_k with A_i x_i + B_i u_i = v_i (least squares where B_i is not square)."""
-        sc = self.system.sc
-        return np.einsum("imn,in->im", self.B_pinv, v - np.einsum("iab,ib->ia", sc.A, x))
+        if new_segment or self._seg is None:
+            N = self.N
+            self.y[:N * self.n] = x.ravel()  # the neighbourhood scheme lists pairs from x
+            sysm.start_segment(t, self.y)
+            self._seg = sysm._segment_seg
+            key = self._seg[2 * N:2 * N + N * N].tobytes()
+            if key not in self._orders:
+                self._orders[key] = topological_order(self._seg[2 * N:2 * N + N * N].reshape(N, N))
+            self._order = self._orders[key]
+        status = _control_period(t, self.T, x, self.y, sysm.fp, sysm.off, sysm.dims, self._seg, self._order,
+                                 self.out, self.hint, self.stats, self.BtP, self.alpha, self.B_pinv, self.A,
+                                 self.compensation, self.v, self.u)
+        if status < 0:
+            raise _Stop(t, STATUS_REASONS[status])
+        return status
 
 
 class _Stop(Exception):
@@ -150,8 +185,7 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
            "cbf_active": np.empty((n_samples, N, N), bool), "infeasible": np.empty(n_samples, int)}
     # periods at whose start the switches may change (attack onsets, link changes, neighbour lists)
     breaks = {int(math.ceil(b / T_c - 1e-9)) for b in system.breakpoints(0.0, sc.duration)}
-    views = ctrl.views
-    _, _, _, _, _, _, ubar_v, gammahat_v, gamma_a_v, gamma_ol_v, active_v, _ = views
+    _, _, _, _, leaders_v, _, ubar_v, gammahat_v, gamma_a_v, gamma_ol_v, active_v, _ = ctrl.views
 
     bodies = BodyLoop(sc, body, n_samples)
     tau = bodies.tracker.accel_tau
@@ -160,30 +194,31 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
     every = max(1, round(PROGRESS_EVERY / T_c))
     status, stopped_at, reason, kept = "completed", None, None, 0
 
-    def control(k: int, x: np.ndarray, leaders: np.ndarray) -> np.ndarray:
-        """One controller period from the measurement x; records sample k and returns v_k."""
+    def control(k: int, x: np.ndarray) -> np.ndarray:
+        """One controller period from the measurement x; records sample k (and the leaders of
+        k + 1, which the step evaluated) and returns v_k."""
         _, zeta, theta, rho = system.unpack(ctrl.y)
-        rec["x"][k], rec["x_cmd"][k], rec["leaders"][k] = x, x_cmd, leaders
+        rec["x"][k], rec["x_cmd"][k] = x, x_cmd
         rec["zeta"][k], rec["theta"][k], rec["rhohat"][k] = zeta, theta, rho
-        v, infeasible = ctrl.step(float(t[k]), x, k == 0 or k in breaks)
-        rec["v"][k], rec["u"][k], rec["infeasible"][k] = v, ctrl.applied_input(x, v), infeasible
+        rec["infeasible"][k] = ctrl.step(float(t[k]), x, k == 0 or k in breaks)
+        rec["v"][k], rec["u"][k] = ctrl.v, ctrl.u
         rec["ubar"][k], rec["gammahat"][k], rec["gamma_a"][k] = ubar_v, gammahat_v, gamma_a_v
         rec["gamma_ol"][k], rec["cbf_active"][k] = gamma_ol_v, active_v > 0.5
-        return v
+        if k + 1 < n_samples:
+            rec["leaders"][k + 1] = leaders_v  # x_r(t_k + T)
+        return ctrl.v.copy()
 
     wall0 = time.perf_counter()
     try:
-        leaders = system.leaders(0.0)
-        v = control(0, np.array(sc.x0, dtype=float), leaders)
+        rec["leaders"][0] = system.leaders(0.0)
+        v = control(0, np.array(sc.x0, dtype=float))
         bodies.place(sc.origin + sc.x0, v, None)
         for k in range(n_samples):
-            if k > 0:
-                leaders = system.leaders(float(t[k]))
-            bodies.sense(k, sc.origin + leaders)
+            bodies.sense(k, sc.origin + rec["leaders"][k])
             if k > 0:
                 pos, _ = bodies.measured()
                 v_prev = v
-                v = control(k, pos - sc.origin, leaders)
+                v = control(k, pos - sc.origin)
                 a += T_c / (tau + T_c) * ((v - v_prev) / T_c - a)
             kept = k + 1
             if k == n_samples - 1:
