@@ -83,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--out", type=Path, default=Path("figures"), help="output folder (default ./figures)")
     fig.add_argument("--body", choices=("pointmass", "quadrotor"), default="pointmass")
     fig.add_argument("--no-video", action="store_true", help="skip the MP4 of both runs")
+    fig.add_argument("--loop", choices=LOOPS, default=None,
+                     help="reference or closed (see run --loop; default: the scene's physics.loop)")
 
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
     bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
@@ -175,7 +177,7 @@ def cmd_run(args) -> int:
 def cmd_figures(args) -> int:
     from .record.figures import make_figures
 
-    paths = make_figures(args.out, body=args.body, video=not args.no_video)
+    paths = make_figures(args.out, body=args.body, video=not args.no_video, loop=args.loop)
     for p in paths:
         print(p)
     return 0

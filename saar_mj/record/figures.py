@@ -439,8 +439,11 @@ def write_figures(out_dir: str | Path, sc: Any, runs: Mapping[str, Mapping[str, 
 def make_figures(out_dir: str | Path, *, scene: str | Path | Any = PAPER_SCENE, body: str = "pointmass",
                  progress: bool | MessageFn | None = True, video: bool = True, duration: float | None = None,
                  save_runs: bool = True, video_fps: float = 30.0, video_size: tuple[int, int] = (640, 480),
-                 snapshot_size: tuple[int, int] = (640, 480)) -> list[Path]:
+                 snapshot_size: tuple[int, int] = (640, 480), loop: str | None = None) -> list[Path]:
     """Run ``scene`` under standard and SAAR control (bodies ``body``) and write the figures.
+
+    ``loop`` ("reference" or "closed"; None: the scene's ``physics.loop``) chooses whether the
+    bodies follow the integrated reference or the controller runs on them.
 
     The runs' summary.json and trajectory.npz go to ``out_dir/runs/<scene>-<controller>-<body>``
     (``save_runs``), a ``manifest.json`` lists the figures and the runs' key numbers.  Progress
@@ -460,6 +463,10 @@ def make_figures(out_dir: str | Path, *, scene: str | Path | Any = PAPER_SCENE, 
     if video:
         _video.check_video_options(out / "video_saar.mp4", *video_size, video_fps)
     sc = resolve_scene(scene)
+    if loop is not None:
+        from dataclasses import replace
+
+        sc = sc.with_(physics=replace(sc.physics, loop=loop))
     wall0 = time.perf_counter()
     results = {}
     for name, opts in (("standard", ControllerOptions.from_flags("standard")), ("saar", ControllerOptions())):
@@ -476,7 +483,7 @@ def make_figures(out_dir: str | Path, *, scene: str | Path | Any = PAPER_SCENE, 
                           video_fps=video_fps, video_size=video_size, snapshot_size=snapshot_size)
     keys = ("status", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance", "min_pair_distance_body",
             "contacts_pairs", "contacts_floor", "max_tracking_error", "qp_infeasible", "wall_s")
-    manifest = {"scene": sc.name, "body": body, "files": [p.name for p in paths],
+    manifest = {"scene": sc.name, "body": body, "loop": sc.physics.loop, "files": [p.name for p in paths],
                 "runs": {k: {key: r.summary.get(key) for key in keys} | (
                     {"out_dir": str(r.out_dir)} if r.out_dir else {}) for k, r in results.items()},
                 "wall_s": time.perf_counter() - wall0}
