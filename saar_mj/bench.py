@@ -74,13 +74,19 @@ def _tight(sc):
 
 
 def run_case(case: str, duration: float | None = None) -> dict:
-    """Run one benchmark case in this process and return its figures."""
+    """Run one benchmark case in this process and return its figures ("+closed": SAAR in the
+    loop, timed only: its accuracy is the closed-loop study's, scripts/closed_loop_study.py)."""
     sc = _scene_for(case, duration)
     body = "none" if case == "reference" else ("quadrotor" if case.startswith("quadrotor") else "pointmass")
+    if case.endswith("+closed"):
+        sc = sc.with_(physics=replace(sc.physics, loop="closed"))
     run_scene(sc, body=body, duration=0.05, progress=False)  # warm-up: load the compiled kernel
     t0 = time.perf_counter()
     result = run_scene(sc, body=body, progress=False)
     run_wall = time.perf_counter() - t0
+    if case.endswith("+closed"):
+        return {"case": case, "body": body, "status": result.summary["status"], "run_wall_s": run_wall,
+                "simulated_s": result.summary["simulated_s"]}
     extra = {}
     if case.endswith("+rerun"):
         from .record.rerun_rec import record_rerun
@@ -180,6 +186,28 @@ def filter_table(sizes=(4, 10, 30, 100), repeats: int = 50) -> list[dict]:
     return rows
 
 
+def loop_table(bodies=("pointmass", "quadrotor"), duration: float | None = None) -> list[dict]:
+    """Reference loop against SAAR in the loop (paper scene, T = 1 ms), per body: the whole
+    ``saar-mj run`` process (cold interpreter, kernels loaded from the cache, outputs written) and
+    the run in-process after a warm-up (``run_case``), each in its own process."""
+    rows = []
+    for body in bodies:
+        for loop in ("reference", "closed"):
+            with tempfile.TemporaryDirectory() as tmp:
+                cmd = [sys.executable, "-m", "saar_mj", "run", "--loop", loop, "--body", body, "--quiet",
+                       "--out", str(Path(tmp) / "run")] + ([] if duration is None else ["--duration", str(duration)])
+                t0 = time.perf_counter()
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                whole = time.perf_counter() - t0
+            case = body if loop == "reference" else f"{body}+closed"
+            warm = subprocess.run([sys.executable, "-m", "saar_mj.bench", case]
+                                  + ([] if duration is None else [str(duration)]), capture_output=True, text=True)
+            r = json.loads(warm.stdout.strip().splitlines()[-1]) if warm.returncode == 0 else {}
+            rows.append({"body": body, "loop": loop, "exit": proc.returncode, "whole_s": whole,
+                         "in_process_s": r.get("run_wall_s")})
+    return rows
+
+
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
@@ -214,6 +242,17 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
+    print("\n## SAAR in the loop against the reference loop (paper scene, T = 1 ms; whole process `saar-mj run`, "
+          "and in-process after a warm-up)")
+    print(f"{'body':<10} {'loop':<10} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6}")
+    base: dict = {}
+    for r in loop_table(duration=duration):
+        if r["loop"] == "reference":
+            base = r
+        ratio = r["whole_s"] / base["whole_s"]
+        ratio_in = (r["in_process_s"] / base["in_process_s"]) if r["in_process_s"] and base["in_process_s"] else None
+        print(f"{r['body']:<10} {r['loop']:<10} {r['whole_s']:8.2f} {ratio:6.2f} {_fmt(r['in_process_s'], '10.2f')} "
+              f"{_fmt(ratio_in, '6.2f')}" + ("" if r["exit"] == 0 else f"  (exit status {r['exit']})"), flush=True)
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
     print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
     for r in filter_table():
