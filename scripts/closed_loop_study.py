@@ -89,7 +89,7 @@ def main(argv=None) -> int:
             for loop, cert, r in rows:
                 print(f"{body:<10} {T * 1e3:5g} {loop:<9} {('-' if cert is None else 'on' if cert else 'off'):>4} "
                       f"{r['status']:<10} {r['ec_body']:14.4f} {r['dmin']:8.4f} {r['contacts']:8d} {r['rho']:8.3f} "
-                      f"{r['u']:8.2f} {_fmt(r['cert_s'], '.2f'):>7} {_fmt(r['gap'], '.3f'):>7} {r['wall']:7.1f}",
+                      f"{r['u']:8.3g} {_fmt(r['cert_s'], '.2f'):>7} {_fmt(r['gap'], '.3f'):>7} {r['wall']:7.1f}",
                       flush=True)
             print(f"{'':<10} ({time.perf_counter() - t0:.0f} s for T = {T * 1e3:g} ms)", file=sys.stderr, flush=True)
         halvings = [T for T in (0.001, 0.0005, 0.00025) if T in periods]
