@@ -51,11 +51,9 @@ from .physics import PROGRESS_EVERY, BodyLoop, BodyRun, ProgressFn
 NEWTON_TOL = 1e-10  # the follower Newton solves' residual, relative to max(1, |x_i|)
 
 if AVAILABLE:
-    from ..saar.stepper import _implicit_step
-
-
-if AVAILABLE:
     import numba
+
+    from ..saar.stepper import _implicit_step
 
     @numba.njit(cache=True, fastmath=False, error_model="numpy")
     def _control_period(t, T, x, y, fp, off, dims, seg, order, out, hint, stats, BtP, alpha, B_pinv, A, comp, v, u):
