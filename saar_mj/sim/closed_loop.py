@@ -46,7 +46,7 @@ from ..saar.kernel import AVAILABLE, FastReferenceSystem, out_views
 from ..saar.reference import ReferenceRun
 from ..saar.stepper import EXP_CAPPED, NON_FINITE, STATUS_REASONS, topological_order
 from ..scenario import Scenario
-from .physics import PROGRESS_EVERY, BodyLoop, BodyRun, ProgressFn
+from .physics import PROGRESS_EVERY, BodyLoop, BodyRun, PhysicsFault, ProgressFn
 
 NEWTON_TOL = 1e-10  # the follower Newton solves' residual, relative to max(1, |x_i|)
 
@@ -229,6 +229,8 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
         status, stopped_at, reason = "non-finite", float(stop.t), stop.reason
     except KeyboardInterrupt:
         status, stopped_at, reason = "interrupted", float(t[max(kept - 1, 0)]), "interrupted by the user"
+    except PhysicsFault as fault:  # a MuJoCo warning: the states before it are kept
+        status, stopped_at, reason = "physics-fault", float(t[max(kept - 1, 0)]), fault.reason
     finally:
         bodies.restore()
     wall = time.perf_counter() - wall0
@@ -236,5 +238,6 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
     run = ReferenceRun(t=t[:kept], **{key: val[:kept] for key, val in rec.items() if key != "x_cmd"}, status=status,
                        stopped_at=stopped_at, stop_reason=reason, n_rhs=kept, n_steps=kept,
                        newton_misses=int(ctrl.stats[1]), wall_s=wall)
-    body_run = bodies.result(t, sc.origin + rec["x_cmd"], "completed" if status == "non-finite" else status)
+    body_run = bodies.result(t, sc.origin + rec["x_cmd"][:kept], "completed" if status == "non-finite" else status,
+                             reason if status == "physics-fault" else None)
     return run, body_run, rec["x_cmd"][:kept]

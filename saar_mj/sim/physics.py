@@ -170,9 +170,6 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
         status, reason = "interrupted", "interrupted by the user"
     except PhysicsFault as fault:
         status, reason = "physics-fault", fault.reason
-    except mujoco.FatalError as err:  # e.g. MuJoCo's stack ran out of arena memory
-        status = "physics-fault"
-        reason = f"MuJoCo {mujoco.__version__} error after t = {ref.t[max(0, bodies.kept - 1)]:.6g} s: {err}"
     finally:
         bodies.restore()
     return bodies.result(ref.t, x_ref, status, reason)
@@ -191,8 +188,9 @@ class BodyLoop:
     :meth:`result`.
 
     After every ``mj_step1`` MuJoCo's warning counters are read (one byte comparison); a warning
-    of ``FAULT_WARNINGS`` raises :class:`PhysicsFault` from :meth:`sense` or :meth:`act` before
-    the state it concerns is recorded, so what was recorded is the run up to that time.
+    of ``FAULT_WARNINGS`` (or a MuJoCo error) raises :class:`PhysicsFault` from :meth:`sense` or
+    :meth:`act` before the state it concerns is recorded, so what was recorded is the run up to
+    that time; drivers catch it and end the run with status "physics-fault".
     """
 
     def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None):
@@ -239,7 +237,10 @@ class BodyLoop:
                     model.actuator_gainprm[a, 0] *= factor
             self.fault_next = next((kf for kf, _, _ in self.faults if kf > k), len(self.body_pos))
         data.mocap_pos[self.scene.leader_mocap] = leaders
-        mujoco.mj_step1(model, data)
+        try:
+            mujoco.mj_step1(model, data)
+        except mujoco.FatalError as err:  # e.g. MuJoCo's stack ran out of arena memory
+            self._fault(err)
         if self._warnings.tobytes() != self._no_warnings:
             self._fault()
         data.qpos.take(self.pos_idx, out=self.body_pos[k])
@@ -258,18 +259,25 @@ class BodyLoop:
         wall0 = time.perf_counter()
         model, data = self.model, self.data
         self.saturated += self.tracker.update(data, x, v, a)
-        mujoco.mj_step2(model, data)
-        for _ in range(self.substeps - 1):
-            mujoco.mj_step1(model, data)
-            if self._warnings.tobytes() != self._no_warnings:
-                self._fault()
-            self.log.push(data)
+        try:
             mujoco.mj_step2(model, data)
+            for _ in range(self.substeps - 1):
+                mujoco.mj_step1(model, data)
+                if self._warnings.tobytes() != self._no_warnings:
+                    self._fault()
+                self.log.push(data)
+                mujoco.mj_step2(model, data)
+        except mujoco.FatalError as err:
+            self._fault(err)
         self.wall += time.perf_counter() - wall0
 
-    def _fault(self) -> None:
-        """Raise :class:`PhysicsFault` for the first warning of ``FAULT_WARNINGS`` that was counted."""
+    def _fault(self, error: Exception | None = None) -> None:
+        """Raise :class:`PhysicsFault` for a MuJoCo error, or for the first warning of
+        ``FAULT_WARNINGS`` that was counted (other warnings are accepted once)."""
         number = self._warnings
+        if error is not None:
+            t = self.sc.physics.control_period * max(0, self.kept - 1)
+            raise PhysicsFault(f"MuJoCo {mujoco.__version__} error after t = {t:.6g} s: {error}", t) from error
         for kind, what in FAULT_WARNINGS.items():
             if number[int(kind)]:
                 info = int(self.data.warning[int(kind)].lastinfo)

@@ -202,3 +202,32 @@ def test_output_samples_carry_the_most_contacts_of_their_window(sc, monkeypatch)
     assert traj["contacts_floor_steps"][19] == 1 and traj["contacts_floor_steps"].sum() == 1
     # What a plain slice keeps (the old outputs): none of them.
     assert fake(sc100, _hold(sc100, 0.2), "pointmass").contacts_pair_steps[::10].sum() == 0
+
+
+def test_a_mujoco_error_stops_the_run_as_a_physics_fault(sc):
+    """MuJoCo's own errors (here its stack running out of a 20 kB arena) end the run the same way."""
+    spec = build_spec(sc, "pointmass")
+    spec.memory = 20 * 1024
+    x0 = sc.x0[:1] + 0.01 * np.arange(4)[:, None]  # four bodies overlapping: contacts with constraint rows
+    close = sc.with_(x0=x0)
+    run = simulate_bodies(close, _hold(close, 0.05), "pointmass", scene=resolve(spec.compile(), close, "pointmass"))
+    assert run.status == "physics-fault" and "out of memory" in run.stop_reason
+    assert len(run.t) == 1  # the first state was sensed; the solver of the first step failed
+
+
+def test_the_closed_loop_stops_on_a_physics_fault_too(sc, tmp_path, monkeypatch):
+    """SAAR in the loop (physics.loop = "closed"): the kick enters through the trackers' update
+    at control period 200; the run stops there with exit 3 and the samples before it."""
+    real = BodyLoop.act
+
+    def kicked(self, x, v, a):
+        if self.kept == 201:
+            a = a + np.array([0.0, 1e11, 0.0])  # a qacc beyond MuJoCo's limit
+        real(self, x, v, a)
+
+    monkeypatch.setattr(BodyLoop, "act", kicked)
+    closed = sc.with_(physics=replace(sc.physics, loop="closed"))
+    result = run_scene(closed, body="pointmass", duration=0.5, out_dir=tmp_path / "closed", progress=False)
+    assert result.exit_status == 3 and result.summary["status"] == "physics-fault"
+    assert "bad qacc" in result.summary["stop_reason"]
+    assert result.summary["stopped_at"] == pytest.approx(0.2) and len(result.trajectory["t"]) == 201
