@@ -8,4 +8,9 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
+from .compiled import configure_cache as _configure_cache
+
+# numba caches compiled kernels beside the sources; a read-only install caches them elsewhere.
+_configure_cache()
+
 __version__ = "0.1.0"

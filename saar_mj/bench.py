@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -180,11 +182,87 @@ def filter_table(sizes=(4, 10, 30, 100), repeats: int = 50) -> list[dict]:
     return rows
 
 
+# ------------------------------------------------------------------------------------------------
+# whole processes, timed from outside
+
+
+# name, arguments of `saar-mj`, the in-process case it is compared with
+WHOLE_PROCESS = (("saar-mj --help", ("--help",), None),
+                 ("saar-mj run", ("run",), "pointmass"),
+                 ("saar-mj run --body none", ("run", "--body", "none"), "reference"),
+                 ("saar-mj run --body quadrotor", ("run", "--body", "quadrotor"), "quadrotor"))
+# modules `saar-mj --help` must not load (it parses arguments only)
+HEAVY_MODULES = ("mujoco", "numba", "scipy.linalg", "scipy.integrate", "scipy.optimize", "scipy.signal")
+
+
+def _saar_mj_command() -> list[str]:
+    """The console script beside this interpreter (what a user types), else ``python -m saar_mj``."""
+    script = Path(sys.executable).with_name("saar-mj")
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "saar_mj"]
+
+
+def time_process(args, runs: int, cache_dir: Path | None = None, out: Path | None = None) -> list[float]:
+    """Wall times of ``runs`` whole ``saar-mj ARGS`` processes (start-up, kernel loading, run and
+    outputs); with ``cache_dir`` each run gets an empty numba cache of its own under it."""
+    times = []
+    for k in range(runs):
+        env = dict(os.environ)
+        if cache_dir is not None:
+            env["NUMBA_CACHE_DIR"] = str(cache_dir / f"empty-{k}")
+        cmd = _saar_mj_command() + list(args) + ([] if out is None or args[0] != "run" else
+                                                 ["--out", str(out), "--quiet"])
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        times.append(time.perf_counter() - t0)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
+    return times
+
+
+def help_modules() -> list[str]:
+    """The heavy modules among those `saar-mj --help` loads."""
+    code = ("import sys\nfrom saar_mj.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            f"print(','.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    return [m for m in proc.stdout.strip().splitlines()[-1].split(",") if m] if proc.stdout.strip() else []
+
+
+def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_runs: int = 2) -> list[dict]:
+    """Each command of WHOLE_PROCESS timed as whole processes, warm (the install's numba cache)
+    and cold (an empty NUMBA_CACHE_DIR each run), against the in-process wall time of its case."""
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, args, case in WHOLE_PROCESS:
+            time_process(args, 1, out=tmp / "run")  # the install's cache holds this command's kernels
+            warm = time_process(args, warm_runs, out=tmp / "run")
+            cold = time_process(args, cold_runs, cache_dir=tmp / name.replace(" ", "_"), out=tmp / "run") \
+                if case is not None and cold_runs > 0 else []
+            inner = in_process.get(case) if case else None
+            rows.append(dict(command=name, case=case, warm_min=min(warm), warm_median=statistics.median(warm),
+                             cold_min=min(cold) if cold else None,
+                             cold_median=statistics.median(cold) if cold else None, in_process=inner,
+                             whole_over_in=min(warm) / inner if inner else None,
+                             cold_over_warm=min(cold) / min(warm) if cold else None))
+    return rows
+
+
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
-def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True) -> None:
+def _in_process(case: str, duration: float | None) -> dict | str:
+    """One case of the per-case table, in its own process: its figures, or why it failed."""
+    cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        return proc.stderr.strip().splitlines()[-1] if proc.stderr else str(proc.returncode)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True,
+              whole_process: bool = True, warm_runs: int = 5, cold_runs: int = 2) -> None:
     sc = resolve_scene(scene)
     print(f"# saar-mj bench (SAAR controller; {sc.duration if duration is None else duration:g} s simulated "
           f"unless noted)", flush=True)
@@ -198,13 +276,13 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
     print("\n## Whole loop per case (separate process each; accuracy against the integrator's tolerances / 10)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
           f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
+    in_process = {}
     for case in cases:
-        cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+        r = _in_process(case, duration)
+        if isinstance(r, str):
+            print(f"{case:<17} failed: {r}")
             continue
-        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        in_process[case] = r["run_wall_s"]
         extra = r.get("rerun_s", r.get("video_s"))
         print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} {r['real_time_factor']:7.2f} "
               f"{_fmt(r['physics_wall_s'], '7.2f'):>7} {_fmt(extra, '8.2f'):>8} {r['peak_rss_mb']:8.0f} "
@@ -214,11 +292,35 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
+    if whole_process:
+        print_whole_process(in_process, duration, warm_runs, cold_runs)
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
     print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
     for r in filter_table():
         print(f"{r['N']:>4} {r['pairs']:>6} {r['active']:>6} {r['compiled_us']:12.1f} {r['numpy_us']:10.1f} "
               f"{r['max_du_osqp']:14.2g}", flush=True)
+
+
+def print_whole_process(in_process: dict[str, float], duration: float | None, warm_runs: int, cold_runs: int) -> None:
+    """The whole-process table: what a user waits for, against the in-process figures above."""
+    for _, _, case in WHOLE_PROCESS:
+        if case and case not in in_process:  # the comparison needs its in-process figure from this run
+            r = _in_process(case, None)
+            if not isinstance(r, str):
+                in_process[case] = r["run_wall_s"]
+    if duration is not None:
+        print(f"\n(the whole-process runs take the scene's own duration, not --duration {duration:g})")
+    print(f"\n## Whole process, timed from outside ({warm_runs} runs warm: the install's numba cache; "
+          f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each; paper scene, outputs written)")
+    print(f"{'command':<29} {'warm min s':>10} {'median':>7} {'cold min s':>10} {'median':>7} "
+          f"{'in-process s':>12} {'whole/in':>8} {'cold/warm':>9}")
+    for r in whole_process_table(in_process, warm_runs, cold_runs):
+        print(f"{r['command']:<29} {r['warm_min']:10.2f} {r['warm_median']:7.2f} {_fmt(r['cold_min'], '10.2f'):>10} "
+              f"{_fmt(r['cold_median'], '7.2f'):>7} {_fmt(r['in_process'], '12.2f'):>12} "
+              f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9}", flush=True)
+    heavy = help_modules()
+    print(f"heavy modules `saar-mj --help` loads: {', '.join(heavy) if heavy else 'none'} "
+          f"(checked: {', '.join(HEAVY_MODULES)})")
 
 
 if __name__ == "__main__":

@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--layer-floor", type=_positive_float, default=None, metavar="W",
                      help="DEVIATION from the paper for long runs: floor W on the compensator's boundary layer "
                           "exp(-c_i t^2) (default: the scene's controller.layer_floor, 0 in the paper scene)")
+    run.add_argument("--compress", action="store_true",
+                     help="deflate trajectory.npz (about a sixth smaller, and slower to write than the run)")
     run.add_argument("--quiet", action="store_true", help="no progress display and no summary print")
 
     fig = sub.add_parser("figures", help="reproduce the paper's figures (and videos) from runs of the paper scene")
@@ -87,6 +89,17 @@ def build_parser() -> argparse.ArgumentParser:
                             "generated followers and N<k>+nb with the neighbourhood filter, e.g. N100+nb)")
     bench.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per case")
     bench.add_argument("--no-convergence", action="store_true", help="skip the reference-layer convergence table")
+    bench.add_argument("--no-whole-process", action="store_true",
+                       help="skip the table of whole `saar-mj` processes timed from outside")
+    bench.add_argument("--warm-runs", type=int, default=5, metavar="K",
+                       help="whole-process runs per command with the install's numba cache (default 5)")
+    bench.add_argument("--cold-runs", type=int, default=2, metavar="K",
+                       help="whole-process runs per command with an empty numba cache, each compiling "
+                            "the kernels (default 2; 0 skips them)")
+
+    sub.add_parser("compile", help="compile the numba kernels now (once per install; scripts/setup.sh runs it)",
+                   description="Compile, or load from numba's cache, every kernel a run can use: the reference "
+                               "layer (Radau and the fixed-grid integrators) and both body types' tracking laws.")
 
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
@@ -136,7 +149,7 @@ def cmd_run(args) -> int:
             raise InputError(f"--connect {args.connect}: no rerun viewer listens there (start one with `rerun`)")
     out = args.out or Path("runs") / f"{sc.name}-{options.controller}-{args.body}"
     result = run_scene(sc, options, body=args.body, duration=args.duration, out_dir=out,
-                       progress=False if args.quiet else None)
+                       progress=False if args.quiet else None, compress=args.compress)
     s = result.summary
     if args.rrd or args.spawn or args.connect:
         from .record.rerun_rec import record_rerun
@@ -178,7 +191,26 @@ def cmd_bench(args) -> int:
     from .bench import run_bench
 
     run_bench(None, cases=[c for c in args.cases.split(",") if c], duration=args.duration,
-              convergence=not args.no_convergence)
+              convergence=not args.no_convergence, whole_process=not args.no_whole_process,
+              warm_runs=args.warm_runs, cold_runs=args.cold_runs)
+    return 0
+
+
+def cmd_compile(args) -> int:
+    import time
+    from dataclasses import replace
+
+    from .compiled import cache_location
+    from .runner import resolve_scene, run_scene
+
+    t0 = time.perf_counter()
+    sc = resolve_scene(None)
+    run_scene(sc, body="none", duration=0.01, progress=False)
+    run_scene(sc.with_(integration=replace(sc.integration, method="bdf2")), body="none", duration=0.01,
+              progress=False)
+    for body in ("pointmass", "quadrotor"):
+        run_scene(sc, body=body, duration=0.01, progress=False)
+    print(f"saar-mj compile: kernels ready after {time.perf_counter() - t0:.1f} s (cached in {cache_location()})")
     return 0
 
 
@@ -200,17 +232,19 @@ def cmd_margin(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    # Offscreen rendering must be chosen before mujoco is first imported.
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     # Ctrl-C must stop a run even when the parent started us with SIGINT ignored (background jobs).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser().parse_args(argv)
+    # Offscreen rendering must be chosen before mujoco is first imported; a run without a video
+    # renders nothing, so it skips loading an OpenGL back end.
+    renders = args.command != "run" or args.video is not None
+    os.environ.setdefault("MUJOCO_GL", "osmesa" if renders else "disable")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     from .generate import cmd_scene
     from .sweep import cmd_sweep
 
-    handler = {"run": cmd_run, "figures": cmd_figures, "bench": cmd_bench, "margin": cmd_margin, "scene": cmd_scene,
-               "sweep": cmd_sweep}[args.command]
+    handler = {"run": cmd_run, "figures": cmd_figures, "bench": cmd_bench, "compile": cmd_compile,
+               "margin": cmd_margin, "scene": cmd_scene, "sweep": cmd_sweep}[args.command]
     try:
         return handler(args)
     except SaarError as err:

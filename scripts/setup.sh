@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-shot set-up on a fresh Debian machine with Python >= 3.11: the OSMesa system library for
-# offscreen rendering, then a virtual environment in .venv with saar-mj and its test extras.
+# offscreen rendering, then a virtual environment in .venv with saar-mj and its test extras, and its
+# compiled kernels.
 # Safe to run again: it skips what is already there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,4 +24,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q -e ".[test]"
+# Compile the numba kernels now, where waiting is expected, rather than in the first run (about a
+# minute on two cores; a no-op when they are cached already).
+echo "setup: compiling the kernels (once per install)" >&2
+.venv/bin/saar-mj compile >&2
 echo "setup: ready (.venv)" >&2

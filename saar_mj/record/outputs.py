@@ -49,8 +49,12 @@ def _jsonable(value: Any) -> Any:
 
 
 def write_outputs(out_dir: str | Path, summary: Mapping[str, Any], trajectory: Mapping[str, Any],
-                  extra_files: Mapping[str, Path] | None = None) -> Path:
-    """Write ``summary.json`` and ``trajectory.npz`` into ``out_dir`` atomically."""
+                  extra_files: Mapping[str, Path] | None = None, compress: bool = False) -> Path:
+    """Write ``summary.json`` and ``trajectory.npz`` into ``out_dir`` atomically.
+
+    The arrays are stored uncompressed unless ``compress``: the trajectory is mostly floats that
+    deflate saves about a sixth of, at more time than the run itself took (both read with
+    ``numpy.load``)."""
     out_dir = check_output_dir(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -61,7 +65,8 @@ def write_outputs(out_dir: str | Path, summary: Mapping[str, Any], trajectory: M
         with open(tmp / "summary.json", "w") as fh:
             json.dump(_jsonable(dict(summary)), fh, indent=2)
             fh.write("\n")
-        np.savez_compressed(tmp / "trajectory.npz", **{k: np.asarray(v) for k, v in trajectory.items()})
+        save = np.savez_compressed if compress else np.savez
+        save(tmp / "trajectory.npz", **{k: np.asarray(v) for k, v in trajectory.items()})
         for name, src in (extra_files or {}).items():
             shutil.move(str(src), tmp / name)
         if out_dir.exists():

@@ -26,8 +26,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import scipy.optimize
-import scipy.sparse as sp
 
 SLACK_WEIGHT = 1e4  # weight w of the infeasibility slack (cost w s^2)
 FEAS_TOL = 1e-10  # relative tolerance on constraint satisfaction
@@ -87,6 +85,8 @@ def _ldp(E: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     Ebig = np.vstack([En.T, fn[None, :]])  # [m+1, k]
     rhs = np.zeros(m + 1)
     rhs[m] = 1.0
+    import scipy.optimize  # here: the compiled kernel's runs never need it
+
     y, _ = scipy.optimize.nnls(Ebig, rhs, maxiter=50 * (k + m + 1))
     r = Ebig @ y - rhs
     if np.linalg.norm(r) <= 1e-12 or r[m] >= -1e-12:
@@ -158,6 +158,7 @@ class OsqpProjector:
     def __init__(self, k: int, m: int, n_hard: int = 0, eps: float = 1e-9):
         """k CBF rows, followed by ``n_hard`` rows (the input bound) that the slack does not relax."""
         import osqp
+        import scipy.sparse as sp
 
         k_soft = k
         k = k + n_hard

@@ -97,7 +97,7 @@ if AVAILABLE:
                 out[k] += M[r, k] * v[r]
         return out
 
-    @njit
+    @njit_inline
     def _lstsq(E, f):
         """min ||E z - f|| for the small tall systems of NNLS: modified Gram-Schmidt QR, twice
         orthogonalised; LAPACK's lstsq when the columns are (nearly) dependent."""
@@ -126,7 +126,7 @@ if AVAILABLE:
             z[j] = acc / R[j, j]
         return z
 
-    @njit
+    @njit_inline
     def _nnls(E, f, maxiter):
         """Lawson-Hanson NNLS: min ||E y - f|| subject to y >= 0."""
         p, k = E.shape
@@ -229,7 +229,7 @@ if AVAILABLE:
                 return False
         return True
 
-    @njit
+    @njit_inline
     def _project_on(ubar, G, h, guess, u_out, lam_out):
         """Try the active set ``guess`` (indices into the rows of G, at most m of them): the
         projection onto {G_a u = h_a} is the answer of min ||u - ubar||^2 s.t. G u <= h exactly
@@ -284,7 +284,7 @@ if AVAILABLE:
             lam_out[guess[a]] = 2.0 * nu[a]
         return True
 
-    @njit
+    @njit_inline
     def _project(ubar, G, h, n_soft, u_out, lam_out, guess):
         """Exact projection of ubar onto {G u <= h} (same algorithm as barrier.project_exact),
         first trying the active set ``guess`` (the previous answer's) through its KKT check.  The
@@ -512,7 +512,7 @@ if AVAILABLE:
                 hint[i, N + r] = 1.0 if lam[kc + r] > 1e-9 else 0.0
         return infeasible
 
-    @njit
+    @njit_inline
     def _param(fp, off, k):
         return fp[off[k]:off[k + 1]]
 
@@ -612,7 +612,7 @@ if AVAILABLE:
                     uc += K[i, k, a] * x[i, a] + H[i, k, a] * zeta[i, a]
                 ubar[i, k] = uc - gammahat[i, k] + gamma_a[i, k]
 
-    @njit
+    @njit_inline
     def filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx):
         """The CBF filter's u (or ubar when it is off) and dx_i = A_i x_i + B_i u_i
         (eq: follower dynamics); returns the number of infeasible QPs (-1: failure)."""
@@ -641,7 +641,7 @@ if AVAILABLE:
         _velocity(Ax, B, u, dx)
         return infeasible
 
-    @njit
+    @njit_inline
     def out_views(out, dims):
         """Views of ``out`` = [dx, dzeta, dtheta, drhohat, leaders, u, ubar, gammahat, gamma_a,
         gamma_ol, active, xi]."""
@@ -661,7 +661,7 @@ if AVAILABLE:
         xi = out[p:p + N * n].reshape(N, n)
         return dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi
 
-    @njit
+    @njit_inline
     def state_views(y, dims):
         N, n = dims[0], dims[1]
         return (y[:N * n].reshape(N, n), y[N * n:2 * N * n].reshape(N, n), y[2 * N * n:2 * N * n + N],

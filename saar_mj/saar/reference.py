@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-import scipy.integrate
 import scipy.linalg
 
 from ..design import Design
@@ -265,7 +264,12 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     max_step = max_step or settings.max_step
     step = step or settings.step
     wall_timeout = wall_timeout or settings.wall_timeout
-    solver_cls = None if method in FIXED_STEP_METHODS else getattr(scipy.integrate, method)
+    if method in FIXED_STEP_METHODS:
+        solver_cls = None
+    else:
+        import scipy.integrate  # here: the fixed-grid methods run without it (and its scipy.optimize)
+
+        solver_cls = getattr(scipy.integrate, method)
 
     n_samples = int(math.floor(duration / sample_period + 1e-9)) + 1
     t_samples = np.arange(n_samples) * sample_period

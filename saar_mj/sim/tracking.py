@@ -31,7 +31,6 @@ import math
 
 import mujoco
 import numpy as np
-import scipy.signal
 
 from .scene import SceneModel
 
@@ -49,7 +48,14 @@ def filtered_acceleration(v: np.ndarray, dt: float, tau: float) -> np.ndarray:
     u[1:] = np.diff(v, axis=0) / dt
     u[0] = u[1]
     alpha = dt / (tau + dt)
-    return scipy.signal.lfilter([alpha], [1.0, alpha - 1.0], u, axis=0, zi=(1.0 - alpha) * u[:1])[0]
+    keep = 1.0 - alpha
+    a = np.empty_like(u)
+    a[0] = alpha * u[0] + keep * u[0]
+    scaled = alpha * u  # a[k] = alpha u[k] + (1 - alpha) a[k-1], in the order lfilter rounds it
+    for k in range(1, len(u)):
+        np.multiply(a[k - 1], keep, out=a[k])
+        a[k] += scaled[k]
+    return a
 
 
 class MeasurementNoise:

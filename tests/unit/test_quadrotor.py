@@ -123,6 +123,21 @@ def test_filtered_acceleration():
     assert step.max() < 3.0 / tau
 
 
+def test_filtered_acceleration_is_the_first_order_filter_of_lfilter():
+    """The recursion reproduces scipy.signal.lfilter's filter (and its rounding) bit for bit."""
+    import scipy.signal
+
+    dt, tau = 0.001, 0.005
+    v = np.random.default_rng(3).normal(size=(400, 4, 3)).cumsum(axis=0)
+    u = np.empty_like(v)
+    u[1:] = np.diff(v, axis=0) / dt
+    u[0] = u[1]
+    alpha = dt / (tau + dt)
+    expected = scipy.signal.lfilter([alpha], [1.0, alpha - 1.0], u, axis=0, zi=(1.0 - alpha) * u[:1])[0]
+    np.testing.assert_array_equal(filtered_acceleration(v, dt, tau), expected)
+    assert not np.array_equal(filtered_acceleration(v, dt, 2 * tau), expected)  # the test sees tau
+
+
 def test_mesh_script_regenerates_the_identical_file(tmp_path):
     spec = importlib.util.spec_from_file_location("make_mesh", PROJECT_ROOT / "scripts" / "make_quadrotor_mesh.py")
     module = importlib.util.module_from_spec(spec)

@@ -1,0 +1,99 @@
+"""Where numba keeps the compiled kernels, and the notice printed before they are compiled.
+
+numba caches compiled code beside the sources (``__pycache__``), so a kernel is compiled once per
+install and machine and loaded from disk afterwards.  When the package folder cannot be written
+(a system-wide or read-only install) and ``NUMBA_CACHE_DIR`` is not set, :func:`configure_cache`
+(called by ``import saar_mj``, before numba loads) points ``NUMBA_CACHE_DIR`` at a folder the
+user can write: ``$XDG_CACHE_HOME/saar-mj/numba`` (default ``~/.cache/saar-mj/numba``), else one
+under the system's temporary folder.
+
+A compile takes about a minute on two cores; :func:`announce_compile` prints one line before it
+so that the first run after an install is not silent.  ``saar-mj compile`` (run by
+``scripts/setup.sh``) does it once, up front.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def _package_writable() -> bool:
+    """Whether numba can cache beside the sources (checked without touching the disk)."""
+    folder = PACKAGE_DIR / "saar" / "__pycache__"
+    probe = folder if folder.is_dir() else folder.parent
+    return os.access(probe, os.W_OK | os.X_OK)
+
+
+def _writable(folder: Path) -> bool:
+    """The test numba applies to a cache folder: it can be created and a file written in it."""
+    import tempfile
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError:
+        return False
+    return True
+
+
+def user_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "saar-mj" / "numba"
+
+
+def configure_cache() -> str | None:
+    """Point NUMBA_CACHE_DIR at a writable folder when the package's own cannot be written.
+
+    Returns the folder it chose, or None when it left numba's choice alone (NUMBA_CACHE_DIR set by
+    the user, or a writable package folder)."""
+    if os.environ.get("NUMBA_CACHE_DIR") or _package_writable():
+        return None
+    import tempfile
+
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    for folder in (user_cache_dir(), Path(tempfile.gettempdir()) / f"saar-mj-{uid}" / "numba"):
+        if _writable(folder):
+            os.environ["NUMBA_CACHE_DIR"] = str(folder)
+            if "numba" in sys.modules:  # numba read the environment already; its locators read this
+                sys.modules["numba"].config.CACHE_DIR = str(folder)
+            return str(folder)
+    return None
+
+
+def cache_location() -> str:
+    """Where the compiled kernels are cached, in words."""
+    return os.environ.get("NUMBA_CACHE_DIR") or f"{PACKAGE_DIR}/**/__pycache__"
+
+
+def is_cached(dispatcher) -> bool:
+    """Whether ``dispatcher`` (a numba ``njit(cache=True)`` function) is compiled in this process or
+    numba's cache holds code of its current source for this machine (any argument types)."""
+    if dispatcher.overloads:
+        return True
+    try:
+        cache = dispatcher._cache
+        codegen = dispatcher.targetctx.codegen()
+        _, magic, code = cache._index_key((), codegen)
+        return any(key[1] == magic and key[2] == code for key in cache._cache_file._load_index())
+    except Exception:  # pragma: no cover - numba's cache internals moved: say nothing rather than guess
+        return True
+
+
+_announced = False
+
+
+def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool:
+    """Print one line to stderr when some of ``dispatchers`` are about to be compiled; returns
+    whether any is.  Printed once per process."""
+    global _announced
+    missing = [d for d in dispatchers if d is not None and not is_cached(d)]
+    if missing and not _announced:
+        _announced = True
+        print(f"saar-mj: compiling {what} ({len(missing)} numba functions; about a minute on two cores). "
+              f"This happens once: the code is cached in {cache_location()}", file=sys.stderr, flush=True)
+    return bool(missing)

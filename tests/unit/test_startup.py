@@ -1,0 +1,138 @@
+"""What a command loads before it starts, and where the compiled kernels are cached.
+
+Each check runs a fresh interpreter, since this test process has imported everything already.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+HEAVY = ("mujoco", "numba", "llvmlite", "scipy.linalg", "scipy.integrate", "scipy.optimize", "scipy.signal",
+         "scipy.sparse", "scipy.spatial", "OpenGL", "rerun", "trimesh", "osqp", "matplotlib")
+
+
+def _python(code: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, **(env or {})})
+
+
+def _loaded_after(code: str) -> set[str]:
+    proc = _python(code + "\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))")
+    assert proc.returncode == 0, proc.stderr
+    return set(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["sweep", "--help"]])
+def test_help_loads_no_heavy_module(argv):
+    loaded = _loaded_after(f"""
+from saar_mj.cli import main
+try:
+    main({argv!r})
+except SystemExit:
+    pass""")
+    assert "saar_mj.cli" in loaded  # the probe sees what the CLI imported
+    assert not [m for m in HEAVY if m in loaded]
+
+
+def test_a_run_loads_what_it_needs_only():
+    """The reference layer needs neither MuJoCo nor scipy.signal; bodies need MuJoCo but not scipy.signal,
+    and the fixed-grid integrators run without scipy.integrate and scipy.optimize."""
+    loaded = _loaded_after("import saar_mj.runner, saar_mj.saar.stepper")
+    assert "saar_mj.saar.kernel" in loaded and "numba" in loaded
+    assert not {"mujoco", "scipy.signal", "scipy.integrate", "scipy.optimize", "OpenGL"} & loaded
+    loaded = _loaded_after("import saar_mj.runner, saar_mj.sim.physics")
+    assert "mujoco" in loaded and "scipy.signal" not in loaded
+
+
+def test_a_run_without_video_loads_no_opengl(tmp_path):
+    """`saar-mj run` renders nothing without --video, so MuJoCo is imported without a GL back end."""
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    code = f"""
+import sys
+from saar_mj import cli
+cli.cmd_run = lambda args: __import__("saar_mj.sim.physics") and 0
+cli.main(["run", "--out", {str(tmp_path / "out")!r}])
+import json
+print(json.dumps(sorted(sys.modules)))"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    loaded = set(json.loads(proc.stdout.strip().splitlines()[-1]))
+    assert "mujoco" in loaded and "OpenGL" not in loaded
+
+
+def test_read_only_package_caches_in_the_user_cache(tmp_path):
+    """Where numba cannot write beside the sources, the kernels are cached (and found again) in
+    $XDG_CACHE_HOME/saar-mj/numba.  The check's answer is forced to "read-only", since a
+    permission bit does not stop root, who runs CI."""
+    env = {"XDG_CACHE_HOME": str(tmp_path / "cache"), "NUMBA_CACHE_DIR": ""}
+    code = """
+import os, sys
+import saar_mj.compiled as c
+c._package_writable = lambda: False
+os.environ.pop("NUMBA_CACHE_DIR", None)
+chosen = c.configure_cache()
+import numpy as np
+from saar_mj import metrics
+announced = c.announce_compile([metrics._min_distance2], "the distance kernel")
+d = metrics.min_pair_distance(np.array([[[0.0, 0, 0], [3.0, 4.0, 0]]]))
+print(chosen, announced, d)"""
+    first = _python(code, env)
+    assert first.returncode == 0, first.stderr
+    chosen, announced, d = first.stdout.split()
+    assert Path(chosen) == tmp_path / "cache" / "saar-mj" / "numba"
+    assert announced == "True" and "compiling the distance kernel" in first.stderr
+    assert "happens once" in first.stderr and "NumbaWarning" not in first.stderr
+    assert float(d) == 5.0
+    assert list(Path(chosen).rglob("metrics._min_distance2*.nbi"))  # numba wrote its cache there
+    second = _python(code, env)
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.split()[1] == "False" and "compiling" not in second.stderr  # loaded, not compiled
+
+
+def test_writable_package_leaves_numba_alone():
+    import saar_mj.compiled as c
+
+    if not c._package_writable():
+        pytest.skip("this install's package folder is read-only")
+    proc = _python("import os, saar_mj.compiled as c; print(c.configure_cache(), os.environ.get('NUMBA_CACHE_DIR') or None)",
+                   {"NUMBA_CACHE_DIR": ""})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["None", "None"]
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes through permission bits")
+def test_package_check_sees_a_read_only_folder(tmp_path, monkeypatch):
+    import saar_mj.compiled as c
+
+    pkg = tmp_path / "pkg"
+    (pkg / "saar" / "__pycache__").mkdir(parents=True)
+    monkeypatch.setattr(c, "PACKAGE_DIR", pkg)
+    assert c._package_writable()
+    (pkg / "saar" / "__pycache__").chmod(0o555)
+    try:
+        assert not c._package_writable()
+    finally:
+        (pkg / "saar" / "__pycache__").chmod(0o755)
+
+
+def test_trajectory_npz_uncompressed_by_default_and_compressed_on_request(tmp_path):
+    from saar_mj.record.outputs import load_trajectory, write_outputs
+
+    traj = {"t": np.arange(2000) * 1e-3, "x": np.random.default_rng(0).normal(size=(2000, 4, 3)), "d_s": 0.3}
+    plain = write_outputs(tmp_path / "plain", {"status": "completed"}, traj)
+    packed = write_outputs(tmp_path / "packed", {"status": "completed"}, traj, compress=True)
+    import zipfile
+
+    for folder, method in ((plain, zipfile.ZIP_STORED), (packed, zipfile.ZIP_DEFLATED)):
+        with zipfile.ZipFile(folder / "trajectory.npz") as zf:
+            assert {info.compress_type for info in zf.infolist()} == {method}
+        back = load_trajectory(folder)
+        np.testing.assert_array_equal(back["x"], traj["x"])
+        assert float(back["d_s"]) == 0.3
