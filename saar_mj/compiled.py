@@ -7,7 +7,7 @@ install and machine and loaded from disk afterwards.  When the package folder ca
 user can write: ``$XDG_CACHE_HOME/saar-mj/numba`` (default ``~/.cache/saar-mj/numba``), else one
 under the system's temporary folder.
 
-A compile takes about a minute on two cores; :func:`announce_compile` prints one line before it
+A compile takes one to two minutes of CPU; :func:`announce_compile` prints one line before it
 so that the first run after an install is not silent.  ``saar-mj compile`` (run by
 ``scripts/setup.sh``) does it once, up front.
 """
@@ -94,6 +94,6 @@ def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool
     missing = [d for d in dispatchers if d is not None and not is_cached(d)]
     if missing and not _announced:
         _announced = True
-        print(f"saar-mj: compiling {what} ({len(missing)} numba functions; about a minute on two cores). "
+        print(f"saar-mj: compiling {what} ({len(missing)} numba functions; a minute or two). "
               f"This happens once: the code is cached in {cache_location()}", file=sys.stderr, flush=True)
     return bool(missing)
