@@ -24,8 +24,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q -e ".[test]"
-# Compile the numba kernels now, where waiting is expected, rather than in the first run (about a
-# minute or two; a no-op when they are cached already).
+# Compile the numba kernels now, where waiting is expected, rather than in the first run (a minute
+# or two; a no-op when they are cached already).
 echo "setup: compiling the kernels (once per install)" >&2
 .venv/bin/saar-mj compile >&2
 echo "setup: ready (.venv)" >&2
