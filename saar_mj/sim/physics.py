@@ -40,7 +40,6 @@ from typing import Callable
 
 import mujoco
 import numpy as np
-import scipy.spatial
 
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
@@ -294,6 +293,8 @@ def min_distance2(pos: np.ndarray, best: float = math.inf, block: int = _DIST_BL
     pos = pos.reshape(nb, block, N, 3)
     excursion = pos - pos[:, :1]
     reach = np.sqrt(np.einsum("bsni,bsni->bsn", excursion, excursion).max(axis=1))  # [nb, N]
+    import scipy.spatial  # here: only large swarms take this path
+
     for b in range(nb):
         p, r = pos[b], reach[b]
         tree = scipy.spatial.cKDTree(p[0])
