@@ -222,9 +222,12 @@ def time_process(args, runs: int, cache_dir: Path | None = None, out: Path | Non
 def help_modules() -> list[str]:
     """The heavy modules among those `saar-mj --help` loads."""
     code = ("import sys\nfrom saar_mj.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
-            f"print(','.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))")
+            f"print('loaded:' + ','.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    return [m for m in proc.stdout.strip().splitlines()[-1].split(",") if m] if proc.stdout.strip() else []
+    line = proc.stdout.strip().splitlines()[-1]
+    if proc.returncode != 0 or not line.startswith("loaded:"):
+        raise RuntimeError(f"saar-mj --help failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
+    return [m for m in line[len("loaded:"):].split(",") if m]
 
 
 def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_runs: int = 2) -> list[dict]:

@@ -136,3 +136,31 @@ def test_trajectory_npz_uncompressed_by_default_and_compressed_on_request(tmp_pa
         back = load_trajectory(folder)
         np.testing.assert_array_equal(back["x"], traj["x"])
         assert float(back["d_s"]) == 0.3
+
+
+def test_bench_times_whole_processes_and_sees_help_imports():
+    from saar_mj.bench import help_modules, time_process
+
+    times = time_process(("--help",), 2)
+    assert len(times) == 2 and all(t > 0 for t in times)
+    assert help_modules() == []
+    with pytest.raises(RuntimeError, match="failed"):  # a failing command is reported, not timed
+        time_process(("run", "no-such-scene.toml"), 1)
+
+
+def test_compile_command_leaves_every_kernel_cached(capsys):
+    """After `saar-mj compile` a fresh process finds every kernel a run calls in numba's cache."""
+    from saar_mj import cli
+
+    assert cli.main(["compile"]) == 0
+    assert "kernels ready" in capsys.readouterr().out
+    proc = _python("""
+from saar_mj import compiled
+from saar_mj.saar import kernel, stepper
+from saar_mj.sim import tracking
+fns = (kernel.closed_loop, kernel.closed_loop_batch, stepper.fixed_grid_steps, tracking._point_mass_forces,
+       tracking._se3_commands)
+assert not any(fn.overloads for fn in fns)  # nothing compiled or loaded in this process yet
+print([compiled.is_cached(fn) for fn in fns])""")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == str([True] * 5)
