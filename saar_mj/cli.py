@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from .errors import InputError, SaarError
-from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE
+from .scenario import BODY_TYPES, FIXED_STEP_METHODS, LOOPS, PAPER_SCENE
 
 DEFAULT_CASES = ("reference", "pointmass", "quadrotor", "pointmass+rerun", "pointmass+video", "N10", "N30",
                  "N100+nb")
@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds (default: the scene's)")
     run.add_argument("--qp", choices=("exact", "osqp"), default=None,
                      help="CBF QP solver (default: the scene's integration.qp_solver)")
+    run.add_argument("--loop", choices=LOOPS, default=None,
+                     help="reference: the bodies follow the integrated SAAR reference; closed: the SAAR controller "
+                          "runs every control period on the measured body states (default: the scene's physics.loop)")
     _add_controller_flags(run)
     rec = run.add_argument_group("recorders")
     rec.add_argument("--rrd", type=Path, default=None, help="write a rerun recording to FILE")
@@ -82,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--out", type=Path, default=Path("figures"), help="output folder (default ./figures)")
     fig.add_argument("--body", choices=("pointmass", "quadrotor"), default="pointmass")
     fig.add_argument("--no-video", action="store_true", help="skip the MP4 of both runs")
+    fig.add_argument("--loop", choices=LOOPS, default=None,
+                     help="reference or closed (see run --loop; default: the scene's physics.loop)")
 
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
     bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
@@ -99,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("compile", help="compile the numba kernels now (once per install; scripts/setup.sh runs it)",
                    description="Compile, or load from numba's cache, every kernel a run can use: the reference "
-                               "layer (Radau and the fixed-grid integrators) and both body types' tracking laws.")
+                               "layer (Radau and the fixed-grid integrators), both body types' tracking laws and "
+                               "SAAR in the loop.")
 
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
@@ -138,6 +144,10 @@ def cmd_run(args) -> int:
         sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
     if args.layer_floor is not None:
         sc = sc.with_(layer_floor=args.layer_floor)
+    if args.loop is not None:
+        from dataclasses import replace
+
+        sc = sc.with_(physics=replace(sc.physics, loop=args.loop))
     if args.video is not None:
         from .record.video import check_video_options
 
@@ -181,7 +191,7 @@ def cmd_run(args) -> int:
 def cmd_figures(args) -> int:
     from .record.figures import make_figures
 
-    paths = make_figures(args.out, body=args.body, video=not args.no_video)
+    paths = make_figures(args.out, body=args.body, video=not args.no_video, loop=args.loop)
     for p in paths:
         print(p)
     return 0
@@ -210,6 +220,9 @@ def cmd_compile(args) -> int:
               progress=False)
     for body in ("pointmass", "quadrotor"):
         run_scene(sc, body=body, duration=0.01, progress=False)
+    closed = sc.with_(physics=replace(sc.physics, loop="closed"))
+    for body in ("pointmass", "quadrotor"):
+        run_scene(closed, body=body, duration=0.01, progress=False)
     print(f"saar-mj compile: kernels ready after {time.perf_counter() - t0:.1f} s (cached in {cache_location()})")
     return 0
 
