@@ -204,7 +204,7 @@ def loop_table(bodies=("pointmass", "quadrotor"), duration: float | None = None)
                                   + ([] if duration is None else [str(duration)]), capture_output=True, text=True)
             r = json.loads(warm.stdout.strip().splitlines()[-1]) if warm.returncode == 0 else {}
             rows.append({"body": body, "loop": loop, "exit": proc.returncode, "whole_s": whole,
-                         "in_process_s": r.get("run_wall_s")})
+                         "in_process_s": r.get("run_wall_s"), "simulated_s": r.get("simulated_s")})
     return rows
 
 
@@ -244,15 +244,20 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
     print("\n## SAAR in the loop against the reference loop (paper scene, T = 1 ms; whole process `saar-mj run`, "
           "and in-process after a warm-up)")
-    print(f"{'body':<10} {'loop':<10} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6}")
+    print(f"{'body':<10} {'loop':<10} {'sim s':>6} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6} "
+          f"{'per sim s':>9}")
     base: dict = {}
     for r in loop_table(duration=duration):
         if r["loop"] == "reference":
             base = r
         ratio = r["whole_s"] / base["whole_s"]
-        ratio_in = (r["in_process_s"] / base["in_process_s"]) if r["in_process_s"] and base["in_process_s"] else None
-        print(f"{r['body']:<10} {r['loop']:<10} {r['whole_s']:8.2f} {ratio:6.2f} {_fmt(r['in_process_s'], '10.2f')} "
-              f"{_fmt(ratio_in, '6.2f')}" + ("" if r["exit"] == 0 else f"  (exit status {r['exit']})"), flush=True)
+        ok = r["in_process_s"] and base["in_process_s"]
+        ratio_in = r["in_process_s"] / base["in_process_s"] if ok else None
+        # a run that stopped early is compared per simulated second too
+        per_sim = (r["in_process_s"] / r["simulated_s"]) / (base["in_process_s"] / base["simulated_s"]) if ok else None
+        print(f"{r['body']:<10} {r['loop']:<10} {_fmt(r['simulated_s'], '6.2f')} {r['whole_s']:8.2f} {ratio:6.2f} "
+              f"{_fmt(r['in_process_s'], '10.2f')} {_fmt(ratio_in, '6.2f')} {_fmt(per_sim, '9.2f')}"
+              + ("" if r["exit"] == 0 else f"  (exit status {r['exit']})"), flush=True)
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
     print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
     for r in filter_table():
