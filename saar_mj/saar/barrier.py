@@ -26,9 +26,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import scipy.linalg
-import scipy.optimize
-import scipy.sparse as sp
 
 SLACK_WEIGHT = 1e4  # weight w of the infeasibility slack (cost w s^2)
 FEAS_TOL = 1e-10  # relative tolerance on constraint satisfaction
@@ -94,6 +91,8 @@ def _ldp(E: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     Ebig = np.vstack([En.T, fn[None, :]])  # [m+1, k]
     rhs = np.zeros(m + 1)
     rhs[m] = 1.0
+    import scipy.optimize  # here: the compiled kernel's runs never need it
+
     try:
         y, _ = scipy.optimize.nnls(Ebig, rhs, maxiter=50 * (k + m + 1))
     except RuntimeError as exc:  # scipy: "Maximum number of iterations reached."
@@ -120,6 +119,8 @@ def _project_on(ubar: np.ndarray, G: np.ndarray, h: np.ndarray, act: np.ndarray)
     diag = np.abs(np.diag(R))
     if np.any(diag <= ACTIVE_RANK_TOL * np.linalg.norm(Ga, axis=1)):
         return None
+    import scipy.linalg  # here, as scipy.optimize in _ldp
+
     w = scipy.linalg.solve_triangular(R, Ga @ ubar - h[act], trans="T")
     nu = scipy.linalg.solve_triangular(R, w)
     u = ubar - Q @ w
@@ -192,6 +193,7 @@ class OsqpProjector:
     def __init__(self, k: int, m: int, n_hard: int = 0, eps: float = 1e-9):
         """k CBF rows, followed by ``n_hard`` rows (the input bound) that the slack does not relax."""
         import osqp
+        import scipy.sparse as sp
 
         k_soft = k
         k = k + n_hard

@@ -11,6 +11,10 @@ then the control update when one is due, the per-step log, and ``mj_step2`` (act
 integration), so the contacts and the distances of a step describe the same state the
 controller sees.  The final state is checked too.
 
+After every ``mj_step1`` MuJoCo's warning counters are read; an instability, a bad control or
+a full contact buffer (``FAULT_WARNINGS``) stops the run with status "physics-fault" and the
+states before it (see :class:`BodyLoop`).
+
 Contacts are counted from the pair sensors or from MuJoCo's contact list, as the scene model
 was built (:mod:`saar_mj.sim.scene`, ``[physics] contact_check``); both read the same list
 and give the same counts.  The smallest body-centre distance over all steps is exact and
@@ -40,7 +44,6 @@ from typing import Callable
 
 import mujoco
 import numpy as np
-import scipy.spatial
 
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
@@ -68,7 +71,7 @@ class BodyRun:
     body_pos: np.ndarray  # [T, N, 3] body centres, world frame, m
     body_quat: np.ndarray  # [T, N, 4] orientation (w, x, y, z)
     tracking_error: np.ndarray  # [T, N] m
-    contacts_pairs: int  # physics steps with any follower-follower shell contact
+    contacts_pairs: int  # physics steps with any follower-follower contact (shells or body geoms)
     contacts_floor: int  # physics steps with any follower-floor contact
     contact_steps_per_pair: np.ndarray  # [N, N] physics steps with contact, per pair (symmetric)
     contacts_pair_steps: np.ndarray  # [T] pairs in contact, most in any physics step of sample k's period
@@ -77,10 +80,39 @@ class BodyRun:
     max_tracking_error: float  # m
     max_tilt_deg: float  # largest angle of a body z axis from the vertical (0 for point masses)
     saturated_s: float  # s of control periods with any motor saturated (0 for point masses)
-    status: str  # "completed" or "interrupted"
+    status: str  # "completed", "interrupted" or "physics-fault" (a MuJoCo warning stopped the run)
     physics_wall_s: float  # s of wall time in the stepping loop
     physics_steps: int  # physics states checked: the steps taken plus the final state
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
+    stop_reason: str | None = None  # why the run stopped early (None when completed)
+
+
+# MuJoCo's warnings that stop a run (mjData.warning): each means the physics can no longer be
+# trusted.  A bad qpos, qvel or qacc makes MuJoCo reset mjData (every body back at its start,
+# time 0); a bad control zeroes every control of that step; a full contact or constraint buffer
+# drops contacts, so the check would miss some.  mjWARN_INERTIA (a singular mass matrix) is
+# an instability too.  Only mjWARN_VGEOMFULL (visualisation) is left out.
+FAULT_WARNINGS = {
+    mujoco.mjtWarning.mjWARN_BADQPOS: "instability (bad qpos; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQVEL: "instability (bad qvel; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQACC: "instability (bad qacc; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADCTRL: "bad control (MuJoCo zeroed every control of the step)",
+    mujoco.mjtWarning.mjWARN_CONTACTFULL: "contact buffer full (contacts were dropped)",
+    mujoco.mjtWarning.mjWARN_CNSTRFULL: "constraint buffer full",
+    mujoco.mjtWarning.mjWARN_INERTIA: "singular mass matrix",
+}
+
+
+class PhysicsFault(Exception):
+    """A MuJoCo warning in ``FAULT_WARNINGS`` was raised; the state it concerns is not recorded.
+
+    ``reason`` names the warning, MuJoCo's own text and the follower concerned where the
+    warning's index points to one; ``t`` is the simulated time of the last recorded state.
+    """
+
+    def __init__(self, reason: str, t: float):
+        super().__init__(reason)
+        self.reason, self.t = reason, t
 
 
 ProgressFn = Callable[[float], None]
@@ -106,92 +138,190 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     :class:`SceneModel` of ``sc`` and ``body`` (built here when None; tests pass edited
     ones; it is left as it was given).  ``progress(t)`` is called every ``PROGRESS_EVERY`` s of
     simulated time.  Ctrl-C stops the run with status "interrupted" and the samples computed so
-    far.  The faults in ``sc.physics`` (measurement noise, weakened motors; see the module
-    docstring) are applied; a weak motor is switched on at the first control sample at or
-    after its ``start``.
+    far; a MuJoCo warning of ``FAULT_WARNINGS`` (or a MuJoCo error) with status "physics-fault",
+    the samples before it and the reason in ``stop_reason``.  The faults in ``sc.physics``
+    (measurement noise, weakened motors; see the module docstring) are applied; a weak motor is
+    switched on at the first control sample at or after its ``start``.
     """
-    substeps = substeps_per_control(sc)
+    substeps_per_control(sc)
     T = len(ref.t)
     if T < 1:
         raise InputError("the reference run has no samples")
     if T > 1 and not math.isclose(ref.dt, sc.physics.control_period, rel_tol=1e-9):
         raise InputError(f"the reference is sampled every {ref.dt:g} s; the physics needs one sample per "
                          f"control period ({sc.physics.control_period:g} s)")
-    scene = scene if scene is not None else build_model(sc, body)
-    if scene.body != body:
-        raise InputError(f"the scene model has {scene.body} followers, not {body}")
-    model = scene.model
-    data = mujoco.MjData(model)
-    N = sc.N
-    tracker = make_tracker(scene, MeasurementNoise.from_settings(sc.physics.noise, N))
-    faults = weak_motor_schedule(sc, scene)  # [(control sample, actuator id, factor)], by sample
-    fault_next = faults[0][0] if faults else T  # next control sample at which a fault switches on
-    fault_acts = [a for _, a, _ in faults]
-    healthy_gain = model.actuator_gainprm[fault_acts].copy()
-
+    bodies = BodyLoop(sc, body, T, scene)
     x_ref = sc.origin + ref.x  # [T, N, 3] world frame
-    a_ref = filtered_acceleration(ref.v, sc.physics.control_period, tracker.accel_tau)
+    a_ref = filtered_acceleration(ref.v, sc.physics.control_period, bodies.tracker.accel_tau)
     leaders = sc.origin + ref.leaders
-    pos_idx = scene.qpos_adr[:, None] + np.arange(3)
-    quat_idx = scene.qpos_adr[:, None] + 3 + np.arange(4)
-    data.qpos[pos_idx] = x_ref[0]
-    data.qpos[quat_idx] = (1.0, 0.0, 0.0, 0.0)
-    data.qvel[scene.qvel_adr[:, None] + np.arange(3)] = ref.v[0]
-    tracker.reset(data, a_ref[0])
-
-    body_pos = np.empty((T, N, 3))
-    body_quat = np.empty((T, N, 4))
-    log = _StepLog(scene, T, substeps)
-    saturated = 0
+    bodies.place(x_ref[0], ref.v[0], a_ref[0])
     every = max(1, round(PROGRESS_EVERY / sc.physics.control_period))
-    status, kept = "completed", 0  # kept: control samples recorded
-    wall0 = time.perf_counter()
+    status, reason = "completed", None
     try:
         for k in range(T):
-            if k >= fault_next:
-                for kf, a, factor in faults:
-                    if kf == k:
-                        model.actuator_gainprm[a, 0] *= factor
-                fault_next = next((kf for kf, _, _ in faults if kf > k), T)
-            data.mocap_pos[scene.leader_mocap] = leaders[k]
-            mujoco.mj_step1(model, data)
-            data.qpos.take(pos_idx, out=body_pos[k])
-            data.qpos.take(quat_idx, out=body_quat[k])
-            log.push(data)
-            kept = k + 1
-            if kept == T:
+            bodies.sense(k, leaders[k])
+            if k == T - 1:
                 break
-            saturated += tracker.update(data, x_ref[k], ref.v[k], a_ref[k])
-            mujoco.mj_step2(model, data)
-            for _ in range(substeps - 1):
-                mujoco.mj_step1(model, data)
-                log.push(data)
-                mujoco.mj_step2(model, data)
+            bodies.act(x_ref[k], ref.v[k], a_ref[k])
             if progress is not None and k % every == 0:
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
-        status = "interrupted"
+        status, reason = "interrupted", "interrupted by the user"
+    except PhysicsFault as fault:
+        status, reason = "physics-fault", fault.reason
     finally:
-        model.actuator_gainprm[fault_acts] = healthy_gain
-    wall = time.perf_counter() - wall0
-    log.flush()
+        bodies.restore()
+    return bodies.result(ref.t, x_ref, status, reason)
 
-    body_pos, body_quat = body_pos[:kept], body_quat[:kept]
-    err = np.linalg.norm(body_pos - x_ref[:kept], axis=2)
-    per_pair = np.zeros((N, N), dtype=int)
-    per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
-    per_pair += per_pair.T
-    tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
-    return BodyRun(
-        t=ref.t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
-        contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
-        contacts_pair_steps=log.sample_pairs[:kept], contacts_floor_steps=log.sample_floor[:kept],
-        min_pair_distance_body=math.sqrt(log.min_d2) if N > 1 else math.inf,
-        max_tracking_error=float(err.max()) if err.size else 0.0,
-        max_tilt_deg=tilt,
-        saturated_s=saturated * sc.physics.control_period, status=status, physics_wall_s=wall,
-        physics_steps=log.steps, contact_check=scene.contact_check,
-    )
+
+class BodyLoop:
+    """The followers' bodies, their trackers and the contact log, advanced one control period at a time.
+
+    One period k is :meth:`sense` (the weak-motor switches due at k, the leaders' mocap bodies
+    moved to ``leaders`` [M, 3] (world), ``mj_step1`` and the record of sample k), then,
+    optionally, :meth:`measured` (what the trackers measure of the bodies this period), then
+    :meth:`act` (the trackers' update for the targets to follow, held over the period, and the
+    period's physics steps).  :func:`simulate_bodies` drives it from a precomputed reference;
+    :mod:`saar_mj.sim.closed_loop` from the SAAR controller running on the measurements.  Call
+    :meth:`restore` when the run ends (it gives the model its healthy actuator gains back), then
+    :meth:`result`.
+
+    After every ``mj_step1`` MuJoCo's warning counters are read (one byte comparison); a warning
+    of ``FAULT_WARNINGS`` (or a MuJoCo error) raises :class:`PhysicsFault` from :meth:`sense` or
+    :meth:`act` before the state it concerns is recorded, so what was recorded is the run up to
+    that time; drivers catch it and end the run with status "physics-fault".
+    """
+
+    def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None):
+        self.sc = sc
+        self.substeps = substeps_per_control(sc)
+        scene = scene if scene is not None else build_model(sc, body)
+        if scene.body != body:
+            raise InputError(f"the scene model has {scene.body} followers, not {body}")
+        self.scene, self.model = scene, scene.model
+        self.data = mujoco.MjData(self.model)
+        N = sc.N
+        self.tracker = make_tracker(scene, MeasurementNoise.from_settings(sc.physics.noise, N))
+        self.faults = weak_motor_schedule(sc, scene)  # [(control sample, actuator id, factor)], by sample
+        self.fault_next = self.faults[0][0] if self.faults else T  # next sample at which a fault switches on
+        self.fault_acts = [a for _, a, _ in self.faults]
+        self.healthy_gain = self.model.actuator_gainprm[self.fault_acts].copy()
+        self.pos_idx = scene.qpos_adr[:, None] + np.arange(3)
+        self.quat_idx = scene.qpos_adr[:, None] + 3 + np.arange(4)
+        self.body_pos = np.empty((T, N, 3))
+        self.body_quat = np.empty((T, N, 4))
+        self.log = _StepLog(scene, T, self.substeps)
+        self.saturated = 0  # control periods with any motor saturated
+        self.kept = 0  # control samples recorded
+        self.wall = 0.0  # s in sense and act
+        self._warnings = self.data.warning.number  # a view of MuJoCo's warning counters
+        self._no_warnings = self._warnings.tobytes()
+
+    def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
+        """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
+        trim the trackers for the acceleration ``a`` (see the trackers' ``reset``)."""
+        data = self.data
+        data.qpos[self.pos_idx] = x
+        data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
+        data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
+        self.tracker.reset(data, a)
+
+    def sense(self, k: int, leaders: np.ndarray) -> None:
+        """Start control period k: faults due, leaders at ``leaders`` [M, 3], kinematics, sample k."""
+        wall0 = time.perf_counter()
+        model, data = self.model, self.data
+        if k >= self.fault_next:
+            for kf, a, factor in self.faults:
+                if kf == k:
+                    model.actuator_gainprm[a, 0] *= factor
+            self.fault_next = next((kf for kf, _, _ in self.faults if kf > k), len(self.body_pos))
+        data.mocap_pos[self.scene.leader_mocap] = leaders
+        try:
+            mujoco.mj_step1(model, data)
+        except mujoco.FatalError as err:  # e.g. MuJoCo's stack ran out of arena memory
+            self._fault(err)
+        if self._warnings.tobytes() != self._no_warnings:
+            self._fault()
+        data.qpos.take(self.pos_idx, out=self.body_pos[k])
+        data.qpos.take(self.quat_idx, out=self.body_quat[k])
+        self.log.push(data)
+        self.kept = k + 1
+        self.wall += time.perf_counter() - wall0
+
+    def measured(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and linear velocities [N, 3] (world) as the trackers measure them this period
+        (measurement noise included); the next :meth:`act` uses the same measurement."""
+        return self.tracker.measure(self.data)
+
+    def act(self, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
+        """Track position ``x``, velocity ``v`` and acceleration ``a`` [N, 3] (world) over the period."""
+        wall0 = time.perf_counter()
+        model, data = self.model, self.data
+        self.saturated += self.tracker.update(data, x, v, a)
+        try:
+            mujoco.mj_step2(model, data)
+            for _ in range(self.substeps - 1):
+                mujoco.mj_step1(model, data)
+                if self._warnings.tobytes() != self._no_warnings:
+                    self._fault()
+                self.log.push(data)
+                mujoco.mj_step2(model, data)
+        except mujoco.FatalError as err:
+            self._fault(err)
+        self.wall += time.perf_counter() - wall0
+
+    def _fault(self, error: Exception | None = None) -> None:
+        """Raise :class:`PhysicsFault` for a MuJoCo error, or for the first warning of
+        ``FAULT_WARNINGS`` that was counted (other warnings are accepted once)."""
+        number = self._warnings
+        if error is not None:
+            t = self.sc.physics.control_period * max(0, self.kept - 1)
+            raise PhysicsFault(f"MuJoCo {mujoco.__version__} error after t = {t:.6g} s: {error}", t) from error
+        for kind, what in FAULT_WARNINGS.items():
+            if number[int(kind)]:
+                info = int(self.data.warning[int(kind)].lastinfo)
+                where = self._owner(kind, info)
+                t = self.sc.physics.control_period * max(0, self.kept - 1)
+                raise PhysicsFault(f"MuJoCo warning after t = {t:.6g} s: {what}{where}; MuJoCo {mujoco.__version__}: "
+                                   f"{mujoco.mju_warningText(kind, info)}", t)
+        self._no_warnings = number.tobytes()  # only warnings that do not stop the run
+
+    def _owner(self, kind, info: int) -> str:
+        """", follower fK" where the warning's index (a dof or an actuator) belongs to follower K."""
+        scene = self.scene
+        if kind == mujoco.mjtWarning.mjWARN_BADQPOS:  # a qpos index: 7 per free joint
+            hit = np.nonzero((scene.qpos_adr <= info) & (info < scene.qpos_adr + 7))[0]
+        elif kind in (mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC):  # a dof: 6 per joint
+            hit = np.nonzero((scene.qvel_adr <= info) & (info < scene.qvel_adr + 6))[0]
+        elif kind == mujoco.mjtWarning.mjWARN_BADCTRL:
+            hit = np.nonzero(np.any(scene.actuators == info, axis=1))[0]
+        else:
+            return ""
+        return f", follower f{hit[0] + 1}" if len(hit) else ""
+
+    def restore(self) -> None:
+        self.model.actuator_gainprm[self.fault_acts] = self.healthy_gain
+
+    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str, stop_reason: str | None = None) -> BodyRun:
+        """The run so far; ``x_followed`` [>= kept, N, 3] the positions the trackers were handed (world)."""
+        self.log.flush()
+        log, scene, kept, N = self.log, self.scene, self.kept, self.sc.N
+        body_pos, body_quat = self.body_pos[:kept], self.body_quat[:kept]
+        err = np.linalg.norm(body_pos - x_followed[:kept], axis=2)
+        per_pair = np.zeros((N, N), dtype=int)
+        per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
+        per_pair += per_pair.T
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
+        return BodyRun(
+            t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
+            contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
+            contacts_pair_steps=log.sample_pairs[:kept], contacts_floor_steps=log.sample_floor[:kept],
+            min_pair_distance_body=math.sqrt(log.min_d2) if N > 1 else math.inf,
+            max_tracking_error=float(err.max()) if err.size else 0.0,
+            max_tilt_deg=tilt,
+            saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
+            physics_steps=log.steps, contact_check=scene.contact_check, stop_reason=stop_reason,
+        )
 
 
 def weak_motor_schedule(sc: Scenario, scene: SceneModel) -> list[tuple[int, int, float]]:
@@ -245,6 +375,8 @@ def min_distance2(pos: np.ndarray, best: float = math.inf, block: int = _DIST_BL
     pos = pos.reshape(nb, block, N, 3)
     excursion = pos - pos[:, :1]
     reach = np.sqrt(np.einsum("bsni,bsni->bsn", excursion, excursion).max(axis=1))  # [nb, N]
+    import scipy.spatial  # here: only large swarms take this path
+
     for b in range(nb):
         p, r = pos[b], reach[b]
         tree = scipy.spatial.cKDTree(p[0])
