@@ -1,14 +1,18 @@
 <!--
   Point-mass follower: one free body of the quadrotor's mass driven by three force actuators
-  on its free joint (world-frame x, y, z forces, N, unbounded).  The free joint, rather than
+  on its free joint (world-frame x, y, z forces, N, each limited to +-100 N).  The free joint, rather than
   three slide joints, gives it the same state layout as the quadrotor (qpos = position and
   quaternion), so every tool that places or renders followers treats both body types alike.
   No torque acts on it, so it keeps its initial orientation.
+  The force limit (ctrlrange) is the body's stated actuator bound, read by the tracker and by the
+  body certificate (its acceleration bound 100 / 0.027 - 9.81 = 3694 m/s^2).  It is an ideal
+  body's bound, chosen above what tracking the paper scene asks for (84 N at most, at the attack
+  onset), so the paper scene tracks exactly as with unbounded forces.
 -->
 <mujoco model="pointmass">
   <default>
     <default class="pointmass">
-      <motor ctrllimited="false"/>
+      <motor ctrllimited="true" ctrlrange="-100 100"/>
       <default class="visual">
         <geom type="sphere" group="2" contype="0" conaffinity="0" density="0"/>
       </default>

@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--body", choices=BODY_TYPES, default="pointmass",
                      help="follower bodies in MuJoCo (default pointmass); none keeps the reference layer alone")
     run.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds (default: the scene's)")
+    run.add_argument("--body-filter", choices=("on", "off"), default=None,
+                     help="the body certificate: a braking-distance safety filter on the measured body states "
+                          "(default: the scene's physics.body_filter, on)")
     run.add_argument("--qp", choices=("exact", "osqp"), default=None,
                      help="CBF QP solver (default: the scene's integration.qp_solver)")
     _add_controller_flags(run)
@@ -135,8 +138,9 @@ def cmd_run(args) -> int:
         if not viewer_reachable(args.connect):
             raise InputError(f"--connect {args.connect}: no rerun viewer listens there (start one with `rerun`)")
     out = args.out or Path("runs") / f"{sc.name}-{options.controller}-{args.body}"
+    body_filter = None if args.body_filter is None else args.body_filter == "on"
     result = run_scene(sc, options, body=args.body, duration=args.duration, out_dir=out,
-                       progress=False if args.quiet else None)
+                       progress=False if args.quiet else None, body_filter=body_filter)
     s = result.summary
     if args.rrd or args.spawn or args.connect:
         from .record.rerun_rec import record_rerun
@@ -157,8 +161,9 @@ def cmd_run(args) -> int:
     if not args.quiet:
         keys = ("status", "controller", "body", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance",
                 "min_pair_distance_body", "contacts_pairs", "contacts_floor", "max_tracking_error",
-                "qp_infeasible", "wall_s", "real_time_factor")
-        print(json.dumps({k: s[k] for k in keys}, indent=1))
+                "body_filter", "body_filter_active_s", "body_filter_backup_steps", "qp_infeasible", "wall_s",
+                "real_time_factor")
+        print(json.dumps({k: s[k] for k in keys if k in s}, indent=1))
         print(f"wrote {result.out_dir}/summary.json and trajectory.npz")
     if s["status"] != "completed":
         print(f"saar-mj: run stopped at t = {s['stopped_at']:.3f} s: {s['stop_reason']}", file=sys.stderr)

@@ -7,7 +7,7 @@ contents of summary.json and trajectory.npz) and writes them when ``out_dir`` is
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,8 +51,9 @@ def resolve_scene(scene: str | Path | Scenario | None) -> Scenario:
 
 def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOptions | None = None,
               body: str = "pointmass", duration: float | None = None, out_dir: str | Path | None = None,
-              progress: bool | None = None) -> RunResult:
-    """Run one scenario; ``progress=None`` shows progress only on a terminal."""
+              progress: bool | None = None, body_filter: bool | None = None) -> RunResult:
+    """Run one scenario; ``progress=None`` shows progress only on a terminal.  ``body_filter``
+    overrides the scene's ``physics.body_filter`` (the body certificate) when given."""
     options = options or ControllerOptions()
     if body not in BODY_TYPES:
         raise InputError(f"--body: must be one of {', '.join(BODY_TYPES)}; got {body!r}")
@@ -61,6 +62,8 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
         if not duration > 0 or not np.isfinite(duration):
             raise InputError(f"--duration: must be a positive number of seconds, got {duration}")
         sc = sc.with_(duration=float(duration))
+    if body_filter is not None:
+        sc = sc.with_(physics=replace(sc.physics, body_filter=bool(body_filter)))
     if out_dir is not None:
         check_output_dir(out_dir)
     if body == "pointmass":
@@ -128,7 +131,9 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "ec_norm_final": float(ec_n[-1]), "ec_norm_tail_max": tail_max(ec_n, t),
         "min_pair_distance": min_pair_distance(ref.x[:n_kept]),
         "min_pair_distance_body": None, "contacts_pairs": None, "contacts_floor": None,
-        "max_tracking_error": None, "d_s": sc.d_s, "d_s_reference": d_s_reference, "cbf": options.cbf,
+        "max_tracking_error": None, "ec_norm_tail_max_body": None, "body_filter": None,
+        "body_filter_active_s": None, "body_filter_max_override": None, "body_filter_backup_steps": None,
+        "max_accel_error": None, "d_s": sc.d_s, "d_s_reference": d_s_reference, "cbf": options.cbf,
         "observer": options.observer, "compensation": options.compensation, "status": status,
         "stopped_at": stopped_at, "qp_infeasible": int(ref.infeasible[:n_kept].astype(bool).sum()),
         "stop_reason": reason, "simulated_s": float(t[-1]), "tail_start_s": 0.75 * float(t[-1]),
@@ -146,7 +151,8 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
     }
     if bodies is not None:
         traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
-                    tracking_error=bodies.tracking_error[idx])
+                    tracking_error=bodies.tracking_error[idx], body_filter_override=bodies.body_filter_override[idx])
+        e_c_body = containment_error(bodies.body_pos[:n_kept] - sc.origin, ref.leaders[:n_kept], dz.W)
         for key in ("contacts_pair_steps", "contacts_floor_steps"):
             if hasattr(bodies, key):
                 traj[key] = getattr(bodies, key)[idx]
@@ -156,5 +162,13 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             max_tilt_deg=float(bodies.max_tilt_deg), saturated_s=float(bodies.saturated_s),
             physics_timestep=sc.physics.timestep, control_period=sc.physics.control_period,
             physics_wall_s=float(bodies.physics_wall_s), contact_check=bodies.contact_check,
-            measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor])
+            measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor],
+            wind=asdict(sc.physics.wind) if sc.physics.wind.active else None,
+            ec_norm_tail_max_body=tail_max(ec_norm(e_c_body), t),
+            body_filter=bool(bodies.body_filter), body_filter_active_s=float(bodies.body_filter_active_s),
+            body_filter_max_override=float(bodies.body_filter_max_override),
+            body_filter_backup_steps=int(bodies.body_filter_backup_steps),
+            body_filter_distance=float(bodies.body_filter_distance), body_filter_alpha=float(bodies.body_filter_alpha),
+            body_filter_lag_s=float(bodies.body_filter_lag), max_accel_error=float(bodies.max_accel_error),
+            max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag))
     return summary, traj

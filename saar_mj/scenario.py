@@ -174,6 +174,26 @@ class WeakMotor:
 
 
 @dataclass(frozen=True)
+class Wind:
+    """A gust (a fault beyond the paper): from ``start`` to ``end`` (s) an external force ``force``
+    (N, world frame) pushes the bodies of the followers named in ``followers`` (all when empty),
+    through MuJoCo's ``xfrc_applied``.  Neither the trackers nor the body certificate are told."""
+
+    force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # N, world frame
+    start: float = 0.0  # s
+    end: float = math.inf  # s
+    followers: tuple[str, ...] = ()  # scene names; empty: every follower
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "force", tuple(float(f) for f in self.force))
+        object.__setattr__(self, "followers", tuple(str(f) for f in self.followers))
+
+    @property
+    def active(self) -> bool:
+        return any(f != 0.0 for f in self.force) and self.end > self.start
+
+
+@dataclass(frozen=True)
 class PhysicsSettings:
     """MuJoCo timing, the measured reference-level safety margin per body type, the physics-layer
     faults (measurement noise, weakened motors) and how shell contacts are counted.
@@ -189,11 +209,15 @@ class PhysicsSettings:
     noise: MeasurementNoise = MeasurementNoise()
     weak_motor: tuple[WeakMotor, ...] = ()
     contact_check: str = "auto"
+    body_filter: bool = True  # the body certificate (saar_mj.sim.certificate) in the physics loop
+    wind: Wind = Wind()
 
     def __post_init__(self) -> None:
         # Accept the plain dicts and lists of the JSON stored in trajectory.npz (physics_json).
         if isinstance(self.noise, dict):
             object.__setattr__(self, "noise", MeasurementNoise(**self.noise))
+        if isinstance(self.wind, dict):
+            object.__setattr__(self, "wind", Wind(**self.wind))
         object.__setattr__(self, "weak_motor", tuple(WeakMotor(**w) if isinstance(w, dict) else w
                                                      for w in self.weak_motor))
 
@@ -495,7 +519,8 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     )
 
     phys = root.table("physics", required=False)
-    phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check"})
+    phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check", "body_filter",
+                     "wind"})
     pd = PhysicsSettings()
     timestep = phys.number("timestep", pd.timestep, positive=True)
     control_period = phys.number("control_period", pd.control_period, positive=True)
@@ -542,9 +567,28 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
             if any((w.follower, w.motor) == (entry.follower, entry.motor) for w in weak_motor):
                 raise wt.error("motor", f"motor {entry.motor} of follower {who!r} is weakened twice")
             weak_motor.append(entry)
+    wind = Wind()
+    if phys.has("wind"):
+        wt = phys.table("wind")
+        wt.check_keys({"force", "start", "end", "followers"})
+        start = wt.number("start", 0.0, nonneg=True)
+        end = wt.number("end", positive=True) if wt.has("end") else math.inf
+        if not end > start:
+            raise wt.error("end", f"must come after start ({start:g} s), got {end:g}")
+        who = wt.raw("followers", [])
+        if not isinstance(who, list) or not all(isinstance(f, str) for f in who):
+            raise wt.error("followers", f"must be a list of follower names, got {who!r}")
+        raw_followers = data.get("followers")
+        known = ([str(f.get("name", str(k + 1))) for k, f in enumerate(raw_followers) if isinstance(f, dict)]
+                 if isinstance(raw_followers, list) else None)
+        for name in who:
+            if known is not None and name not in known:
+                raise wt.error("followers", f"no follower named {name!r}; followers: {known}")
+        wind = Wind(force=tuple(wt.array("force", (3,))), start=start, end=end, followers=tuple(who))
     physics = PhysicsSettings(timestep=timestep, control_period=control_period, margin=margin, noise=noise,
                               weak_motor=tuple(weak_motor),
-                              contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS))
+                              contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS),
+                              body_filter=phys.boolean("body_filter", pd.body_filter), wind=wind)
 
     leaders = root.table("leaders")
     leaders.check_keys({"S", "x0"})

@@ -26,6 +26,7 @@ path                                 what it shows
 ``world/graph/pinning``              pinning edges leader r -> follower i wherever g_ir > 0
 ``world/contacts/pairs``             midpoints of the follower pairs in contact (bodies only)
 ``world/contacts/floor``             floor points below the followers touching the floor
+``world/body_filter``                rings on the bodies whose body certificate acts (bodies only)
 ``series/containment/norm``          norm of the stacked containment error e_c
 ``series/containment/followers``     ||e_c,i|| per follower
 ``series/ec_components/f<i>``        components x, y, z of e_c,i (one entity per follower)
@@ -42,6 +43,7 @@ path                                 what it shows
 ``series/contacts/pairs``            follower pairs in contact per sample (bodies only)
 ``series/contacts/floor``            followers touching the floor per sample (bodies only)
 ``series/tracking/error``            body tracking error per follower, m (bodies only)
+``series/body_filter/override``      ||a - a_nominal|| of the body certificate per follower, m/s^2
 ``series/<panel>/attack_onset``      vertical line at the attack onset in the panels
                                      containment, distance, gains and attack
 ``events``                           text log: the attack onset
@@ -193,7 +195,8 @@ def default_blueprint(*, bodies: bool, eye_position=None, look_target=None) -> r
     tabs = [rrb.TimeSeriesView(name="CBF active (0/1)", origin="/series/cbf")]
     if bodies:
         tabs += [rrb.TimeSeriesView(name="contacts", origin="/series/contacts"),
-                 rrb.TimeSeriesView(name="tracking error [m]", origin="/series/tracking")]
+                 rrb.TimeSeriesView(name="tracking error [m]", origin="/series/tracking"),
+                 rrb.TimeSeriesView(name="body certificate override [m/s^2]", origin="/series/body_filter")]
     tabs += [rrb.TimeSeriesView(name="e_c components [m]", origin="/series/ec_components"),
              rrb.TextDocumentView(name="summary", origin="/summary"),
              rrb.TextLogView(name="events", origin="/events")]
@@ -430,6 +433,7 @@ def _log_world(log: _Logger, run: _Run, k3: np.ndarray) -> None:
     if run.body_pos is not None:
         _log_body_poses(log, run, k3)
         _log_contacts(log, run)
+        _log_filter_markers(log, run)
 
 
 def _log_graph(log: _Logger, run: _Run, shown: np.ndarray, leaders: np.ndarray, t3: np.ndarray,
@@ -499,6 +503,25 @@ def _log_contacts(log: _Logger, run: _Run) -> None:
                     .partition([len(p) for p in pts]))
 
 
+def _log_filter_markers(log: _Logger, run: _Run) -> None:
+    """A ring (a flat translucent ellipsoid) on each body in the samples where its body certificate
+    changed the commanded acceleration, then one empty row when a burst ends."""
+    override = run.array("body_filter_override")
+    if override is None:
+        return
+    on_i = override > 0
+    on = on_i.any(axis=1)
+    rows = np.nonzero(on | np.r_[False, on[:-1]])[0]
+    if not len(rows):
+        return
+    r = 0.6 * (run.d_s or 0.3)
+    log.static("world/body_filter", rr.Ellipsoids3D.from_fields(colors=[(255, 160, 0, 140)], fill_mode="solid"))
+    centers = [run.body_pos[k, on_i[k]] for k in rows]
+    log.columns("world/body_filter", run.t[rows], rr.Ellipsoids3D.columns(
+        centers=np.concatenate(centers), half_sizes=np.tile([r, r, 0.2 * r], (sum(len(c) for c in centers), 1)))
+        .partition([len(c) for c in centers]))
+
+
 def _log_series(log: _Logger, run: _Run) -> None:
     """Every time series at the full sample rate, one ``send_columns`` call each."""
     t, fnames, fcol, T = run.t, run.fnames, run.fcol, len(run.t)
@@ -540,6 +563,9 @@ def _log_series(log: _Logger, run: _Run) -> None:
             log.series(path, t, run.array(key), label, interpolation_mode="StepAfter")
     if run.array("tracking_error") is not None:
         log.series("series/tracking/error", t, run.array("tracking_error"), fnames, colors=fcol)
+    if run.array("body_filter_override") is not None:
+        log.series("series/body_filter/override", t, run.array("body_filter_override"), fnames, colors=fcol,
+                   interpolation_mode="StepAfter")
 
 
 def _log_events(log: _Logger, run: _Run) -> None:

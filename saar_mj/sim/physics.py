@@ -29,6 +29,19 @@ Faults of the physics layer (beyond the paper), from ``sc.physics``:
   ``data.ctrl`` would put the fault into the command signal.)  The quadrotor's rotor reaction
   torque rides on the same force through the gear, so it weakens with the thrust, as a slower
   propeller's drag torque does.  The model's gains are restored when the run ends.
+* ``wind``: a gust, an external force (N, world frame) on the listed followers' bodies through
+  ``mjData.xfrc_applied`` from the first control sample at or after ``start`` to the first at or
+  after ``end``.  Neither the trackers nor the body certificate are told; they see its effect in
+  the measured states (and the certificate in the measured acceleration).
+
+The body certificate (:mod:`saar_mj.sim.certificate`, ``[physics] body_filter``, on by default):
+each control period the tracker forms its commanded accelerations from the measured states
+(``tracker.command``), the certificate replaces those of the agents whose braking barriers
+bind (``BodyCertificate.__call__``, the one place it is invoked), and the tracker turns them
+into actuator commands (``tracker.apply``).  Off, the loop calls ``apply(command(...))``, the
+tracking law exactly as without a certificate.  Either way the realised acceleration of every
+control period, ``(v(t + dt) - v(t)) / dt`` of the true body velocities, is compared with the
+commanded one (``max_accel_error``); the certificate predicts with the last period's.
 """
 
 from __future__ import annotations
@@ -45,6 +58,7 @@ import scipy.spatial
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
+from .certificate import BodyCertificate, body_bounds
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
 
@@ -81,6 +95,16 @@ class BodyRun:
     physics_wall_s: float  # s of wall time in the stepping loop
     physics_steps: int  # physics states checked: the steps taken plus the final state
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
+    body_filter: bool = False  # the body certificate was on
+    body_filter_override: np.ndarray | None = None  # [T, N] ||a - a_nominal|| of the period from sample k, m/s^2
+    body_filter_active_s: float = 0.0  # s of control periods in which it changed any acceleration
+    body_filter_max_override: float = 0.0  # m/s^2, largest ||a - a_nominal||
+    body_filter_backup_steps: int = 0  # control periods with a backup brake
+    body_filter_distance: float | None = None  # m, the certificate's pair distance D
+    body_filter_alpha: float | None = None  # m/s^2, the acceleration bound alpha of the bodies
+    body_filter_lag: float | None = None  # s, the lag the certificate predicts over
+    max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
+    max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
 
 
 ProgressFn = Callable[[float], None]
@@ -96,7 +120,7 @@ def substeps_per_control(sc: Scenario) -> int:
 
 
 def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: ProgressFn | None = None,
-                    scene: SceneModel | None = None) -> BodyRun:
+                    scene: SceneModel | None = None, body_filter: bool | None = None) -> BodyRun:
     """Let bodies of type ``body`` track the reference ``ref`` and count their shells' contacts.
 
     ``ref`` must be sampled every ``sc.physics.control_period`` (InputError otherwise).  The
@@ -108,7 +132,8 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     simulated time.  Ctrl-C stops the run with status "interrupted" and the samples computed so
     far.  The faults in ``sc.physics`` (measurement noise, weakened motors; see the module
     docstring) are applied; a weak motor is switched on at the first control sample at or
-    after its ``start``.
+    after its ``start``.  ``body_filter`` (default: the scene's ``physics.body_filter``) switches
+    the body certificate.
     """
     substeps = substeps_per_control(sc)
     T = len(ref.t)
@@ -128,6 +153,18 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     fault_next = faults[0][0] if faults else T  # next control sample at which a fault switches on
     fault_acts = [a for _, a, _ in faults]
     healthy_gain = model.actuator_gainprm[fault_acts].copy()
+    gust = wind_schedule(sc, scene, T)  # [T] bool: the wind blows in the period from sample k
+    gust_bodies, gust_force = scene.follower_body[gust.followers], np.asarray(sc.physics.wind.force, dtype=float)
+    blowing = False
+    body_filter = sc.physics.body_filter if body_filter is None else bool(body_filter)
+    bounds = body_bounds(tracker, sc.physics.control_period)
+    cert = BodyCertificate(bounds, sc.d_s, N) if body_filter else None
+    override = np.zeros((T, N))
+    active = backups = 0
+    a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
+    a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
+    vel_idx = scene.qvel_adr[:, None] + np.arange(3)
+    vel_prev = np.empty((N, 3))
 
     x_ref = sc.origin + ref.x  # [T, N, 3] world frame
     a_ref = filtered_acceleration(ref.v, sc.physics.control_period, tracker.accel_tau)
@@ -138,6 +175,7 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     data.qpos[quat_idx] = (1.0, 0.0, 0.0, 0.0)
     data.qvel[scene.qvel_adr[:, None] + np.arange(3)] = ref.v[0]
     tracker.reset(data, a_ref[0])
+    a_last = a_ref[0].copy()  # the realised acceleration the certificate predicts with (trimmed start)
 
     body_pos = np.empty((T, N, 3))
     body_quat = np.empty((T, N, 4))
@@ -161,18 +199,37 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
             kept = k + 1
             if kept == T:
                 break
-            saturated += tracker.update(data, x_ref[k], ref.v[k], a_ref[k])
+            if gust.blows[k] != blowing:
+                blowing = bool(gust.blows[k])
+                data.xfrc_applied[gust_bodies, :3] = gust_force if blowing else 0.0
+            acc = tracker.command(data, x_ref[k], ref.v[k], a_ref[k])
+            if cert is None:
+                saturated += tracker.apply(data, acc)
+                a_cmd[k] = acc
+            else:
+                safe = cert(tracker.pos, tracker.vel, acc, a_last)
+                saturated += tracker.apply(data, safe.acc, safe.rows)
+                a_cmd[k] = safe.acc
+                override[k] = safe.override
+                active += bool(safe.rows.any())
+                backups += safe.backup
+            data.qvel.take(vel_idx, out=vel_prev)
             mujoco.mj_step2(model, data)
             for _ in range(substeps - 1):
                 mujoco.mj_step1(model, data)
                 log.push(data)
                 mujoco.mj_step2(model, data)
+            a_last = a_real[k]
+            data.qvel.take(vel_idx, out=a_last)
+            a_last -= vel_prev
+            a_last /= sc.physics.control_period
             if progress is not None and k % every == 0:
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
         status = "interrupted"
     finally:
         model.actuator_gainprm[fault_acts] = healthy_gain
+        data.xfrc_applied[:] = 0.0
     wall = time.perf_counter() - wall0
     log.flush()
 
@@ -182,6 +239,9 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
     per_pair += per_pair.T
     tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
+    periods = max(kept - 1, 0)  # control periods simulated (the last sample has none)
+    accel_err = a_real[:periods] - a_cmd[:periods]
+    max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
     return BodyRun(
         t=ref.t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
         contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
@@ -191,7 +251,51 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
         max_tilt_deg=tilt,
         saturated_s=saturated * sc.physics.control_period, status=status, physics_wall_s=wall,
         physics_steps=log.steps, contact_check=scene.contact_check,
+        body_filter=body_filter, body_filter_override=override[:kept],
+        body_filter_active_s=active * sc.physics.control_period,
+        body_filter_max_override=float(override[:kept].max()) if override[:kept].size else 0.0,
+        body_filter_backup_steps=int(backups), body_filter_distance=cert.D if cert else bounds.distance(sc.d_s),
+        body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
+        max_accel_change_lag=max_change_within(a_real[:periods], bounds.lag, sc.physics.control_period),
     )
+
+
+@dataclass(frozen=True)
+class _Gust:
+    followers: np.ndarray  # follower indices the wind pushes
+    blows: np.ndarray  # [T] bool, per control period
+
+
+def wind_schedule(sc: Scenario, scene: SceneModel, T: int) -> _Gust:
+    """``sc.physics.wind`` as the followers it pushes and, per control sample, whether it blows.
+
+    It blows in the periods from the first sample at or after ``start`` up to (not including) the
+    first at or after ``end``.  InputError for an unknown follower name.
+    """
+    w = sc.physics.wind
+    names = w.followers if w.followers else sc.follower_names
+    for name in names:
+        if name not in sc.follower_names:
+            raise InputError(f"physics.wind.followers: no follower named {name!r}; followers: {list(sc.follower_names)}")
+    who = np.array([sc.follower_names.index(name) for name in names], dtype=int)
+    blows = np.zeros(T, dtype=bool)
+    if w.active:
+        dt = sc.physics.control_period
+        k0 = max(0, math.ceil(w.start / dt - 1e-9))
+        k1 = max(0, math.ceil(w.end / dt - 1e-9)) if math.isfinite(w.end) else T
+        blows[k0:k1] = True
+    return _Gust(who, blows)
+
+
+def max_change_within(a: np.ndarray, lag: float, dt: float) -> float | None:
+    """Largest ``||a[k + s] - a[k]||`` over ``0 < s <= lag / dt`` (``a`` [T, N, 3]); None without a lag."""
+    if lag <= 0.0:
+        return None
+    best = 0.0
+    for s in range(1, min(len(a) - 1, int(math.ceil(lag / dt))) + 1):
+        d = a[s:] - a[:-s]
+        best = max(best, float(np.einsum("tni,tni->tn", d, d).max()))
+    return math.sqrt(best)
 
 
 def weak_motor_schedule(sc: Scenario, scene: SceneModel) -> list[tuple[int, int, float]]:

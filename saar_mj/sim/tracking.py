@@ -9,7 +9,16 @@ the compiled model, so the model files in ``assets/`` are their only source.  Th
     saturated = tracker.update(data, x, v, a)  # writes data.ctrl; True if the request was cut
 
 ``update`` expects the kinematics of the current state in ``data`` (call it between
-``mj_step1`` and ``mj_step2``, or after ``mj_forward``).
+``mj_step1`` and ``mj_step2``, or after ``mj_forward``).  It is the two halves of the law::
+
+    acc = tracker.command(data, x, v, a)       # commanded accelerations [N, 3], m/s^2 (no gravity)
+    saturated = tracker.apply(data, acc, rows)  # forces / rotor thrusts for them
+
+``command`` measures (noise included; the measurement is kept in ``tracker.pos`` and
+``tracker.vel``) and forms the commanded acceleration; ``apply`` turns it into actuator
+commands.  Between the two the body certificate (:mod:`saar_mj.sim.certificate`) may replace
+the rows ``rows`` (a boolean mask) of ``acc``; the other rows are applied from the tracking
+law's own numbers, so ``apply(data, command(...), None)`` is ``update`` exactly.
 
 Measurement noise (``make_tracker(scene, noise)``, a :class:`MeasurementNoise`): what a tracker
 *measures* of each follower, its position and linear velocity, gets white Gaussian noise at
@@ -105,9 +114,16 @@ class _Tracker:
         self._vel = scene.qvel_adr[:, None] + np.arange(3)  # world-frame linear velocity
         self._ctrl = scene.actuators
         self.ctrl = np.zeros(scene.actuators.shape)
+        self.pos = np.zeros((self.N, 3))  # measured positions of the last command, world, m
+        self.vel = np.zeros((self.N, 3))  # measured linear velocities, world, m/s
+        self.acc = np.zeros((self.N, 3))  # the last commanded accelerations, m/s^2 (gravity not included)
 
     def _write(self, data: mujoco.MjData) -> None:
         data.ctrl[self._ctrl] = self.ctrl
+
+    def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
+        """Actuator commands for references ``x, v, a`` [N, 3]: ``apply(command(...))``; True if any were cut."""
+        return self.apply(data, self.command(data, x, v, a))
 
     def reset(self, data: mujoco.MjData, a: np.ndarray | None = None) -> None:
         """Prepare the initial state for the reference acceleration ``a`` [N, 3] (nothing here)."""
@@ -116,9 +132,11 @@ class _Tracker:
 class PointMassTracker(_Tracker):
     """PD plus feed-forward on a point mass, gravity compensated.
 
-    ``F = m (a_ref + w^2 (x_ref - x) + 2 zeta w (v_ref - v) + g e_z)``: a critically damped
-    error of natural frequency ``w`` (rad/s).  The forces are unbounded (an ideal body): the
-    point mass measures how well tracking *can* go, the quadrotor how well it does.
+    Commanded acceleration ``acc = a_ref + w^2 (x_ref - x) + 2 zeta w (v_ref - v)`` (a critically
+    damped error of natural frequency ``w``, rad/s), force ``F = m (acc + g e_z)``, cut per axis
+    to the actuators' force range (``forcerange``/``ctrlrange`` of ``assets/pointmass.xml``,
+    ``f_max``).  The range is far above what tracking the paper's scene asks for: the point mass
+    measures how well tracking *can* go, the quadrotor how well it does.
     """
 
     accel_tau = 0.005  # s
@@ -128,35 +146,60 @@ class PointMassTracker(_Tracker):
     def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None):
         super().__init__(scene, noise)
         self._zero = np.zeros((self.N, 3))  # the measurement error without noise
+        model = scene.model
+        acts = scene.actuators.ravel()
+        limited = model.actuator_ctrllimited[acts].astype(bool)
+        if not limited.all():
+            raise ValueError("the point mass's force actuators need a ctrlrange (its force limit)")
+        lo, hi = model.actuator_ctrlrange[acts, 0], model.actuator_ctrlrange[acts, 1]
+        gear = model.actuator_gear[acts].max(axis=1)
+        if not (np.allclose(-lo, hi) and np.allclose(hi * gear, hi[0] * gear[0])):
+            raise ValueError("the point mass's force actuators need one symmetric range on every axis")
+        self.f_max = float(hi[0] * gear[0])  # N per axis
 
-    def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
-        """Force commands for references ``x, v, a`` [N, 3] (never cut).
+    def command(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Commanded accelerations [N, 3] for references ``x, v, a`` [N, 3] (also kept in ``self.acc``).
 
-        Runs the compiled :func:`_point_mass_forces` when numba is available (one call instead
-        of a dozen small array operations per control step); :meth:`update_numpy` is the same
+        Runs the compiled :func:`_point_mass_accel` when numba is available (one call instead
+        of a dozen small array operations per control step); :meth:`command_numpy` is the same
         law in numpy, the definition the compiled one is tested against.
         """
-        if _point_mass_forces is None:
-            return self.update_numpy(data, x, v, a)
+        if _point_mass_accel is None:
+            return self.command_numpy(data, x, v, a)
         dp, dv = self.noise.draw() if self.noise is not None else (self._zero, self._zero)
-        _point_mass_forces(data.xpos.reshape(-1), data.qvel, self._xpos, self._vel, dp, dv, x, v, a,
-                           self.omega**2, 2 * self.zeta * self.omega, self.gravity, self.mass, self._ctrl,
-                           self.ctrl, data.ctrl)
-        return False
+        _point_mass_accel(data.xpos.reshape(-1), data.qvel, self._xpos, self._vel, dp, dv, x, v, a,
+                          self.omega**2, 2 * self.zeta * self.omega, self.pos, self.vel, self.acc)
+        return self.acc
 
-    def update_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
-        """:meth:`update` written with numpy array operations (the plain definition)."""
+    def command_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """:meth:`command` written with numpy array operations (the plain definition)."""
         pos = data.xpos.take(self._xpos)
         vel = data.qvel.take(self._vel)
         if self.noise is not None:
             dp, dv = self.noise.draw()
             pos += dp
             vel += dv
-        acc = a + self.omega**2 * (x - pos) + 2 * self.zeta * self.omega * (v - vel)
-        acc[:, 2] += self.gravity
-        np.multiply(acc, self.mass, out=self.ctrl)
+        self.pos[:], self.vel[:] = pos, vel
+        self.acc[:] = a + self.omega**2 * (x - pos) + 2 * self.zeta * self.omega * (v - vel)
+        return self.acc
+
+    def apply(self, data: mujoco.MjData, acc: np.ndarray, rows: np.ndarray | None = None) -> bool:
+        """Forces ``m (acc + g e_z)``, cut to ``[-f_max, f_max]`` per axis; True if any was cut.
+
+        ``rows`` is not needed here (the force is the same function of every row)."""
+        ctrl = self.ctrl
+        np.copyto(ctrl, acc)
+        ctrl[:, 2] += self.gravity
+        ctrl *= self.mass
+        cut = bool(np.abs(ctrl).max() > self.f_max) if ctrl.size else False
+        if cut:
+            np.clip(ctrl, -self.f_max, self.f_max, out=ctrl)
         self._write(data)
-        return False
+        return cut
+
+    def update_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
+        """:meth:`update` with the numpy law (the plain definition)."""
+        return self.apply(data, self.command_numpy(data, x, v, a))
 
 
 class QuadrotorTracker(_Tracker):
@@ -199,6 +242,9 @@ class QuadrotorTracker(_Tracker):
             raise ValueError(f"a quadrotor needs 4 actuators per follower, got {len(acts)}")
         J = model.body_inertia[scene.follower_body[0]].copy()  # kg m^2, principal axes = body axes
         self.f_max = float(model.actuator_ctrlrange[acts, 1].min())  # N per motor
+        filters = (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))
+        lagged = [int(model.actuator_dyntype[a]) in filters for a in acts]
+        self.motor_tau = float(model.actuator_dynprm[acts, 0].max()) if all(lagged) else 0.0  # s, motor lag
         rotor = model.site_pos[model.actuator_trnid[acts, 0]]  # [4, 3] rotor positions, body frame
         gear = model.actuator_gear[acts]
         # (f, Mx, My, Mz) = alloc @ motor thrusts, each thrust along the body z axis.
@@ -222,6 +268,8 @@ class QuadrotorTracker(_Tracker):
         self._heading = np.tile([1.0, 0.0, 0.0], (self.N, 1))
         self._Rd = np.empty((self.N, 3, 3))
         self._wrench = np.empty((self.N, 4))
+        self._F = np.zeros((self.N, 3))  # desired force of the position loop, before its limits, N
+        self._qv, self._R = np.zeros((self.N, 6)), np.tile(np.eye(3), (self.N, 1, 1))
         self._params = np.array([self.mass, self.kx, self.kv, self.weight, self._lift_min, self.thrust_cap,
                                  self._cap2, self._tan2_tilt, self._sec2_tilt, self.f_max, *self.kR, *self.kW,
                                  *self._gyro])
@@ -275,27 +323,66 @@ class QuadrotorTracker(_Tracker):
             qv[:, :3] += dv
         return pos, qv, data.xmat.take(self._xmat).reshape(self.N, 3, 3)
 
-    def update(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
-        """Motor thrust commands for references ``x, v, a`` [N, 3]; True if any were cut.
+    def command(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Commanded accelerations [N, 3] for references ``x, v, a`` [N, 3] (also in ``self.acc``).
 
-        Runs the compiled :func:`_se3_commands` when numba is available; :meth:`update_numpy`
-        is the same control law in numpy, the definition the compiled one is tested against.
+        The position loop's desired force ``F = m (a + kx/m (x - pos) + kv/m (v - vel) + g e_z)``
+        before its limits, as an acceleration ``F / m - g e_z``; ``F`` itself is kept for
+        :meth:`apply`.  Runs the compiled :func:`_se3_force` when numba is available.
         """
-        if _se3_commands is None:
-            return self.update_numpy(data, x, v, a)
         pos, qv, R = self._measure(data)
-        cut = _se3_commands(pos, qv, R, x, v, a, self._heading, self._params, self.mix, self._mix_t, self.ctrl)
+        self.pos[:], self.vel[:] = pos, qv[:, :3]
+        self._qv, self._R = qv, R
+        F = self._F
+        if _se3_force is None:
+            np.multiply(self.kx, x - pos, out=F)
+            F += self.kv * (v - qv[:, :3])
+            F += self.mass * a
+            F[:, 2] += self.weight
+        else:
+            _se3_force(pos, qv, x, v, a, self._params, F)
+        np.divide(F, self.mass, out=self.acc)
+        self.acc[:, 2] -= self.gravity
+        return self.acc
+
+    def apply(self, data: mujoco.MjData, acc: np.ndarray, rows: np.ndarray | None = None) -> bool:
+        """Motor thrusts for the commanded accelerations ``acc`` [N, 3]; True if any request was cut.
+
+        Rows in the mask ``rows`` get the force ``m (acc + g e_z)``; the others keep the force
+        :meth:`command` formed (the same numbers, not a round trip through ``acc``).  Then the
+        force limits, the attitude loop and the mixer, compiled (:func:`_se3_commands`) when
+        numba is available; :meth:`apply_numpy` is the same law in numpy, the definition the
+        compiled one is tested against.
+        """
+        self._override(acc, rows)
+        if _se3_commands is None:
+            return self.apply_numpy(data, acc, None)
+        cut = _se3_commands(self._F, self._qv, self._R, self._heading, self._params, self.mix, self._mix_t, self.ctrl)
         self._write(data)
         return bool(cut)
+
+    def _override(self, acc: np.ndarray, rows: np.ndarray | None) -> None:
+        if rows is not None and rows.any():
+            F = self.mass * acc[rows]
+            F[:, 2] += self.weight
+            self._F[rows] = F
 
     def update_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
         """:meth:`update` written with numpy array operations (the plain definition)."""
         pos, qv, R = self._measure(data)
-
-        F = self.kx * (x - pos)
+        self.pos[:], self.vel[:] = pos, qv[:, :3]
+        self._qv, self._R = qv, R
+        F = self._F
+        np.multiply(self.kx, x - pos, out=F)
         F += self.kv * (v - qv[:, :3])
         F += self.mass * a
         F[:, 2] += self.weight
+        return self.apply_numpy(data, None, None)
+
+    def apply_numpy(self, data: mujoco.MjData, acc: np.ndarray | None, rows: np.ndarray | None = None) -> bool:
+        """:meth:`apply` written with numpy array operations."""
+        self._override(acc, rows)
+        F, qv, R = self._F.copy(), self._qv, self._R
         F2 = np.einsum("ni,ni->n", F, F)
         Fz = F[:, 2]
         # Inside the limits (Fz >= MIN_LIFT m g, |F| <= cap, tilt <= TILT_MAX) nothing is cut.
@@ -358,20 +445,27 @@ try:
 except ImportError:  # pragma: no cover
     numba = None
 
-_point_mass_forces = _se3_commands = None
+_point_mass_accel = _se3_force = _se3_commands = None
 if numba is not None:
 
     @numba.njit(cache=True)
-    def _point_mass_forces(xpos, qvel, ix, iv, dp, dv, x, v, a, w2, c, g, mass, act, ctrl, data_ctrl):
-        """PointMassTracker.update_numpy's law: ctrl = m (a + w2 (x - pos) + c (v - vel) + g e_z) with
-        pos = xpos[ix] + dp and vel = qvel[iv] + dv, written to ctrl and to data_ctrl[act]."""
+    def _point_mass_accel(xpos, qvel, ix, iv, dp, dv, x, v, a, w2, c, pos, vel, acc):
+        """PointMassTracker.command_numpy's law: acc = a + w2 (x - pos) + c (v - vel) with the measured
+        pos = xpos[ix] + dp and vel = qvel[iv] + dv (written to pos and vel)."""
         for i in range(x.shape[0]):
             for k in range(3):
-                acc = a[i, k] + w2 * (x[i, k] - (xpos[ix[i, k]] + dp[i, k])) + c * (v[i, k] - (qvel[iv[i, k]] + dv[i, k]))
-                if k == 2:
-                    acc += g
-                ctrl[i, k] = mass * acc
-                data_ctrl[act[i, k]] = ctrl[i, k]
+                pos[i, k] = xpos[ix[i, k]] + dp[i, k]
+                vel[i, k] = qvel[iv[i, k]] + dv[i, k]
+                acc[i, k] = a[i, k] + w2 * (x[i, k] - pos[i, k]) + c * (v[i, k] - vel[i, k])
+
+    @numba.njit(cache=True)
+    def _se3_force(pos, qv, x, v, a, prm, F):
+        """The position loop's desired force F = kx (x - pos) + kv (v - vel) + m a + m g e_z, before its limits."""
+        mass, kx, kv, weight = prm[0], prm[1], prm[2], prm[3]
+        for i in range(pos.shape[0]):
+            for k in range(3):
+                F[i, k] = kx * (x[i, k] - pos[i, k]) + kv * (v[i, k] - qv[i, k]) + mass * a[i, k]
+            F[i, 2] += weight
 
     @numba.njit(cache=True)
     def _fit_row(base, delta, f_max):
@@ -384,18 +478,16 @@ if numba is not None:
         return min(max(lam, 0.0), 1.0)
 
     @numba.njit(cache=True)
-    def _se3_commands(pos, qv, R, x, v, a, heading, prm, mix, mix_t, u_out):
-        """QuadrotorTracker.update_numpy's control law, one follower at a time; returns cut."""
+    def _se3_commands(F_in, qv, R, heading, prm, mix, mix_t, u_out):
+        """QuadrotorTracker.apply_numpy's control law on the desired forces F_in, one follower at a time;
+        returns cut."""
         mass, kx, kv, weight, lift_min, cap, cap2, tan2, sec2, f_max = (prm[0], prm[1], prm[2], prm[3], prm[4],
                                                                        prm[5], prm[6], prm[7], prm[8], prm[9])
         kR, kW, gyro = prm[10:13], prm[13:16], prm[16:19]
-        N = pos.shape[0]
-        F = np.empty((N, 3))
+        N = F_in.shape[0]
+        F = F_in.copy()
         cut = False
         for i in range(N):
-            for k in range(3):
-                F[i, k] = kx * (x[i, k] - pos[i, k]) + kv * (v[i, k] - qv[i, k]) + mass * a[i, k]
-            F[i, 2] += weight
             F2 = F[i, 0] ** 2 + F[i, 1] ** 2 + F[i, 2] ** 2
             if F[i, 2] < lift_min or F2 > min(cap2, F[i, 2] ** 2 * sec2):
                 cut = True

@@ -1,0 +1,178 @@
+"""The body certificate in the physics loop, both ways: on, the bodies keep zero contacts; off, the
+same harness sees them.  Paper scene, constructed encounters, the standard controller, faults."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from saar_mj.design import design
+from saar_mj.saar.kernel import build_reference
+from saar_mj.saar.reference import ControllerOptions, ReferenceRun, integrate
+from saar_mj.scenario import PAPER_SCENE, MeasurementNoise, WeakMotor, Wind, load_scene
+from saar_mj.sim import physics
+from saar_mj.sim.certificate import Certified
+from saar_mj.sim.physics import simulate_bodies
+
+PAPER_SECONDS = 6.0  # past the attack onset (3 s) and the quadrotors' contacts without the filter (5.3 s)
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return load_scene(PAPER_SCENE)
+
+
+def _with(sc, **physics_fields):
+    return sc.with_(physics=replace(sc.physics, **physics_fields))
+
+
+@pytest.fixture(scope="module")
+def references(sc):
+    dz, cache = design(sc), {}
+
+    def get(key: str, body: str = "quadrotor", seconds: float = PAPER_SECONDS):
+        if (key, body, seconds) not in cache:
+            options = {"saar": ControllerOptions(), "standard": ControllerOptions.from_flags("standard"),
+                       "no-cbf": ControllerOptions.from_flags(no_cbf=True)}[key]
+            system = build_reference(sc, dz, options, d_s_reference=sc.d_s + sc.margin_for(body))
+            cache[key, body, seconds] = integrate(system, seconds, sc.physics.control_period)
+        return cache[key, body, seconds]
+
+    return get
+
+
+def _both(sc, ref, body, **kw):
+    return (simulate_bodies(sc, ref, body, body_filter=True, **kw),
+            simulate_bodies(sc, ref, body, body_filter=False, **kw))
+
+
+# ----------------------------------------------------------------------------------------
+# The paper scene
+
+
+@pytest.mark.slow
+def test_paper_scene_quadrotors_keep_zero_contacts_with_the_certificate_only(sc, references):
+    on, off = _both(sc, references("saar"), "quadrotor")
+    assert off.contacts_pairs > 0 and off.min_pair_distance_body < sc.d_s  # the lag alone makes them touch
+    assert on.contacts_pairs == 0 and on.contacts_floor == 0
+    assert on.min_pair_distance_body >= sc.d_s
+    assert on.body_filter and not off.body_filter and on.body_filter_active_s > 0
+    assert off.body_filter_active_s == 0 and off.body_filter_override.max() == 0
+    assert on.body_filter_override.shape == (len(on.t), sc.N)
+    assert on.max_accel_error > 0 and on.max_accel_change_lag > 0  # measured and reported
+
+
+def test_paper_scene_point_masses_keep_zero_contacts_and_the_certificate_barely_acts(sc, references):
+    on, off = _both(sc, references("saar", "pointmass"), "pointmass")
+    assert on.contacts_pairs == off.contacts_pairs == 0 and on.contacts_floor == off.contacts_floor == 0
+    # measured: 0 s of the 6 s (the paper's CBF and the measured margin do the work)
+    assert on.body_filter_active_s <= 0.01 * PAPER_SECONDS
+    np.testing.assert_array_equal(on.body_pos, off.body_pos) if on.body_filter_active_s == 0 else None
+
+
+def test_off_is_the_tracking_law_alone(sc, references, monkeypatch):
+    """Off, the loop is the run in which the certificate is consulted and its answer ignored, so
+    no number depends on it (the tracker's split into command and apply is exact: apply of the
+    unchanged command is the tracking law)."""
+    ref = references("no-cbf", "quadrotor", 1.0)
+    off = simulate_bodies(sc, ref, "quadrotor", body_filter=False)
+    calls = []
+
+    def ignored(self, p, v, a_nom, a_real=None):
+        calls.append(1)
+        return Certified(a_nom, np.zeros(len(a_nom), dtype=bool), np.zeros(len(a_nom)), False)
+
+    monkeypatch.setattr(physics.BodyCertificate, "__call__", ignored)
+    consulted = simulate_bodies(sc, ref, "quadrotor", body_filter=True)
+    assert len(calls) == len(ref.t) - 1
+    np.testing.assert_array_equal(off.body_pos, consulted.body_pos)
+    np.testing.assert_array_equal(off.body_quat, consulted.body_quat)
+
+
+# ----------------------------------------------------------------------------------------
+# Constructed encounters (references that drive bodies into each other)
+
+
+def _encounter(sc, seconds: float, starts: dict[int, tuple], speeds: dict[int, tuple]) -> ReferenceRun:
+    """A reference holding every follower still except those in ``starts``/``speeds``, which move from
+    their start (state frame) at a constant velocity; the bodies start on it (same velocity)."""
+    ref = ReferenceRun.hold(sc, seconds)
+    for i, x0 in starts.items():
+        v = np.asarray(speeds.get(i, (0.0, 0.0, 0.0)))
+        ref.x[:, i] = np.asarray(x0) + ref.t[:, None] * v
+        ref.v[:, i] = v
+    return ref
+
+
+@pytest.mark.parametrize("body, speed", [("pointmass", 15.0), ("quadrotor", 3.0)])
+def test_a_head_on_pair_at_high_closing_speed_stops_at_or_beyond_d_s(sc, body, speed):
+    """Followers 1 and 3 fly at each other along x (closing at twice ``speed``, m/s) through the
+    place of the other; 2 and 4 hover far away."""
+    gap = 4.0 if body == "quadrotor" else 2.0
+    ref = _encounter(sc, gap / speed, {0: (gap / 2, 0.0, 0.0), 2: (-gap / 2, 0.0, 0.0), 1: (0, 6, 0), 3: (0, -6, 0)},
+                     {0: (-speed, 0.0, 0.0), 2: (speed, 0.0, 0.0)})
+    on, off = _both(sc, ref, body)
+    assert off.contacts_pairs > 0
+    assert on.contacts_pairs == 0 and on.min_pair_distance_body >= sc.d_s
+    if body == "pointmass":  # exact up to the discretisation term: the QP alone stops it
+        assert on.body_filter_backup_steps == 0
+
+
+@pytest.mark.parametrize("body, speed", [("pointmass", 10.0), ("quadrotor", 2.5)])
+def test_a_three_body_squeeze_uses_the_backup_and_keeps_zero_contacts(sc, body, speed):
+    """Followers 1 and 3 close in from both sides on follower 4, which holds the middle: its QP has
+    no answer (it cannot move away from both), so the backup brakes, and it is counted."""
+    gap = 2.0 if body == "quadrotor" else 1.0
+    ref = _encounter(sc, 2 * gap / speed, {0: (gap, 0.0, 0.0), 2: (-gap, 0.0, 0.0), 3: (0.0, 0.0, 0.0),
+                                           1: (0, 6, 0)}, {0: (-speed, 0.0, 0.0), 2: (speed, 0.0, 0.0)})
+    on, off = _both(sc, ref, body)
+    assert off.contacts_pairs > 0
+    assert on.body_filter_backup_steps > 0
+    assert on.contacts_pairs == 0 and on.min_pair_distance_body >= sc.d_s
+
+
+# ----------------------------------------------------------------------------------------
+# Independent of the reference: the standard controller loses containment, the bodies stay apart
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
+def test_standard_controller_bodies_keep_zero_pair_contacts(sc, references, body):
+    ref = references("standard", body)
+    on, off = _both(sc, ref, body)
+    assert off.contacts_pairs > 0
+    assert on.contacts_pairs == 0
+    assert on.max_tracking_error > 1.0  # the reference runs away; the bodies do not follow it into each other
+
+
+# ----------------------------------------------------------------------------------------
+# Faults on quadrotors
+
+
+def test_wind_pushes_the_bodies(sc):
+    """A 0.1 N gust (0.38 g on 27 g) along +x on follower "2" from 0.5 s to 1.5 s, hovering, filter off:
+    that body drifts downwind and comes back; the others do not move."""
+    ref = ReferenceRun.hold(sc, 2.5)
+    calm = simulate_bodies(sc, ref, "quadrotor", body_filter=False)
+    windy_sc = _with(sc, wind=Wind(force=(0.1, 0.0, 0.0), start=0.5, end=1.5, followers=("2",)))
+    windy = simulate_bodies(windy_sc, ref, "quadrotor", body_filter=False)
+    np.testing.assert_array_equal(windy.body_pos[:, [0, 2, 3]], calm.body_pos[:, [0, 2, 3]])
+    before = windy.t < 0.5
+    np.testing.assert_array_equal(windy.body_pos[before], calm.body_pos[before])
+    drift = windy.body_pos[:, 1, 0] - calm.body_pos[:, 1, 0]
+    assert drift.max() > 0.05 and drift[windy.t < 1.5].argmax() > 0
+    assert abs(drift[-1]) < 0.5 * drift.max()  # the gust is over; the tracker brings it back
+    assert windy.max_accel_error > 3.0  # the gust is an acceleration nobody commanded (0.1 / 0.027 m/s^2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", ["wind", "weak_motor", "noise"])
+def test_faults_on_quadrotors_keep_zero_contacts_with_the_certificate(sc, references, fault):
+    changes = {"wind": dict(wind=Wind(force=(0.0, -0.08, 0.0), start=3.0, end=4.5)),
+               "weak_motor": dict(weak_motor=(WeakMotor("2", 2, 0.6, 1.0),)),
+               "noise": dict(noise=MeasurementNoise(position=0.01, velocity=0.05, seed=1))}[fault]
+    run = simulate_bodies(_with(sc, **changes), references("saar"), "quadrotor", body_filter=True)
+    assert run.contacts_pairs == 0 and run.contacts_floor == 0
+    assert run.min_pair_distance_body >= sc.d_s
