@@ -163,6 +163,7 @@ class BodyCertificate:
         self.D_floor = bounds.floor_z + bounds.floor_distance(d_s)
         self.t_brake = max(bounds.dt, bounds.lag)  # s: the backup brakes v / t_brake, at most alpha per axis
         self.alpha = np.full(N, bounds.alpha)
+        self.a_max = np.full(N, bounds.a_max)
         K = N + 7  # rows per agent at most: N - 1 pairs, the floor, 6 box faces
         self._G = np.zeros((N, K, 3))
         self._b = np.zeros((N, K))
@@ -189,7 +190,8 @@ class BodyCertificate:
         """Safe accelerations for measured positions ``p``, velocities ``v`` and commanded ``a_nom`` [N, 3]."""
         p, v = self.predict(p, v, a_real)
         backup = _certify(np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(v, dtype=np.float64),
-                          np.ascontiguousarray(a_nom, dtype=np.float64), self.alpha, self.D, self.D_floor,
+                          np.ascontiguousarray(a_nom, dtype=np.float64), self.alpha, self.a_max, self.D,
+                          self.D_floor,
                           self.gamma, self.t_brake, self._G, self._b, self._j, self._acc, self._rows,
                           self._override)
         return Certified(self._acc, self._rows, self._override, bool(backup))
@@ -339,12 +341,13 @@ def _project(a0, G, b, K, out):
 
 
 @numba.njit(cache=True)
-def _certify(p, v, a_nom, alpha, D, D_floor, gamma, t_brake, G, b, J, acc, rows, override):
+def _certify(p, v, a_nom, alpha, a_max, D, D_floor, gamma, t_brake, G, b, J, acc, rows, override):
     """The certificate's control period (see the module docstring); returns True if a backup braked."""
     N = p.shape[0]
     nrow = np.zeros(N, dtype=np.int64)
     bad = np.zeros(N, dtype=np.bool_)  # some row of the agent is violated at a_nom
     brake = np.zeros(N, dtype=np.bool_)
+    push = np.zeros((N, 3))  # unit directions out of D (pairs inside D, the floor), summed per agent
     R = _pair_radius(v, a_nom, alpha, D, gamma)
     R2 = R * R
     for i in range(N):
@@ -354,8 +357,12 @@ def _certify(p, v, a_nom, alpha, D, D_floor, gamma, t_brake, G, b, J, acc, rows,
             if r2 >= R2:
                 continue
             r = math.sqrt(r2)
-            if r <= D:  # already inside the certified distance: no barrier value, both brake
+            if r <= D:  # already inside the certified distance: no barrier value, both brake and part
                 brake[i] = brake[j] = True
+                if r > 0:
+                    for ax in range(3):
+                        push[i, ax] += (p[i, ax] - p[j, ax]) / r
+                        push[j, ax] -= (p[i, ax] - p[j, ax]) / r
                 continue
             n0, n1, n2 = d0 / r, d1 / r, d2 / r
             w0, w1, w2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
@@ -383,6 +390,7 @@ def _certify(p, v, a_nom, alpha, D, D_floor, gamma, t_brake, G, b, J, acc, rows,
         z = p[i, 2] - D_floor
         if z <= 0.0:
             brake[i] = True
+            push[i, 2] += 1.0
         else:
             root = math.sqrt(2 * alpha[i] * z)
             h = root + v[i, 2]
@@ -417,11 +425,16 @@ def _certify(p, v, a_nom, alpha, D, D_floor, gamma, t_brake, G, b, J, acc, rows,
                         if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q]:
                             brake[j] = True
     for i in range(N):
-        if brake[i]:
+        if brake[i]:  # stop (-v / t_brake) and leave D at alpha; at most a_max in norm (the tracker cuts the rest)
             any_backup = True
             rows[i] = True
+            out = math.sqrt(push[i, 0] ** 2 + push[i, 1] ** 2 + push[i, 2] ** 2)
             for ax in range(3):
-                acc[i, ax] = -min(max(v[i, ax] / t_brake, -alpha[i]), alpha[i])
+                acc[i, ax] = -v[i, ax] / t_brake + (alpha[i] * push[i, ax] / out if out > 0 else 0.0)
+            norm = math.sqrt(acc[i, 0] ** 2 + acc[i, 1] ** 2 + acc[i, 2] ** 2)
+            if norm > a_max[i]:
+                for ax in range(3):
+                    acc[i, ax] *= a_max[i] / norm
         if rows[i]:
             override[i] = math.sqrt((acc[i, 0] - a_nom[i, 0]) ** 2 + (acc[i, 1] - a_nom[i, 1]) ** 2
                                     + (acc[i, 2] - a_nom[i, 2]) ** 2)

@@ -85,13 +85,16 @@ def test_quadrotors_stay_airborne_and_upright(sc, runs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: after the attack onset the reference jumps by about 13 m/s and "
-                   "reverses vertically faster than g; Crazyflie-scale quadrotors lag it by about 4 m, so no margin "
-                   "with 2 e < margin exists on the paper scene")
-def test_quadrotors_keep_the_promise(sc, runs):
+def test_quadrotors_keep_the_promise(sc, references, runs):
+    """No reference-level margin exists for quadrotors on this scene (after the attack onset the
+    reference jumps by about 13 m/s and reverses vertically faster than g; the bodies lag it by about
+    4 m); the body certificate keeps them apart, and without it the same run has contacts."""
     run = runs("quadrotor")
-    assert 2 * run.max_tracking_error < sc.margin_for("quadrotor")
-    assert run.contacts_pairs == 0
+    assert run.body_filter
+    assert run.contacts_pairs == 0 and run.contacts_floor == 0
+    assert run.min_pair_distance_body >= sc.d_s
+    bare = simulate_bodies(sc, references("quadrotor"), "quadrotor", body_filter=False)
+    assert bare.contacts_pairs > 0 and bare.min_pair_distance_body < sc.d_s
 
 
 @pytest.mark.slow
@@ -109,7 +112,7 @@ def test_half_physics_step_changes_the_minimum_distance_by_under_a_millimetre(sc
 
 
 def test_without_the_cbf_the_sensors_report_contacts(sc, references):
-    run = simulate_bodies(sc, references("no-cbf"), "pointmass")
+    run = simulate_bodies(sc, references("no-cbf"), "pointmass", body_filter=False)  # nothing keeps them apart
     assert run.min_pair_distance_body < sc.d_s
     assert run.contacts_pairs > 0
     assert run.contact_steps_per_pair.sum() >= run.contacts_pairs
@@ -125,7 +128,7 @@ def test_without_shell_bits_the_same_run_reports_none(sc, references):
         if g.name.endswith("/shell"):
             g.contype = g.conaffinity = 0
     scene = resolve(spec.compile(), sc, "pointmass")
-    run = simulate_bodies(sc, references("no-cbf"), "pointmass", scene=scene)
+    run = simulate_bodies(sc, references("no-cbf"), "pointmass", scene=scene, body_filter=False)
     assert run.min_pair_distance_body < sc.d_s  # the bodies do come too close ...
     assert run.contacts_pairs == 0  # ... and the check, blind, passes
 

@@ -1,5 +1,8 @@
 """Faults of the physics layer beyond the paper: noisy state measurements in the tracking loop,
-and a weakened motor the tracker does not know about.  Scene keys, effects, determinism."""
+and a weakened motor the tracker does not know about.  Scene keys, effects, determinism.
+
+The effects are measured on the tracking loop alone (body certificate off); the certificate
+under the same faults is tested in test_body_certificate.py."""
 
 from __future__ import annotations
 
@@ -28,12 +31,13 @@ NOISE = {"position": 0.01, "velocity": 0.05, "seed": 0}  # m, m/s
 
 @pytest.fixture(scope="module")
 def sc():
-    return load_scene(PAPER_SCENE)
+    paper = load_scene(PAPER_SCENE)
+    return paper.with_(physics=replace(paper.physics, body_filter=False))
 
 
 def _toml(**physics) -> dict:
     data = tomllib.loads(PAPER_SCENE.read_text())
-    data["physics"].update(physics)
+    data["physics"].update({"body_filter": False, **physics})
     return data
 
 

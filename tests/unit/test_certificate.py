@@ -112,15 +112,15 @@ def test_distance_terms():
 
 def test_inside_D_or_squeezed_the_agents_brake_and_it_is_counted():
     cert = BodyCertificate(BOUNDS, 0.3, 3)
-    # a pair inside D: both brake at the bound (a = -clip(v / max(dt, lag), -alpha, alpha))
+    # a pair inside D: both brake as hard as they can (-v / max(dt, lag), at most a_max in norm) and part at alpha
     p = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [9.0, 9.0, 0.0]])
-    v = np.array([[1.0, 0.0, -1e-3], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    v = np.array([[1.0, 0.0, 0.0], [-0.01, 0.0, 0.0], [0.0, 0.0, 0.0]])
     out = cert(p, v, np.zeros((3, 3)))
     assert out.backup and out.rows.tolist() == [True, True, False]
-    np.testing.assert_allclose(out.acc[:2], [[-5.0, 0.0, 1.0], [5.0, 0.0, 0.0]])
+    np.testing.assert_allclose(out.acc[:2], [[-30.0, 0.0, 0.0], [10.0 + 5.0, 0.0, 0.0]])
     # the middle one of three on a line, squeezed from both sides faster than it can dodge
     p = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     v = np.array([[3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-3.0, 0.0, 0.0]])
     out = cert(p, v, np.zeros((3, 3)))
     assert out.backup and out.rows.all()
-    np.testing.assert_allclose(out.acc[[0, 2], 0], [-5.0, 5.0])
+    np.testing.assert_allclose(out.acc[[0, 2], 0], [-30.0, 30.0])

@@ -116,7 +116,8 @@ def no_cbf_reference(sc):
 
 @pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
 def test_both_modes_count_the_same_contacts_on_the_paper_scene_without_the_cbf(sc, no_cbf_reference, body):
-    runs = {mode: simulate_bodies(sc.with_(physics=replace(sc.physics, contact_check=mode)), no_cbf_reference, body)
+    runs = {mode: simulate_bodies(sc.with_(physics=replace(sc.physics, contact_check=mode)), no_cbf_reference, body,
+                                  body_filter=False)
             for mode in ("sensors", "contact-list")}
     s, c = runs["sensors"], runs["contact-list"]
     assert s.contact_check == "sensors" and c.contact_check == "contact-list"
@@ -172,7 +173,7 @@ def test_the_contact_list_catches_two_overlapping_shells(twelve):
     pairs, floor = contact_counts(scene, data)
     assert np.flatnonzero(pairs).tolist() == [scene.pair_index[2, 7]] and floor.sum() == 0
 
-    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene)
+    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene, body_filter=False)
     assert run.contact_check == "contact-list"
     assert run.contacts_pairs == run.physics_steps  # touching in every step
     expected = np.zeros((12, 12), dtype=int)
@@ -190,7 +191,7 @@ def test_without_shell_bits_the_contact_list_catches_nothing(twelve):
     data = mujoco.MjData(scene.model)
     mujoco.mj_forward(scene.model, data)
     assert contact_counts(scene, data)[0].sum() == 0
-    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene)
+    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene, body_filter=False)
     assert run.min_pair_distance_body < twelve.d_s  # the bodies are too close ...
     assert run.contacts_pairs == 0 and run.contact_steps_per_pair.sum() == 0  # ... and the blind check passes
 

@@ -177,14 +177,18 @@ def test_compiled_point_mass_law_matches_the_numpy_definition(noisy):
     data = mujoco.MjData(scene.model)
     fast, plain = (make_tracker(scene, MeasurementNoise(4, 0.01, 0.05, seed=3) if noisy else None) for _ in range(2))
     rng = np.random.default_rng(1)
+    seen = set()
     for _ in range(50):
         data.qpos[:] = rng.normal(size=data.qpos.shape)
         data.qvel[:] = rng.normal(size=data.qvel.shape)
         mujoco.mj_forward(scene.model, data)
         x, v, a = (rng.normal(size=(4, 3)) for _ in range(3))
-        assert fast.update(data, x, v, a) is False
+        cut = fast.update(data, x, v, a)
+        assert cut == bool((np.abs(fast.ctrl) == fast.f_max).any())  # cut exactly where a force hit its limit
+        seen.add(cut)
         got = data.ctrl[scene.actuators].copy()
         np.testing.assert_array_equal(got, fast.ctrl)
         plain.update_numpy(data, x, v, a)
         np.testing.assert_allclose(fast.ctrl, plain.ctrl, rtol=1e-13, atol=1e-12)
         assert np.abs(fast.ctrl).max() > 0.1
+    assert seen == {True, False}
