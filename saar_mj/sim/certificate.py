@@ -41,8 +41,8 @@ floor and ``alpha_i`` alone: ``h_i = sqrt(2 alpha_i (z - D_floor)) + v_z``, givi
 Each agent solves its own small QP, ``min ||a - a_nom,i||^2`` over its rows, and, once any barrier
 row binds, also ``|a_k| <= alpha_i`` (so that the body realises the safe acceleration unclipped);
 an agent whose rows all hold at ``a_nom`` keeps ``a_nom`` untouched.  The QP is solved exactly
-(:func:`_project`: the projection onto a polytope in R^3 has at most three active rows; every
-candidate active set is tried, the feasible KKT point is the answer).  Where it is infeasible,
+(:func:`_project`, the dual active-set method of Goldfarb and Idnani: the projection onto a
+polytope in R^3 has at most three active rows).  Where it is infeasible,
 or a pair is already inside ``D``, no slack is used: the agent and the partners of its violated
 rows *brake*, each axis at ``alpha`` (``a = -clip(v / dt, -alpha, alpha)``), and the control
 period is counted (``backup``).
@@ -105,7 +105,6 @@ from dataclasses import dataclass
 import numpy as np
 
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
-_MAX_CANDIDATES = 24  # active-set candidates per agent before the QP is declared unsolved (backup)
 
 
 @dataclass(frozen=True)
@@ -171,30 +170,28 @@ class BodyCertificate:
         self._acc = np.zeros((N, 3))
         self._rows = np.zeros(N, dtype=np.bool_)
         self._override = np.zeros(N)
-        self._p = np.zeros((N, 3))
+        self._p = np.zeros((N, 3))  # the predicted state of the last call
         self._v = np.zeros((N, 3))
+        self._zero = np.zeros((N, 3))
+        self._out = Certified(self._acc, self._rows, self._override, False)
 
     def predict(self, p: np.ndarray, v: np.ndarray, a_real: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """The state one lag ahead: ``p + lag v + lag^2 a_real / 2``, ``v + lag a_real`` (``p, v`` without lag)."""
+        """The state one lag ahead: ``p + lag v + lag^2 a_real / 2``, ``v + lag a_real`` (what the kernel
+        computes first; here for inspection)."""
         L = self.bounds.lag
-        if L == 0.0 or a_real is None:
-            return p, v
-        np.multiply(v, L, out=self._p)
-        self._p += p
-        self._p += (0.5 * L * L) * a_real
-        np.multiply(a_real, L, out=self._v)
-        self._v += v
-        return self._p, self._v
+        a_real = self._zero if a_real is None else a_real
+        return p + L * v + (0.5 * L * L) * a_real, v + L * a_real
 
     def __call__(self, p: np.ndarray, v: np.ndarray, a_nom: np.ndarray, a_real: np.ndarray | None = None) -> Certified:
-        """Safe accelerations for measured positions ``p``, velocities ``v`` and commanded ``a_nom`` [N, 3]."""
-        p, v = self.predict(p, v, a_real)
-        backup = _certify(np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(v, dtype=np.float64),
-                          np.ascontiguousarray(a_nom, dtype=np.float64), self.alpha, self.a_max, self.D,
-                          self.D_floor,
-                          self.gamma, self.t_brake, self._G, self._b, self._j, self._acc, self._rows,
-                          self._override)
-        return Certified(self._acc, self._rows, self._override, bool(backup))
+        """Safe accelerations for measured positions ``p``, velocities ``v``, commanded ``a_nom`` and
+        measured realised accelerations ``a_real`` [N, 3] (float64, C order; None: zero).  The answer
+        lives in the certificate's buffers until the next call."""
+        out = self._out
+        out.backup = bool(_certify(p, v, a_nom, self._zero if a_real is None else a_real, self.bounds.lag,
+                                   self.alpha, self.a_max, self.D, self.D_floor, self.gamma, self.t_brake,
+                                   self._p, self._v, self._G, self._b, self._j, self._acc, self._rows,
+                                   self._override))
+        return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -227,123 +224,123 @@ def _pair_radius(v, a_nom, alpha, D, gamma):
 
 
 @numba.njit(cache=True)
-def _solve_active(a0, G, b, S, n, out):
-    """Projection of a0 onto the rows S[:n] held with equality: out = a0 - G_S^T lam; False if singular
-    or any multiplier is negative."""
-    M = np.zeros((3, 3))
-    r = np.zeros(3)
-    for x in range(n):
-        gx = G[S[x]]
-        r[x] = gx[0] * a0[0] + gx[1] * a0[1] + gx[2] * a0[2] - b[S[x]]
-        for y in range(n):
-            gy = G[S[y]]
-            M[x, y] = gx[0] * gy[0] + gx[1] * gy[1] + gx[2] * gy[2]
-    lam = np.zeros(3)
-    if n == 1:
-        lam[0] = r[0] / M[0, 0]
-    elif n == 2:
-        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-        if abs(det) < 1e-10:
-            return False
-        lam[0] = (r[0] * M[1, 1] - M[0, 1] * r[1]) / det
-        lam[1] = (M[0, 0] * r[1] - M[1, 0] * r[0]) / det
-    else:
-        det = (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]) - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
-               + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))
-        if abs(det) < 1e-10:
-            return False
-        inv = np.empty((3, 3))
-        inv[0, 0] = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
-        inv[0, 1] = M[0, 2] * M[2, 1] - M[0, 1] * M[2, 2]
-        inv[0, 2] = M[0, 1] * M[1, 2] - M[0, 2] * M[1, 1]
-        inv[1, 0] = M[1, 2] * M[2, 0] - M[1, 0] * M[2, 2]
-        inv[1, 1] = M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]
-        inv[1, 2] = M[0, 2] * M[1, 0] - M[0, 0] * M[1, 2]
-        inv[2, 0] = M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]
-        inv[2, 1] = M[0, 1] * M[2, 0] - M[0, 0] * M[2, 1]
-        inv[2, 2] = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-        for x in range(3):
-            lam[x] = (inv[x, 0] * r[0] + inv[x, 1] * r[1] + inv[x, 2] * r[2]) / det
-    for x in range(n):
-        if lam[x] < -1e-12:
-            return False
-    for k in range(3):
-        out[k] = a0[k]
-        for x in range(n):
-            out[k] -= lam[x] * G[S[x], k]
-    return True
-
-
-@numba.njit(cache=True)
 def _tol(b):
     """Feasibility tolerance of a row with right-hand side b (m/s^2; the rows' normals are unit vectors)."""
     return 1e-9 * (1.0 + abs(b))
 
 
 @numba.njit(cache=True)
-def _project(a0, G, b, K, out):
-    """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3; False when the set is empty (or the
-    candidate active sets exceed _MAX_CANDIDATES).  Candidates start as the rows a0 violates; a
-    KKT point of the candidates that violates another row adds that row and the search repeats."""
-    cand = np.empty(_MAX_CANDIDATES, dtype=np.int64)
-    nc = 0
-    for k in range(K):
-        if G[k, 0] * a0[0] + G[k, 1] * a0[1] + G[k, 2] * a0[2] > b[k] + _tol(b[k]):
-            if nc == _MAX_CANDIDATES:
-                return False
-            cand[nc] = k
-            nc += 1
-    if nc == 0:
-        out[:] = a0
-        return True
-    S = np.empty(3, dtype=np.int64)
-    trial = np.empty(3)
-    best = np.empty(3)
-    while True:
-        best_d = np.inf
-        for size in range(1, 4):  # the projection onto the candidate rows alone: every active set
-            for x in range(nc):
-                for y in range(x + 1 if size > 1 else nc, nc if size > 1 else nc + 1):
-                    for z in range(y + 1 if size > 2 else nc, nc if size > 2 else nc + 1):
-                        S[0] = cand[x]
-                        if size > 1:
-                            S[1] = cand[y]
-                        if size > 2:
-                            S[2] = cand[z]
-                        if not _solve_active(a0, G, b, S, size, trial):
-                            continue
-                        ok = True
-                        for w in range(nc):
-                            k = cand[w]
-                            if G[k, 0] * trial[0] + G[k, 1] * trial[1] + G[k, 2] * trial[2] > b[k] + _tol(b[k]):
-                                ok = False
-                                break
-                        if not ok:
-                            continue
-                        d = (trial[0] - a0[0]) ** 2 + (trial[1] - a0[1]) ** 2 + (trial[2] - a0[2]) ** 2
-                        if d < best_d:
-                            best_d = d
-                            best[:] = trial
-        if best_d == np.inf:
+def _solve_small(M, rhs, m, out):
+    """out[:m] = M[:m, :m]^-1 rhs[:m] by Gaussian elimination with partial pivoting; False if singular."""
+    A = M[:m, :m].copy()
+    y = rhs[:m].copy()
+    for c in range(m):
+        piv = c
+        for r in range(c + 1, m):
+            if abs(A[r, c]) > abs(A[piv, c]):
+                piv = r
+        if abs(A[piv, c]) < 1e-12:
             return False
-        worst, k_add = 0.0, -1
-        for k in range(K):
-            e = G[k, 0] * best[0] + G[k, 1] * best[1] + G[k, 2] * best[2] - b[k]
-            if e > _tol(b[k]) and e > worst:
-                worst, k_add = e, k
-        if k_add < 0:
-            out[:] = best
-            return True
-        if nc == _MAX_CANDIDATES:
-            return False
-        cand[nc] = k_add
-        nc += 1
+        if piv != c:
+            for k in range(m):
+                A[c, k], A[piv, k] = A[piv, k], A[c, k]
+            y[c], y[piv] = y[piv], y[c]
+        for r in range(c + 1, m):
+            f = A[r, c] / A[c, c]
+            for k in range(c, m):
+                A[r, k] -= f * A[c, k]
+            y[r] -= f * y[c]
+    for c in range(m - 1, -1, -1):
+        acc = y[c]
+        for k in range(c + 1, m):
+            acc -= A[c, k] * out[k]
+        out[c] = acc / A[c, c]
+    return True
 
 
 @numba.njit(cache=True)
-def _certify(p, v, a_nom, alpha, a_max, D, D_floor, gamma, t_brake, G, b, J, acc, rows, override):
-    """The certificate's control period (see the module docstring); returns True if a backup braked."""
+def _project(a0, G, b, K, out):
+    """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3 (unit row normals); False when the set
+    is empty.  The dual active-set method of Goldfarb and Idnani (Math. Programming 27, 1983) with the
+    identity Hessian: start at a0, add the most violated row, take primal and dual steps (dropping rows
+    whose multiplier reaches zero) until it holds; at most three rows are active in R^3."""
+    x = out
+    x[:] = a0
+    act = np.empty(3, dtype=np.int64)
+    u = np.zeros(3)
+    m = 0
+    M = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    r = np.zeros(3)
+    z = np.empty(3)
+    for _ in range(4 * K + 16):
+        # the most violated row (slack b - g . x < 0); none: x is the answer
+        p, worst = -1, 0.0
+        for k in range(K):
+            e = G[k, 0] * x[0] + G[k, 1] * x[1] + G[k, 2] * x[2] - b[k]
+            if e > _tol(b[k]) and e > worst:
+                worst, p = e, k
+        if p < 0:
+            return True
+        for w in range(m):
+            if act[w] == p:
+                return False  # numerically stuck on an active row
+        up = 0.0
+        added = False
+        for _inner in range(16):
+            # with n = -g: r = (N^T N)^-1 N^T n_p, z = n_p - N r (n_p projected off the active normals)
+            for x1 in range(m):
+                rhs[x1] = G[act[x1], 0] * G[p, 0] + G[act[x1], 1] * G[p, 1] + G[act[x1], 2] * G[p, 2]
+                for y1 in range(m):
+                    M[x1, y1] = (G[act[x1], 0] * G[act[y1], 0] + G[act[x1], 1] * G[act[y1], 1]
+                                 + G[act[x1], 2] * G[act[y1], 2])
+            if m > 0 and not _solve_small(M, rhs, m, r):
+                return False
+            for k in range(3):
+                z[k] = -G[p, k]
+                for w in range(m):
+                    z[k] += r[w] * G[act[w], k]
+            zz = z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
+            t1, kdrop = np.inf, -1  # dual step: the largest t keeping every multiplier >= 0
+            for w in range(m):
+                if r[w] > 0 and u[w] / r[w] < t1:
+                    t1, kdrop = u[w] / r[w], w
+            slack = b[p] - (G[p, 0] * x[0] + G[p, 1] * x[1] + G[p, 2] * x[2])  # < 0 while p is violated
+            t2 = -slack / zz if zz > 1e-14 else np.inf
+            t = min(t1, t2)
+            if t == np.inf:
+                return False  # the rows cannot all hold
+            if t2 < np.inf:
+                for k in range(3):
+                    x[k] += t * z[k]
+            for w in range(m):
+                u[w] -= t * r[w]
+            up += t
+            if t == t2:
+                if m == 3:
+                    return False
+                act[m], u[m] = p, up
+                m += 1
+                added = True
+                break
+            for w in range(kdrop, m - 1):  # drop the row whose multiplier reached zero
+                act[w], u[w] = act[w + 1], u[w + 1]
+            m -= 1
+        if not added:
+            return False
+    return False
+
+
+@numba.njit(cache=True)
+def _certify(p_meas, v_meas, a_nom, a_real, lag, alpha, a_max, D, D_floor, gamma, t_brake, p, v, G, b, J, acc,
+             rows, override):
+    """The certificate's control period (see the module docstring); returns True if a backup braked.
+    The barriers are posed on the state one lag ahead, written to p and v."""
     N = p.shape[0]
+    for i in range(N):
+        for ax in range(3):
+            p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax] + 0.5 * lag * lag * a_real[i, ax]
+            v[i, ax] = v_meas[i, ax] + lag * a_real[i, ax]
     nrow = np.zeros(N, dtype=np.int64)
     bad = np.zeros(N, dtype=np.bool_)  # some row of the agent is violated at a_nom
     brake = np.zeros(N, dtype=np.bool_)

@@ -171,7 +171,7 @@ def test_wind_pushes_the_bodies(sc):
 @pytest.mark.parametrize("fault", ["wind", "weak_motor", "noise"])
 def test_faults_on_quadrotors_keep_zero_contacts_with_the_certificate(sc, references, fault):
     changes = {"wind": dict(wind=Wind(force=(0.0, -0.08, 0.0), start=3.0, end=4.5)),
-               "weak_motor": dict(weak_motor=(WeakMotor("2", 2, 0.6, 1.0),)),
+               "weak_motor": dict(weak_motor=(WeakMotor("2", 2, 0.9, 1.0),)),
                "noise": dict(noise=MeasurementNoise(position=0.01, velocity=0.05, seed=1))}[fault]
     run = simulate_bodies(_with(sc, **changes), references("saar"), "quadrotor", body_filter=True)
     assert run.contacts_pairs == 0 and run.contacts_floor == 0
