@@ -7,6 +7,11 @@ and max_step (or, for the fixed-grid methods, step and step_tol) tightened tenfo
 of ||e_c|| must agree within 2 % and the minimum pair distance within 1 mm; max_t ||x - x_tight||
 is printed.  It also times the safety filter
 alone on single integrators and prints the reference layer's convergence table.
+
+For the cases with bodies it prints the body certificate's cost per control step (its wall time
+inside the run over the control periods) beside one MuJoCo step of the same scene, and for the
+paper scene's ``pointmass``/``quadrotor`` cases against their ``+off`` twins (body certificate
+off) the ratio of their in-process wall times and of whole ``saar-mj run`` processes.
 """
 
 from __future__ import annotations
@@ -73,13 +78,39 @@ def _tight(sc):
     return sc.with_(integration=replace(ig, rtol=ig.rtol / 10, atol=ig.atol / 10, max_step=ig.max_step / 10))
 
 
+def _body_of(case: str) -> str:
+    if case == "reference":
+        return "none"
+    return "quadrotor" if case.startswith("quadrotor") or "+quadrotor" in case else "pointmass"
+
+
+def mj_step_us(sc, body: str, steps: int = 500) -> float:
+    """Wall time of one MuJoCo physics step (mj_step) of the case's scene, bodies hovering apart, us."""
+    import mujoco
+
+    from .sim.scene import build_model
+    from .sim.tracking import make_tracker
+
+    scene = build_model(sc, body)
+    data = mujoco.MjData(scene.model)
+    mujoco.mj_forward(scene.model, data)
+    make_tracker(scene).reset(data)
+    for _ in range(20):
+        mujoco.mj_step(scene.model, data)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(scene.model, data)
+    return (time.perf_counter() - t0) / steps * 1e6
+
+
 def run_case(case: str, duration: float | None = None) -> dict:
     """Run one benchmark case in this process and return its figures."""
     sc = _scene_for(case, duration)
-    body = "none" if case == "reference" else ("quadrotor" if case.startswith("quadrotor") else "pointmass")
-    run_scene(sc, body=body, duration=0.05, progress=False)  # warm-up: load the compiled kernel
+    body = _body_of(case)
+    body_filter = None if body == "none" else "+off" not in case
+    run_scene(sc, body=body, duration=0.05, progress=False, body_filter=body_filter)  # warm-up: compiled kernels
     t0 = time.perf_counter()
-    result = run_scene(sc, body=body, progress=False)
+    result = run_scene(sc, body=body, progress=False, body_filter=body_filter)
     run_wall = time.perf_counter() - t0
     extra = {}
     if case.endswith("+rerun"):
@@ -107,6 +138,12 @@ def run_case(case: str, duration: float | None = None) -> dict:
     ec_tight = tail_max(ec_norm(containment_error(ref.x, ref.leaders, dz.W)), ref.t)
     dmin_tight = min_pair_distance(ref.x)
     total = run_wall + sum(v for k, v in extra.items() if k.endswith("_s"))
+    if body != "none":
+        periods = max(1, round(s["simulated_s"] / result.scenario.physics.control_period))
+        extra.update(filter_us=s["body_filter_wall_s"] / periods * 1e6, mj_step_us=mj_step_us(result.scenario, body),
+                     substeps=round(result.scenario.physics.control_period / result.scenario.physics.timestep),
+                     body_filter=s["body_filter"], contacts_floor=s["contacts_floor"],
+                     body_filter_active_s=s["body_filter_active_s"])
     return {
         "case": case, "N": result.scenario.N, "body": body, "status": s["status"], "simulated_s": s["simulated_s"],
         "tight_status": ref.status,
@@ -180,6 +217,19 @@ def filter_table(sizes=(4, 10, 30, 100), repeats: int = 50) -> list[dict]:
     return rows
 
 
+def whole_process_wall(body: str, body_filter: str, repeats: int = 2) -> float:
+    """Shortest wall time of ``saar-mj run --body BODY --body-filter on|off`` on the paper scene as a
+    fresh process (start-up, imports and kernel loading included), s."""
+    best = float("inf")
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "saar_mj", "run", "--body", body, "--body-filter", body_filter,
+                            "--quiet", "--out", str(Path(tmp) / "run")], check=True, capture_output=True)
+            best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
@@ -198,6 +248,7 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
     print("\n## Whole loop per case (separate process each; accuracy against the integrator's tolerances / 10)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
           f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
+    results = []
     for case in cases:
         cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
         proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -205,6 +256,7 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
             continue
         r = json.loads(proc.stdout.strip().splitlines()[-1])
+        results.append(r)
         extra = r.get("rerun_s", r.get("video_s"))
         print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} {r['real_time_factor']:7.2f} "
               f"{_fmt(r['physics_wall_s'], '7.2f'):>7} {_fmt(extra, '8.2f'):>8} {r['peak_rss_mb']:8.0f} "
@@ -214,6 +266,28 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
+    body_rows = [r for r in results if "filter_us" in r]
+    if body_rows:
+        print("\n## Body certificate per control step (in-process, after warm-up; mj_step timed alone on the case's "
+              "scene)")
+        print(f"{'case':<17} {'N':>4} {'filter':>6} {'filter us':>10} {'mj_step us':>11} {'filter/step':>12} "
+              f"{'active s':>9} {'contacts':>9}")
+        for r in body_rows:
+            per_step = r["mj_step_us"] * r["substeps"]
+            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {r['filter_us']:10.1f} "
+                  f"{per_step:11.1f} {r['filter_us'] / per_step:12.2f} {r['body_filter_active_s']:9.3f} "
+                  f"{r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
+        by_case = {r["case"]: r for r in body_rows}
+        for body in ("pointmass", "quadrotor"):
+            if body in by_case and f"{body}+off" in by_case:
+                on, off = by_case[body], by_case[f"{body}+off"]
+                print(f"paper scene, {body}: wall with the body certificate / without = "
+                      f"{on['run_wall_s'] / off['run_wall_s']:.3f} (in-process, whole run_scene)")
+        for body in ("pointmass", "quadrotor"):
+            if body in by_case and f"{body}+off" in by_case:
+                walls = {f: whole_process_wall(body, f) for f in ("on", "off")}
+                print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
+                      f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
     print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
     for r in filter_table():

@@ -16,8 +16,8 @@ from pathlib import Path
 from .errors import InputError, SaarError
 from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE
 
-DEFAULT_CASES = ("reference", "pointmass", "quadrotor", "pointmass+rerun", "pointmass+video", "N10", "N30",
-                 "N100+nb")
+DEFAULT_CASES = ("reference", "pointmass", "pointmass+off", "quadrotor", "quadrotor+off", "pointmass+rerun",
+                 "pointmass+video", "N10", "N30", "N100+nb")
 
 
 def _add_controller_flags(p: argparse.ArgumentParser) -> None:
@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
     bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
                        help=f"comma-separated cases (default {','.join(DEFAULT_CASES)}; also N<k> for k "
-                            "generated followers and N<k>+nb with the neighbourhood filter, e.g. N100+nb)")
+                            "generated followers and N<k>+nb with the neighbourhood filter, e.g. N100+nb; "
+                            "+quadrotor for quadrotor followers, +off with the body certificate off)")
     bench.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per case")
     bench.add_argument("--no-convergence", action="store_true", help="skip the reference-layer convergence table")
 

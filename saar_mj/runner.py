@@ -170,5 +170,6 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             body_filter_backup_steps=int(bodies.body_filter_backup_steps),
             body_filter_distance=float(bodies.body_filter_distance), body_filter_alpha=float(bodies.body_filter_alpha),
             body_filter_lag_s=float(bodies.body_filter_lag), max_accel_error=float(bodies.max_accel_error),
-            max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag))
+            max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag),
+            body_filter_wall_s=float(bodies.body_filter_wall_s))
     return summary, traj

@@ -105,6 +105,7 @@ class BodyRun:
     body_filter_lag: float | None = None  # s, the lag the certificate predicts over
     max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
     max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
+    body_filter_wall_s: float = 0.0  # s of wall time inside the certificate's calls
 
 
 ProgressFn = Callable[[float], None]
@@ -161,6 +162,7 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     cert = BodyCertificate(bounds, sc.d_s, N) if body_filter else None
     override = np.zeros((T, N))
     active = backups = 0
+    cert_wall = 0.0
     a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
     a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
     vel_idx = scene.qvel_adr[:, None] + np.arange(3)
@@ -207,7 +209,9 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
                 saturated += tracker.apply(data, acc)
                 a_cmd[k] = acc
             else:
+                c0 = time.perf_counter()
                 safe = cert(tracker.pos, tracker.vel, acc, a_last)
+                cert_wall += time.perf_counter() - c0
                 saturated += tracker.apply(data, safe.acc, safe.rows)
                 a_cmd[k] = safe.acc
                 override[k] = safe.override
@@ -257,6 +261,7 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
         body_filter_backup_steps=int(backups), body_filter_distance=cert.D if cert else bounds.distance(sc.d_s),
         body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
         max_accel_change_lag=max_change_within(a_real[:periods], bounds.lag, sc.physics.control_period),
+        body_filter_wall_s=cert_wall,
     )
 
 
