@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -104,14 +106,20 @@ def mj_step_us(sc, body: str, steps: int = 500) -> float:
 
 
 def run_case(case: str, duration: float | None = None) -> dict:
-    """Run one benchmark case in this process and return its figures."""
+    """Run one benchmark case in this process and return its figures ("+closed": SAAR in the
+    loop, timed only: its accuracy is the closed-loop study's, scripts/closed_loop_study.py)."""
     sc = _scene_for(case, duration)
     body = _body_of(case)
     body_filter = None if body == "none" else "+off" not in case
+    if case.endswith("+closed"):
+        sc = sc.with_(physics=replace(sc.physics, loop="closed"))
     run_scene(sc, body=body, duration=0.05, progress=False, body_filter=body_filter)  # warm-up: compiled kernels
     t0 = time.perf_counter()
     result = run_scene(sc, body=body, progress=False, body_filter=body_filter)
     run_wall = time.perf_counter() - t0
+    if case.endswith("+closed"):
+        return {"case": case, "body": body, "status": result.summary["status"], "run_wall_s": run_wall,
+                "simulated_s": result.summary["simulated_s"]}
     extra = {}
     if case.endswith("+rerun"):
         from .record.rerun_rec import record_rerun
@@ -217,24 +225,112 @@ def filter_table(sizes=(4, 10, 30, 100), repeats: int = 50) -> list[dict]:
     return rows
 
 
-def whole_process_wall(body: str, body_filter: str, repeats: int = 2) -> float:
-    """Shortest wall time of ``saar-mj run --body BODY --body-filter on|off`` on the paper scene as a
-    fresh process (start-up, imports and kernel loading included), s."""
-    best = float("inf")
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "saar_mj", "run", "--body", body, "--body-filter", body_filter,
-                            "--quiet", "--out", str(Path(tmp) / "run")], check=True, capture_output=True)
-            best = min(best, time.perf_counter() - t0)
-    return best
+# ------------------------------------------------------------------------------------------------
+# whole processes, timed from outside
+
+
+# name, arguments of `saar-mj`, the in-process case it is compared with
+WHOLE_PROCESS = (("saar-mj --help", ("--help",), None),
+                 ("saar-mj run", ("run",), "pointmass"),
+                 ("saar-mj run --body none", ("run", "--body", "none"), "reference"),
+                 ("saar-mj run --body quadrotor", ("run", "--body", "quadrotor"), "quadrotor"))
+# modules `saar-mj --help` must not load (it parses arguments only)
+HEAVY_MODULES = ("mujoco", "numba", "scipy.linalg", "scipy.integrate", "scipy.optimize", "scipy.signal")
+
+
+def _saar_mj_command() -> list[str]:
+    """The console script beside this interpreter (what a user types), else ``python -m saar_mj``."""
+    script = Path(sys.executable).with_name("saar-mj")
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "saar_mj"]
+
+
+def time_process(args, runs: int, cache_dir: Path | None = None, out: Path | None = None) -> list[float]:
+    """Wall times of ``runs`` whole ``saar-mj ARGS`` processes (start-up, kernel loading, run and
+    outputs); with ``cache_dir`` each run gets an empty numba cache of its own under it."""
+    times = []
+    for k in range(runs):
+        env = dict(os.environ)
+        if cache_dir is not None:
+            env["NUMBA_CACHE_DIR"] = str(cache_dir / f"empty-{k}")
+        cmd = _saar_mj_command() + list(args) + ([] if out is None or args[0] != "run" else
+                                                 ["--out", str(out), "--quiet"])
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        times.append(time.perf_counter() - t0)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
+    return times
+
+
+def help_modules() -> list[str]:
+    """The heavy modules among those `saar-mj --help` loads."""
+    code = ("import sys\nfrom saar_mj.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            f"print('loaded:' + ','.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    line = proc.stdout.strip().splitlines()[-1]
+    if proc.returncode != 0 or not line.startswith("loaded:"):
+        raise RuntimeError(f"saar-mj --help failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
+    return [m for m in line[len("loaded:"):].split(",") if m]
+
+
+def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_runs: int = 2) -> list[dict]:
+    """Each command of WHOLE_PROCESS timed as whole processes, warm (the install's numba cache)
+    and cold (an empty NUMBA_CACHE_DIR each run), against the in-process wall time of its case."""
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, args, case in WHOLE_PROCESS:
+            time_process(args, 1, out=tmp / "run")  # the install's cache holds this command's kernels
+            warm = time_process(args, warm_runs, out=tmp / "run")
+            cold = time_process(args, cold_runs, cache_dir=tmp / name.replace(" ", "_"), out=tmp / "run") \
+                if case is not None and cold_runs > 0 else []
+            inner = in_process.get(case) if case else None
+            rows.append(dict(command=name, case=case, warm_min=min(warm), warm_median=statistics.median(warm),
+                             cold_min=min(cold) if cold else None,
+                             cold_median=statistics.median(cold) if cold else None, in_process=inner,
+                             whole_over_in=min(warm) / inner if inner else None,
+                             cold_over_warm=min(cold) / min(warm) if cold else None))
+    return rows
+
+
+def loop_table(bodies=("pointmass", "quadrotor"), duration: float | None = None) -> list[dict]:
+    """Reference loop against SAAR in the loop (paper scene, T = 1 ms), per body: the whole
+    ``saar-mj run`` process (cold interpreter, kernels loaded from the cache, outputs written) and
+    the run in-process after a warm-up (``run_case``), each in its own process."""
+    rows = []
+    for body in bodies:
+        for loop in ("reference", "closed"):
+            with tempfile.TemporaryDirectory() as tmp:
+                cmd = [sys.executable, "-m", "saar_mj", "run", "--loop", loop, "--body", body, "--quiet",
+                       "--out", str(Path(tmp) / "run")] + ([] if duration is None else ["--duration", str(duration)])
+                t0 = time.perf_counter()
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                whole = time.perf_counter() - t0
+            case = body if loop == "reference" else f"{body}+closed"
+            warm = subprocess.run([sys.executable, "-m", "saar_mj.bench", case]
+                                  + ([] if duration is None else [str(duration)]), capture_output=True, text=True)
+            r = json.loads(warm.stdout.strip().splitlines()[-1]) if warm.returncode == 0 else {}
+            rows.append({"body": body, "loop": loop, "exit": proc.returncode, "whole_s": whole,
+                         "in_process_s": r.get("run_wall_s")})
+    return rows
 
 
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
-def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True) -> None:
+def _in_process(case: str, duration: float | None) -> dict | str:
+    """One case of the per-case table, in its own process: its figures, or why it failed."""
+    cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        return proc.stderr.strip().splitlines()[-1] if proc.stderr else str(proc.returncode)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True,
+              whole_process: bool = True, warm_runs: int = 5, cold_runs: int = 2) -> None:
     sc = resolve_scene(scene)
     print(f"# saar-mj bench (SAAR controller; {sc.duration if duration is None else duration:g} s simulated "
           f"unless noted)", flush=True)
@@ -248,14 +344,13 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
     print("\n## Whole loop per case (separate process each; accuracy against the integrator's tolerances / 10)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
           f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
-    results = []
+    in_process, results = {}, []
     for case in cases:
-        cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+        r = _in_process(case, duration)
+        if isinstance(r, str):
+            print(f"{case:<17} failed: {r}")
             continue
-        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        in_process[case] = r["run_wall_s"]
         results.append(r)
         extra = r.get("rerun_s", r.get("video_s"))
         print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} {r['real_time_factor']:7.2f} "
@@ -285,14 +380,51 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
                       f"{on['run_wall_s'] / off['run_wall_s']:.3f} (in-process, whole run_scene)")
         for body in ("pointmass", "quadrotor"):
             if body in by_case and f"{body}+off" in by_case:
-                walls = {f: whole_process_wall(body, f) for f in ("on", "off")}
+                with tempfile.TemporaryDirectory() as tmp:
+                    walls = {f: min(time_process(("run", "--body", body, "--body-filter", f), 2,
+                                                 out=Path(tmp) / "run")) for f in ("on", "off")}
                 print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
                       f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
+    print("\n## SAAR in the loop against the reference loop (paper scene, T = 1 ms; whole process `saar-mj run`, "
+          "and in-process after a warm-up)")
+    print(f"{'body':<10} {'loop':<10} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6}")
+    base: dict = {}
+    for r in loop_table(duration=duration):
+        if r["loop"] == "reference":
+            base = r
+        ratio = r["whole_s"] / base["whole_s"]
+        ratio_in = (r["in_process_s"] / base["in_process_s"]) if r["in_process_s"] and base["in_process_s"] else None
+        print(f"{r['body']:<10} {r['loop']:<10} {r['whole_s']:8.2f} {ratio:6.2f} {_fmt(r['in_process_s'], '10.2f')} "
+              f"{_fmt(ratio_in, '6.2f')}" + ("" if r["exit"] == 0 else f"  (exit status {r['exit']})"), flush=True)
+    if whole_process:
+        print_whole_process(in_process, duration, warm_runs, cold_runs)
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
     print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
     for r in filter_table():
         print(f"{r['N']:>4} {r['pairs']:>6} {r['active']:>6} {r['compiled_us']:12.1f} {r['numpy_us']:10.1f} "
               f"{r['max_du_osqp']:14.2g}", flush=True)
+
+
+def print_whole_process(in_process: dict[str, float], duration: float | None, warm_runs: int, cold_runs: int) -> None:
+    """The whole-process table: what a user waits for, against the in-process figures above."""
+    for _, _, case in WHOLE_PROCESS:
+        if case and case not in in_process:  # the comparison needs its in-process figure from this run
+            r = _in_process(case, None)
+            if not isinstance(r, str):
+                in_process[case] = r["run_wall_s"]
+    if duration is not None:
+        print(f"\n(the whole-process runs take the scene's own duration, not --duration {duration:g})")
+    print(f"\n## Whole process, timed from outside ({warm_runs} runs warm: the install's numba cache; "
+          f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each; paper scene, outputs written)")
+    print(f"{'command':<29} {'warm min s':>10} {'median':>7} {'cold min s':>10} {'median':>7} "
+          f"{'in-process s':>12} {'whole/in':>8} {'cold/warm':>9}")
+    for r in whole_process_table(in_process, warm_runs, cold_runs):
+        print(f"{r['command']:<29} {r['warm_min']:10.2f} {r['warm_median']:7.2f} {_fmt(r['cold_min'], '10.2f'):>10} "
+              f"{_fmt(r['cold_median'], '7.2f'):>7} {_fmt(r['in_process'], '12.2f'):>12} "
+              f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9}", flush=True)
+    heavy = help_modules()
+    print(f"heavy modules `saar-mj --help` loads: {', '.join(heavy) if heavy else 'none'} "
+          f"(checked: {', '.join(HEAVY_MODULES)})")
 
 
 if __name__ == "__main__":

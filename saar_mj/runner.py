@@ -21,7 +21,7 @@ from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
 from .saar.kernel import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
-from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
+from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE, Scenario, load_scene, scenario_arrays
 
 EXIT_STATUS = {"completed": 0, "non-finite": 3, "interrupted": 130}
 
@@ -51,9 +51,10 @@ def resolve_scene(scene: str | Path | Scenario | None) -> Scenario:
 
 def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOptions | None = None,
               body: str = "pointmass", duration: float | None = None, out_dir: str | Path | None = None,
-              progress: bool | None = None, body_filter: bool | None = None) -> RunResult:
-    """Run one scenario; ``progress=None`` shows progress only on a terminal.  ``body_filter``
-    overrides the scene's ``physics.body_filter`` (the body certificate) when given."""
+              progress: bool | None = None, compress: bool = False, body_filter: bool | None = None) -> RunResult:
+    """Run one scenario; ``progress=None`` shows progress only on a terminal; ``compress`` deflates
+    trajectory.npz; ``body_filter`` overrides the scene's ``physics.body_filter`` (the body
+    certificate) when given."""
     options = options or ControllerOptions()
     if body not in BODY_TYPES:
         raise InputError(f"--body: must be one of {', '.join(BODY_TYPES)}; got {body!r}")
@@ -64,6 +65,9 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
         sc = sc.with_(duration=float(duration))
     if body_filter is not None:
         sc = sc.with_(physics=replace(sc.physics, body_filter=bool(body_filter)))
+    if sc.physics.loop == "closed" and body == "none":
+        raise InputError(f'{sc.path or "scene"}: physics.loop = "closed" runs the controller on measured bodies; '
+                         "choose --body pointmass or quadrotor")
     if out_dir is not None:
         check_output_dir(out_dir)
     if body == "pointmass":
@@ -76,17 +80,24 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
     system = build_reference(sc, dz, options, d_s_reference)
+    _announce_compile(system, sc, body)
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
 
-    bar = Progress("reference", sc.duration, enabled=progress)
-    ref = integrate(system, sc.duration, sample_period, progress=bar)
-    bar(ref.t[-1])
-    bar.close()
+    bodies = x_cmd = None
+    if sc.physics.loop == "closed":
+        from .sim.closed_loop import simulate_closed_loop
 
-    bodies = None
-    if body != "none":
+        bar = Progress(f"{body} closed loop", sc.duration, enabled=progress)
+        ref, bodies, x_cmd = simulate_closed_loop(sc, system, body, progress=bar)
+        bar.close()
+    else:
+        bar = Progress("reference", sc.duration, enabled=progress)
+        ref = integrate(system, sc.duration, sample_period, progress=bar)
+        bar(ref.t[-1])
+        bar.close()
+    if body != "none" and bodies is None:
         from .sim.physics import simulate_bodies
 
         bar = Progress(body, float(ref.t[-1]), enabled=progress)
@@ -95,11 +106,43 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     wall_s = time.perf_counter() - wall0
 
     summary, trajectory = _assemble(sc, options, body, dz, ref, bodies, d_s_reference, decimate, wall_s)
+    if x_cmd is not None:
+        _closed_loop_outputs(summary, trajectory, x_cmd, decimate)
     summary["kernel"] = "numba" if isinstance(system, FastReferenceSystem) else "numpy"
     result = RunResult(sc, options, body, dz, ref, bodies, summary, trajectory)
     if out_dir is not None:
-        result.out_dir = write_outputs(out_dir, summary, trajectory)
+        result.out_dir = write_outputs(out_dir, summary, trajectory, compress=compress)
     return result
+
+
+def _announce_compile(system, sc: Scenario, body: str) -> None:
+    """One line before the compiled functions this run calls are compiled (not when cached)."""
+    from .compiled import announce_compile
+
+    entries = []
+    if sc.physics.loop == "closed":
+        from .saar.kernel import out_views
+        from .sim.closed_loop import _control_period
+
+        entries += [_control_period, out_views]
+    elif isinstance(system, FastReferenceSystem):
+        from .saar import kernel
+
+        entries += [kernel.closed_loop, kernel.closed_loop_batch]
+        if sc.integration.method in FIXED_STEP_METHODS:
+            from .saar.stepper import fixed_grid_steps
+
+            entries.append(fixed_grid_steps)
+    if body != "none":
+        from .sim import tracking
+
+        entries += [tracking._point_mass_accel] if body == "pointmass" else [tracking._se3_force,
+                                                                            tracking._se3_commands]
+        if sc.physics.body_filter:
+            from .sim.certificate import _certify
+
+            entries.append(_certify)
+    announce_compile(entries)
 
 
 def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, ref: ReferenceRun, bodies: Any,
@@ -147,7 +190,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
         "max_rhohat": float(ref.rhohat[:n_kept].max()), "max_input_norm": float(
             np.linalg.norm(ref.u[:n_kept], axis=-1).max()),
-        "scene_path": str(sc.path) if sc.path else None, "saar_mj_version": __version__,
+        "scene_path": str(sc.path) if sc.path else None, "saar_mj_version": __version__, "loop": sc.physics.loop,
     }
     if bodies is not None:
         traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
@@ -173,3 +216,15 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag),
             body_filter_wall_s=float(bodies.body_filter_wall_s))
     return summary, traj
+
+
+def _closed_loop_outputs(summary: dict, traj: dict, x_cmd: np.ndarray, decimate: int) -> None:
+    """What changes in the closed loop: ``x`` holds the measured states (set by _assemble from
+    the controller's record), ``x_cmd`` the positions the trackers followed, ``v`` the commanded
+    velocities; the controller takes one implicit step per control period instead of an integrator."""
+    n_kept = len(traj["t"]) * decimate
+    traj["x_cmd"] = x_cmd[:n_kept:decimate]
+    integ = summary["integrator"]
+    summary["integrator"] = {key: None for key in integ} | {
+        "method": "sampled", "step": summary["control_period"], "steps": integ["steps"],
+        "newton_misses": integ["newton_misses"], "wall_s": integ["wall_s"]}

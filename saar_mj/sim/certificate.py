@@ -139,7 +139,7 @@ def body_bounds(tracker, control_period: float) -> BodyBounds:
     # Cube corner (beta, beta, g + beta) on the cap sphere: 3 beta^2 + 2 g beta + g^2 - cap^2 = 0.
     corner = (-2 * g + math.sqrt(4 * g * g - 12 * (g * g - cap * cap))) / 6
     alpha = min(g - lift, cap - g, g * tan / (math.sqrt(2.0) + tan), corner) * (1 - 1e-9)
-    lag = max(2 * tracker.zeta_att / tracker.omega_att, tracker.motor_tau) + control_period / 2
+    lag = max(2 * tracker.zeta_att / tracker.omega_att, tracker.motors.tau) + control_period / 2
     return BodyBounds(alpha=alpha, a_max=cap + g, lag=lag, dt=control_period, floor_z=floor_z)
 
 

@@ -37,7 +37,8 @@ Faults of the physics layer (beyond the paper), from ``sc.physics``:
 The body certificate (:mod:`saar_mj.sim.certificate`, ``[physics] body_filter``, on by default):
 each control period the tracker forms its commanded accelerations from the measured states
 (``tracker.command``), the certificate replaces those of the agents whose braking barriers
-bind (``BodyCertificate.__call__``, the one place it is invoked), and the tracker turns them
+bind (``BodyCertificate.__call__``, invoked in one place, :meth:`BodyLoop.act`, so the
+closed loop of :mod:`saar_mj.sim.closed_loop` gets it too), and the tracker turns them
 into actuator commands (``tracker.apply``).  Off, the loop calls ``apply(command(...))``, the
 tracking law exactly as without a certificate.  Either way the realised acceleration of every
 control period, ``(v(t + dt) - v(t)) / dt`` of the true body velocities, is compared with the
@@ -53,7 +54,6 @@ from typing import Callable
 
 import mujoco
 import numpy as np
-import scipy.spatial
 
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
@@ -136,133 +136,191 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     after its ``start``.  ``body_filter`` (default: the scene's ``physics.body_filter``) switches
     the body certificate.
     """
-    substeps = substeps_per_control(sc)
+    substeps_per_control(sc)
     T = len(ref.t)
     if T < 1:
         raise InputError("the reference run has no samples")
     if T > 1 and not math.isclose(ref.dt, sc.physics.control_period, rel_tol=1e-9):
         raise InputError(f"the reference is sampled every {ref.dt:g} s; the physics needs one sample per "
                          f"control period ({sc.physics.control_period:g} s)")
-    scene = scene if scene is not None else build_model(sc, body)
-    if scene.body != body:
-        raise InputError(f"the scene model has {scene.body} followers, not {body}")
-    model = scene.model
-    data = mujoco.MjData(model)
-    N = sc.N
-    tracker = make_tracker(scene, MeasurementNoise.from_settings(sc.physics.noise, N))
-    faults = weak_motor_schedule(sc, scene)  # [(control sample, actuator id, factor)], by sample
-    fault_next = faults[0][0] if faults else T  # next control sample at which a fault switches on
-    fault_acts = [a for _, a, _ in faults]
-    healthy_gain = model.actuator_gainprm[fault_acts].copy()
-    gust = wind_schedule(sc, scene, T)  # [T] bool: the wind blows in the period from sample k
-    gust_bodies, gust_force = scene.follower_body[gust.followers], np.asarray(sc.physics.wind.force, dtype=float)
-    blowing = False
-    body_filter = sc.physics.body_filter if body_filter is None else bool(body_filter)
-    bounds = body_bounds(tracker, sc.physics.control_period)
-    cert = BodyCertificate(bounds, sc.d_s, N) if body_filter else None
-    override = np.zeros((T, N))
-    active = backups = 0
-    cert_wall = 0.0
-    a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
-    a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
-    vel_idx = scene.qvel_adr[:, None] + np.arange(3)
-    vel_prev = np.empty((N, 3))
-
+    bodies = BodyLoop(sc, body, T, scene, body_filter)
     x_ref = sc.origin + ref.x  # [T, N, 3] world frame
-    a_ref = filtered_acceleration(ref.v, sc.physics.control_period, tracker.accel_tau)
+    a_ref = filtered_acceleration(ref.v, sc.physics.control_period, bodies.tracker.accel_tau)
     leaders = sc.origin + ref.leaders
-    pos_idx = scene.qpos_adr[:, None] + np.arange(3)
-    quat_idx = scene.qpos_adr[:, None] + 3 + np.arange(4)
-    data.qpos[pos_idx] = x_ref[0]
-    data.qpos[quat_idx] = (1.0, 0.0, 0.0, 0.0)
-    data.qvel[scene.qvel_adr[:, None] + np.arange(3)] = ref.v[0]
-    tracker.reset(data, a_ref[0])
-    a_last = a_ref[0].copy()  # the realised acceleration the certificate predicts with (trimmed start)
-
-    body_pos = np.empty((T, N, 3))
-    body_quat = np.empty((T, N, 4))
-    log = _StepLog(scene, T, substeps)
-    saturated = 0
+    bodies.place(x_ref[0], ref.v[0], a_ref[0])
     every = max(1, round(PROGRESS_EVERY / sc.physics.control_period))
-    status, kept = "completed", 0  # kept: control samples recorded
-    wall0 = time.perf_counter()
+    status = "completed"
     try:
         for k in range(T):
-            if k >= fault_next:
-                for kf, a, factor in faults:
-                    if kf == k:
-                        model.actuator_gainprm[a, 0] *= factor
-                fault_next = next((kf for kf, _, _ in faults if kf > k), T)
-            data.mocap_pos[scene.leader_mocap] = leaders[k]
-            mujoco.mj_step1(model, data)
-            data.qpos.take(pos_idx, out=body_pos[k])
-            data.qpos.take(quat_idx, out=body_quat[k])
-            log.push(data)
-            kept = k + 1
-            if kept == T:
+            bodies.sense(k, leaders[k])
+            if k == T - 1:
                 break
-            if gust.blows[k] != blowing:
-                blowing = bool(gust.blows[k])
-                data.xfrc_applied[gust_bodies, :3] = gust_force if blowing else 0.0
-            acc = tracker.command(data, x_ref[k], ref.v[k], a_ref[k])
-            if cert is None:
-                saturated += tracker.apply(data, acc)
-                a_cmd[k] = acc
-            else:
-                c0 = time.perf_counter()
-                safe = cert(tracker.pos, tracker.vel, acc, a_last)
-                cert_wall += time.perf_counter() - c0
-                saturated += tracker.apply(data, safe.acc, safe.rows)
-                a_cmd[k] = safe.acc
-                override[k] = safe.override
-                active += bool(safe.rows.any())
-                backups += safe.backup
-            data.qvel.take(vel_idx, out=vel_prev)
-            mujoco.mj_step2(model, data)
-            for _ in range(substeps - 1):
-                mujoco.mj_step1(model, data)
-                log.push(data)
-                mujoco.mj_step2(model, data)
-            a_last = a_real[k]
-            data.qvel.take(vel_idx, out=a_last)
-            a_last -= vel_prev
-            a_last /= sc.physics.control_period
+            bodies.act(x_ref[k], ref.v[k], a_ref[k])
             if progress is not None and k % every == 0:
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
         status = "interrupted"
     finally:
-        model.actuator_gainprm[fault_acts] = healthy_gain
-        data.xfrc_applied[:] = 0.0
-    wall = time.perf_counter() - wall0
-    log.flush()
+        bodies.restore()
+    return bodies.result(ref.t, x_ref, status)
 
-    body_pos, body_quat = body_pos[:kept], body_quat[:kept]
-    err = np.linalg.norm(body_pos - x_ref[:kept], axis=2)
-    per_pair = np.zeros((N, N), dtype=int)
-    per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
-    per_pair += per_pair.T
-    tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
-    periods = max(kept - 1, 0)  # control periods simulated (the last sample has none)
-    accel_err = a_real[:periods] - a_cmd[:periods]
-    max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
-    return BodyRun(
-        t=ref.t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
-        contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
-        contacts_pair_steps=log.sample_pairs[:kept], contacts_floor_steps=log.sample_floor[:kept],
-        min_pair_distance_body=math.sqrt(log.min_d2) if N > 1 else math.inf,
-        max_tracking_error=float(err.max()) if err.size else 0.0,
-        max_tilt_deg=tilt,
-        saturated_s=saturated * sc.physics.control_period, status=status, physics_wall_s=wall,
-        physics_steps=log.steps, contact_check=scene.contact_check,
-        body_filter=body_filter, body_filter_override=override[:kept],
-        body_filter_active_s=active * sc.physics.control_period,
-        body_filter_max_override=float(override[:kept].max()) if override[:kept].size else 0.0,
-        body_filter_backup_steps=int(backups), body_filter_distance=cert.D if cert else bounds.distance(sc.d_s),
-        body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
-        max_accel_change_lag=max_change_within(a_real[:periods], bounds.lag, sc.physics.control_period),
-        body_filter_wall_s=cert_wall,
-    )
+
+class BodyLoop:
+    """The followers' bodies, their trackers and the contact log, advanced one control period at a time.
+
+    One period k is :meth:`sense` (the weak-motor switches due at k, the leaders' mocap bodies
+    moved to ``leaders`` [M, 3] (world), ``mj_step1`` and the record of sample k), then,
+    optionally, :meth:`measured` (what the trackers measure of the bodies this period), then
+    :meth:`act` (the trackers' update for the targets to follow, held over the period, and the
+    period's physics steps).  :func:`simulate_bodies` drives it from a precomputed reference;
+    :mod:`saar_mj.sim.closed_loop` from the SAAR controller running on the measurements.  Call
+    :meth:`restore` when the run ends (it gives the model its healthy actuator gains back), then
+    :meth:`result`.  With ``body_filter`` (default: the scene's ``physics.body_filter``) the body
+    certificate filters the trackers' commanded accelerations in :meth:`act`; the wind fault
+    blows from :meth:`sense`.
+    """
+
+    def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None,
+                 body_filter: bool | None = None):
+        self.sc = sc
+        self.substeps = substeps_per_control(sc)
+        scene = scene if scene is not None else build_model(sc, body)
+        if scene.body != body:
+            raise InputError(f"the scene model has {scene.body} followers, not {body}")
+        self.scene, self.model = scene, scene.model
+        self.data = mujoco.MjData(self.model)
+        N = sc.N
+        self.tracker = make_tracker(scene, MeasurementNoise.from_settings(sc.physics.noise, N))
+        self.faults = weak_motor_schedule(sc, scene)  # [(control sample, actuator id, factor)], by sample
+        self.fault_next = self.faults[0][0] if self.faults else T  # next sample at which a fault switches on
+        self.fault_acts = [a for _, a, _ in self.faults]
+        self.healthy_gain = self.model.actuator_gainprm[self.fault_acts].copy()
+        self.pos_idx = scene.qpos_adr[:, None] + np.arange(3)
+        self.quat_idx = scene.qpos_adr[:, None] + 3 + np.arange(4)
+        self.body_pos = np.empty((T, N, 3))
+        self.body_quat = np.empty((T, N, 4))
+        self.log = _StepLog(scene, T, self.substeps)
+        self.saturated = 0  # control periods with any motor saturated
+        self.kept = 0  # control samples recorded
+        self.wall = 0.0  # s in sense and act
+        self.gust = wind_schedule(sc, scene, T)  # the followers the wind pushes and, per period, whether it blows
+        self.gust_bodies = scene.follower_body[self.gust.followers]
+        self.gust_force = np.asarray(sc.physics.wind.force, dtype=float)
+        self.blowing = False
+        self.body_filter = sc.physics.body_filter if body_filter is None else bool(body_filter)
+        self.bounds = body_bounds(self.tracker, sc.physics.control_period)
+        self.cert = BodyCertificate(self.bounds, sc.d_s, N) if self.body_filter else None
+        self.override = np.zeros((T, N))  # ||a - a_nominal|| of the period from sample k
+        self.active = self.backups = 0  # control periods with any override, with a backup brake
+        self.cert_wall = 0.0  # s inside the certificate's calls
+        self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
+        self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
+        self.a_last = np.zeros((N, 3))  # the realised acceleration the certificate predicts with
+        self._vel_idx = scene.qvel_adr[:, None] + np.arange(3)
+        self._vel0 = np.empty((N, 3))
+        self.k = 0  # the current control period
+
+    def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
+        """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
+        trim the trackers for the acceleration ``a`` (see the trackers' ``reset``)."""
+        data = self.data
+        data.qpos[self.pos_idx] = x
+        data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
+        data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
+        self.tracker.reset(data, a)
+        self.a_last[:] = 0.0 if a is None else a  # trimmed for ``a``: the start realises it
+
+    def sense(self, k: int, leaders: np.ndarray) -> None:
+        """Start control period k: faults due, leaders at ``leaders`` [M, 3], kinematics, sample k."""
+        wall0 = time.perf_counter()
+        model, data = self.model, self.data
+        if k >= self.fault_next:
+            for kf, a, factor in self.faults:
+                if kf == k:
+                    model.actuator_gainprm[a, 0] *= factor
+            self.fault_next = next((kf for kf, _, _ in self.faults if kf > k), len(self.body_pos))
+        if self.gust.blows[k] != self.blowing:
+            self.blowing = bool(self.gust.blows[k])
+            data.xfrc_applied[self.gust_bodies, :3] = self.gust_force if self.blowing else 0.0
+        self.k = k
+        data.mocap_pos[self.scene.leader_mocap] = leaders
+        mujoco.mj_step1(model, data)
+        data.qpos.take(self.pos_idx, out=self.body_pos[k])
+        data.qpos.take(self.quat_idx, out=self.body_quat[k])
+        self.log.push(data)
+        self.kept = k + 1
+        self.wall += time.perf_counter() - wall0
+
+    def measured(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and linear velocities [N, 3] (world) as the trackers measure them this period
+        (measurement noise included); the next :meth:`act` uses the same measurement."""
+        return self.tracker.measure(self.data)
+
+    def act(self, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
+        """Track position ``x``, velocity ``v`` and acceleration ``a`` [N, 3] (world) over the period:
+        the tracking law's commanded accelerations, filtered by the body certificate when it is on,
+        become actuator commands."""
+        wall0 = time.perf_counter()
+        model, data, tracker, k = self.model, self.data, self.tracker, self.k
+        acc = tracker.command(data, x, v, a)
+        if self.cert is None:
+            self.saturated += tracker.apply(data, acc)
+            self.a_cmd[k] = acc
+        else:
+            c0 = time.perf_counter()
+            safe = self.cert(tracker.pos, tracker.vel, acc, self.a_last)
+            self.cert_wall += time.perf_counter() - c0
+            self.saturated += tracker.apply(data, safe.acc, safe.rows)
+            self.a_cmd[k] = safe.acc
+            self.override[k] = safe.override
+            self.active += bool(safe.rows.any())
+            self.backups += safe.backup
+        data.qvel.take(self._vel_idx, out=self._vel0)
+        mujoco.mj_step2(model, data)
+        for _ in range(self.substeps - 1):
+            mujoco.mj_step1(model, data)
+            self.log.push(data)
+            mujoco.mj_step2(model, data)
+        self.a_last = self.a_real[k]
+        data.qvel.take(self._vel_idx, out=self.a_last)
+        self.a_last -= self._vel0
+        self.a_last /= self.sc.physics.control_period
+        self.wall += time.perf_counter() - wall0
+
+    def restore(self) -> None:
+        self.model.actuator_gainprm[self.fault_acts] = self.healthy_gain
+        self.data.xfrc_applied[:] = 0.0
+
+    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str) -> BodyRun:
+        """The run so far; ``x_followed`` [>= kept, N, 3] the positions the trackers were handed (world)."""
+        self.log.flush()
+        log, scene, kept, N = self.log, self.scene, self.kept, self.sc.N
+        body_pos, body_quat = self.body_pos[:kept], self.body_quat[:kept]
+        err = np.linalg.norm(body_pos - x_followed[:kept], axis=2)
+        per_pair = np.zeros((N, N), dtype=int)
+        per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
+        per_pair += per_pair.T
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
+        periods = max(kept - 1, 0)  # control periods simulated (the last sample has none)
+        accel_err = self.a_real[:periods] - self.a_cmd[:periods]
+        max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
+        override, bounds, dt = self.override[:kept], self.bounds, self.sc.physics.control_period
+        return BodyRun(
+            t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
+            contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
+            contacts_pair_steps=log.sample_pairs[:kept], contacts_floor_steps=log.sample_floor[:kept],
+            min_pair_distance_body=math.sqrt(log.min_d2) if N > 1 else math.inf,
+            max_tracking_error=float(err.max()) if err.size else 0.0,
+            max_tilt_deg=tilt,
+            saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
+            physics_steps=log.steps, contact_check=scene.contact_check,
+            body_filter=self.body_filter, body_filter_override=override, body_filter_active_s=self.active * dt,
+            body_filter_max_override=float(override.max()) if override.size else 0.0,
+            body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),
+            body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
+            max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
+            body_filter_wall_s=self.cert_wall,
+        )
 
 
 @dataclass(frozen=True)
@@ -354,6 +412,8 @@ def min_distance2(pos: np.ndarray, best: float = math.inf, block: int = _DIST_BL
     pos = pos.reshape(nb, block, N, 3)
     excursion = pos - pos[:, :1]
     reach = np.sqrt(np.einsum("bsni,bsni->bsn", excursion, excursion).max(axis=1))  # [nb, N]
+    import scipy.spatial  # here: only large swarms take this path
+
     for b in range(nb):
         p, r = pos[b], reach[b]
         tree = scipy.spatial.cKDTree(p[0])

@@ -94,7 +94,7 @@ def test_bounds_come_from_the_model_and_the_cube_is_realised_uncut(body):
         assert (np.abs(F) <= tracker.f_max + 1e-9).all()
         assert (np.abs(m * (1.01 * b.alpha * corners + [0, 0, g])) > tracker.f_max).any()
         return
-    assert tracker.motor_tau == pytest.approx(0.02)
+    assert tracker.motors.tau == pytest.approx(0.02)
     assert b.lag == pytest.approx(2 * 0.9 / 12 + sc.physics.control_period / 2)
     for scale, cut in ((1.0, False), (1.01, True)):
         F = m * (scale * b.alpha * corners + [0, 0, g])
