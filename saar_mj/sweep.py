@@ -15,6 +15,7 @@ SPEC layout (every key but ``sweep.runs`` is optional; unknown keys are rejected
     runs = 200
     seed = 2024               # default 0
     body = "pointmass"        # none | pointmass | quadrotor
+    body_filter = true        # the body certificate ([physics] body_filter); default: the scene's
     duration = 20.0           # s; default: the scene's
     ec_tail_bound = 1.0       # optional: runs whose ec_norm_tail_max exceeds it are counted
 
@@ -94,7 +95,8 @@ MAX_REDRAWS = 1000  # attempts at initial positions at least d_s apart
 
 SUMMARY_COLUMNS = ("status", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance", "min_pair_distance_body",
                    "contacts_pairs", "contacts_floor", "max_tracking_error", "qp_infeasible", "wall_s")
-EXTRA_COLUMNS = ("stopped_at", "max_theta", "max_rhohat", "max_input_norm", "error")
+EXTRA_COLUMNS = ("stopped_at", "max_theta", "max_rhohat", "max_input_norm", "body_filter", "body_filter_active_s",
+                 "body_filter_backup_steps", "max_accel_error", "error")
 NOT_REPRODUCIBLE = ("wall_s",)  # columns that differ between two identical sweeps
 
 # Every worker runs single-threaded BLAS: one run per core, and the rows do not depend on the back
@@ -129,6 +131,7 @@ class SweepSpec:
     body: str = "pointmass"
     duration: float | None = None
     ec_tail_bound: float | None = None
+    body_filter: bool | None = None  # None: the base scene's physics.body_filter
     controller: str = "saar"
     no_cbf: bool = False
     observer: str | None = None
@@ -148,7 +151,7 @@ class SweepSpec:
         """The resolved spec (as written to sweep.json)."""
         return {"path": str(self.path) if self.path else None, "name": self.name, "scene": str(self.scene),
                 "runs": self.runs, "seed": self.seed, "body": self.body, "duration": self.duration,
-                "ec_tail_bound": self.ec_tail_bound,
+                "ec_tail_bound": self.ec_tail_bound, "body_filter": self.body_filter,
                 "controller": {"controller": self.controller, "no_cbf": self.no_cbf, "observer": self.observer,
                                "no_compensation": self.no_compensation},
                 "perturb": {"x0_jitter": self.x0_jitter, **{k: [r.low, r.high] for k, r in self.ranges.items()}}}
@@ -173,7 +176,7 @@ def parse_spec(data: dict, path: Path | None = None) -> SweepSpec:
 
 def _sweep_fields(sw: TomlTable) -> dict[str, Any]:
     """The ``[sweep]`` table: name, base scene, runs, seed, body, duration, ec_tail_bound."""
-    sw.check_keys({"name", "description", "scene", "runs", "seed", "body", "duration", "ec_tail_bound"})
+    sw.check_keys({"name", "description", "scene", "runs", "seed", "body", "duration", "ec_tail_bound", "body_filter"})
     if not sw.has("runs"):
         raise sw.error("runs", "missing required key (the number of runs)")
     name = sw.string("name", sw.path.stem if sw.path else "sweep")
@@ -189,7 +192,8 @@ def _sweep_fields(sw: TomlTable) -> dict[str, Any]:
     return {"name": name, "scene": scene, "runs": sw.integer("runs", minimum=1),
             "seed": sw.integer("seed", 0, minimum=0), "body": sw.string("body", "pointmass", BODY_TYPES),
             "duration": sw.number("duration", positive=True) if sw.has("duration") else None,
-            "ec_tail_bound": sw.number("ec_tail_bound", positive=True) if sw.has("ec_tail_bound") else None}
+            "ec_tail_bound": sw.number("ec_tail_bound", positive=True) if sw.has("ec_tail_bound") else None,
+            "body_filter": sw.boolean("body_filter") if sw.has("body_filter") else None}
 
 
 def _controller_fields(ct: TomlTable) -> dict[str, Any]:
@@ -342,6 +346,8 @@ def build_tasks(spec: SweepSpec, indices: Iterable[int] | None = None) -> list[R
     tasks = []
     for i in (range(spec.runs) if indices is None else indices):
         scenario, values = perturb_scene(spec, base, seeds[i])
+        if spec.body_filter is not None:
+            scenario = scenario.with_(physics=replace(scenario.physics, body_filter=spec.body_filter))
         tasks.append(RunTask(i, seeds[i], scenario, options, spec.body, spec.duration, values))
     return tasks
 
@@ -634,6 +640,8 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
         "min_pair_distance_min": stat(dmin, np.min),
         "min_pair_distance_body_min": stat(dbody, np.min),
         "max_tracking_error_max": stat(_finite(r["max_tracking_error"] for r in rows), np.max),
+        "runs_with_body_filter_backup": sum(1 for r in rows if (r.get("body_filter_backup_steps") or 0) > 0),
+        "max_accel_error_max": stat(_finite(r.get("max_accel_error") for r in rows), np.max),
         "kappa_range": [stat(kappa, np.min), stat(kappa, np.max)],
     }
     if ec_tail_bound is not None:
@@ -769,6 +777,7 @@ def default_out_dir(spec: SweepSpec) -> Path:
         tag += "-nocbf" if spec.no_cbf else ""
         tag += "-fixedobs" if spec.observer == "fixed" else ""
         tag += "-nocomp" if spec.no_compensation else ""
+    tag += "-nobodyfilter" if spec.body_filter is False else ""
     return Path("runs") / f"sweep-{spec.name}-{tag}-{spec.body}"
 
 
@@ -888,6 +897,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive_float, default=None,
                    help="simulated seconds per run (default: the SPEC's, else the scene's)")
     p.add_argument("--no-cbf", action="store_true", help="turn the CBF safety filter off (overrides the SPEC)")
+    p.add_argument("--body-filter", choices=("on", "off"), default=None,
+                   help="the body certificate on the bodies (overrides the SPEC's sweep.body_filter and the scene's)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default runs/sweep-<name>-<controller>-<body>)")
     p.add_argument("--workers", type=_positive_int, default=None,
@@ -916,6 +927,8 @@ def cmd_sweep(args) -> int:
         if spec.controller == "standard":
             raise InputError("--no-cbf: the SPEC's standard controller has no CBF")
         changes["no_cbf"] = True
+    if args.body_filter is not None:
+        changes["body_filter"] = args.body_filter == "on"
     spec = spec.with_(**changes)
     address = None if args.ray in (None, _RAY_LOCAL) else args.ray
     result = run_sweep(spec, out_dir=args.out, workers=args.workers, ray=args.ray is not None,

@@ -30,8 +30,10 @@ from saar_mj.scenario import PAPER_SCENE, load_scene
 
 DURATION = 4.0
 BODY_ONLY = {"world/followers/body", "world/contacts/pairs", "world/contacts/floor", "series/distance/body",
-             "series/contacts/pairs", "series/contacts/floor", "series/tracking/error"}
+             "series/contacts/pairs", "series/contacts/floor", "series/tracking/error", "world/body_filter",
+             "series/body_filter/override"}
 CONTACT_BURST = slice(1500, 1550)  # samples with one synthetic follower-pair contact
+FILTER_BURST = slice(1480, 1560)  # samples in which the (synthetic) body certificate acts on follower 2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -63,6 +65,9 @@ def run():
     pair_contacts[CONTACT_BURST] = 1
     bodies["contacts_pair_steps"] = pair_contacts
     bodies["contacts_floor_steps"] = np.zeros(T, int)
+    override = np.zeros((T, N))
+    override[FILTER_BURST, 1] = 3.0
+    bodies["body_filter_override"] = override
     return traj, summary, bodies, {**summary, "body": "quadrotor"}
 
 
@@ -364,3 +369,15 @@ def test_records_a_runner_result(tmp_path):
     _, err = series(contents, "series/tracking/error")
     np.testing.assert_allclose(err, traj["tracking_error"], rtol=1e-12)
     assert stats["entities"] == len(contents)
+
+
+def test_body_filter_rings_mark_the_acting_bodies(run, recorded):
+    _, _, bodies, _ = run
+    _, contents, _ = recorded["bodies"]
+    t, rows = contents["world/body_filter"]["temporal"]["Ellipsoids3D:centers"]
+    k = np.arange(FILTER_BURST.start, FILTER_BURST.stop + 1)  # the burst, then one empty row
+    np.testing.assert_allclose(t, bodies["t"][k])
+    assert all(len(r) == 1 for r in rows[:-1]) and len(rows[-1]) == 0
+    np.testing.assert_allclose(np.array(rows[:-1])[:, 0], bodies["body_pos"][k[:-1], 1])
+    ts, values = series(contents, "series/body_filter/override")
+    assert values.shape == (len(bodies["t"]), 4) and values[FILTER_BURST, 1].min() == 3.0

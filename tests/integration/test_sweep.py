@@ -344,3 +344,16 @@ def test_ray_address_without_a_head_node_fails_fast(tmp_path):
         sweep(str(SMALL), "--ray", f"127.0.0.1:{_free_port()}", "--out", str(tmp_path / "o"), "--quiet")
     assert time.monotonic() - t0 < 30
     assert not (tmp_path / "o").exists()
+
+
+def test_small_sweep_without_cbf_keeps_d_s_with_the_body_certificate(tmp_path):
+    """The SPEC's body certificate is off; --body-filter on turns it on for every run: the same
+    no-CBF runs then keep their shells apart."""
+    out = tmp_path / "nocbf-bodyfilter"
+    assert sweep(str(SMALL), "--no-cbf", "--body-filter", "on", "--runs", "2", "--out", str(out), "--quiet") == 0
+    table = rows(out)
+    assert all(r["body_filter"] == "True" and int(r["contacts_pairs"]) == 0 for r in table)
+    assert all(float(r["min_pair_distance_body"]) >= D_S for r in table)
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["spec"]["body_filter"] is True and meta["aggregate"]["runs_with_contacts"] == 0
+    assert load_spec(SMALL).body_filter is False
