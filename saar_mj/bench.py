@@ -5,8 +5,9 @@ warm-up that loads the compiled kernel), the peak resident memory of its process
 C allocations included) and an accuracy check against the same case integrated with rtol, atol
 and max_step (or, for the fixed-grid methods, step and step_tol) tightened tenfold: the tail bound
 of ||e_c|| must agree within 2 % and the minimum pair distance within 1 mm; max_t ||x - x_tight||
-is printed.  It also times the safety filter
-alone on single integrators and prints the reference layer's convergence table.
+is printed.  It also sizes and times the rerun recording at N = 4, 30 and 100
+(``RERUN_CASES``), times the safety filter alone on single integrators and prints the reference
+layer's convergence table.
 
 For the cases with bodies it prints the body certificate's cost per control step (its wall time
 inside the run over the control periods) beside one MuJoCo step of the same scene, and for the
@@ -167,6 +168,30 @@ def run_case(case: str, duration: float | None = None) -> dict:
     }
 
 
+RERUN_CASES = ("pointmass", "N30", "N100+nb")  # the recording's size and time at N = 4, 30, 100
+
+
+def record_case(case: str, duration: float | None = None) -> dict:
+    """Run one case in this process (after a warm-up), record it to an .rrd file and return the
+    file's size and the recording's wall time (the run is not timed)."""
+    from .record.rerun_rec import record_rerun
+
+    sc = _scene_for(case, duration)
+    run_scene(sc, body="pointmass", duration=0.05, progress=False)  # warm-up
+    result = run_scene(sc, body="pointmass", progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "run.rrd"
+        t0 = time.perf_counter()
+        stats = record_rerun(result.trajectory, result.summary, rrd_path=path)
+        wall = time.perf_counter() - t0
+        size = path.stat().st_size
+    simulated = result.summary["simulated_s"]
+    return {"case": case, "N": result.scenario.N, "simulated_s": simulated, "samples": stats["samples"],
+            "rerun_s": wall, "rrd_mb": size / 1e6, "mb_per_simulated_s": size / 1e6 / simulated,
+            "series_points": stats["series_points"], "series_columns": stats["series_columns"],
+            "frames_3d": stats["frames_3d"]}
+
+
 # ------------------------------------------------------------------------------------------------
 # tables
 
@@ -308,11 +333,10 @@ def loop_table(bodies=("pointmass", "quadrotor"), duration: float | None = None)
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 whole = time.perf_counter() - t0
             case = body if loop == "reference" else f"{body}+closed"
-            warm = subprocess.run([sys.executable, "-m", "saar_mj.bench", case]
-                                  + ([] if duration is None else [str(duration)]), capture_output=True, text=True)
-            r = json.loads(warm.stdout.strip().splitlines()[-1]) if warm.returncode == 0 else {}
+            r = _in_process(case, duration)
+            r = r if isinstance(r, dict) else {}
             rows.append({"body": body, "loop": loop, "exit": proc.returncode, "whole_s": whole,
-                         "in_process_s": r.get("run_wall_s")})
+                         "in_process_s": r.get("run_wall_s"), "simulated_s": r.get("simulated_s")})
     return rows
 
 
@@ -385,17 +409,35 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
                                                  out=Path(tmp) / "run")) for f in ("on", "off")}
                 print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
                       f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
+    print("\n## Rerun recording of a point-mass run (separate process each; the recording alone is timed)")
+    print(f"{'case':<17} {'N':>4} {'sim s':>6} {'samples':>8} {'series pts':>10} {'columns':>8} {'record s':>9} "
+          f"{'rrd MB':>8} {'MB per sim s':>13}")
+    for case in RERUN_CASES:
+        cmd = [sys.executable, "-m", "saar_mj.bench", "--record", case] + ([] if duration is None else [str(duration)])
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['samples']:>8} {r['series_points']:>10} "
+              f"{r['series_columns']:>8} {r['rerun_s']:9.2f} {r['rrd_mb']:8.2f} {r['mb_per_simulated_s']:13.3f}",
+              flush=True)
     print("\n## SAAR in the loop against the reference loop (paper scene, T = 1 ms; whole process `saar-mj run`, "
           "and in-process after a warm-up)")
-    print(f"{'body':<10} {'loop':<10} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6}")
+    print(f"{'body':<10} {'loop':<10} {'sim s':>6} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6} "
+          f"{'per sim s':>9}")
     base: dict = {}
     for r in loop_table(duration=duration):
         if r["loop"] == "reference":
             base = r
         ratio = r["whole_s"] / base["whole_s"]
-        ratio_in = (r["in_process_s"] / base["in_process_s"]) if r["in_process_s"] and base["in_process_s"] else None
-        print(f"{r['body']:<10} {r['loop']:<10} {r['whole_s']:8.2f} {ratio:6.2f} {_fmt(r['in_process_s'], '10.2f')} "
-              f"{_fmt(ratio_in, '6.2f')}" + ("" if r["exit"] == 0 else f"  (exit status {r['exit']})"), flush=True)
+        ok = r["in_process_s"] and base["in_process_s"]
+        ratio_in = r["in_process_s"] / base["in_process_s"] if ok else None
+        # a run that stopped early is compared per simulated second too
+        per_sim = (r["in_process_s"] / r["simulated_s"]) / (base["in_process_s"] / base["simulated_s"]) if ok else None
+        print(f"{r['body']:<10} {r['loop']:<10} {_fmt(r['simulated_s'], '6.2f')} {r['whole_s']:8.2f} {ratio:6.2f} "
+              f"{_fmt(r['in_process_s'], '10.2f')} {_fmt(ratio_in, '6.2f')} {_fmt(per_sim, '9.2f')}"
+              + ("" if r["exit"] == 0 else f"  (exit status {r['exit']})"), flush=True)
     if whole_process:
         print_whole_process(in_process, duration, warm_runs, cold_runs)
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
@@ -429,7 +471,8 @@ def print_whole_process(in_process: dict[str, float], duration: float | None, wa
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m saar_mj.bench", description="run one benchmark case")
+    p.add_argument("--record", action="store_true", help="time and size the rerun recording of the case")
     p.add_argument("case")
     p.add_argument("duration", nargs="?", type=float, default=None)
     a = p.parse_args()
-    print(json.dumps(run_case(a.case, a.duration)))
+    print(json.dumps((record_case if a.record else run_case)(a.case, a.duration)))

@@ -11,6 +11,10 @@ then the control update when one is due, the per-step log, and ``mj_step2`` (act
 integration), so the contacts and the distances of a step describe the same state the
 controller sees.  The final state is checked too.
 
+After every ``mj_step1`` MuJoCo's warning counters are read; an instability, a bad control or
+a full contact buffer (``FAULT_WARNINGS``) stops the run with status "physics-fault" and the
+states before it (see :class:`BodyLoop`).
+
 Contacts are counted from the pair sensors or from MuJoCo's contact list, as the scene model
 was built (:mod:`saar_mj.sim.scene`, ``[physics] contact_check``); both read the same list
 and give the same counts.  The smallest body-centre distance over all steps is exact and
@@ -82,7 +86,7 @@ class BodyRun:
     body_pos: np.ndarray  # [T, N, 3] body centres, world frame, m
     body_quat: np.ndarray  # [T, N, 4] orientation (w, x, y, z)
     tracking_error: np.ndarray  # [T, N] m
-    contacts_pairs: int  # physics steps with any follower-follower shell contact
+    contacts_pairs: int  # physics steps with any follower-follower contact (shells or body geoms)
     contacts_floor: int  # physics steps with any follower-floor contact
     contact_steps_per_pair: np.ndarray  # [N, N] physics steps with contact, per pair (symmetric)
     contacts_pair_steps: np.ndarray  # [T] pairs in contact, most in any physics step of sample k's period
@@ -91,7 +95,7 @@ class BodyRun:
     max_tracking_error: float  # m
     max_tilt_deg: float  # largest angle of a body z axis from the vertical (0 for point masses)
     saturated_s: float  # s of control periods with any motor saturated (0 for point masses)
-    status: str  # "completed" or "interrupted"
+    status: str  # "completed", "interrupted" or "physics-fault" (a MuJoCo warning stopped the run)
     physics_wall_s: float  # s of wall time in the stepping loop
     physics_steps: int  # physics states checked: the steps taken plus the final state
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
@@ -106,6 +110,35 @@ class BodyRun:
     max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
     max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
     body_filter_wall_s: float = 0.0  # s of wall time inside the certificate's calls
+    stop_reason: str | None = None  # why the run stopped early (None when completed)
+
+
+# MuJoCo's warnings that stop a run (mjData.warning): each means the physics can no longer be
+# trusted.  A bad qpos, qvel or qacc makes MuJoCo reset mjData (every body back at its start,
+# time 0); a bad control zeroes every control of that step; a full contact or constraint buffer
+# drops contacts, so the check would miss some.  mjWARN_INERTIA (a singular mass matrix) is
+# an instability too.  Only mjWARN_VGEOMFULL (visualisation) is left out.
+FAULT_WARNINGS = {
+    mujoco.mjtWarning.mjWARN_BADQPOS: "instability (bad qpos; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQVEL: "instability (bad qvel; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQACC: "instability (bad qacc; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADCTRL: "bad control (MuJoCo zeroed every control of the step)",
+    mujoco.mjtWarning.mjWARN_CONTACTFULL: "contact buffer full (contacts were dropped)",
+    mujoco.mjtWarning.mjWARN_CNSTRFULL: "constraint buffer full",
+    mujoco.mjtWarning.mjWARN_INERTIA: "singular mass matrix",
+}
+
+
+class PhysicsFault(Exception):
+    """A MuJoCo warning in ``FAULT_WARNINGS`` was raised; the state it concerns is not recorded.
+
+    ``reason`` names the warning, MuJoCo's own text and the follower concerned where the
+    warning's index points to one; ``t`` is the simulated time of the last recorded state.
+    """
+
+    def __init__(self, reason: str, t: float):
+        super().__init__(reason)
+        self.reason, self.t = reason, t
 
 
 ProgressFn = Callable[[float], None]
@@ -131,10 +164,11 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     :class:`SceneModel` of ``sc`` and ``body`` (built here when None; tests pass edited
     ones; it is left as it was given).  ``progress(t)`` is called every ``PROGRESS_EVERY`` s of
     simulated time.  Ctrl-C stops the run with status "interrupted" and the samples computed so
-    far.  The faults in ``sc.physics`` (measurement noise, weakened motors; see the module
-    docstring) are applied; a weak motor is switched on at the first control sample at or
-    after its ``start``.  ``body_filter`` (default: the scene's ``physics.body_filter``) switches
-    the body certificate.
+    far; a MuJoCo warning of ``FAULT_WARNINGS`` (or a MuJoCo error) with status "physics-fault",
+    the samples before it and the reason in ``stop_reason``.  The faults in ``sc.physics``
+    (measurement noise, weakened motors; see the module docstring) are applied; a weak motor is
+    switched on at the first control sample at or after its ``start``.  ``body_filter`` (default: the scene's
+    ``physics.body_filter``) switches the body certificate.
     """
     substeps_per_control(sc)
     T = len(ref.t)
@@ -149,7 +183,7 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     leaders = sc.origin + ref.leaders
     bodies.place(x_ref[0], ref.v[0], a_ref[0])
     every = max(1, round(PROGRESS_EVERY / sc.physics.control_period))
-    status = "completed"
+    status, reason = "completed", None
     try:
         for k in range(T):
             bodies.sense(k, leaders[k])
@@ -159,10 +193,12 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
             if progress is not None and k % every == 0:
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
-        status = "interrupted"
+        status, reason = "interrupted", "interrupted by the user"
+    except PhysicsFault as fault:
+        status, reason = "physics-fault", fault.reason
     finally:
         bodies.restore()
-    return bodies.result(ref.t, x_ref, status)
+    return bodies.result(ref.t, x_ref, status, reason)
 
 
 class BodyLoop:
@@ -178,6 +214,11 @@ class BodyLoop:
     :meth:`result`.  With ``body_filter`` (default: the scene's ``physics.body_filter``) the body
     certificate filters the trackers' commanded accelerations in :meth:`act`; the wind fault
     blows from :meth:`sense`.
+
+    After every ``mj_step1`` MuJoCo's warning counters are read (one byte comparison); a warning
+    of ``FAULT_WARNINGS`` (or a MuJoCo error) raises :class:`PhysicsFault` from :meth:`sense` or
+    :meth:`act` before the state it concerns is recorded, so what was recorded is the run up to
+    that time; drivers catch it and end the run with status "physics-fault".
     """
 
     def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None,
@@ -219,6 +260,8 @@ class BodyLoop:
         self._vel_idx = scene.qvel_adr[:, None] + np.arange(3)
         self._vel0 = np.empty((N, 3))
         self.k = 0  # the current control period
+        self._warnings = self.data.warning.number  # a view of MuJoCo's warning counters
+        self._no_warnings = self._warnings.tobytes()
 
     def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
         """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
@@ -244,7 +287,12 @@ class BodyLoop:
             data.xfrc_applied[self.gust_bodies, :3] = self.gust_force if self.blowing else 0.0
         self.k = k
         data.mocap_pos[self.scene.leader_mocap] = leaders
-        mujoco.mj_step1(model, data)
+        try:
+            mujoco.mj_step1(model, data)
+        except mujoco.FatalError as err:  # e.g. MuJoCo's stack ran out of arena memory
+            self._fault(err)
+        if self._warnings.tobytes() != self._no_warnings:
+            self._fault()
         data.qpos.take(self.pos_idx, out=self.body_pos[k])
         data.qpos.take(self.quat_idx, out=self.body_quat[k])
         self.log.push(data)
@@ -276,22 +324,56 @@ class BodyLoop:
             self.active += bool(safe.rows.any())
             self.backups += safe.backup
         data.qvel.take(self._vel_idx, out=self._vel0)
-        mujoco.mj_step2(model, data)
-        for _ in range(self.substeps - 1):
-            mujoco.mj_step1(model, data)
-            self.log.push(data)
+        try:
             mujoco.mj_step2(model, data)
+            for _ in range(self.substeps - 1):
+                mujoco.mj_step1(model, data)
+                if self._warnings.tobytes() != self._no_warnings:
+                    self._fault()
+                self.log.push(data)
+                mujoco.mj_step2(model, data)
+        except mujoco.FatalError as err:
+            self._fault(err)
         self.a_last = self.a_real[k]
         data.qvel.take(self._vel_idx, out=self.a_last)
         self.a_last -= self._vel0
         self.a_last /= self.sc.physics.control_period
         self.wall += time.perf_counter() - wall0
 
+    def _fault(self, error: Exception | None = None) -> None:
+        """Raise :class:`PhysicsFault` for a MuJoCo error, or for the first warning of
+        ``FAULT_WARNINGS`` that was counted (other warnings are accepted once)."""
+        number = self._warnings
+        if error is not None:
+            t = self.sc.physics.control_period * max(0, self.kept - 1)
+            raise PhysicsFault(f"MuJoCo {mujoco.__version__} error after t = {t:.6g} s: {error}", t) from error
+        for kind, what in FAULT_WARNINGS.items():
+            if number[int(kind)]:
+                info = int(self.data.warning[int(kind)].lastinfo)
+                where = self._owner(kind, info)
+                t = self.sc.physics.control_period * max(0, self.kept - 1)
+                raise PhysicsFault(f"MuJoCo warning after t = {t:.6g} s: {what}{where}; MuJoCo {mujoco.__version__}: "
+                                   f"{mujoco.mju_warningText(kind, info)}", t)
+        self._no_warnings = number.tobytes()  # only warnings that do not stop the run
+
+    def _owner(self, kind, info: int) -> str:
+        """", follower fK" where the warning's index (a dof or an actuator) belongs to follower K."""
+        scene = self.scene
+        if kind == mujoco.mjtWarning.mjWARN_BADQPOS:  # a qpos index: 7 per free joint
+            hit = np.nonzero((scene.qpos_adr <= info) & (info < scene.qpos_adr + 7))[0]
+        elif kind in (mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC):  # a dof: 6 per joint
+            hit = np.nonzero((scene.qvel_adr <= info) & (info < scene.qvel_adr + 6))[0]
+        elif kind == mujoco.mjtWarning.mjWARN_BADCTRL:
+            hit = np.nonzero(np.any(scene.actuators == info, axis=1))[0]
+        else:
+            return ""
+        return f", follower f{hit[0] + 1}" if len(hit) else ""
+
     def restore(self) -> None:
         self.model.actuator_gainprm[self.fault_acts] = self.healthy_gain
         self.data.xfrc_applied[:] = 0.0
 
-    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str) -> BodyRun:
+    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str, stop_reason: str | None = None) -> BodyRun:
         """The run so far; ``x_followed`` [>= kept, N, 3] the positions the trackers were handed (world)."""
         self.log.flush()
         log, scene, kept, N = self.log, self.scene, self.kept, self.sc.N
@@ -313,7 +395,7 @@ class BodyLoop:
             max_tracking_error=float(err.max()) if err.size else 0.0,
             max_tilt_deg=tilt,
             saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
-            physics_steps=log.steps, contact_check=scene.contact_check,
+            physics_steps=log.steps, contact_check=scene.contact_check, stop_reason=stop_reason,
             body_filter=self.body_filter, body_filter_override=override, body_filter_active_s=self.active * dt,
             body_filter_max_override=float(override.max()) if override.size else 0.0,
             body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),

@@ -372,12 +372,15 @@ def test_records_a_runner_result(tmp_path):
 
 
 def test_body_filter_rings_mark_the_acting_bodies(run, recorded):
+    """Rings on follower 2 at the 3D frames whose window overlaps the burst, then one empty frame."""
     _, _, bodies, _ = run
-    _, contents, _ = recorded["bodies"]
+    stats, contents, _ = recorded["bodies"]
     t, rows = contents["world/body_filter"]["temporal"]["Ellipsoids3D:centers"]
-    k = np.arange(FILTER_BURST.start, FILTER_BURST.stop + 1)  # the burst, then one empty row
-    np.testing.assert_allclose(t, bodies["t"][k])
+    tb = bodies["t"]
+    lo, hi = tb[FILTER_BURST.start], tb[FILTER_BURST.stop - 1]
+    assert len(t) >= 3 and t[0] >= lo and t[-2] <= hi + 1 / 30 + 1e-9 and t[-1] > hi
     assert all(len(r) == 1 for r in rows[:-1]) and len(rows[-1]) == 0
-    np.testing.assert_allclose(np.array(rows[:-1])[:, 0], bodies["body_pos"][k[:-1], 1])
-    ts, values = series(contents, "series/body_filter/override")
-    assert values.shape == (len(bodies["t"]), 4) and values[FILTER_BURST, 1].min() == 3.0
+    k = np.searchsorted(tb, t[:-1] - 1e-9)
+    np.testing.assert_allclose(np.array(rows[:-1])[:, 0], bodies["body_pos"][k, 1])
+    _, values = series(contents, "series/body_filter/override")
+    assert values.shape[1] == 4 and values[:, 1].max() == 3.0 and values[:, [0, 2, 3]].max() == 0.0
