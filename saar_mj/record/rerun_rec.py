@@ -26,6 +26,8 @@ path                                 what it shows
 ``world/graph/pinning``              pinning edges leader r -> follower i wherever g_ir > 0
 ``world/contacts/pairs``             midpoints of the follower pairs in contact (bodies only)
 ``world/contacts/floor``             floor points below the followers touching the floor
+``world/body_filter``                rings on the bodies whose body certificate acted since the last
+                                     3D frame (bodies only)
 ``series/containment/norm``          norm of the stacked containment error e_c
 ``series/containment/followers``     ||e_c,i|| per follower
 ``series/ec_components/f<i>``        components x, y, z of e_c,i (one entity per follower; up to
@@ -49,6 +51,7 @@ path                                 what it shows
 ``series/contacts/pairs``            follower pairs in contact per sample (bodies only)
 ``series/contacts/floor``            followers touching the floor per sample (bodies only)
 ``series/tracking/error``            body tracking error per follower, m (bodies only)
+``series/body_filter/override``      ||a - a_nominal|| of the body certificate per follower, m/s^2
 ``series/<panel>/attack_onset``      vertical line at the attack onset in the panels
                                      containment, distance, gains and attack
 ``events``                           text log: the attack onset
@@ -246,7 +249,8 @@ def default_blueprint(*, bodies: bool, eye_position=None, look_target=None) -> r
     tabs = [rrb.TimeSeriesView(name="CBF active (0/1)", origin="/series/cbf")]
     if bodies:
         tabs += [rrb.TimeSeriesView(name="contacts", origin="/series/contacts"),
-                 rrb.TimeSeriesView(name="tracking error [m]", origin="/series/tracking")]
+                 rrb.TimeSeriesView(name="tracking error [m]", origin="/series/tracking"),
+                 rrb.TimeSeriesView(name="body certificate override [m/s^2]", origin="/series/body_filter")]
     tabs += [rrb.TimeSeriesView(name="e_c components [m]", origin="/series/ec_components"),
              rrb.TextDocumentView(name="summary", origin="/summary"),
              rrb.TextLogView(name="events", origin="/events")]
@@ -489,6 +493,7 @@ def _log_world(log: _Logger, run: _Run, k3: np.ndarray) -> None:
     if run.body_pos is not None:
         _log_body_poses(log, run, k3)
         _log_contacts(log, run)
+        _log_filter_markers(log, run, k3)
 
 
 def _log_graph(log: _Logger, run: _Run, shown: np.ndarray, leaders: np.ndarray, t3: np.ndarray,
@@ -558,6 +563,27 @@ def _log_contacts(log: _Logger, run: _Run) -> None:
                     .partition([len(p) for p in pts]))
 
 
+def _log_filter_markers(log: _Logger, run: _Run, k3: np.ndarray) -> None:
+    """A ring (a flat translucent ellipsoid) on each body at the 3D frames ``k3`` whose window (the
+    samples since the previous frame) saw its body certificate change the commanded acceleration,
+    then one empty frame when a burst ends."""
+    override = run.array("body_filter_override")
+    if override is None or not len(k3):
+        return
+    acted = np.maximum.reduceat(override > 0, np.r_[0, k3[:-1] + 1], axis=0) if len(k3) > 1 else override[:1] > 0
+    acted[0] = override[:k3[0] + 1].any(axis=0)
+    on = acted.any(axis=1)
+    frames = np.nonzero(on | np.r_[False, on[:-1]])[0]
+    if not len(frames):
+        return
+    r = 0.6 * (run.d_s or 0.3)
+    log.static("world/body_filter", rr.Ellipsoids3D.from_fields(colors=[(255, 160, 0, 140)], fill_mode="solid"))
+    centers = [run.body_pos[k3[f], acted[f]] for f in frames]
+    log.columns("world/body_filter", run.t[k3[frames]], rr.Ellipsoids3D.columns(
+        centers=np.concatenate(centers), half_sizes=np.tile([r, r, 0.2 * r], (sum(len(c) for c in centers), 1)))
+        .partition([len(c) for c in centers]))
+
+
 def _log_series(log: _Logger, run: _Run, hz: float | None) -> tuple[int, int]:
     """Every time series, one ``send_columns`` call each, reduced over windows where the budget
     asks for it (see the module docstring); returns (points per series, columns)."""
@@ -614,6 +640,9 @@ def _log_series(log: _Logger, run: _Run, hz: float | None) -> tuple[int, int]:
             add(path, run.array(key), label, "max", interpolation_mode="StepAfter")
     if run.array("tracking_error") is not None:
         add("series/tracking/error", run.array("tracking_error"), fnames, "max", colors=fcol)
+    if run.array("body_filter_override") is not None:
+        add("series/body_filter/override", run.array("body_filter_override"), fnames, "max", colors=fcol,
+            interpolation_mode="StepAfter")
 
     columns = sum(v.shape[1] for _, v, _, _, _ in todo)
     starts = series_windows(T, float(t[1] - t[0]) if T > 1 else 0.0, columns, hz)

@@ -33,6 +33,20 @@ Faults of the physics layer (beyond the paper), from ``sc.physics``:
   ``data.ctrl`` would put the fault into the command signal.)  The quadrotor's rotor reaction
   torque rides on the same force through the gear, so it weakens with the thrust, as a slower
   propeller's drag torque does.  The model's gains are restored when the run ends.
+* ``wind``: a gust, an external force (N, world frame) on the listed followers' bodies through
+  ``mjData.xfrc_applied`` from the first control sample at or after ``start`` to the first at or
+  after ``end``.  Neither the trackers nor the body certificate are told; they see its effect in
+  the measured states (and the certificate in the measured acceleration).
+
+The body certificate (:mod:`saar_mj.sim.certificate`, ``[physics] body_filter``, on by default):
+each control period the tracker forms its commanded accelerations from the measured states
+(``tracker.command``), the certificate replaces those of the agents whose braking barriers
+bind (``BodyCertificate.__call__``, invoked in one place, :meth:`BodyLoop.act`, so the
+closed loop of :mod:`saar_mj.sim.closed_loop` gets it too), and the tracker turns them
+into actuator commands (``tracker.apply``).  Off, the loop calls ``apply(command(...))``, the
+tracking law exactly as without a certificate.  Either way the realised acceleration of every
+control period, ``(v(t + dt) - v(t)) / dt`` of the true body velocities, is compared with the
+commanded one (``max_accel_error``); the certificate predicts with the last period's.
 """
 
 from __future__ import annotations
@@ -48,6 +62,7 @@ import numpy as np
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
+from .certificate import BodyCertificate, body_bounds
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
 
@@ -84,6 +99,17 @@ class BodyRun:
     physics_wall_s: float  # s of wall time in the stepping loop
     physics_steps: int  # physics states checked: the steps taken plus the final state
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
+    body_filter: bool = False  # the body certificate was on
+    body_filter_override: np.ndarray | None = None  # [T, N] ||a - a_nominal|| of the period from sample k, m/s^2
+    body_filter_active_s: float = 0.0  # s of control periods in which it changed any acceleration
+    body_filter_max_override: float = 0.0  # m/s^2, largest ||a - a_nominal||
+    body_filter_backup_steps: int = 0  # control periods with a backup brake
+    body_filter_distance: float | None = None  # m, the certificate's pair distance D
+    body_filter_alpha: float | None = None  # m/s^2, the acceleration bound alpha of the bodies
+    body_filter_lag: float | None = None  # s, the lag the certificate predicts over
+    max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
+    max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
+    body_filter_wall_s: float = 0.0  # s of wall time inside the certificate's calls
     stop_reason: str | None = None  # why the run stopped early (None when completed)
 
 
@@ -128,7 +154,7 @@ def substeps_per_control(sc: Scenario) -> int:
 
 
 def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: ProgressFn | None = None,
-                    scene: SceneModel | None = None) -> BodyRun:
+                    scene: SceneModel | None = None, body_filter: bool | None = None) -> BodyRun:
     """Let bodies of type ``body`` track the reference ``ref`` and count their shells' contacts.
 
     ``ref`` must be sampled every ``sc.physics.control_period`` (InputError otherwise).  The
@@ -141,7 +167,8 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     far; a MuJoCo warning of ``FAULT_WARNINGS`` (or a MuJoCo error) with status "physics-fault",
     the samples before it and the reason in ``stop_reason``.  The faults in ``sc.physics``
     (measurement noise, weakened motors; see the module docstring) are applied; a weak motor is
-    switched on at the first control sample at or after its ``start``.
+    switched on at the first control sample at or after its ``start``.  ``body_filter`` (default: the scene's
+    ``physics.body_filter``) switches the body certificate.
     """
     substeps_per_control(sc)
     T = len(ref.t)
@@ -150,7 +177,7 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     if T > 1 and not math.isclose(ref.dt, sc.physics.control_period, rel_tol=1e-9):
         raise InputError(f"the reference is sampled every {ref.dt:g} s; the physics needs one sample per "
                          f"control period ({sc.physics.control_period:g} s)")
-    bodies = BodyLoop(sc, body, T, scene)
+    bodies = BodyLoop(sc, body, T, scene, body_filter)
     x_ref = sc.origin + ref.x  # [T, N, 3] world frame
     a_ref = filtered_acceleration(ref.v, sc.physics.control_period, bodies.tracker.accel_tau)
     leaders = sc.origin + ref.leaders
@@ -184,7 +211,9 @@ class BodyLoop:
     period's physics steps).  :func:`simulate_bodies` drives it from a precomputed reference;
     :mod:`saar_mj.sim.closed_loop` from the SAAR controller running on the measurements.  Call
     :meth:`restore` when the run ends (it gives the model its healthy actuator gains back), then
-    :meth:`result`.
+    :meth:`result`.  With ``body_filter`` (default: the scene's ``physics.body_filter``) the body
+    certificate filters the trackers' commanded accelerations in :meth:`act`; the wind fault
+    blows from :meth:`sense`.
 
     After every ``mj_step1`` MuJoCo's warning counters are read (one byte comparison); a warning
     of ``FAULT_WARNINGS`` (or a MuJoCo error) raises :class:`PhysicsFault` from :meth:`sense` or
@@ -192,7 +221,8 @@ class BodyLoop:
     that time; drivers catch it and end the run with status "physics-fault".
     """
 
-    def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None):
+    def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None,
+                 body_filter: bool | None = None):
         self.sc = sc
         self.substeps = substeps_per_control(sc)
         scene = scene if scene is not None else build_model(sc, body)
@@ -214,6 +244,22 @@ class BodyLoop:
         self.saturated = 0  # control periods with any motor saturated
         self.kept = 0  # control samples recorded
         self.wall = 0.0  # s in sense and act
+        self.gust = wind_schedule(sc, scene, T)  # the followers the wind pushes and, per period, whether it blows
+        self.gust_bodies = scene.follower_body[self.gust.followers]
+        self.gust_force = np.asarray(sc.physics.wind.force, dtype=float)
+        self.blowing = False
+        self.body_filter = sc.physics.body_filter if body_filter is None else bool(body_filter)
+        self.bounds = body_bounds(self.tracker, sc.physics.control_period)
+        self.cert = BodyCertificate(self.bounds, sc.d_s, N) if self.body_filter else None
+        self.override = np.zeros((T, N))  # ||a - a_nominal|| of the period from sample k
+        self.active = self.backups = 0  # control periods with any override, with a backup brake
+        self.cert_wall = 0.0  # s inside the certificate's calls
+        self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
+        self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
+        self.a_last = np.zeros((N, 3))  # the realised acceleration the certificate predicts with
+        self._vel_idx = scene.qvel_adr[:, None] + np.arange(3)
+        self._vel0 = np.empty((N, 3))
+        self.k = 0  # the current control period
         self._warnings = self.data.warning.number  # a view of MuJoCo's warning counters
         self._no_warnings = self._warnings.tobytes()
 
@@ -225,6 +271,7 @@ class BodyLoop:
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
         data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
         self.tracker.reset(data, a)
+        self.a_last[:] = 0.0 if a is None else a  # trimmed for ``a``: the start realises it
 
     def sense(self, k: int, leaders: np.ndarray) -> None:
         """Start control period k: faults due, leaders at ``leaders`` [M, 3], kinematics, sample k."""
@@ -235,6 +282,10 @@ class BodyLoop:
                 if kf == k:
                     model.actuator_gainprm[a, 0] *= factor
             self.fault_next = next((kf for kf, _, _ in self.faults if kf > k), len(self.body_pos))
+        if self.gust.blows[k] != self.blowing:
+            self.blowing = bool(self.gust.blows[k])
+            data.xfrc_applied[self.gust_bodies, :3] = self.gust_force if self.blowing else 0.0
+        self.k = k
         data.mocap_pos[self.scene.leader_mocap] = leaders
         try:
             mujoco.mj_step1(model, data)
@@ -254,10 +305,25 @@ class BodyLoop:
         return self.tracker.measure(self.data)
 
     def act(self, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
-        """Track position ``x``, velocity ``v`` and acceleration ``a`` [N, 3] (world) over the period."""
+        """Track position ``x``, velocity ``v`` and acceleration ``a`` [N, 3] (world) over the period:
+        the tracking law's commanded accelerations, filtered by the body certificate when it is on,
+        become actuator commands."""
         wall0 = time.perf_counter()
-        model, data = self.model, self.data
-        self.saturated += self.tracker.update(data, x, v, a)
+        model, data, tracker, k = self.model, self.data, self.tracker, self.k
+        acc = tracker.command(data, x, v, a)
+        if self.cert is None:
+            self.saturated += tracker.apply(data, acc)
+            self.a_cmd[k] = acc
+        else:
+            c0 = time.perf_counter()
+            safe = self.cert(tracker.pos, tracker.vel, acc, self.a_last)
+            self.cert_wall += time.perf_counter() - c0
+            self.saturated += tracker.apply(data, safe.acc, safe.rows)
+            self.a_cmd[k] = safe.acc
+            self.override[k] = safe.override
+            self.active += bool(safe.rows.any())
+            self.backups += safe.backup
+        data.qvel.take(self._vel_idx, out=self._vel0)
         try:
             mujoco.mj_step2(model, data)
             for _ in range(self.substeps - 1):
@@ -268,6 +334,10 @@ class BodyLoop:
                 mujoco.mj_step2(model, data)
         except mujoco.FatalError as err:
             self._fault(err)
+        self.a_last = self.a_real[k]
+        data.qvel.take(self._vel_idx, out=self.a_last)
+        self.a_last -= self._vel0
+        self.a_last /= self.sc.physics.control_period
         self.wall += time.perf_counter() - wall0
 
     def _fault(self, error: Exception | None = None) -> None:
@@ -301,6 +371,7 @@ class BodyLoop:
 
     def restore(self) -> None:
         self.model.actuator_gainprm[self.fault_acts] = self.healthy_gain
+        self.data.xfrc_applied[:] = 0.0
 
     def result(self, t: np.ndarray, x_followed: np.ndarray, status: str, stop_reason: str | None = None) -> BodyRun:
         """The run so far; ``x_followed`` [>= kept, N, 3] the positions the trackers were handed (world)."""
@@ -312,6 +383,10 @@ class BodyLoop:
         per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
         per_pair += per_pair.T
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
+        periods = max(kept - 1, 0)  # control periods simulated (the last sample has none)
+        accel_err = self.a_real[:periods] - self.a_cmd[:periods]
+        max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
+        override, bounds, dt = self.override[:kept], self.bounds, self.sc.physics.control_period
         return BodyRun(
             t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
             contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
@@ -321,7 +396,51 @@ class BodyLoop:
             max_tilt_deg=tilt,
             saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
             physics_steps=log.steps, contact_check=scene.contact_check, stop_reason=stop_reason,
+            body_filter=self.body_filter, body_filter_override=override, body_filter_active_s=self.active * dt,
+            body_filter_max_override=float(override.max()) if override.size else 0.0,
+            body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),
+            body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
+            max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
+            body_filter_wall_s=self.cert_wall,
         )
+
+
+@dataclass(frozen=True)
+class _Gust:
+    followers: np.ndarray  # follower indices the wind pushes
+    blows: np.ndarray  # [T] bool, per control period
+
+
+def wind_schedule(sc: Scenario, scene: SceneModel, T: int) -> _Gust:
+    """``sc.physics.wind`` as the followers it pushes and, per control sample, whether it blows.
+
+    It blows in the periods from the first sample at or after ``start`` up to (not including) the
+    first at or after ``end``.  InputError for an unknown follower name.
+    """
+    w = sc.physics.wind
+    names = w.followers if w.followers else sc.follower_names
+    for name in names:
+        if name not in sc.follower_names:
+            raise InputError(f"physics.wind.followers: no follower named {name!r}; followers: {list(sc.follower_names)}")
+    who = np.array([sc.follower_names.index(name) for name in names], dtype=int)
+    blows = np.zeros(T, dtype=bool)
+    if w.active:
+        dt = sc.physics.control_period
+        k0 = max(0, math.ceil(w.start / dt - 1e-9))
+        k1 = max(0, math.ceil(w.end / dt - 1e-9)) if math.isfinite(w.end) else T
+        blows[k0:k1] = True
+    return _Gust(who, blows)
+
+
+def max_change_within(a: np.ndarray, lag: float, dt: float) -> float | None:
+    """Largest ``||a[k + s] - a[k]||`` over ``0 < s <= lag / dt`` (``a`` [T, N, 3]); None without a lag."""
+    if lag <= 0.0:
+        return None
+    best = 0.0
+    for s in range(1, min(len(a) - 1, int(math.ceil(lag / dt))) + 1):
+        d = a[s:] - a[:-s]
+        best = max(best, float(np.einsum("tni,tni->tn", d, d).max()))
+    return math.sqrt(best)
 
 
 def weak_motor_schedule(sc: Scenario, scene: SceneModel) -> list[tuple[int, int, float]]:

@@ -376,3 +376,16 @@ def test_aggregate_counts_every_run():
     assert every["min"] == completed["min"] == 0.1 and completed["max"] == 0.3
     assert agg["completed_over_ec_tail_bound"] == 1 and agg["runs_over_ec_tail_bound"] == 2
     assert agg["not_completed"] == [{"run": 3, "seed": 3, "status": "inaccurate", "error": "why"}]
+
+
+def test_small_sweep_without_cbf_keeps_d_s_with_the_body_certificate(tmp_path):
+    """The SPEC's body certificate is off; --body-filter on turns it on for every run: the same
+    no-CBF runs then keep their shells apart."""
+    out = tmp_path / "nocbf-bodyfilter"
+    assert sweep(str(SMALL), "--no-cbf", "--body-filter", "on", "--runs", "2", "--out", str(out), "--quiet") == 0
+    table = rows(out)
+    assert all(r["body_filter"] == "True" and int(r["contacts_pairs"]) == 0 for r in table)
+    assert all(float(r["min_pair_distance_body"]) >= D_S for r in table)
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["spec"]["body_filter"] is True and meta["aggregate"]["runs_with_contacts"] == 0
+    assert load_spec(SMALL).body_filter is False
