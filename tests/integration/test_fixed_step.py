@@ -198,3 +198,4 @@ def test_cli_inaccurate_run_exits_3_with_its_outputs(tmp_path, capsys):
     shown = json.loads(captured.out[:captured.out.rindex("}") + 1])
     assert shown["integrator"]["steps_at_min"] == summary["integrator"]["steps_at_min"]
     assert shown["integrator"]["newton_unresolved"] == summary["integrator"]["newton_unresolved"] > 0
+
