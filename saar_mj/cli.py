@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from .errors import InputError, SaarError
-from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE
+from .scenario import BODY_TYPES, CBF_SCHEMES, FIXED_STEP_METHODS, PAPER_SCENE
 
 DEFAULT_CASES = ("reference", "pointmass", "quadrotor", "pointmass+rerun", "pointmass+video", "N10", "N30",
                  "N100+nb")
@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds (default: the scene's)")
     run.add_argument("--qp", choices=("exact", "osqp"), default=None,
                      help="CBF QP solver (default: the scene's integration.qp_solver)")
+    run.add_argument("--cbf-scheme", choices=CBF_SCHEMES, default=None,
+                     help="CBF scheme (default: the scene's controller.cbf_scheme; all-pairs is the paper's "
+                          "sequential scheme, joint solves one QP over all followers, beyond the paper)")
     _add_controller_flags(run)
     rec = run.add_argument_group("recorders")
     rec.add_argument("--rrd", type=Path, default=None, help="write a rerun recording to FILE")
@@ -123,6 +126,10 @@ def cmd_run(args) -> int:
                              f'"{sc.integration.method}", which solves its QPs on the compiled kernel only '
                              f'(--qp exact); the scipy methods (Radau, BDF, LSODA) take either solver')
         sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
+    if args.cbf_scheme is not None:
+        from dataclasses import replace
+
+        sc = sc.with_(safety=replace(sc.safety, scheme=args.cbf_scheme))
     if args.layer_floor is not None:
         sc = sc.with_(layer_floor=args.layer_floor)
     if args.video is not None:

@@ -138,7 +138,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             "steps": ref.n_steps, "rejected_steps": ref.rejected_steps, "steps_at_min": ref.steps_at_min,
             "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses, "wall_s": ref.wall_s},
         "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
-        if sc.safety.scheme == "neighbourhood" else None,
+        if sc.safety.neighbourhood else None,
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
         "max_rhohat": float(ref.rhohat[:n_kept].max()), "max_input_norm": float(
             np.linalg.norm(ref.u[:n_kept], axis=-1).max()),

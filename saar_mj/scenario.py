@@ -121,12 +121,14 @@ class IntegrationSettings:
 class SafetySettings:
     """Which pairs the CBF filter considers.
 
-    ``all-pairs`` is the paper's scheme.  ``neighbourhood`` keeps only pairs closer than
+    ``all-pairs`` is the paper's sequential scheme.  ``neighbourhood`` keeps only pairs closer than
     ``radius = d_s_reference + 2 speed_bound refresh_period`` at each refresh (every
     ``refresh_period`` seconds): two followers moving at most ``speed_bound`` close their distance by
     at most ``2 speed_bound refresh_period`` before the next refresh, so a pair left out cannot come
     closer than d_s_reference in between.  The bound is checked at every refresh and violations are
-    counted in the summary.
+    counted in the summary.  ``joint`` and ``joint-neighbourhood`` (beyond the paper) solve one QP
+    over all followers' inputs instead of the sequential ones, over all pairs or over the
+    neighbour list (see ``saar_mj.saar.barrier``).
     """
 
     scheme: str = "all-pairs"
@@ -137,7 +139,18 @@ class SafetySettings:
     def radius(self, d_s_reference: float) -> float:
         return d_s_reference + 2.0 * self.speed_bound * self.refresh_period
 
+    @property
+    def joint(self) -> bool:
+        """One QP over all inputs (else the paper's sequential backward scheme)."""
+        return self.scheme.startswith("joint")
 
+    @property
+    def neighbourhood(self) -> bool:
+        """Pairs limited to the neighbour list of each refresh."""
+        return self.scheme.endswith("neighbourhood")
+
+
+CBF_SCHEMES = ("all-pairs", "neighbourhood", "joint", "joint-neighbourhood")
 CONTACT_CHECKS = ("auto", "sensors", "contact-list")
 
 
@@ -671,7 +684,7 @@ def parse_scene(data: dict, path: Path | None = None) -> Scenario:
     c0 = ctrl.number("c0", positive=True)
     layer_floor = ctrl.number("layer_floor", 0.0, nonneg=True)
     sd = SafetySettings()
-    safety = SafetySettings(scheme=ctrl.string("cbf_scheme", sd.scheme, ("all-pairs", "neighbourhood")),
+    safety = SafetySettings(scheme=ctrl.string("cbf_scheme", sd.scheme, CBF_SCHEMES),
                             speed_bound=ctrl.number("speed_bound", sd.speed_bound, positive=True),
                             refresh_period=ctrl.number("refresh_period", sd.refresh_period, positive=True),
                             input_bound=ctrl.number("input_bound", positive=True) if ctrl.has("input_bound") else None)

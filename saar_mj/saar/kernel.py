@@ -21,6 +21,8 @@ from .barrier import FEAS_TOL, SLACK_WEIGHT
 from .reference import ReferenceSystem, Signals
 
 AVAILABLE = numba is not None
+HILDRETH_SWEEPS = 30  # joint scheme: dual coordinate sweeps that guess the active set
+ACTIVE_SET_ITERATIONS = 10  # joint scheme: exact active-set iterations from a guess
 
 # name -> shape as a function of (N, n, m, M)
 _PARAM_ORDER = (
@@ -40,8 +42,8 @@ _PARAM_ORDER = (
     ("ol_rate", lambda N, n, m, M: (N, n)), ("ol_omega", lambda N, n, m, M: (N, n)),
     ("ol_phase", lambda N, n, m, M: (N, n)), ("ol_start", lambda N, n, m, M: (N,)),
     ("ol_offset", lambda N, n, m, M: (N,)),
-    # scalars: layer_floor, c0, resilient, compensation, cbf, d_s, input bound (inf: none)
-    ("scalars", lambda N, n, m, M: (7,)),
+    # scalars: layer_floor, c0, resilient, compensation, cbf, d_s, input bound (inf: none), joint scheme
+    ("scalars", lambda N, n, m, M: (8,)),
 )
 # positions in _PARAM_ORDER (compile-time constants of the kernel)
 (P_S, P_LAM_RE, P_LAM_IM, P_V_RE, P_V_IM, P_C_RE, P_C_IM, P_A, P_B, P_K, P_H, P_BTP, P_Q, P_ALPHA, P_C, P_DELTA,
@@ -512,6 +514,489 @@ if AVAILABLE:
                 hint[i, N + r] = 1.0 if lam[kc + r] > 1e-9 else 0.0
         return infeasible
 
+    # ---- the joint scheme (beyond the paper): one QP over the stacked inputs ------------------
+    # A row r of the joint QP is g_r . u <= hh_r with g_r nonzero in at most two agents' inputs:
+    # ga[r] on agent ra[r] and gb[r] on agent rb[r] (rb = -1 for a row of the input bound).
+
+    @njit_inline
+    def _row_dot(r, s, ra, rb, ga, gb):
+        """g_r . g_s."""
+        acc = 0.0
+        if ra[r] == ra[s]:
+            acc += _dot(ga[r], ga[s])
+        if rb[s] >= 0 and ra[r] == rb[s]:
+            acc += _dot(ga[r], gb[s])
+        if rb[r] >= 0:
+            if rb[r] == ra[s]:
+                acc += _dot(gb[r], ga[s])
+            if rb[s] >= 0 and rb[r] == rb[s]:
+                acc += _dot(gb[r], gb[s])
+        return acc
+
+    @njit_inline
+    def _row_apply(r, v, ra, rb, ga, gb):
+        """g_r . v for v [N, m]."""
+        acc = _dot(ga[r], v[ra[r]])
+        if rb[r] >= 0:
+            acc += _dot(gb[r], v[rb[r]])
+        return acc
+
+    @njit_inline
+    def _row_add(r, coef, v, ra, rb, ga, gb):
+        """v += coef g_r."""
+        for c in range(ga.shape[1]):
+            v[ra[r], c] += coef * ga[r, c]
+        if rb[r] >= 0:
+            for c in range(ga.shape[1]):
+                v[rb[r], c] += coef * gb[r, c]
+
+    @njit_inline
+    def _row_holds(r, u, slack, ra, rb, ga, gb, hh, gsum):
+        """g_r . u - slack <= hh_r within the relative tolerance of _feasible."""
+        excess = _row_apply(r, u, ra, rb, ga, gb) - hh[r] - slack
+        if excess <= 0.0:
+            return True
+        umax = 0.0
+        for c in range(u.shape[1]):
+            umax = max(umax, abs(u[ra[r], c]))
+            if rb[r] >= 0:
+                umax = max(umax, abs(u[rb[r], c]))
+        return excess / (1.0 + abs(hh[r]) + gsum[r] * (1.0 + umax)) <= FEAS_TOL
+
+    @njit
+    def _cholesky_append(L, p, col, diag):
+        """Extend the Cholesky factor L[:p, :p] by one row with the new column ``col`` [p] and
+        diagonal ``diag``; returns False when the new column is (nearly) dependent."""
+        for a in range(p):
+            acc = col[a]
+            for c in range(a):
+                acc -= L[p, c] * L[a, c]
+            L[p, a] = acc / L[a, a]
+        acc = diag
+        for c in range(p):
+            acc -= L[p, c] * L[p, c]
+        if not acc > 1e-13 * diag:
+            return False
+        L[p, p] = np.sqrt(acc)
+        return True
+
+    @njit
+    def _cholesky_delete(L, p, a):
+        """Remove row and column ``a`` from the matrix L L^T (L p x p lower triangular) in place:
+        the rows below move up, and Givens rotations of neighbouring columns make L triangular
+        again (its last column becomes zero)."""
+        for b in range(a, p - 1):
+            for c in range(b + 2):
+                L[b, c] = L[b + 1, c]
+        for c in range(a, p - 1):
+            x, y = L[c, c], L[c, c + 1]
+            r = np.hypot(x, y)
+            if r == 0.0:
+                continue
+            cs, sn = x / r, y / r
+            for b in range(c, p - 1):
+                x, y = L[b, c], L[b, c + 1]
+                L[b, c] = cs * x + sn * y
+                L[b, c + 1] = -sn * x + cs * y
+            if L[c, c] < 0.0:  # keep a positive diagonal
+                for b in range(c, p - 1):
+                    L[b, c] = -L[b, c]
+        for b in range(p):
+            L[b, p - 1] = 0.0
+        for c in range(p):
+            L[p - 1, c] = 0.0
+
+    @njit
+    def _cholesky_solve(L, p, b, out):
+        """out = (L L^T)^-1 b on the leading p x p block."""
+        for a in range(p):
+            acc = b[a]
+            for c in range(a):
+                acc -= L[a, c] * out[c]
+            out[a] = acc / L[a, a]
+        for a in range(p - 1, -1, -1):
+            acc = out[a]
+            for c in range(a + 1, p):
+                acc -= L[c, a] * out[c]
+            out[a] = acc / L[a, a]
+
+    @njit
+    def _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, sweeps):
+        """Dual coordinate ascent (Hildreth's method) on the candidate rows: nu_r <- max(0, nu_r +
+        (g_r . u - hh_r) / ||g_r||^2), u <- u - (change of nu_r) g_r, from the nu and
+        u = ubar - sum nu_r g_r given.  Cheap sweeps that find the active set; the answer itself is
+        then computed and checked exactly (_joint_active_set)."""
+        k = len(cl)
+        gg = np.empty(k)
+        for t in range(k):
+            gg[t] = _row_dot(cl[t], cl[t], ra, rb, ga, gb)
+        for sweep in range(sweeps):
+            change = 0.0
+            size = 1.0
+            for t in range(k):
+                r = cl[t]
+                if gg[t] <= 0.0:
+                    continue
+                new = max(0.0, nu[r] + (_row_apply(r, u, ra, rb, ga, gb) - hh[r]) / gg[t])
+                dn = new - nu[r]
+                if dn != 0.0:
+                    _row_add(r, -dn, u, ra, rb, ga, gb)
+                    nu[r] = new
+                    change = max(change, abs(dn) * np.sqrt(gg[t]))
+                size = max(size, abs(hh[r]))
+            if change <= 1e-9 * size:
+                return sweep + 1
+        return sweeps
+
+    @njit
+    def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
+        """Primal active-set iterations from the rows ``inset``: solve the equality-constrained
+        projection on them, drop rows with negative multipliers, add the rows (of all R) it breaks;
+        returns the number of iterations once neither happens (the KKT conditions of the whole QP
+        hold: the answer is exact), 0 when the iteration limit is reached or the rows are (nearly)
+        dependent.  The Cholesky factor of the rows' Gram matrix grows by a row per added row and
+        loses one by Givens rotations per dropped row."""
+        cap = min(R, ubar.size)  # more rows than inputs are dependent
+        L = np.zeros((cap, cap))
+        col = np.empty(cap)
+        order = np.empty(cap, dtype=np.int64)
+        rhs = np.empty(cap)
+        sol = np.empty(cap)
+        p = 0
+        for r in range(R):
+            if inset[r]:
+                for c in range(p):
+                    col[c] = _row_dot(r, order[c], ra, rb, ga, gb)
+                if p == cap or not _cholesky_append(L, p, col, _row_dot(r, r, ra, rb, ga, gb)):
+                    inset[r] = False  # (nearly) dependent on the rows before it: left to the check
+                    continue
+                order[p] = r
+                p += 1
+        for it in range(max_iter):
+            for a in range(p):
+                rhs[a] = viol[order[a]]
+            _cholesky_solve(L, p, rhs, sol)
+            u[:, :] = ubar
+            for a in range(p):
+                _row_add(order[a], -sol[a], u, ra, rb, ga, gb)
+            dropped = False
+            for a in range(p - 1, -1, -1):
+                if sol[a] < 0.0:
+                    inset[order[a]] = False
+                    _cholesky_delete(L, p, a)
+                    for b in range(a, p - 1):
+                        order[b] = order[b + 1]
+                    p -= 1
+                    dropped = True
+            if dropped:
+                continue
+            added = False
+            for r in range(R):
+                if not inset[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum):
+                    if p == cap:
+                        return 0
+                    for c in range(p):
+                        col[c] = _row_dot(r, order[c], ra, rb, ga, gb)
+                    if not _cholesky_append(L, p, col, _row_dot(r, r, ra, rb, ga, gb)):
+                        return 0
+                    inset[r] = True
+                    order[p] = r
+                    p += 1
+                    added = True
+            if not added:
+                nu[:] = 0.0
+                for a in range(p):
+                    nu[order[a]] = sol[a]
+                return it + 1
+        return 0
+
+    @njit
+    def _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, n_var):
+        """The least-distance programme of the candidate rows ``cl`` through Lawson-Hanson NNLS in
+        Gram form: the NNLS of barrier._ldp, min ||Ebig y - e|| with Ebig = [E^T; f^T] (rows of E the
+        unit-scaled -g_r, f their scaled violations), run on Ebig^T Ebig = E E^T + f f^T, whose
+        entries need only the rows sharing an agent.  The factor of the passive set grows by one row
+        per added column.  Returns 0 (solved, u and nu filled), 1 (infeasible) or 2 (rounding
+        trouble: the caller takes the dense path)."""
+        k = len(cl)
+        N, m = ubar.shape
+        norm = np.empty(k)
+        fn = np.empty(k)
+        scale = 1.0
+        for t in range(k):
+            norm[t] = np.sqrt(_row_dot(cl[t], cl[t], ra, rb, ga, gb))
+            if norm[t] <= 1e-300:
+                return 2
+            fn[t] = viol[cl[t]] / norm[t]
+            scale = max(scale, abs(fn[t]))
+        for t in range(k):
+            fn[t] /= scale
+        cap = min(k, n_var + 1)
+        L = np.zeros((cap, cap))
+        P = np.empty(cap, dtype=np.int64)  # passive positions t (into cl), in factor order
+        p = 0
+        passive = np.zeros(k, dtype=np.bool_)
+        y = np.zeros(k)
+        vz = np.zeros((N, m))  # sum_t (y_t / norm_t) g_t, so E^T y = -vz
+        col = np.empty(cap)
+        rhs = np.empty(cap)
+        zp = np.empty(cap)
+        tol = 10.0 * 2.220446049250313e-16 * k * (np.sqrt(2.0 * m) + 1.0) * max(n_var + 1, k)
+        it = 0
+        maxiter = 50 * (k + n_var + 1)
+        while it < maxiter:
+            fy = 0.0
+            for t in range(k):
+                fy += fn[t] * y[t]
+            j = -1
+            best = tol
+            for t in range(k):  # w = Ebig^T (e - Ebig y) = f - E E^T y - f (f^T y)
+                if not passive[t]:
+                    w = fn[t] - _row_apply(cl[t], vz, ra, rb, ga, gb) / norm[t] - fn[t] * fy
+                    if w > best:
+                        best = w
+                        j = t
+            if j < 0:
+                break
+            if p == cap:
+                return 2
+            for a in range(p):
+                col[a] = _row_dot(cl[P[a]], cl[j], ra, rb, ga, gb) / (norm[P[a]] * norm[j]) + fn[P[a]] * fn[j]
+            if not _cholesky_append(L, p, col, 1.0 + fn[j] * fn[j]):
+                return 2
+            P[p] = j
+            p += 1
+            passive[j] = True
+            while it < maxiter:
+                it += 1
+                for a in range(p):
+                    rhs[a] = fn[P[a]]
+                _cholesky_solve(L, p, rhs, zp)
+                ok = True
+                for a in range(p):
+                    if zp[a] <= tol:
+                        ok = False
+                if ok:
+                    for a in range(p):
+                        y[P[a]] = zp[a]
+                    break
+                step = np.inf
+                for a in range(p):
+                    if zp[a] <= tol:
+                        denom = y[P[a]] - zp[a]
+                        if denom > 0:
+                            step = min(step, y[P[a]] / denom)
+                if not np.isfinite(step):
+                    step = 0.0
+                for a in range(p):
+                    y[P[a]] += step * (zp[a] - y[P[a]])
+                q = 0  # drop the positions that reached zero, and refactor the rest
+                for a in range(p):
+                    if y[P[a]] <= tol:
+                        y[P[a]] = 0.0
+                        passive[P[a]] = False
+                    else:
+                        P[q] = P[a]
+                        q += 1
+                p = q
+                for a in range(p):
+                    for c in range(a):
+                        col[c] = _row_dot(cl[P[a]], cl[P[c]], ra, rb, ga, gb) / (norm[P[a]] * norm[P[c]]) \
+                            + fn[P[a]] * fn[P[c]]
+                    if not _cholesky_append(L, a, col, 1.0 + fn[P[a]] * fn[P[a]]):
+                        return 2
+                if p == 0:
+                    break
+            vz[:, :] = 0.0
+            for a in range(p):
+                _row_add(cl[P[a]], y[P[a]] / norm[P[a]], vz, ra, rb, ga, gb)
+        fy = 0.0
+        for t in range(k):
+            fy += fn[t] * y[t]
+        r_last = fy - 1.0
+        r2 = r_last * r_last
+        for i in range(N):
+            for c in range(m):
+                r2 += vz[i, c] * vz[i, c]
+        if np.sqrt(r2) <= 1e-12 or r_last >= -1e-12:
+            return 1
+        u[:, :] = ubar
+        nu[:] = 0.0
+        for t in range(k):
+            if y[t] > 0.0:
+                nu[cl[t]] = scale * y[t] / (norm[t] * -r_last)
+                _row_add(cl[t], -nu[cl[t]], u, ra, rb, ga, gb)
+        for t in range(k):
+            if not _row_holds(cl[t], u, 0.0, ra, rb, ga, gb, hh, gsum):
+                return 2
+        return 0
+
+    @njit
+    def _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu):
+        """The candidate rows' QP as a dense problem over the inputs of the agents they involve,
+        solved by _project (which also takes the slack relaxation).  Returns its status and the slack."""
+        N, m = ubar.shape
+        pos = np.full(N, -1, dtype=np.int64)
+        agents = np.empty(N, dtype=np.int64)
+        na = 0
+        for t in range(len(cl)):
+            for a in (ra[cl[t]], rb[cl[t]]):
+                if a >= 0 and pos[a] < 0:
+                    pos[a] = na
+                    agents[na] = a
+                    na += 1
+        kc = len(cl)
+        Gd = np.zeros((kc, na * m))
+        hd = np.empty(kc)
+        ub = np.empty(na * m)
+        for t in range(kc):
+            r = cl[t]
+            for c in range(m):
+                Gd[t, pos[ra[r]] * m + c] = ga[r, c]
+                if rb[r] >= 0:
+                    Gd[t, pos[rb[r]] * m + c] = gb[r, c]
+            hd[t] = hh[r]
+        for a in range(na):
+            for c in range(m):
+                ub[a * m + c] = ubar[agents[a], c]
+        uc = np.empty(na * m)
+        lam = np.empty(kc)
+        status = _project(ub, Gd, hd, n_soft, uc, lam, np.zeros(0, dtype=np.int64))
+        u[:, :] = ubar
+        for a in range(na):
+            for c in range(m):
+                u[agents[a], c] = uc[a * m + c]
+        nu[:] = 0.0
+        slack = 0.0
+        for t in range(kc):
+            nu[cl[t]] = 0.5 * lam[t]
+            if status == 1 and t < n_soft:
+                slack = max(slack, _row_apply(cl[t], u, ra, rb, ga, gb) - hh[cl[t]])
+        return status, slack
+
+    @njit
+    def joint_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound):
+        """The joint CBF QP (same as barrier.SafetyFilter with scheme "joint"), filling u and active
+        (active[i, j], i < j: pair (i, j) active).  Arguments as backward_filter's; ``hint`` holds
+        the previous call's active pairs hint[i, j] and bound rows hint[i, N + r] for every agent.
+        Active-set iterations start from those rows (in a closed loop they rarely change), else
+        from the rows that Hildreth sweeps find active; each ends only at the KKT point of the
+        whole QP.  Where neither ends, Lawson-Hanson NNLS and the dense path solve the rows
+        violated at ubar, and the others are checked at the answer and join when it breaks one.
+        Returns 1 when the slack relaxation was needed, 0 otherwise, -1 on failure."""
+        N, n = x.shape
+        m = ubar.shape[1]
+        n_box = 2 * m if np.isfinite(bound) else 0
+        P = 0
+        for i in range(N):
+            for j in range(i + 1, N):
+                if pairs[i, j] > 0.5:
+                    P += 1
+        R = P + N * n_box
+        ra = np.empty(R, dtype=np.int64)
+        rb = np.empty(R, dtype=np.int64)
+        ga = np.zeros((R, m))
+        gb = np.zeros((R, m))
+        hh = np.empty(R)
+        viol = np.empty(R)
+        gsum = np.empty(R)
+        cand = np.zeros(R, dtype=np.bool_)
+        hinted = np.zeros(R, dtype=np.bool_)
+        r = 0
+        for i in range(N):  # eq: the safety constraints, u_i and u_j both free
+            for j in range(i + 1, N):
+                if pairs[i, j] > 0.5:
+                    dd = 0.0
+                    dA = 0.0
+                    for a in range(n):
+                        da = x[i, a] - x[j, a]
+                        dd += da * da
+                        dA += da * (Ax[i, a] - Ax[j, a])
+                        for c in range(m):
+                            ga[r, c] -= 2.0 * da * B[i, a, c]
+                            gb[r, c] += 2.0 * da * B[j, a, c]
+                    hh[r] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dA
+                    ra[r] = i
+                    rb[r] = j
+                    hinted[r] = hint[i, j] > 0.5
+                    r += 1
+        for i in range(N):  # the input bound, [I; -I] u_i <= bound
+            for q in range(n_box):
+                ra[r] = i
+                rb[r] = -1
+                ga[r, q % m] = 1.0 if q < m else -1.0
+                hh[r] = bound
+                hinted[r] = hint[i, N + q] > 0.5
+                r += 1
+        for r in range(R):
+            viol[r] = _row_apply(r, ubar, ra, rb, ga, gb) - hh[r]
+            s = 0.0
+            for c in range(m):
+                s += abs(ga[r, c]) + abs(gb[r, c])
+            gsum[r] = s
+            cand[r] = viol[r] > 0.0 or hinted[r]
+        nu = np.zeros(R)
+        status = 0
+        slack = 0.0
+        u[:, :] = ubar
+        clean = True
+        for r in range(R):
+            if cand[r] and not _row_holds(r, ubar, 0.0, ra, rb, ga, gb, hh, gsum):
+                clean = False
+                break
+        if clean:  # ubar meets every row
+            solved = True
+        else:
+            # 1. active-set iterations from the previous call's active rows (exact when they end)
+            inset = hinted.copy()
+            solved = inset.any() and _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
+                                                       ACTIVE_SET_ITERATIONS) > 0
+            if not solved:  # 2. from the active set that Hildreth sweeps over the violated rows find
+                cl = np.flatnonzero(cand)
+                nu[:] = 0.0
+                u[:, :] = ubar
+                for _ in range(4):  # sweeps over the violated rows; rows they break join
+                    _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, HILDRETH_SWEEPS)
+                    grew = False
+                    for r in range(R):
+                        if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum):
+                            cand[r] = True
+                            grew = True
+                    if not grew:
+                        break
+                    cl = np.flatnonzero(cand)
+                inset = nu > 0.0
+                solved = _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
+                                           ACTIVE_SET_ITERATIONS) > 0
+        while not solved:  # 3. Lawson-Hanson on the candidate rows, then the dense path (which relaxes)
+            cl = np.flatnonzero(cand)
+            code = _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, N * m)
+            if code != 0:
+                n_soft = 0
+                for t in range(len(cl)):
+                    if cl[t] < P:
+                        n_soft += 1
+                status, slack = _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu)
+                if status < 0:
+                    return -1
+            solved = True  # screening: the rows left out are checked at the answer
+            for r in range(R):
+                if not cand[r] and not _row_holds(r, u, slack if r < P else 0.0, ra, rb, ga, gb, hh, gsum):
+                    cand[r] = True
+                    solved = False
+        for i in range(N):
+            for j in range(N):
+                active[i, j] = 0.0
+                hint[i, j] = 0.0
+        for r in range(R):
+            on = 1.0 if nu[r] > 5e-10 else 0.0
+            if r < P:
+                active[ra[r], rb[r]] = on
+                hint[ra[r], rb[r]] = on
+            else:
+                hint[ra[r], N + (r - P) % n_box] = on
+        return status
+
     @njit
     def _param(fp, off, k):
         return fp[off[k]:off[k + 1]]
@@ -620,7 +1105,7 @@ if AVAILABLE:
         A = _param(fp, off, P_A).reshape(N, n, n)
         B = _param(fp, off, P_B).reshape(N, n, m)
         sc = _param(fp, off, P_SCALARS)
-        cbf, d_s, bound = sc[4] > 0.5, sc[5], sc[6]
+        cbf, d_s, bound, joint = sc[4] > 0.5, sc[5], sc[6], sc[7] > 0.5
         active[:, :] = 0.0
         Ax = np.empty((N, n))
         for i in range(N):
@@ -633,7 +1118,10 @@ if AVAILABLE:
         if cbf:
             pairs = seg[2 * N + N * N + N * M:2 * N + 2 * N * N + N * M].reshape(N, N)
             delta = _param(fp, off, P_DELTA).reshape(N, N)
-            infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
+            if joint:
+                infeasible = joint_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
+            else:
+                infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
             if infeasible < 0:
                 return -1
         else:
@@ -710,7 +1198,8 @@ class FastReferenceSystem(ReferenceSystem):
                   "q": sc.q, "alpha": sc.alpha, "c": sc.c, "delta": sc.delta,
                   "scalars": [sc.layer_floor, sc.c0, opt.observer == "resilient", opt.compensation, opt.cbf,
                               self.d_s_reference,
-                              np.inf if sc.safety.input_bound is None else sc.safety.input_bound]}
+                              np.inf if sc.safety.input_bound is None else sc.safety.input_bound,
+                              sc.safety.joint]}
         for layer, att in (("a", self.attacks.a), ("ol", self.attacks.ol)):
             values.update({f"{layer}_kind": att.kind[:, 0], f"{layer}_amp": att.amp, f"{layer}_rate": att.rate,
                            f"{layer}_omega": att.omega, f"{layer}_phase": att.phase, f"{layer}_start": att.start,
@@ -846,11 +1335,15 @@ def build_reference(sc, dz, options, d_s_reference: float | None = None) -> Refe
     return ReferenceSystem(sc, dz, options, d_s_reference)
 
 
-def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None, input_bound=None):
-    """The compiled backward scheme with the signature of :func:`barrier.safety_filter`'s core:
+def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None, input_bound=None, scheme="sequential"):
+    """The compiled filter with the signature of :func:`barrier.safety_filter`'s core:
     positions x [N, n], nominal inputs ubar [N, m], A [N, n, n], B [N, n, m] -> (u, active, n_infeasible).
-    ``pairs`` [N, N] bool restricts the constraints (None: all pairs); ``input_bound`` as in
-    :class:`barrier.SafetyFilter`."""
+    ``pairs`` [N, N] bool restricts the constraints (None: all pairs); ``input_bound`` and
+    ``scheme`` ("sequential" or "joint") as in :class:`barrier.SafetyFilter`."""
+    from .barrier import SCHEMES
+
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown CBF scheme {scheme!r}; choose {' or '.join(SCHEMES)}")
     x = np.ascontiguousarray(x, float)
     ubar = np.ascontiguousarray(ubar, float)
     N = len(x)
@@ -860,8 +1353,9 @@ def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None, input_bound=No
     u = np.empty_like(ubar)
     active = np.zeros((N, N))
     m = ubar.shape[1]
-    status = backward_filter(x, Ax, np.ascontiguousarray(B, float), ubar, float(d_s), delta, mask, u, active,
-                             np.zeros((N, N + 2 * m)), np.inf if input_bound is None else float(input_bound))
+    solve = joint_filter if scheme == "joint" else backward_filter
+    status = solve(x, Ax, np.ascontiguousarray(B, float), ubar, float(d_s), delta, mask, u, active,
+                   np.zeros((N, N + 2 * m)), np.inf if input_bound is None else float(input_bound))
     if status < 0:
         from .barrier import QPFailure
 

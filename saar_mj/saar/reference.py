@@ -106,10 +106,11 @@ class ReferenceSystem:
         self.attacks = Attacks(sc.attacks)
         self.graph = GraphSchedule(sc.adjacency, sc.pinning, sc.link_loss)
         self.filter = SafetyFilter(sc.A, sc.B, self.d_s_reference, sc.delta, sc.integration.qp_solver,
-                                   sc.safety.input_bound) if options.cbf else None
+                                   sc.safety.input_bound, "joint" if sc.safety.joint else "sequential") \
+            if options.cbf else None
         self.n_rhs = 0
         self.segment: tuple | None = None  # (attack switches, adjacency, pinning) held over a segment
-        self.neighbourhood = options.cbf and sc.safety.scheme == "neighbourhood"
+        self.neighbourhood = options.cbf and sc.safety.neighbourhood
         self.radius = sc.safety.radius(self.d_s_reference)
         self.pairs: np.ndarray | None = None  # CBF pairs of the neighbourhood scheme (None: all pairs)
         self.speed_bound_violations = 0

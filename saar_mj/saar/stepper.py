@@ -16,7 +16,8 @@ parts of the loop, each of which has a cheap structure:
   solved by a damped Newton iteration with the analytic n x n Jacobian.  The CBF filter enters
   linearised around its solution at the frozen state: with its active rows (pairs and input
   bound) spanning a subspace, u_i = u_i(k) + Pi_i (ubar_i(x) - ubar_i(k)), Pi_i the projector onto
-  the orthogonal complement (eq: optimization problem to get u_i).
+  the orthogonal complement (eq: optimization problem to get u_i).  In the joint scheme the rows
+  of follower i are the active pairs it belongs to, with the other follower's input frozen.
 
 The QP is thus solved once per implicit solve, as a sampled-data controller would; theta_i and
 rhohat_i follow from the new states (eq: adaptive gain theta_i dynamics, eq: adaptively tuned
@@ -235,6 +236,7 @@ if AVAILABLE:
         layer_floor, c0 = sc[0], sc[1]
         resilient, comp, cbf = sc[2] > 0.5, sc[3] > 0.5, sc[4] > 0.5
         n_box = 2 * m if np.isfinite(sc[6]) else 0
+        joint = sc[7] > 0.5
         adj = seg[2 * N:2 * N + N * N].reshape(N, N)
         pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
         dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
@@ -296,8 +298,8 @@ if AVAILABLE:
             layer = max(np.exp(-c[i] * t1 * t1), layer_floor)
             k_act = 0
             if cbf:
-                for j in range(N):
-                    if active[i, j] > 0.5:
+                for j in range(N):  # the joint QP's active pairs bind u_i from either side
+                    if active[i, j] > 0.5 or (joint and active[j, i] > 0.5):
                         for cc in range(m):
                             acc = 0.0
                             for a in range(n):
@@ -305,7 +307,7 @@ if AVAILABLE:
                             G[k_act, cc] = acc
                         k_act += 1
                 for r in range(n_box):
-                    if i < N - 1:
+                    if i < N - 1 or joint:
                         on = hint[i, N + r] > 0.5
                     else:  # the last agent's input is ubar clipped to the bound
                         on = u[i, r % m] >= sc[6] if r < m else u[i, r % m] <= -sc[6]
