@@ -49,15 +49,21 @@ SPACING = {100: 4.0}
 
 
 def _scene_for(case: str, duration: float | None):
+    """``N<k>[@<spacing>][+nb][+joint]``: k generated followers (targets ``spacing`` d_s apart),
+    the neighbourhood filter, the joint QP (both: the joint QP over the neighbour list)."""
     if case.startswith("N"):
         from .generate import generate_scene
         from .scenario import parse_scene
 
-        N = int(case[1:].split("+")[0])
-        options = {"spacing_factor": SPACING[N]} if N in SPACING else {}
+        head = case[1:].split("+")[0]
+        N = int(head.split("@")[0])
+        spacing = float(head.split("@")[1]) if "@" in head else SPACING.get(N)
+        options = {} if spacing is None else {"spacing_factor": spacing}
         sc = parse_scene(generate_scene(N, max(4, N // 5), seed=1, **options))
         if "+nb" in case:
             sc = sc.with_(safety=replace(sc.safety, **NEIGHBOURHOOD))
+        if "+joint" in case:
+            sc = sc.with_(safety=replace(sc.safety, scheme="joint-neighbourhood" if "+nb" in case else "joint"))
         if duration is None:
             duration = SCALED_DURATION.get(N, 5.0)
     else:
@@ -73,8 +79,24 @@ def _tight(sc):
     return sc.with_(integration=replace(ig, rtol=ig.rtol / 10, atol=ig.atol / 10, max_step=ig.max_step / 10))
 
 
+def run_scheme_case(case: str) -> dict:
+    """One case of the scheme table: the reference layer alone, after a warm-up."""
+    sc = _scene_for(case, None)
+    run_scene(sc, body="none", duration=0.05, progress=False)
+    t0 = time.perf_counter()
+    result = run_scene(sc, body="none", progress=False)
+    wall = time.perf_counter() - t0
+    s, traj = result.summary, result.trajectory
+    return {"case": case, "N": sc.N, "scheme": sc.safety.scheme, "status": s["status"], "simulated_s": s["simulated_s"],
+            "wall_s": wall, "real_time_factor": s["simulated_s"] / wall, "min_d": s["min_pair_distance"],
+            "d_s": sc.d_s, "qp_infeasible": s["qp_infeasible"],
+            "infeasible_max": int(np.max(traj["qp_infeasible_samples"])), "ec_tail": s["ec_norm_tail_max"]}
+
+
 def run_case(case: str, duration: float | None = None) -> dict:
     """Run one benchmark case in this process and return its figures."""
+    if case.startswith("scheme:"):
+        return run_scheme_case(case[len("scheme:"):])
     sc = _scene_for(case, duration)
     body = "none" if case == "reference" else ("quadrotor" if case.startswith("quadrotor") else "pointmass")
     run_scene(sc, body=body, duration=0.05, progress=False)  # warm-up: load the compiled kernel
@@ -154,8 +176,9 @@ def convergence_table(sc) -> list[dict]:
 
 
 def filter_table(sizes=(4, 10, 30, 100), repeats: int = 50) -> list[dict]:
-    """The public safety filter on single integrators (A_i = 0, B_i = I), timed per call, and
-    its agreement with OSQP solving the same per-agent QPs."""
+    """The public safety filter on single integrators (A_i = 0, B_i = I), timed per call on the
+    same states for the sequential and the joint scheme (compiled, each call from a cold start),
+    and their agreement with OSQP solving the same QPs."""
     from .saar.barrier import SafetyFilter
     from .saar.kernel import compiled_safety_filter
 
@@ -165,26 +188,35 @@ def filter_table(sizes=(4, 10, 30, 100), repeats: int = 50) -> list[dict]:
         x = rng.uniform(-1.0, 1.0, (N, 3)) * 0.6 * N ** (1 / 3)  # about one follower per 0.2 m^3
         ubar = -2.0 * x + rng.normal(size=(N, 3))  # everyone heads for the centre
         A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
-        compiled_safety_filter(x, ubar, A, B, 0.3, 5.0)
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            u, active, _ = compiled_safety_filter(x, ubar, A, B, 0.3, 5.0)
-        t_fast = (time.perf_counter() - t0) / repeats
-        t0 = time.perf_counter()
-        u_np, _, _ = SafetyFilter(A, B, 0.3, 5.0, "exact")(x, ubar)
-        t_np = time.perf_counter() - t0
-        u_osqp, _, _ = SafetyFilter(A, B, 0.3, 5.0, "osqp")(x, ubar)
-        rows.append(dict(N=N, pairs=N * (N - 1) // 2, active=int(active.sum()), compiled_us=t_fast * 1e6,
-                         numpy_us=t_np * 1e6, max_du_osqp=float(np.abs(u - u_osqp).max()),
-                         max_du_numpy=float(np.abs(u - u_np).max())))
+        row = dict(N=N, pairs=N * (N - 1) // 2)
+        for scheme in ("sequential", "joint"):
+            compiled_safety_filter(x, ubar, A, B, 0.3, 5.0, scheme=scheme)
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                u, active, infeasible = compiled_safety_filter(x, ubar, A, B, 0.3, 5.0, scheme=scheme)
+                times.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            u_np, _, _ = SafetyFilter(A, B, 0.3, 5.0, "exact", scheme=scheme)(x, ubar)
+            t_np = time.perf_counter() - t0
+            u_osqp, _, _ = SafetyFilter(A, B, 0.3, 5.0, "osqp", scheme=scheme)(x, ubar)
+            row[scheme] = dict(active=int(active.sum()), infeasible=int(infeasible),
+                               compiled_us=float(np.median(times)) * 1e6, numpy_us=t_np * 1e6,
+                               max_du_osqp=float(np.abs(u - u_osqp).max()), max_du_numpy=float(np.abs(u - u_np).max()))
+        row["ratio"] = row["joint"]["compiled_us"] / row["sequential"]["compiled_us"]
+        rows.append(row)
     return rows
+
+
+SCHEME_CASES = tuple(f"N{N}@2.2{suffix}" for N in (30, 100) for suffix in ("", "+nb", "+joint"))
 
 
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
-def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True) -> None:
+def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True,
+              schemes: bool = True) -> None:
     sc = resolve_scene(scene)
     print(f"# saar-mj bench (SAAR controller; {sc.duration if duration is None else duration:g} s simulated "
           f"unless noted)", flush=True)
@@ -214,11 +246,30 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
-    print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (per call)")
-    print(f"{'N':>4} {'pairs':>6} {'active':>6} {'compiled us':>12} {'numpy us':>10} {'max|u-u_osqp|':>14}")
+    print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (median per call, same states)")
+    print(f"{'N':>4} {'pairs':>6} {'scheme':>10} {'active':>6} {'infeas':>6} {'compiled us':>12} {'numpy us':>10} "
+          f"{'max|u-u_osqp|':>14} {'joint/seq':>9}")
     for r in filter_table():
-        print(f"{r['N']:>4} {r['pairs']:>6} {r['active']:>6} {r['compiled_us']:12.1f} {r['numpy_us']:10.1f} "
-              f"{r['max_du_osqp']:14.2g}", flush=True)
+        for scheme in ("sequential", "joint"):
+            f = r[scheme]
+            print(f"{r['N']:>4} {r['pairs']:>6} {scheme:>10} {f['active']:>6} {f['infeasible']:>6} "
+                  f"{f['compiled_us']:12.1f} {f['numpy_us']:10.1f} {f['max_du_osqp']:14.2g} "
+                  f"{(format(r['ratio'], '9.2f') if scheme == 'joint' else ''):>9}", flush=True)
+    if schemes:
+        print("\n## CBF schemes on generated scenes at 2.2 d_s (reference layer alone, separate process each, "
+              "after a warm-up; +nb: neighbourhood, +joint: the joint QP)")
+        print(f"{'case':<16} {'N':>4} {'scheme':>20} {'sim s':>6} {'wall s':>7} {'RTF':>6} {'min d m':>8} {'d_s':>5} "
+              f"{'infeasible samples':>18} {'max at once':>11} {'status':>10}")
+        for case in SCHEME_CASES:
+            proc = subprocess.run([sys.executable, "-m", "saar_mj.bench", "scheme:" + case], capture_output=True,
+                                  text=True)
+            if proc.returncode != 0:
+                print(f"{case:<16} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+                continue
+            r = json.loads(proc.stdout.strip().splitlines()[-1])
+            print(f"{case:<16} {r['N']:>4} {r['scheme']:>20} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} "
+                  f"{r['real_time_factor']:6.2f} {r['min_d']:8.4f} {r['d_s']:5.2f} {r['qp_infeasible']:>18} "
+                  f"{r['infeasible_max']:>11} {r['status']:>10}", flush=True)
 
 
 if __name__ == "__main__":

@@ -87,9 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
     bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
                        help=f"comma-separated cases (default {','.join(DEFAULT_CASES)}; also N<k> for k "
-                            "generated followers and N<k>+nb with the neighbourhood filter, e.g. N100+nb)")
+                            "generated followers, N<k>@<s> with targets s d_s apart, +nb for the neighbourhood "
+                            "filter and +joint for the joint QP, e.g. N100+nb, N30@2.2+joint)")
     bench.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per case")
     bench.add_argument("--no-convergence", action="store_true", help="skip the reference-layer convergence table")
+    bench.add_argument("--no-schemes", action="store_true",
+                       help="skip the table of CBF schemes (sequential, neighbourhood, joint) at N = 30 and 100")
 
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
@@ -185,7 +188,7 @@ def cmd_bench(args) -> int:
     from .bench import run_bench
 
     run_bench(None, cases=[c for c in args.cases.split(",") if c], duration=args.duration,
-              convergence=not args.no_convergence)
+              convergence=not args.no_convergence, schemes=not args.no_schemes)
     return 0
 
 

@@ -1,0 +1,240 @@
+"""The joint CBF QP (beyond the paper): exactness against a KKT enumeration and OSQP, the compiled
+kernel against the numpy definition, feasibility from every safe state, and the sampled loop."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from saar_mj.saar.barrier import SafetyFilter, joint_constraints, safety_filter
+from saar_mj.saar.kernel import compiled_safety_filter
+
+
+def dense_joint_qp(x, A, B, d_s, delta, bound=None):
+    """G [k, N m], h [k] of the joint QP, the input bound's rows last (a dense copy of the rows)."""
+    N, m = B.shape[0], B.shape[2]
+    Ax = np.einsum("nij,nj->ni", A, x)
+    con = joint_constraints(x, Ax, B, d_s, np.full((N, N), float(delta)), np.ones((N, N), bool))
+    G, h = con.G.toarray(), con.h
+    if bound is not None:
+        G = np.vstack([G, np.eye(N * m), -np.eye(N * m)])
+        h = np.r_[h, np.full(2 * N * m, bound)]
+    return G, h, con
+
+
+def kkt_enumeration(ubar, G, h, tol=1e-9):
+    """min ||u - ubar||^2 s.t. G u <= h by enumerating active sets (an independent oracle); None
+    when no feasible point is found."""
+    k, n_u = G.shape
+    best = None
+    for size in range(0, min(k, n_u) + 1):
+        for act in itertools.combinations(range(k), size):
+            act = list(act)
+            u = ubar.copy()
+            if size:
+                Ga = G[act]
+                if np.linalg.matrix_rank(Ga) < size:
+                    continue
+                nu = np.linalg.solve(Ga @ Ga.T, Ga @ ubar - h[act])
+                if np.any(nu < -tol):
+                    continue
+                u = ubar - Ga.T @ nu
+            if np.all(G @ u - h <= tol * (1 + np.abs(h))):
+                cost = np.sum((u - ubar) ** 2)
+                if best is None or cost < best[1] - 1e-12:
+                    best = (u, cost)
+    return None if best is None else best[0]
+
+
+def random_swarm(rng, N, m=3, single=False, spread=0.6):
+    x = rng.normal(size=(N, 3)) * spread
+    if single:
+        A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+    else:
+        A = rng.normal(size=(N, 3, 3)) * 0.5
+        B = rng.normal(size=(N, 3, m)) + np.eye(3, m) * 2
+    ubar = rng.normal(size=(N, m)) * 3
+    return x, ubar, A, B
+
+
+def all_solvers(x, ubar, A, B, d_s, delta, bound=None, radius=None):
+    """(u, active, n_infeasible) of the numpy, OSQP and compiled joint filters."""
+    out = [safety_filter(x, ubar, A, B, d_s, delta, solver=s, input_bound=bound, radius=radius, scheme="joint")
+           for s in ("exact", "osqp")]
+    pairs = None
+    if radius is not None:
+        from saar_mj.saar.barrier import neighbour_pairs
+
+        pairs = neighbour_pairs(x, radius)
+    out.append(compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=pairs, input_bound=bound, scheme="joint"))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(60))
+def test_joint_matches_kkt_enumeration(seed):
+    """Random followers (general A_i, B_i, m = 2 or 3), some pairs inside d_s: every solver gives
+    the enumerated KKT point, or all three report the relaxation."""
+    rng = np.random.default_rng(seed)
+    N, m = (3, 2) if seed % 2 else (3, 3)
+    x, ubar, A, B = random_swarm(rng, N, m)
+    G, h, _ = dense_joint_qp(x, A, B, 0.5, 3.0)
+    oracle = kkt_enumeration(ubar.ravel(), G, h)
+    (ue, ae, ne), (uo, ao, no), (uc, ac, nc) = all_solvers(x, ubar, A, B, 0.5, 3.0)
+    assert ne == no == nc == (oracle is None)
+    np.testing.assert_allclose(uo, ue, atol=1e-6)
+    np.testing.assert_allclose(uc, ue, rtol=1e-9, atol=1e-9)
+    assert np.array_equal(ae, ac) and not np.tril(ae).any()
+    if oracle is not None:
+        np.testing.assert_allclose(ue.ravel(), oracle, atol=1e-7)
+        assert np.all(G @ ue.ravel() - h <= 1e-8 * (1 + np.abs(h)))
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_joint_with_input_bound_matches_kkt_enumeration(seed):
+    rng = np.random.default_rng(100 + seed)
+    x, ubar, A, B = random_swarm(rng, 2, 2)
+    bound = 1.5
+    G, h, _ = dense_joint_qp(x, A, B, 0.5, 3.0, bound)
+    oracle = kkt_enumeration(ubar.ravel(), G, h)
+    (ue, _, ne), (uo, _, no), (uc, _, nc) = all_solvers(x, ubar, A, B, 0.5, 3.0, bound)
+    assert ne == no == nc == (oracle is None)
+    assert np.abs(ue).max() <= bound * (1 + 1e-12) and np.abs(uc).max() <= bound * (1 + 1e-12)
+    np.testing.assert_allclose(uo, ue, atol=1e-6)
+    np.testing.assert_allclose(uc, ue, rtol=1e-9, atol=1e-9)
+    if oracle is not None:
+        np.testing.assert_allclose(ue.ravel(), oracle, atol=1e-7)
+
+
+def test_degenerate_cases():
+    """Coincident followers (a zero row), a line of followers closing at once (dependent rows),
+    a pair exactly at d_s, a crowded lattice, duplicated nominal inputs: the three solvers agree
+    and the answers are feasible or counted."""
+    I3 = np.eye(3)
+    cases = []
+    line = np.array([[0.0, 0, 0], [0.5, 0, 0], [1.0, 0, 0], [1.5, 0, 0]])
+    cases.append((line, -np.sign(line - 0.75) * 4.0))  # all heading for the middle
+    cases.append((np.array([[0.0, 0, 0], [0.0, 0, 0], [1.0, 0, 0]]), np.ones((3, 3))))  # coincident
+    cases.append((np.array([[0.0, 0, 0], [0.5, 0, 0]]), np.array([[3.0, 0, 0], [-3.0, 0, 0]])))  # at d_s
+    g = np.stack(np.meshgrid(*[np.arange(3) * 0.55] * 3), -1).reshape(-1, 3)
+    cases.append((g, -4.0 * (g - g.mean(0))))  # a crowded lattice imploding
+    cases.append((g, np.ones_like(g)))  # one common nominal velocity: nothing to filter
+    for x, ubar in cases:
+        N = len(x)
+        A, B = np.zeros((N, 3, 3)), np.tile(I3, (N, 1, 1))
+        for bound in (None, 2.0):
+            (ue, ae, ne), (uo, ao, no), (uc, ac, nc) = all_solvers(x, ubar, A, B, 0.5, 3.0, bound)
+            assert ne == no == nc
+            np.testing.assert_allclose(uo, ue, atol=1e-6)
+            np.testing.assert_allclose(uc, ue, rtol=1e-9, atol=1e-9)
+            if not ne:
+                G, h, _ = dense_joint_qp(x, A, B, 0.5, 3.0, bound)
+                assert np.all(G @ ue.ravel() - h <= 1e-8 * (1 + np.abs(h)))
+    # the common velocity passes unchanged, the coincident pair needs the slack
+    assert np.array_equal(safety_filter(g, np.ones_like(g), np.zeros((27, 3, 3)), np.tile(I3, (27, 1, 1)), 0.5, 3.0,
+                                        scheme="joint")[0], np.ones_like(g))
+    assert safety_filter(cases[1][0], cases[1][1], np.zeros((3, 3, 3)), np.tile(I3, (3, 1, 1)), 0.5, 3.0,
+                         scheme="joint")[2] == 1
+
+
+@pytest.mark.parametrize("N", [10, 30, 60])
+def test_compiled_joint_matches_numpy_on_packed_swarms(N):
+    """Packed single-integrator swarms heading for their centre (the bench's states), with and
+    without the bound and with a neighbour radius; the compiled kernel's paths (active set from
+    Hildreth sweeps, Lawson-Hanson, dense) give the numpy answer."""
+    rng = np.random.default_rng(N)
+    x = rng.uniform(-1.0, 1.0, (N, 3)) * 0.6 * N ** (1 / 3)
+    ubar = -2.0 * x + rng.normal(size=(N, 3))
+    A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+    for bound, radius in ((None, None), (1.0, None), (None, 1.0)):
+        ue, ae, ne = safety_filter(x, ubar, A, B, 0.3, 5.0, input_bound=bound, radius=radius, scheme="joint")
+        (uo, ao, no), (uc, ac, nc) = all_solvers(x, ubar, A, B, 0.3, 5.0, bound, radius)[1:]
+        assert ne == nc == no == 0 and ae.any()
+        np.testing.assert_allclose(uc, ue, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(uo, ue, atol=1e-6)
+        assert np.array_equal(ae, ac)
+
+
+def safe_states(rng, N, d_s, tries=2000):
+    """Random packed positions with every pair at least d_s apart (rejection sampling)."""
+    x = np.empty((0, 3))
+    while len(x) < N:
+        p = rng.uniform(-1, 1, 3) * 0.45 * d_s * N ** (1 / 3)
+        if len(x) == 0 or np.min(np.linalg.norm(x - p, axis=1)) >= d_s:
+            x = np.vstack([x, p])
+    return x
+
+
+@pytest.mark.parametrize("single", [True, False])
+def test_joint_feasible_from_every_safe_state(single):
+    """States with all pairs at or beyond d_s, nominal inputs anywhere: the joint QP is never
+    infeasible (single integrators, and followers with invertible B_i and no bound), while the
+    sequential scheme on the same states is, at some of them."""
+    rng = np.random.default_rng(7)
+    d_s, N = 0.5, 12
+    joint_bad = seq_bad = 0
+    for _ in range(40):
+        x = safe_states(rng, N, d_s)
+        ubar = rng.normal(size=(N, 3)) * 5
+        if single:
+            A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+        else:
+            A = rng.normal(size=(N, 3, 3))
+            B = rng.normal(size=(N, 3, 3)) + 3 * np.eye(3)
+        joint_bad += compiled_safety_filter(x, ubar, A, B, d_s, 4.0, scheme="joint")[2]
+        seq_bad += compiled_safety_filter(x, ubar, A, B, d_s, 4.0)[2]
+    assert joint_bad == 0
+    assert seq_bad > 0
+
+
+def test_input_bound_and_the_stop_input():
+    """Single integrators stop (u = 0) within any bound, so the bounded joint QP stays feasible at
+    safe states; a follower whose stop input -B_i^-1 A_i x_i exceeds the bound can make it
+    infeasible, and that is counted."""
+    rng = np.random.default_rng(3)
+    N, d_s = 12, 0.5
+    for _ in range(20):
+        x = safe_states(rng, N, d_s)
+        ubar = rng.normal(size=(N, 3)) * 5
+        A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+        assert compiled_safety_filter(x, ubar, A, B, d_s, 4.0, input_bound=0.1, scheme="joint")[2] == 0
+    # two followers at d_s with a strong drift towards each other and a tight bound
+    x = np.array([[0.0, 0, 0], [0.5, 0, 0]])
+    A = np.stack([np.eye(3), -10 * np.eye(3)])  # follower 2 drifts at 5 m/s onto follower 1
+    B = np.tile(np.eye(3), (2, 1, 1))
+    ubar = np.zeros((2, 3))
+    assert safety_filter(x, ubar, A, B, d_s, 4.0, scheme="joint")[2] == 0  # unbounded: it can cancel the drift
+    u, _, infeasible = safety_filter(x, ubar, A, B, d_s, 4.0, scheme="joint", input_bound=1.0)
+    assert infeasible == 1 and np.abs(u).max() <= 1.0 + 1e-12
+
+
+def crossing_swarm_loop(scheme, N=30, T=0.033, steps=120, d_s=0.3, delta=10.0, seed=0):
+    """Single integrators on a sphere heading for their antipodes (the centre crossing of
+    ground-robot testbeds), filtered by the public ``safety_filter`` and applied with a
+    zero-order hold of period T.  Returns the minimum pair distance and the infeasible solves."""
+    from scipy.spatial.distance import pdist
+
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(N, 3))
+    x = 1.2 * v / np.linalg.norm(v, axis=1, keepdims=True)
+    goal = -x
+    A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+    d_min, infeasible = pdist(x).min(), 0
+    for _ in range(steps):
+        e = goal - x  # proportional to the goal, at most 3 m/s
+        ubar = e * np.minimum(2.0, 3.0 / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9))
+        u, _, bad = safety_filter(x, ubar, A, B, d_s, delta, scheme=scheme)
+        infeasible += bad
+        x = x + T * u
+        d_min = min(d_min, pdist(x).min())
+    return d_min, infeasible
+
+
+def test_sampled_crossing_swarm():
+    """N = 30 single integrators crossing their centre at T = 33 ms (delta T = 0.33 <= 1): with
+    the joint scheme no pair comes closer than d_s and no QP is infeasible; the sequential scheme
+    in the same loop has infeasible QPs and pairs inside d_s."""
+    d_s = 0.3
+    d_joint, bad_joint = crossing_swarm_loop("joint")
+    d_seq, bad_seq = crossing_swarm_loop("sequential")
+    assert bad_joint == 0 and d_joint >= d_s * (1 - 1e-9)
+    assert bad_seq > 0 and d_seq < d_s
