@@ -130,6 +130,8 @@ def joint_constraints(x: np.ndarray, Ax: np.ndarray, B: np.ndarray, d_s: float, 
 
 def _joint_matrix(values: np.ndarray, I: np.ndarray, J: np.ndarray, N: int, m: int) -> sp.csr_matrix:
     """[P, N m] with row p's entries ``values[p]`` [2 m] in the columns of u_I[p], then u_J[p]."""
+    import scipy.sparse as sp
+
     P = len(I)
     cols = np.concatenate([I[:, None] * m + np.arange(m), J[:, None] * m + np.arange(m)], axis=1)
     return sp.csr_matrix((values.ravel(), (np.repeat(np.arange(P), 2 * m), cols.ravel())), shape=(P, N * m))
@@ -283,7 +285,7 @@ def _csc_values(G: np.ndarray | sp.spmatrix, pattern: sp.csc_matrix) -> np.ndarr
     """Values of G (dense, or sparse within the pattern) in the column-major order of the pattern."""
     rows = pattern.indices
     cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
-    if sp.issparse(G):
+    if not isinstance(G, np.ndarray):  # a scipy sparse matrix
         C = G.tocsc()
         C.sort_indices()
         if np.array_equal(C.indptr, pattern.indptr) and np.array_equal(C.indices, pattern.indices):
@@ -333,6 +335,8 @@ class SafetyFilter:
         if solver == "osqp" and scheme == "sequential":
             self._osqp = [OsqpProjector(N - 1 - i, m, nb) for i in range(N - 1)]
         elif solver == "osqp":  # one solver over the pattern of every pair (left-out rows get h = +inf)
+            import scipy.sparse as sp
+
             I, J = np.triu_indices(N, 1)
             box = [sp.eye(N * m)] * 2 if nb else []
             pattern = sp.vstack([_joint_matrix(np.ones((len(I), 2 * m)), I, J, N, m), *box])
@@ -421,6 +425,8 @@ class SafetyFilter:
         """Append the input bound's rows u_ik <= b (all i, k), then -u_ik <= b."""
         if self.input_bound is None:
             return G, h
+        import scipy.sparse as sp
+
         n_u = G.shape[1]
         eye = sp.eye(n_u, format="csr")
         return sp.vstack([G, eye, -eye], format="csr"), np.r_[h, np.full(2 * n_u, float(self.input_bound))]

@@ -154,11 +154,13 @@ def test_compiled_joint_matches_numpy_on_packed_swarms(N):
         assert np.array_equal(ae, ac)
 
 
-def safe_states(rng, N, d_s, tries=2000):
-    """Random packed positions with every pair at least d_s apart (rejection sampling)."""
+def safe_states(rng, N, d_s):
+    """Random packed positions with every pair at least d_s apart (about 1.3 d_s apart on average:
+    rejection sampling in a box that holds N such points)."""
+    half = 0.65 * d_s * N ** (1 / 3)
     x = np.empty((0, 3))
     while len(x) < N:
-        p = rng.uniform(-1, 1, 3) * 0.45 * d_s * N ** (1 / 3)
+        p = rng.uniform(-half, half, 3)
         if len(x) == 0 or np.min(np.linalg.norm(x - p, axis=1)) >= d_s:
             x = np.vstack([x, p])
     return x
@@ -207,22 +209,23 @@ def test_input_bound_and_the_stop_input():
     assert infeasible == 1 and np.abs(u).max() <= 1.0 + 1e-12
 
 
-def crossing_swarm_loop(scheme, N=30, T=0.033, steps=120, d_s=0.3, delta=10.0, seed=0):
-    """Single integrators on a sphere heading for their antipodes (the centre crossing of
-    ground-robot testbeds), filtered by the public ``safety_filter`` and applied with a
-    zero-order hold of period T.  Returns the minimum pair distance and the infeasible solves."""
+def crossing_swarm_loop(scheme, N=30, T=0.033, steps=150, d_s=0.3, delta=30.0, bound=1.0, R=1.5):
+    """Planar single integrators (A_i = 0, B_i = I, as on ground-robot testbeds) on a circle of
+    radius R heading for their antipodes at up to 3 m/s, filtered by the public ``safety_filter``
+    with the input bound and applied with a zero-order hold of period T (delta T = 0.99 <= 1).
+    Returns the minimum pair distance over the run and the infeasible solves."""
     from scipy.spatial.distance import pdist
 
-    rng = np.random.default_rng(seed)
-    v = rng.normal(size=(N, 3))
-    x = 1.2 * v / np.linalg.norm(v, axis=1, keepdims=True)
+    th = 2 * np.pi * np.arange(N) / N + 0.637
+    x = R * np.stack([np.cos(th), np.sin(th)], axis=1)
     goal = -x
-    A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+    assert pdist(x).min() >= d_s  # the argument starts from a safe state
+    A, B = np.zeros((N, 2, 2)), np.tile(np.eye(2), (N, 1, 1))
     d_min, infeasible = pdist(x).min(), 0
     for _ in range(steps):
-        e = goal - x  # proportional to the goal, at most 3 m/s
+        e = goal - x
         ubar = e * np.minimum(2.0, 3.0 / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9))
-        u, _, bad = safety_filter(x, ubar, A, B, d_s, delta, scheme=scheme)
+        u, _, bad = safety_filter(x, ubar, A, B, d_s, delta, scheme=scheme, input_bound=bound)
         infeasible += bad
         x = x + T * u
         d_min = min(d_min, pdist(x).min())
@@ -230,11 +233,11 @@ def crossing_swarm_loop(scheme, N=30, T=0.033, steps=120, d_s=0.3, delta=10.0, s
 
 
 def test_sampled_crossing_swarm():
-    """N = 30 single integrators crossing their centre at T = 33 ms (delta T = 0.33 <= 1): with
-    the joint scheme no pair comes closer than d_s and no QP is infeasible; the sequential scheme
-    in the same loop has infeasible QPs and pairs inside d_s."""
+    """N = 30 single integrators crossing their centre at T = 33 ms under an input bound: with the
+    joint scheme no pair comes closer than d_s and no QP is infeasible (u = 0 is always within the
+    bound); the sequential scheme in the same loop has infeasible QPs and pairs well inside d_s."""
     d_s = 0.3
     d_joint, bad_joint = crossing_swarm_loop("joint")
     d_seq, bad_seq = crossing_swarm_loop("sequential")
-    assert bad_joint == 0 and d_joint >= d_s * (1 - 1e-9)
-    assert bad_seq > 0 and d_seq < d_s
+    assert bad_joint == 0 and d_joint >= d_s - 1e-9
+    assert bad_seq > 10 and d_seq < 0.9 * d_s
