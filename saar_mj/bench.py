@@ -385,30 +385,7 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
-    body_rows = [r for r in results if "filter_us" in r]
-    if body_rows:
-        print("\n## Body certificate per control step (in-process, after warm-up; mj_step timed alone on the case's "
-              "scene)")
-        print(f"{'case':<17} {'N':>4} {'filter':>6} {'filter us':>10} {'mj_step us':>11} {'filter/step':>12} "
-              f"{'active s':>9} {'contacts':>9}")
-        for r in body_rows:
-            per_step = r["mj_step_us"] * r["substeps"]
-            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {r['filter_us']:10.1f} "
-                  f"{per_step:11.1f} {r['filter_us'] / per_step:12.2f} {r['body_filter_active_s']:9.3f} "
-                  f"{r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
-        by_case = {r["case"]: r for r in body_rows}
-        for body in ("pointmass", "quadrotor"):
-            if body in by_case and f"{body}+off" in by_case:
-                on, off = by_case[body], by_case[f"{body}+off"]
-                print(f"paper scene, {body}: wall with the body certificate / without = "
-                      f"{on['run_wall_s'] / off['run_wall_s']:.3f} (in-process, whole run_scene)")
-        for body in ("pointmass", "quadrotor"):
-            if body in by_case and f"{body}+off" in by_case:
-                with tempfile.TemporaryDirectory() as tmp:
-                    walls = {f: min(time_process(("run", "--body", body, "--body-filter", f), 2,
-                                                 out=Path(tmp) / "run")) for f in ("on", "off")}
-                print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
-                      f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
+    print_body_certificate(results)
     print("\n## Rerun recording of a point-mass run (separate process each; the recording alone is timed)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'samples':>8} {'series pts':>10} {'columns':>8} {'record s':>9} "
           f"{'rrd MB':>8} {'MB per sim s':>13}")
@@ -445,6 +422,35 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
     for r in filter_table():
         print(f"{r['N']:>4} {r['pairs']:>6} {r['active']:>6} {r['compiled_us']:12.1f} {r['numpy_us']:10.1f} "
               f"{r['max_du_osqp']:14.2g}", flush=True)
+
+
+def print_body_certificate(results: list[dict]) -> None:
+    """The body certificate's table: its cost per control step beside one MuJoCo step, and the
+    paper scene's wall times with it on and off (in-process, and whole ``saar-mj run`` processes)."""
+    body_rows = [r for r in results if "filter_us" in r]
+    if body_rows:
+        print("\n## Body certificate per control step (in-process, after warm-up; mj_step timed alone on the case's "
+              "scene)")
+        print(f"{'case':<17} {'N':>4} {'filter':>6} {'filter us':>10} {'mj_step us':>11} {'filter/step':>12} "
+              f"{'active s':>9} {'contacts':>9}")
+        for r in body_rows:
+            per_step = r["mj_step_us"] * r["substeps"]
+            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {r['filter_us']:10.1f} "
+                  f"{per_step:11.1f} {r['filter_us'] / per_step:12.2f} {r['body_filter_active_s']:9.3f} "
+                  f"{r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
+        by_case = {r["case"]: r for r in body_rows}
+        for body in ("pointmass", "quadrotor"):
+            if body in by_case and f"{body}+off" in by_case:
+                on, off = by_case[body], by_case[f"{body}+off"]
+                print(f"paper scene, {body}: wall with the body certificate / without = "
+                      f"{on['run_wall_s'] / off['run_wall_s']:.3f} (in-process, whole run_scene)")
+        for body in ("pointmass", "quadrotor"):
+            if body in by_case and f"{body}+off" in by_case:
+                with tempfile.TemporaryDirectory() as tmp:
+                    walls = {f: min(time_process(("run", "--body", body, "--body-filter", f), 2,
+                                                 out=Path(tmp) / "run")) for f in ("on", "off")}
+                print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
+                      f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
 
 
 def print_whole_process(in_process: dict[str, float], duration: float | None, warm_runs: int, cold_runs: int) -> None:

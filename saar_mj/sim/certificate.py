@@ -170,8 +170,12 @@ class BodyCertificate:
         self._acc = np.zeros((N, 3))
         self._rows = np.zeros(N, dtype=np.bool_)
         self._override = np.zeros(N)
-        self._p = np.zeros((N, 3))  # the predicted state of the last call
-        self._v = np.zeros((N, 3))
+        self._pv = np.zeros((2, N, 3))  # the predicted positions and velocities of the last call
+        self._p, self._v = self._pv[0], self._pv[1]
+        self._prm = np.array([bounds.lag, self.D, self.D_floor, gamma, self.t_brake])
+        self._limits = np.stack([np.full(N, bounds.alpha), np.full(N, bounds.a_max)])  # alpha_i, a_max,i
+        self._work = np.zeros((N, 3))  # per call: the pushes out of D
+        self._flags = np.zeros((2, N), dtype=np.bool_)  # per call: violated at a_nom, braking
         self._zero = np.zeros((N, 3))
         self._out = Certified(self._acc, self._rows, self._override, False)
 
@@ -187,10 +191,9 @@ class BodyCertificate:
         measured realised accelerations ``a_real`` [N, 3] (float64, C order; None: zero).  The answer
         lives in the certificate's buffers until the next call."""
         out = self._out
-        out.backup = bool(_certify(p, v, a_nom, self._zero if a_real is None else a_real, self.bounds.lag,
-                                   self.alpha, self.a_max, self.D, self.D_floor, self.gamma, self.t_brake,
-                                   self._p, self._v, self._G, self._b, self._j, self._acc, self._rows,
-                                   self._override))
+        out.backup = _certify(p, v, a_nom, self._zero if a_real is None else a_real, self._prm, self._limits,
+                              self._pv, self._G, self._b, self._j, self._acc, self._rows, self._override,
+                              self._work, self._flags)
         return out
 
 
@@ -332,19 +335,23 @@ def _project(a0, G, b, K, out):
 
 
 @numba.njit(cache=True)
-def _certify(p_meas, v_meas, a_nom, a_real, lag, alpha, a_max, D, D_floor, gamma, t_brake, p, v, G, b, J, acc,
-             rows, override):
+def _certify(p_meas, v_meas, a_nom, a_real, prm, limits, pv, G, b, J, acc, rows, override, work, flags):
     """The certificate's control period (see the module docstring); returns True if a backup braked.
-    The barriers are posed on the state one lag ahead, written to p and v."""
+    ``prm`` = (lag, D, D_floor, gamma, t_brake), ``limits`` = (alpha, a_max) per agent; the barriers are
+    posed on the state one lag ahead, written to ``pv`` (positions, velocities)."""
+    lag, D, D_floor, gamma, t_brake = prm[0], prm[1], prm[2], prm[3], prm[4]
+    alpha, a_max = limits[0], limits[1]
+    p, v = pv[0], pv[1]
     N = p.shape[0]
     for i in range(N):
         for ax in range(3):
             p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax] + 0.5 * lag * lag * a_real[i, ax]
             v[i, ax] = v_meas[i, ax] + lag * a_real[i, ax]
+    work[:] = 0.0
+    flags[:] = False
+    push = work  # unit directions out of D (pairs inside D, the floor), summed per agent
     nrow = np.zeros(N, dtype=np.int64)
-    bad = np.zeros(N, dtype=np.bool_)  # some row of the agent is violated at a_nom
-    brake = np.zeros(N, dtype=np.bool_)
-    push = np.zeros((N, 3))  # unit directions out of D (pairs inside D, the floor), summed per agent
+    bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
     R = _pair_radius(v, a_nom, alpha, D, gamma)
     R2 = R * R
     for i in range(N):
