@@ -5,8 +5,14 @@ warm-up that loads the compiled kernel), the peak resident memory of its process
 C allocations included) and an accuracy check against the same case integrated with rtol, atol
 and max_step (or, for the fixed-grid methods, step and step_tol) tightened tenfold: the tail bound
 of ||e_c|| must agree within 2 % and the minimum pair distance within 1 mm; max_t ||x - x_tight||
-is printed.  It also times the safety filter
-alone on single integrators and prints the reference layer's convergence table.
+is printed.  It also sizes and times the rerun recording at N = 4, 30 and 100
+(``RERUN_CASES``), times the safety filter alone on single integrators and prints the reference
+layer's convergence table.
+
+For the cases with bodies it prints the body certificate's cost per control step (its wall time
+inside the run over the control periods) beside one MuJoCo step of the same scene, and for the
+paper scene's ``pointmass``/``quadrotor`` cases against their ``+off`` twins (body certificate
+off) the ratio of their in-process wall times and of whole ``saar-mj run`` processes.
 """
 
 from __future__ import annotations
@@ -75,16 +81,42 @@ def _tight(sc):
     return sc.with_(integration=replace(ig, rtol=ig.rtol / 10, atol=ig.atol / 10, max_step=ig.max_step / 10))
 
 
+def _body_of(case: str) -> str:
+    if case == "reference":
+        return "none"
+    return "quadrotor" if case.startswith("quadrotor") or "+quadrotor" in case else "pointmass"
+
+
+def mj_step_us(sc, body: str, steps: int = 500) -> float:
+    """Wall time of one MuJoCo physics step (mj_step) of the case's scene, bodies hovering apart, us."""
+    import mujoco
+
+    from .sim.scene import build_model
+    from .sim.tracking import make_tracker
+
+    scene = build_model(sc, body)
+    data = mujoco.MjData(scene.model)
+    mujoco.mj_forward(scene.model, data)
+    make_tracker(scene).reset(data)
+    for _ in range(20):
+        mujoco.mj_step(scene.model, data)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(scene.model, data)
+    return (time.perf_counter() - t0) / steps * 1e6
+
+
 def run_case(case: str, duration: float | None = None) -> dict:
     """Run one benchmark case in this process and return its figures ("+closed": SAAR in the
     loop, timed only: its accuracy is the closed-loop study's, scripts/closed_loop_study.py)."""
     sc = _scene_for(case, duration)
-    body = "none" if case == "reference" else ("quadrotor" if case.startswith("quadrotor") else "pointmass")
+    body = _body_of(case)
+    body_filter = None if body == "none" else "+off" not in case
     if case.endswith("+closed"):
         sc = sc.with_(physics=replace(sc.physics, loop="closed"))
-    run_scene(sc, body=body, duration=0.05, progress=False)  # warm-up: load the compiled kernel
+    run_scene(sc, body=body, duration=0.05, progress=False, body_filter=body_filter)  # warm-up: compiled kernels
     t0 = time.perf_counter()
-    result = run_scene(sc, body=body, progress=False)
+    result = run_scene(sc, body=body, progress=False, body_filter=body_filter)
     run_wall = time.perf_counter() - t0
     if case.endswith("+closed"):
         return {"case": case, "body": body, "status": result.summary["status"], "run_wall_s": run_wall,
@@ -115,6 +147,12 @@ def run_case(case: str, duration: float | None = None) -> dict:
     ec_tight = tail_max(ec_norm(containment_error(ref.x, ref.leaders, dz.W)), ref.t)
     dmin_tight = min_pair_distance(ref.x)
     total = run_wall + sum(v for k, v in extra.items() if k.endswith("_s"))
+    if body != "none":
+        periods = max(1, round(s["simulated_s"] / result.scenario.physics.control_period))
+        extra.update(filter_us=s["body_filter_wall_s"] / periods * 1e6, mj_step_us=mj_step_us(result.scenario, body),
+                     substeps=round(result.scenario.physics.control_period / result.scenario.physics.timestep),
+                     body_filter=s["body_filter"], contacts_floor=s["contacts_floor"],
+                     body_filter_active_s=s["body_filter_active_s"])
     return {
         "case": case, "N": result.scenario.N, "body": body, "status": s["status"], "simulated_s": s["simulated_s"],
         "tight_status": ref.status,
@@ -128,6 +166,30 @@ def run_case(case: str, duration: float | None = None) -> dict:
                           and abs(s["min_pair_distance"] - dmin_tight) <= 1e-3),
         **extra,
     }
+
+
+RERUN_CASES = ("pointmass", "N30", "N100+nb")  # the recording's size and time at N = 4, 30, 100
+
+
+def record_case(case: str, duration: float | None = None) -> dict:
+    """Run one case in this process (after a warm-up), record it to an .rrd file and return the
+    file's size and the recording's wall time (the run is not timed)."""
+    from .record.rerun_rec import record_rerun
+
+    sc = _scene_for(case, duration)
+    run_scene(sc, body="pointmass", duration=0.05, progress=False)  # warm-up
+    result = run_scene(sc, body="pointmass", progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "run.rrd"
+        t0 = time.perf_counter()
+        stats = record_rerun(result.trajectory, result.summary, rrd_path=path)
+        wall = time.perf_counter() - t0
+        size = path.stat().st_size
+    simulated = result.summary["simulated_s"]
+    return {"case": case, "N": result.scenario.N, "simulated_s": simulated, "samples": stats["samples"],
+            "rerun_s": wall, "rrd_mb": size / 1e6, "mb_per_simulated_s": size / 1e6 / simulated,
+            "series_points": stats["series_points"], "series_columns": stats["series_columns"],
+            "frames_3d": stats["frames_3d"]}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -306,13 +368,14 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
     print("\n## Whole loop per case (separate process each; accuracy against the integrator's tolerances / 10)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
           f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
-    in_process = {}
+    in_process, results = {}, []
     for case in cases:
         r = _in_process(case, duration)
         if isinstance(r, str):
             print(f"{case:<17} failed: {r}")
             continue
         in_process[case] = r["run_wall_s"]
+        results.append(r)
         extra = r.get("rerun_s", r.get("video_s"))
         print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} {r['real_time_factor']:7.2f} "
               f"{_fmt(r['physics_wall_s'], '7.2f'):>7} {_fmt(extra, '8.2f'):>8} {r['peak_rss_mb']:8.0f} "
@@ -322,6 +385,43 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
+    body_rows = [r for r in results if "filter_us" in r]
+    if body_rows:
+        print("\n## Body certificate per control step (in-process, after warm-up; mj_step timed alone on the case's "
+              "scene)")
+        print(f"{'case':<17} {'N':>4} {'filter':>6} {'filter us':>10} {'mj_step us':>11} {'filter/step':>12} "
+              f"{'active s':>9} {'contacts':>9}")
+        for r in body_rows:
+            per_step = r["mj_step_us"] * r["substeps"]
+            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {r['filter_us']:10.1f} "
+                  f"{per_step:11.1f} {r['filter_us'] / per_step:12.2f} {r['body_filter_active_s']:9.3f} "
+                  f"{r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
+        by_case = {r["case"]: r for r in body_rows}
+        for body in ("pointmass", "quadrotor"):
+            if body in by_case and f"{body}+off" in by_case:
+                on, off = by_case[body], by_case[f"{body}+off"]
+                print(f"paper scene, {body}: wall with the body certificate / without = "
+                      f"{on['run_wall_s'] / off['run_wall_s']:.3f} (in-process, whole run_scene)")
+        for body in ("pointmass", "quadrotor"):
+            if body in by_case and f"{body}+off" in by_case:
+                with tempfile.TemporaryDirectory() as tmp:
+                    walls = {f: min(time_process(("run", "--body", body, "--body-filter", f), 2,
+                                                 out=Path(tmp) / "run")) for f in ("on", "off")}
+                print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
+                      f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
+    print("\n## Rerun recording of a point-mass run (separate process each; the recording alone is timed)")
+    print(f"{'case':<17} {'N':>4} {'sim s':>6} {'samples':>8} {'series pts':>10} {'columns':>8} {'record s':>9} "
+          f"{'rrd MB':>8} {'MB per sim s':>13}")
+    for case in RERUN_CASES:
+        cmd = [sys.executable, "-m", "saar_mj.bench", "--record", case] + ([] if duration is None else [str(duration)])
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['samples']:>8} {r['series_points']:>10} "
+              f"{r['series_columns']:>8} {r['rerun_s']:9.2f} {r['rrd_mb']:8.2f} {r['mb_per_simulated_s']:13.3f}",
+              flush=True)
     print("\n## SAAR in the loop against the reference loop (paper scene, T = 1 ms; whole process `saar-mj run`, "
           "and in-process after a warm-up)")
     print(f"{'body':<10} {'loop':<10} {'sim s':>6} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6} "
@@ -371,7 +471,8 @@ def print_whole_process(in_process: dict[str, float], duration: float | None, wa
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m saar_mj.bench", description="run one benchmark case")
+    p.add_argument("--record", action="store_true", help="time and size the rerun recording of the case")
     p.add_argument("case")
     p.add_argument("duration", nargs="?", type=float, default=None)
     a = p.parse_args()
-    print(json.dumps(run_case(a.case, a.duration)))
+    print(json.dumps((record_case if a.record else run_case)(a.case, a.duration)))

@@ -31,7 +31,7 @@ def paper():
 @pytest.fixture(scope="module")
 def closed_runs(paper, tmp_path_factory):
     out = tmp_path_factory.mktemp("closed")
-    sc = _closed(paper)
+    sc = _closed(paper, body_filter=False)  # the paper's controller alone (the body certificate: below)
     return {name: run_scene(sc, opts, body="pointmass", out_dir=out / name, progress=False)
             for name, opts in (("saar", ControllerOptions()), ("standard", ControllerOptions.from_flags("standard")),
                                ("no_cbf", ControllerOptions.from_flags(no_cbf=True)))}
@@ -60,6 +60,15 @@ def test_without_the_cbf_the_sensors_see_contacts(closed_runs):
     s = closed_runs["no_cbf"].summary
     assert s["loop"] == "closed" and not s["cbf"]
     assert s["contacts_pairs"] > 0 and s["min_pair_distance_body"] < s["d_s"]
+
+
+def test_the_body_certificate_keeps_the_closed_loop_apart_without_the_cbf(paper):
+    """The same no-CBF closed loop with the body certificate on (it filters the trackers' commands
+    in the body loop the closed loop drives): no shell touches."""
+    s = run_scene(_closed(paper, body_filter=True), ControllerOptions.from_flags(no_cbf=True), body="pointmass",
+                  duration=2.0, progress=False).summary
+    assert s["body_filter"] and s["body_filter_active_s"] > 0
+    assert s["contacts_pairs"] == 0 and s["min_pair_distance_body"] >= s["d_s"]
 
 
 def test_x_is_the_measured_state_and_x_cmd_what_the_bodies_followed(closed_runs):

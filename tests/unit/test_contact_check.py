@@ -116,7 +116,8 @@ def no_cbf_reference(sc):
 
 @pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
 def test_both_modes_count_the_same_contacts_on_the_paper_scene_without_the_cbf(sc, no_cbf_reference, body):
-    runs = {mode: simulate_bodies(sc.with_(physics=replace(sc.physics, contact_check=mode)), no_cbf_reference, body)
+    runs = {mode: simulate_bodies(sc.with_(physics=replace(sc.physics, contact_check=mode)), no_cbf_reference, body,
+                                  body_filter=False)
             for mode in ("sensors", "contact-list")}
     s, c = runs["sensors"], runs["contact-list"]
     assert s.contact_check == "sensors" and c.contact_check == "contact-list"
@@ -172,7 +173,7 @@ def test_the_contact_list_catches_two_overlapping_shells(twelve):
     pairs, floor = contact_counts(scene, data)
     assert np.flatnonzero(pairs).tolist() == [scene.pair_index[2, 7]] and floor.sum() == 0
 
-    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene)
+    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene, body_filter=False)
     assert run.contact_check == "contact-list"
     assert run.contacts_pairs == run.physics_steps  # touching in every step
     expected = np.zeros((12, 12), dtype=int)
@@ -190,7 +191,7 @@ def test_without_shell_bits_the_contact_list_catches_nothing(twelve):
     data = mujoco.MjData(scene.model)
     mujoco.mj_forward(scene.model, data)
     assert contact_counts(scene, data)[0].sum() == 0
-    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene)
+    run = simulate_bodies(twelve, _hold(twelve, 0.2), "pointmass", scene=scene, body_filter=False)
     assert run.min_pair_distance_body < twelve.d_s  # the bodies are too close ...
     assert run.contacts_pairs == 0 and run.contact_steps_per_pair.sum() == 0  # ... and the blind check passes
 
@@ -228,3 +229,25 @@ def test_min_distance_is_exact(N):
     assert min_distance2(pos) == 0.0
     assert min_distance2(pos[:, :1]) == math.inf and min_distance2(pos[:0]) == math.inf
     assert min_distance2(np.ones((3, N, 3)) * np.arange(N)[:, None], best=0.25) == 0.25  # a running minimum
+
+
+# ----------------------------------------------------------------------------------------
+# The engine's contact rule, checked when a scene is built
+
+
+def test_the_installed_mujoco_creates_report_only_shell_contacts():
+    from saar_mj.sim.scene import check_shells_report_only
+
+    check_shells_report_only(0.3)  # passes here: the pinned range has the rule
+
+
+@pytest.mark.parametrize("margin, gap, what", [
+    (-0.6, 0.0, "a release before 3.9: contacts only for dist < margin, so shells never report"),
+    (0.0, 0.0, "shells that push: every contact has constraint rows"),
+])
+def test_a_different_contact_rule_stops_the_build_naming_the_mujoco_version(margin, gap, what):
+    from saar_mj.errors import EngineError
+    from saar_mj.sim.scene import check_shells_report_only
+
+    with pytest.raises(EngineError, match=f"MuJoCo {mujoco.__version__.replace('.', '[.]')} does not create"):
+        check_shells_report_only(0.3, margin, gap)

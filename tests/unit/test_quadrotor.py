@@ -193,17 +193,21 @@ def test_compiled_point_mass_law_matches_the_numpy_definition(noisy):
     data = mujoco.MjData(scene.model)
     fast, plain = (make_tracker(scene, MeasurementNoise(4, 0.01, 0.05, seed=3) if noisy else None) for _ in range(2))
     rng = np.random.default_rng(1)
+    seen = set()
     for _ in range(50):
         data.qpos[:] = rng.normal(size=data.qpos.shape)
         data.qvel[:] = rng.normal(size=data.qvel.shape)
         mujoco.mj_forward(scene.model, data)
         x, v, a = (rng.normal(size=(4, 3)) for _ in range(3))
-        assert fast.update(data, x, v, a) is False
+        cut = fast.update(data, x, v, a)
+        assert cut == bool((np.abs(fast.ctrl) == fast.f_max).any())  # cut exactly where a force hit its limit
+        seen.add(cut)
         got = data.ctrl[scene.actuators].copy()
         np.testing.assert_array_equal(got, fast.ctrl)
         plain.update_numpy(data, x, v, a)
         np.testing.assert_allclose(fast.ctrl, plain.ctrl, rtol=1e-13, atol=1e-12)
         assert np.abs(fast.ctrl).max() > 0.1
+    assert seen == {True, False}
 
 
 def _edited(body: str, tau: float | None = None, gain: float = 1.0):
@@ -216,7 +220,7 @@ def _edited(body: str, tau: float | None = None, gain: float = 1.0):
         if tau is not None:
             act.dynprm[0] = tau
         if act.ctrllimited:
-            act.ctrlrange = [0.0, act.ctrlrange[1] / gain]
+            act.ctrlrange = [act.ctrlrange[0] / gain, act.ctrlrange[1] / gain]
     return resolve(spec.compile(), sc, body)
 
 
@@ -285,3 +289,42 @@ def test_motor_model_refuses_what_the_trackers_cannot_invert():
     spec.actuators[4].gainprm[0] = 2.0  # follower 2's first motor unlike follower 1's
     with pytest.raises(InputError, match="f2/motor1.*gainprm.*differs"):
         motor_model(resolve(spec.compile(), sc, "quadrotor"))
+
+
+@pytest.mark.parametrize("dx", [(0.3, 0.0, 0.0), (0.0, -0.3, 0.0), (0.2, 0.2, 0.1)], ids=["x", "y", "xyz"])
+def test_position_step_settles(scene, dx):
+    """A 0.3 m step needs the attitude loop: an x step pitches, a y step rolls the body.  The
+    body reaches the target within 1 cm in 4 s, overshooting by less than 10 %; a flipped roll
+    or pitch sign in the attitude error or the moment (which hover and yaw tests do not see)
+    makes it diverge."""
+    err = _step(scene, seconds=4.0, dx=dx)
+    size = float(np.linalg.norm(dx))
+    assert err[-1] < 0.01
+    assert err.max() <= size + 1e-3  # it never moves away from the target ...
+    settled = err[np.argmax(err < 0.02 * size):]
+    assert settled.max() < 0.1 * size  # ... and once there stays close
+
+
+def test_mixer_saturation_priority(scene):
+    """Collective thrust first, then roll-pitch with its direction kept, then yaw.  A request whose
+    roll-pitch part fits but whose yaw does not gets its roll-pitch moment exactly and a smaller
+    yaw moment of the same sign; one whose roll-pitch part does not fit gets that moment scaled
+    down along its own direction.  (Scaling all moments together, or clipping the motors, fails
+    the first or the second.)"""
+    tracker = QuadrotorTracker(scene)
+    alloc = np.linalg.inv(tracker.mix)  # (f, Mx, My, Mz) from the four motor controls
+    f = 2.0 * tracker.weight
+    fits = np.array([f, 2.0e-3, -1.5e-3, 0.0])
+    assert tracker.mix @ fits == pytest.approx(np.clip(tracker.mix @ fits, 0.0, tracker.ctrl_max))  # roll-pitch fits
+    requests = np.array([fits + [0, 0, 0, 5e-3], [f, 2.0e-2, -1.5e-2, 1e-3]])
+    u = tracker._desaturate(requests)
+    assert u.min() >= 0.0 and u.max() <= tracker.ctrl_max + 1e-12
+    got = u @ alloc.T
+    np.testing.assert_allclose(got[:, 0], f, rtol=1e-9)  # collective thrust kept
+    np.testing.assert_allclose(got[0, 1:3], requests[0, 1:3], rtol=1e-9)  # roll-pitch in full ...
+    assert 0.0 < got[0, 3] < requests[0, 3]  # ... yaw cut, same sign
+    scale = got[1, 1:3] / requests[1, 1:3]
+    assert 0.0 < scale[0] < 1.0 and scale[0] == pytest.approx(scale[1], rel=1e-9)  # direction kept
+    assert 0.0 <= got[1, 3] <= requests[1, 3]
+    # (the compiled control law's desaturation is checked against this one in
+    # test_compiled_control_law_matches_the_numpy_definition, which reaches saturation)
