@@ -1,8 +1,10 @@
 """SAAR in the loop (physics.loop = "closed"): the controller runs on the measured body states.
 
 Point masses on the paper scene, 8 s at T = 1 ms (the attacks switch on at 3 s, the tail is
-[6, 8] s).  Measured when written: SAAR tail max ||e_c|| 0.760 m with 0 contacts; the standard
-controller 14.1 m and growing; without the CBF 470 physics steps with shells touching.
+[6, 8] s).  Measured when written: SAAR tail max ||e_c|| 0.760 m with 0 contacts, with the body
+certificate on and off; the standard controller 13.9 m and growing; without the CBF and without
+the certificate 470 physics steps with shells touching, none with the certificate (closest
+0.310 m, the certificate acting 0.47 s).
 """
 
 from dataclasses import replace
@@ -31,15 +33,19 @@ def paper():
 @pytest.fixture(scope="module")
 def closed_runs(paper, tmp_path_factory):
     out = tmp_path_factory.mktemp("closed")
-    sc = _closed(paper, body_filter=False)  # the paper's controller alone (the body certificate: below)
-    return {name: run_scene(sc, opts, body="pointmass", out_dir=out / name, progress=False)
-            for name, opts in (("saar", ControllerOptions()), ("standard", ControllerOptions.from_flags("standard")),
-                               ("no_cbf", ControllerOptions.from_flags(no_cbf=True)))}
+    sc = _closed(paper)
+    no_cbf = ControllerOptions.from_flags(no_cbf=True)
+    return {name: run_scene(sc, opts, body="pointmass", out_dir=out / name, progress=False, body_filter=cert)
+            for name, opts, cert in (("saar", ControllerOptions(), True), ("saar_no_cert", ControllerOptions(), False),
+                                     ("standard", ControllerOptions.from_flags("standard"), True),
+                                     ("no_cbf", no_cbf, False), ("no_cbf_cert", no_cbf, True))}
 
 
-def test_saar_in_the_loop_keeps_containment_and_safety(closed_runs):
-    s = closed_runs["saar"].summary
-    assert s["loop"] == "closed" and s["status"] == "completed"
+@pytest.mark.parametrize("run", ["saar", "saar_no_cert"])
+def test_saar_in_the_loop_keeps_containment_and_safety(closed_runs, run):
+    """With the body certificate on and off: the paper's CBF on the measured bodies suffices."""
+    s = closed_runs[run].summary
+    assert s["loop"] == "closed" and s["status"] == "completed" and s["body_filter"] == (run == "saar")
     assert s["ec_norm_tail_max"] < EC_TAIL_BOUND
     assert s["contacts_pairs"] == 0 and s["contacts_floor"] == 0
     assert s["min_pair_distance_body"] > s["d_s"]
@@ -52,23 +58,18 @@ def test_standard_controller_in_the_loop_diverges(closed_runs):
     assert s["ec_norm_tail_max"] > 10 * EC_TAIL_BOUND
     ec = np.linalg.norm(traj["e_c"].reshape(len(traj["t"]), -1), axis=1)
     tail = traj["t"] >= 0.75 * traj["t"][-1]
-    assert ec[-1] == pytest.approx(ec[tail].max()) and ec[-1] > 1.05 * ec[tail][0]  # still growing (12.9 -> 14.1 m over the tail)
+    assert ec[-1] == pytest.approx(ec[tail].max()) and ec[-1] > 1.05 * ec[tail][0]  # still growing over the tail
 
 
 def test_without_the_cbf_the_sensors_see_contacts(closed_runs):
-    """The same harness with the paper's CBF off: the shells touch (the scene is placed so)."""
+    """The same harness with the paper's CBF and the body certificate off: the shells touch (the
+    scene is placed so); with the certificate on below the loop they do not."""
     s = closed_runs["no_cbf"].summary
-    assert s["loop"] == "closed" and not s["cbf"]
+    assert s["loop"] == "closed" and not s["cbf"] and not s["body_filter"]
     assert s["contacts_pairs"] > 0 and s["min_pair_distance_body"] < s["d_s"]
-
-
-def test_the_body_certificate_keeps_the_closed_loop_apart_without_the_cbf(paper):
-    """The same no-CBF closed loop with the body certificate on (it filters the trackers' commands
-    in the body loop the closed loop drives): no shell touches."""
-    s = run_scene(_closed(paper, body_filter=True), ControllerOptions.from_flags(no_cbf=True), body="pointmass",
-                  duration=2.0, progress=False).summary
-    assert s["body_filter"] and s["body_filter_active_s"] > 0
-    assert s["contacts_pairs"] == 0 and s["min_pair_distance_body"] >= s["d_s"]
+    s = closed_runs["no_cbf_cert"].summary
+    assert not s["cbf"] and s["body_filter"] and s["body_filter_active_s"] > 0
+    assert s["contacts_pairs"] == 0 and s["min_pair_distance_body"] > s["d_s"]
 
 
 def test_x_is_the_measured_state_and_x_cmd_what_the_bodies_followed(closed_runs):
