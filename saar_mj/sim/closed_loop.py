@@ -238,6 +238,7 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
     run = ReferenceRun(t=t[:kept], **{key: val[:kept] for key, val in rec.items() if key != "x_cmd"}, status=status,
                        stopped_at=stopped_at, stop_reason=reason, n_rhs=kept, n_steps=kept,
                        newton_misses=int(ctrl.stats[1]), wall_s=wall)
-    body_run = bodies.result(t, sc.origin + rec["x_cmd"][:kept], "completed" if status == "non-finite" else status,
+    followed = sc.origin + rec["x_cmd"][:bodies.kept]  # the bodies may hold one sample more than the controller
+    body_run = bodies.result(t, followed, "completed" if status == "non-finite" else status,
                              reason if status == "physics-fault" else None)
     return run, body_run, rec["x_cmd"][:kept]

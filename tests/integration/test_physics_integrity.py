@@ -231,3 +231,23 @@ def test_the_closed_loop_stops_on_a_physics_fault_too(sc, tmp_path, monkeypatch)
     assert result.exit_status == 3 and result.summary["status"] == "physics-fault"
     assert "bad qacc" in result.summary["stop_reason"]
     assert result.summary["stopped_at"] == pytest.approx(0.2) and len(result.trajectory["t"]) == 201
+
+
+def test_the_closed_loop_keeps_the_bodies_when_its_controller_stops(sc, tmp_path, monkeypatch):
+    """A controller failure in the period after the bodies were sensed (the sample the bodies
+    recorded but the controller did not finish): the run ends "non-finite" with exit 3 and
+    outputs, not with a traceback."""
+    from saar_mj.sim import closed_loop
+
+    real = closed_loop.SampledController.step
+
+    def step(self, t, x, new_segment):
+        if t >= 0.1 - 1e-9:
+            raise closed_loop._Stop(t, "a test stop")
+        return real(self, t, x, new_segment)
+
+    monkeypatch.setattr(closed_loop.SampledController, "step", step)
+    closed = sc.with_(physics=replace(sc.physics, loop="closed"))
+    result = run_scene(closed, body="pointmass", duration=0.3, out_dir=tmp_path / "stop", progress=False)
+    assert result.exit_status == 3 and result.summary["stop_reason"] == "a test stop"
+    assert result.summary["stopped_at"] == pytest.approx(0.1)
