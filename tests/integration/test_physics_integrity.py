@@ -14,7 +14,7 @@ import pytest
 
 from saar_mj.runner import EXIT_STATUS, run_scene
 from saar_mj.saar.reference import ReferenceRun
-from saar_mj.scenario import PAPER_SCENE, load_scene
+from saar_mj.scenario import PAPER_SCENE, WeakMotor, load_scene
 from saar_mj.sim import physics
 from saar_mj.sim.physics import BodyLoop, simulate_bodies
 from saar_mj.sim.scene import build_model, build_spec, contact_counts, resolve
@@ -22,45 +22,50 @@ from saar_mj.sim.scene import build_model, build_spec, contact_counts, resolve
 
 @pytest.fixture(scope="module")
 def sc():
-    return load_scene(PAPER_SCENE)
+    """The paper scene without the body certificate: it bounds every commanded acceleration,
+    so the runaway commands below (and the dive below the floor) would never reach MuJoCo.  What
+    is tested here is the physics and its check, whatever the commands."""
+    paper = load_scene(PAPER_SCENE)
+    return paper.with_(physics=replace(paper.physics, body_filter=False))
 
 
 def _hold(sc, seconds: float) -> ReferenceRun:
     return ReferenceRun.hold(sc, seconds)
 
 
-def _kick(ref: ReferenceRun, k: int, dv: float) -> ReferenceRun:
-    """Follower 2's reference velocity jumps by ``dv`` (m/s, along x) at sample ``k``: a huge
-    acceleration feed-forward (about dv / (tau + dt)) in the control period k."""
-    ref.v[k:, 1, 0] += dv
-    return ref
+def _fault(sc, kind: str):
+    """(scene, reference) whose physics fails at t = 0.2 s in follower 2.  "qacc": its z motor's
+    gain multiplied by 1e12 at 0.2 s (a weak-motor fault used the other way; the tracker does
+    not know), so the force it applies gives a qacc beyond MuJoCo's limit (1e10): MuJoCo resets
+    the state, every body back at its start, time 0.  "ctrl": its reference turns NaN at 0.2 s,
+    and so its control: MuJoCo zeroes every control of the step."""
+    if kind == "qacc":
+        sc = sc.with_(physics=replace(sc.physics, weak_motor=(WeakMotor("2", 3, 1e12, 0.2),)))
+    ref = _hold(sc, 0.5)
+    if kind == "ctrl":
+        ref.x[200:, 1, 0] = np.nan
+    return sc, ref
 
 
-# ----------------------------------------------------------------------------------------
-# MuJoCo's warnings stop the run
-
-
-@pytest.mark.parametrize("dv, words", [(1e9, "bad qacc"), (1e13, "bad control")])
-def test_a_mujoco_warning_stops_the_run_with_the_samples_before_it(sc, dv, words):
-    """A feed-forward of about 2e11 m/s^2 gives a qacc beyond MuJoCo's limit (MuJoCo resets the
-    state: every body back at its start, time 0); one of about 2e15 m/s^2 a control beyond it
-    (MuJoCo zeroes every control).  Either stops the run at the first state after it, and every
-    recorded state is from before."""
-    k = 200
-    run = simulate_bodies(sc, _kick(_hold(sc, 0.5), k, dv), "pointmass")
+@pytest.mark.parametrize("kind, words", [("qacc", "bad qacc"), ("ctrl", "bad control")])
+def test_a_mujoco_warning_stops_the_run_with_the_samples_before_it(sc, kind, words):
+    """Either fault stops the run at the first state after it, and every recorded state is from
+    before it (the bodies held still)."""
+    scn, ref = _fault(sc, kind)
+    run = simulate_bodies(scn, ref, "pointmass")
     assert run.status == "physics-fault"
     assert words in run.stop_reason and "follower f2" in run.stop_reason
     assert mujoco.__version__ in run.stop_reason
-    assert len(run.t) == k + 1  # sample k is the last state before the step that failed
+    assert len(run.t) == 201  # sample 200 (t = 0.2 s) is the last state before the step that failed
     assert np.abs(run.body_pos - run.body_pos[0]).max() < 1e-6  # held still: nothing after the fault
 
 
 def test_a_reset_goes_unnoticed_without_the_warning_check(sc, monkeypatch):
-    """The same kick with the check switched off: MuJoCo resets the state and the run
-    'completes', every body back at its start after the kick (what the check prevents)."""
-    monkeypatch.setattr(BodyLoop, "_fault", lambda self: setattr(self, "_no_warnings",
-                                                                 self._warnings.tobytes()))
-    run = simulate_bodies(sc, _kick(_hold(sc, 0.5), 200, 1e9), "pointmass")
+    """The same fault with the check switched off: MuJoCo resets the state and the run
+    'completes' (what the check prevents)."""
+    monkeypatch.setattr(BodyLoop, "_fault", lambda self, error=None: setattr(self, "_no_warnings",
+                                                                             self._warnings.tobytes()))
+    run = simulate_bodies(*_fault(sc, "qacc"), "pointmass")
     assert run.status == "completed" and run.stop_reason is None
 
 
@@ -84,18 +89,11 @@ def test_a_full_contact_buffer_stops_the_run(sc):
     assert run.status == "completed" and np.all(run.contacts_pair_steps == N * (N - 1) // 2)
 
 
-def test_run_scene_maps_a_physics_fault_to_exit_3_with_the_outputs_kept(sc, tmp_path, monkeypatch):
+def test_run_scene_maps_a_physics_fault_to_exit_3_with_the_outputs_kept(sc, tmp_path):
     """End to end: the physics stops at 0.2 s; summary.json says why and trajectory.npz holds
     the samples up to then."""
-    real = physics.filtered_acceleration
-
-    def kicked(v, dt, tau):
-        a = real(v, dt, tau)
-        a[200:, 1, 0] += 1e11  # a qacc beyond MuJoCo's limit 1e10 (the force, 2.7e9 N, is not)
-        return a
-
-    monkeypatch.setattr(physics, "filtered_acceleration", kicked)
-    result = run_scene(sc, body="pointmass", duration=0.5, out_dir=tmp_path / "out", progress=False)
+    scn, _ = _fault(sc, "qacc")
+    result = run_scene(scn, body="pointmass", duration=0.5, out_dir=tmp_path / "out", progress=False)
     assert result.exit_status == EXIT_STATUS["physics-fault"] == 3
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["status"] == "physics-fault" and "bad qacc" in summary["stop_reason"]
@@ -129,12 +127,16 @@ def test_a_shell_below_the_floor_reports_without_pushing(sc, depth):
 
 
 def test_a_point_mass_driven_far_below_the_floor_never_makes_its_shell_push(sc):
-    """The tracker drives follower 1 towards z = -30 m: its collision sphere pushes on the floor
-    (it sinks), its shell reports the floor contact every step and never has a constraint row.
-    The same run with the old shell-floor margins (-2 d_s, summed over shell and floor) shows
-    the shell's contact turning active: from then on it pushes."""
+    """The tracker drives follower 1 towards z = -30 m, its own collision sphere switched off so
+    that nothing but the shell meets the floor (the body's 100 N force limit would otherwise
+    keep it near the surface): it sinks through the floor, its shell reports the floor contact
+    every step and never has a constraint row.  The same run with the old shell-floor margins
+    (-2 d_s, summed over shell and floor) shows the shell's contact turning active once the
+    centre is 1.5 d_s below the floor: from then on it pushes."""
 
-    def sink(scene) -> tuple[list[bool], float]:
+    def sink(spec) -> tuple[list[bool], float]:
+        spec.geom("f1/collision").contype = spec.geom("f1/collision").conaffinity = 0
+        scene = resolve(spec.compile(), sc, "pointmass")
         T = 1001
         bodies = BodyLoop(sc, "pointmass", T, scene)
         x = np.broadcast_to(sc.origin + sc.x0, (T, sc.N, 3)).copy()
@@ -147,12 +149,12 @@ def test_a_point_mass_driven_far_below_the_floor_never_makes_its_shell_push(sc):
             bodies.act(x[k], np.zeros((sc.N, 3)), np.zeros((sc.N, 3)))
         return active, float(bodies.data.xpos[scene.follower_body[0], 2])
 
-    active, z = sink(build_model(sc, "pointmass"))
-    assert z < -0.3  # deeper than the old margins allowed without pushing (1.5 d_s)
+    active, z = sink(build_spec(sc, "pointmass"))
+    assert z < -5.0  # far deeper than the old margins allowed without pushing (1.5 d_s)
     assert len(active) > 100 and not any(active)
     spec = build_spec(sc, "pointmass")
     spec.pair("shell_floor_1").margin, spec.pair("shell_floor_1").gap = -2 * sc.d_s, 2 * sc.d_s
-    active, _ = sink(resolve(spec.compile(), sc, "pointmass"))
+    active, _ = sink(spec)
     assert any(active)
 
 
@@ -215,18 +217,11 @@ def test_a_mujoco_error_stops_the_run_as_a_physics_fault(sc):
     assert len(run.t) == 1  # the first state was sensed; the solver of the first step failed
 
 
-def test_the_closed_loop_stops_on_a_physics_fault_too(sc, tmp_path, monkeypatch):
-    """SAAR in the loop (physics.loop = "closed"): the kick enters through the trackers' update
-    at control period 200; the run stops there with exit 3 and the samples before it."""
-    real = BodyLoop.act
-
-    def kicked(self, x, v, a):
-        if self.kept == 201:
-            a = a + np.array([0.0, 1e11, 0.0])  # a qacc beyond MuJoCo's limit
-        real(self, x, v, a)
-
-    monkeypatch.setattr(BodyLoop, "act", kicked)
-    closed = sc.with_(physics=replace(sc.physics, loop="closed"))
+def test_the_closed_loop_stops_on_a_physics_fault_too(sc, tmp_path):
+    """SAAR in the loop (physics.loop = "closed"), the same motor fault at 0.2 s: the run stops
+    there with exit 3 and the samples before it."""
+    scn, _ = _fault(sc, "qacc")
+    closed = scn.with_(physics=replace(scn.physics, loop="closed"))
     result = run_scene(closed, body="pointmass", duration=0.5, out_dir=tmp_path / "closed", progress=False)
     assert result.exit_status == 3 and result.summary["status"] == "physics-fault"
     assert "bad qacc" in result.summary["stop_reason"]
