@@ -97,3 +97,27 @@ def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool
         print(f"saar-mj: compiling {what} ({len(missing)} numba functions; a minute or two). "
               f"This happens once: the code is cached in {cache_location()}", file=sys.stderr, flush=True)
     return bool(missing)
+
+
+def announce_run(system, sc, body: str) -> bool:
+    """:func:`announce_compile` for the compiled functions a run of scenario ``sc`` with reference
+    system ``system`` and bodies ``body`` calls from Python."""
+    from .saar import kernel
+    from .scenario import FIXED_STEP_METHODS
+
+    entries = []
+    if sc.physics.loop == "closed":
+        from .sim.closed_loop import _control_period
+
+        entries += [_control_period, kernel.out_views]
+    elif isinstance(system, kernel.FastReferenceSystem):
+        entries += [kernel.closed_loop, kernel.closed_loop_batch]
+        if sc.integration.method in FIXED_STEP_METHODS:
+            from .saar.stepper import fixed_grid_steps
+
+            entries.append(fixed_grid_steps)
+    if body != "none":
+        from .sim import tracking
+
+        entries.append(tracking._point_mass_forces if body == "pointmass" else tracking._se3_commands)
+    return announce_compile(entries)

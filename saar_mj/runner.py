@@ -17,11 +17,12 @@ from . import __version__
 from .design import Design, design
 from .errors import InputError
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
+from .compiled import announce_run
 from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
 from .saar.kernel import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
-from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE, Scenario, load_scene, scenario_arrays
+from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
 
 EXIT_STATUS = {"completed": 0, "non-finite": 3, "interrupted": 130}
 
@@ -77,7 +78,7 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
     system = build_reference(sc, dz, options, d_s_reference)
-    _announce_compile(system, sc, body)
+    announce_run(system, sc, body)
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
@@ -110,31 +111,6 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     if out_dir is not None:
         result.out_dir = write_outputs(out_dir, summary, trajectory, compress=compress)
     return result
-
-
-def _announce_compile(system, sc: Scenario, body: str) -> None:
-    """One line before the compiled functions this run calls are compiled (not when cached)."""
-    from .compiled import announce_compile
-
-    entries = []
-    if sc.physics.loop == "closed":
-        from .saar.kernel import out_views
-        from .sim.closed_loop import _control_period
-
-        entries += [_control_period, out_views]
-    elif isinstance(system, FastReferenceSystem):
-        from .saar import kernel
-
-        entries += [kernel.closed_loop, kernel.closed_loop_batch]
-        if sc.integration.method in FIXED_STEP_METHODS:
-            from .saar.stepper import fixed_grid_steps
-
-            entries.append(fixed_grid_steps)
-    if body != "none":
-        from .sim import tracking
-
-        entries.append(tracking._point_mass_forces if body == "pointmass" else tracking._se3_commands)
-    announce_compile(entries)
 
 
 def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, ref: ReferenceRun, bodies: Any,
