@@ -236,11 +236,10 @@ def help_modules() -> list[str]:
     return [m for m in line[len("loaded:"):].split(",") if m]
 
 
-def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_runs: int = 2) -> list[dict]:
+def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_runs: int = 2):
     """Each command of WHOLE_PROCESS timed as whole processes, warm (the install's numba cache)
-    and cold (an empty NUMBA_CACHE_DIR each run), against the in-process wall time of its case."""
-
-    rows = []
+    and cold (an empty NUMBA_CACHE_DIR each run), against the in-process wall time of its case;
+    yields one row per command."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name, args, case in WHOLE_PROCESS:
@@ -249,12 +248,10 @@ def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_r
             cold = time_process(args, cold_runs, cache_dir=tmp / name.replace(" ", "_"), out=tmp / "run") \
                 if case is not None and cold_runs > 0 else []
             inner = in_process.get(case) if case else None
-            rows.append(dict(command=name, case=case, warm_min=min(warm), warm_median=statistics.median(warm),
-                             cold_min=min(cold) if cold else None,
-                             cold_median=statistics.median(cold) if cold else None, in_process=inner,
-                             whole_over_in=min(warm) / inner if inner else None,
-                             cold_over_warm=min(cold) / min(warm) if cold else None))
-    return rows
+            yield dict(command=name, case=case, warm_min=min(warm), warm_median=statistics.median(warm),
+                       cold_min=min(cold) if cold else None, cold_median=statistics.median(cold) if cold else None,
+                       in_process=inner, whole_over_in=min(warm) / inner if inner else None,
+                       cold_over_warm=min(cold) / min(warm) if cold else None)
 
 
 def loop_table(bodies=("pointmass", "quadrotor"), duration: float | None = None) -> list[dict]:

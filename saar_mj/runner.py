@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 
 from . import __version__
+from .compiled import announce_run
 from .design import Design, design
 from .errors import InputError
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
-from .compiled import announce_run
 from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
 from .saar.kernel import FastReferenceSystem, build_reference
