@@ -119,5 +119,10 @@ def announce_run(system, sc, body: str) -> bool:
     if body != "none":
         from .sim import tracking
 
-        entries.append(tracking._point_mass_forces if body == "pointmass" else tracking._se3_commands)
+        entries += [tracking._point_mass_accel] if body == "pointmass" else [tracking._se3_force,
+                                                                            tracking._se3_commands]
+        if sc.physics.body_filter:
+            from .sim.certificate import _certify
+
+            entries.append(_certify)
     return announce_compile(entries)

@@ -11,6 +11,10 @@ then the control update when one is due, the per-step log, and ``mj_step2`` (act
 integration), so the contacts and the distances of a step describe the same state the
 controller sees.  The final state is checked too.
 
+After every ``mj_step1`` MuJoCo's warning counters are read; an instability, a bad control or
+a full contact buffer (``FAULT_WARNINGS``) stops the run with status "physics-fault" and the
+states before it (see :class:`BodyLoop`).
+
 Contacts are counted from the pair sensors or from MuJoCo's contact list, as the scene model
 was built (:mod:`saar_mj.sim.scene`, ``[physics] contact_check``); both read the same list
 and give the same counts.  The smallest body-centre distance over all steps is exact and
@@ -29,6 +33,20 @@ Faults of the physics layer (beyond the paper), from ``sc.physics``:
   ``data.ctrl`` would put the fault into the command signal.)  The quadrotor's rotor reaction
   torque rides on the same force through the gear, so it weakens with the thrust, as a slower
   propeller's drag torque does.  The model's gains are restored when the run ends.
+* ``wind``: a gust, an external force (N, world frame) on the listed followers' bodies through
+  ``mjData.xfrc_applied`` from the first control sample at or after ``start`` to the first at or
+  after ``end``.  Neither the trackers nor the body certificate are told; they see its effect in
+  the measured states (and the certificate in the measured acceleration).
+
+The body certificate (:mod:`saar_mj.sim.certificate`, ``[physics] body_filter``, on by default):
+each control period the tracker forms its commanded accelerations from the measured states
+(``tracker.command``), the certificate replaces those of the agents whose braking barriers
+bind (``BodyCertificate.__call__``, invoked in one place, :meth:`BodyLoop.act`, so the
+closed loop of :mod:`saar_mj.sim.closed_loop` gets it too), and the tracker turns them
+into actuator commands (``tracker.apply``).  Off, the loop calls ``apply(command(...))``, the
+tracking law exactly as without a certificate.  Either way the realised acceleration of every
+control period, ``(v(t + dt) - v(t)) / dt`` of the true body velocities, is compared with the
+commanded one (``max_accel_error``); the certificate predicts with the last period's.
 """
 
 from __future__ import annotations
@@ -44,6 +62,7 @@ import numpy as np
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
+from .certificate import BodyCertificate, body_bounds
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
 
@@ -67,7 +86,7 @@ class BodyRun:
     body_pos: np.ndarray  # [T, N, 3] body centres, world frame, m
     body_quat: np.ndarray  # [T, N, 4] orientation (w, x, y, z)
     tracking_error: np.ndarray  # [T, N] m
-    contacts_pairs: int  # physics steps with any follower-follower shell contact
+    contacts_pairs: int  # physics steps with any follower-follower contact (shells or body geoms)
     contacts_floor: int  # physics steps with any follower-floor contact
     contact_steps_per_pair: np.ndarray  # [N, N] physics steps with contact, per pair (symmetric)
     contacts_pair_steps: np.ndarray  # [T] pairs in contact, most in any physics step of sample k's period
@@ -76,10 +95,50 @@ class BodyRun:
     max_tracking_error: float  # m
     max_tilt_deg: float  # largest angle of a body z axis from the vertical (0 for point masses)
     saturated_s: float  # s of control periods with any motor saturated (0 for point masses)
-    status: str  # "completed" or "interrupted"
+    status: str  # "completed", "interrupted" or "physics-fault" (a MuJoCo warning stopped the run)
     physics_wall_s: float  # s of wall time in the stepping loop
     physics_steps: int  # physics states checked: the steps taken plus the final state
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
+    body_filter: bool = False  # the body certificate was on
+    body_filter_override: np.ndarray | None = None  # [T, N] ||a - a_nominal|| of the period from sample k, m/s^2
+    body_filter_active_s: float = 0.0  # s of control periods in which it changed any acceleration
+    body_filter_max_override: float = 0.0  # m/s^2, largest ||a - a_nominal||
+    body_filter_backup_steps: int = 0  # control periods with a backup brake
+    body_filter_distance: float | None = None  # m, the certificate's pair distance D
+    body_filter_alpha: float | None = None  # m/s^2, the acceleration bound alpha of the bodies
+    body_filter_lag: float | None = None  # s, the lag the certificate predicts over
+    max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
+    max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
+    body_filter_wall_s: float = 0.0  # s of wall time inside the certificate's calls
+    stop_reason: str | None = None  # why the run stopped early (None when completed)
+
+
+# MuJoCo's warnings that stop a run (mjData.warning): each means the physics can no longer be
+# trusted.  A bad qpos, qvel or qacc makes MuJoCo reset mjData (every body back at its start,
+# time 0); a bad control zeroes every control of that step; a full contact or constraint buffer
+# drops contacts, so the check would miss some.  mjWARN_INERTIA (a singular mass matrix) is
+# an instability too.  Only mjWARN_VGEOMFULL (visualisation) is left out.
+FAULT_WARNINGS = {
+    mujoco.mjtWarning.mjWARN_BADQPOS: "instability (bad qpos; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQVEL: "instability (bad qvel; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADQACC: "instability (bad qacc; MuJoCo reset the state)",
+    mujoco.mjtWarning.mjWARN_BADCTRL: "bad control (MuJoCo zeroed every control of the step)",
+    mujoco.mjtWarning.mjWARN_CONTACTFULL: "contact buffer full (contacts were dropped)",
+    mujoco.mjtWarning.mjWARN_CNSTRFULL: "constraint buffer full",
+    mujoco.mjtWarning.mjWARN_INERTIA: "singular mass matrix",
+}
+
+
+class PhysicsFault(Exception):
+    """A MuJoCo warning in ``FAULT_WARNINGS`` was raised; the state it concerns is not recorded.
+
+    ``reason`` names the warning, MuJoCo's own text and the follower concerned where the
+    warning's index points to one; ``t`` is the simulated time of the last recorded state.
+    """
+
+    def __init__(self, reason: str, t: float):
+        super().__init__(reason)
+        self.reason, self.t = reason, t
 
 
 ProgressFn = Callable[[float], None]
@@ -95,7 +154,7 @@ def substeps_per_control(sc: Scenario) -> int:
 
 
 def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: ProgressFn | None = None,
-                    scene: SceneModel | None = None) -> BodyRun:
+                    scene: SceneModel | None = None, body_filter: bool | None = None) -> BodyRun:
     """Let bodies of type ``body`` track the reference ``ref`` and count their shells' contacts.
 
     ``ref`` must be sampled every ``sc.physics.control_period`` (InputError otherwise).  The
@@ -105,9 +164,11 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     :class:`SceneModel` of ``sc`` and ``body`` (built here when None; tests pass edited
     ones; it is left as it was given).  ``progress(t)`` is called every ``PROGRESS_EVERY`` s of
     simulated time.  Ctrl-C stops the run with status "interrupted" and the samples computed so
-    far.  The faults in ``sc.physics`` (measurement noise, weakened motors; see the module
-    docstring) are applied; a weak motor is switched on at the first control sample at or
-    after its ``start``.
+    far; a MuJoCo warning of ``FAULT_WARNINGS`` (or a MuJoCo error) with status "physics-fault",
+    the samples before it and the reason in ``stop_reason``.  The faults in ``sc.physics``
+    (measurement noise, weakened motors; see the module docstring) are applied; a weak motor is
+    switched on at the first control sample at or after its ``start``.  ``body_filter`` (default: the scene's
+    ``physics.body_filter``) switches the body certificate.
     """
     substeps_per_control(sc)
     T = len(ref.t)
@@ -116,13 +177,13 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
     if T > 1 and not math.isclose(ref.dt, sc.physics.control_period, rel_tol=1e-9):
         raise InputError(f"the reference is sampled every {ref.dt:g} s; the physics needs one sample per "
                          f"control period ({sc.physics.control_period:g} s)")
-    bodies = BodyLoop(sc, body, T, scene)
+    bodies = BodyLoop(sc, body, T, scene, body_filter)
     x_ref = sc.origin + ref.x  # [T, N, 3] world frame
     a_ref = filtered_acceleration(ref.v, sc.physics.control_period, bodies.tracker.accel_tau)
     leaders = sc.origin + ref.leaders
     bodies.place(x_ref[0], ref.v[0], a_ref[0])
     every = max(1, round(PROGRESS_EVERY / sc.physics.control_period))
-    status = "completed"
+    status, reason = "completed", None
     try:
         for k in range(T):
             bodies.sense(k, leaders[k])
@@ -132,10 +193,12 @@ def simulate_bodies(sc: Scenario, ref: ReferenceRun, body: str, progress: Progre
             if progress is not None and k % every == 0:
                 progress(float(ref.t[k]))
     except KeyboardInterrupt:
-        status = "interrupted"
+        status, reason = "interrupted", "interrupted by the user"
+    except PhysicsFault as fault:
+        status, reason = "physics-fault", fault.reason
     finally:
         bodies.restore()
-    return bodies.result(ref.t, x_ref, status)
+    return bodies.result(ref.t, x_ref, status, reason)
 
 
 class BodyLoop:
@@ -148,10 +211,18 @@ class BodyLoop:
     period's physics steps).  :func:`simulate_bodies` drives it from a precomputed reference;
     :mod:`saar_mj.sim.closed_loop` from the SAAR controller running on the measurements.  Call
     :meth:`restore` when the run ends (it gives the model its healthy actuator gains back), then
-    :meth:`result`.
+    :meth:`result`.  With ``body_filter`` (default: the scene's ``physics.body_filter``) the body
+    certificate filters the trackers' commanded accelerations in :meth:`act`; the wind fault
+    blows from :meth:`sense`.
+
+    After every ``mj_step1`` MuJoCo's warning counters are read (one byte comparison); a warning
+    of ``FAULT_WARNINGS`` (or a MuJoCo error) raises :class:`PhysicsFault` from :meth:`sense` or
+    :meth:`act` before the state it concerns is recorded, so what was recorded is the run up to
+    that time; drivers catch it and end the run with status "physics-fault".
     """
 
-    def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None):
+    def __init__(self, sc: Scenario, body: str, T: int, scene: SceneModel | None = None,
+                 body_filter: bool | None = None):
         self.sc = sc
         self.substeps = substeps_per_control(sc)
         scene = scene if scene is not None else build_model(sc, body)
@@ -173,6 +244,24 @@ class BodyLoop:
         self.saturated = 0  # control periods with any motor saturated
         self.kept = 0  # control samples recorded
         self.wall = 0.0  # s in sense and act
+        self.gust = wind_schedule(sc, scene, T)  # the followers the wind pushes and, per period, whether it blows
+        self.gust_bodies = scene.follower_body[self.gust.followers]
+        self.gust_force = np.asarray(sc.physics.wind.force, dtype=float)
+        self.blowing = False
+        self.body_filter = sc.physics.body_filter if body_filter is None else bool(body_filter)
+        self.bounds = body_bounds(self.tracker, sc.physics.control_period)
+        self.cert = BodyCertificate(self.bounds, sc.d_s, N) if self.body_filter else None
+        self.override = np.zeros((T, N))  # ||a - a_nominal|| of the period from sample k
+        self.active = self.backups = 0  # control periods with any override, with a backup brake
+        self.cert_wall = 0.0  # s inside the certificate's calls
+        self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
+        self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
+        self.a_last = np.zeros((N, 3))  # the realised acceleration the certificate predicts with
+        self._vel_idx = scene.qvel_adr[:, None] + np.arange(3)
+        self._vel0 = np.empty((N, 3))
+        self.k = 0  # the current control period
+        self._warnings = self.data.warning.number  # a view of MuJoCo's warning counters
+        self._no_warnings = self._warnings.tobytes()
 
     def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
         """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
@@ -182,6 +271,7 @@ class BodyLoop:
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
         data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
         self.tracker.reset(data, a)
+        self.a_last[:] = 0.0 if a is None else a  # trimmed for ``a``: the start realises it
 
     def sense(self, k: int, leaders: np.ndarray) -> None:
         """Start control period k: faults due, leaders at ``leaders`` [M, 3], kinematics, sample k."""
@@ -192,8 +282,17 @@ class BodyLoop:
                 if kf == k:
                     model.actuator_gainprm[a, 0] *= factor
             self.fault_next = next((kf for kf, _, _ in self.faults if kf > k), len(self.body_pos))
+        if self.gust.blows[k] != self.blowing:
+            self.blowing = bool(self.gust.blows[k])
+            data.xfrc_applied[self.gust_bodies, :3] = self.gust_force if self.blowing else 0.0
+        self.k = k
         data.mocap_pos[self.scene.leader_mocap] = leaders
-        mujoco.mj_step1(model, data)
+        try:
+            mujoco.mj_step1(model, data)
+        except mujoco.FatalError as err:  # e.g. MuJoCo's stack ran out of arena memory
+            self._fault(err)
+        if self._warnings.tobytes() != self._no_warnings:
+            self._fault()
         data.qpos.take(self.pos_idx, out=self.body_pos[k])
         data.qpos.take(self.quat_idx, out=self.body_quat[k])
         self.log.push(data)
@@ -206,21 +305,75 @@ class BodyLoop:
         return self.tracker.measure(self.data)
 
     def act(self, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
-        """Track position ``x``, velocity ``v`` and acceleration ``a`` [N, 3] (world) over the period."""
+        """Track position ``x``, velocity ``v`` and acceleration ``a`` [N, 3] (world) over the period:
+        the tracking law's commanded accelerations, filtered by the body certificate when it is on,
+        become actuator commands."""
         wall0 = time.perf_counter()
-        model, data = self.model, self.data
-        self.saturated += self.tracker.update(data, x, v, a)
-        mujoco.mj_step2(model, data)
-        for _ in range(self.substeps - 1):
-            mujoco.mj_step1(model, data)
-            self.log.push(data)
+        model, data, tracker, k = self.model, self.data, self.tracker, self.k
+        acc = tracker.command(data, x, v, a)
+        if self.cert is None:
+            self.saturated += tracker.apply(data, acc)
+            self.a_cmd[k] = acc
+        else:
+            c0 = time.perf_counter()
+            safe = self.cert(tracker.pos, tracker.vel, acc, self.a_last)
+            self.cert_wall += time.perf_counter() - c0
+            self.saturated += tracker.apply(data, safe.acc, safe.rows)
+            self.a_cmd[k] = safe.acc
+            self.override[k] = safe.override
+            self.active += bool(safe.rows.any())
+            self.backups += safe.backup
+        data.qvel.take(self._vel_idx, out=self._vel0)
+        try:
             mujoco.mj_step2(model, data)
+            for _ in range(self.substeps - 1):
+                mujoco.mj_step1(model, data)
+                if self._warnings.tobytes() != self._no_warnings:
+                    self._fault()
+                self.log.push(data)
+                mujoco.mj_step2(model, data)
+        except mujoco.FatalError as err:
+            self._fault(err)
+        self.a_last = self.a_real[k]
+        data.qvel.take(self._vel_idx, out=self.a_last)
+        self.a_last -= self._vel0
+        self.a_last /= self.sc.physics.control_period
         self.wall += time.perf_counter() - wall0
+
+    def _fault(self, error: Exception | None = None) -> None:
+        """Raise :class:`PhysicsFault` for a MuJoCo error, or for the first warning of
+        ``FAULT_WARNINGS`` that was counted (other warnings are accepted once)."""
+        number = self._warnings
+        if error is not None:
+            t = self.sc.physics.control_period * max(0, self.kept - 1)
+            raise PhysicsFault(f"MuJoCo {mujoco.__version__} error after t = {t:.6g} s: {error}", t) from error
+        for kind, what in FAULT_WARNINGS.items():
+            if number[int(kind)]:
+                info = int(self.data.warning[int(kind)].lastinfo)
+                where = self._owner(kind, info)
+                t = self.sc.physics.control_period * max(0, self.kept - 1)
+                raise PhysicsFault(f"MuJoCo warning after t = {t:.6g} s: {what}{where}; MuJoCo {mujoco.__version__}: "
+                                   f"{mujoco.mju_warningText(kind, info)}", t)
+        self._no_warnings = number.tobytes()  # only warnings that do not stop the run
+
+    def _owner(self, kind, info: int) -> str:
+        """", follower fK" where the warning's index (a dof or an actuator) belongs to follower K."""
+        scene = self.scene
+        if kind == mujoco.mjtWarning.mjWARN_BADQPOS:  # a qpos index: 7 per free joint
+            hit = np.nonzero((scene.qpos_adr <= info) & (info < scene.qpos_adr + 7))[0]
+        elif kind in (mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC):  # a dof: 6 per joint
+            hit = np.nonzero((scene.qvel_adr <= info) & (info < scene.qvel_adr + 6))[0]
+        elif kind == mujoco.mjtWarning.mjWARN_BADCTRL:
+            hit = np.nonzero(np.any(scene.actuators == info, axis=1))[0]
+        else:
+            return ""
+        return f", follower f{hit[0] + 1}" if len(hit) else ""
 
     def restore(self) -> None:
         self.model.actuator_gainprm[self.fault_acts] = self.healthy_gain
+        self.data.xfrc_applied[:] = 0.0
 
-    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str) -> BodyRun:
+    def result(self, t: np.ndarray, x_followed: np.ndarray, status: str, stop_reason: str | None = None) -> BodyRun:
         """The run so far; ``x_followed`` [>= kept, N, 3] the positions the trackers were handed (world)."""
         self.log.flush()
         log, scene, kept, N = self.log, self.scene, self.kept, self.sc.N
@@ -230,6 +383,10 @@ class BodyLoop:
         per_pair[scene.pairs[:, 0], scene.pairs[:, 1]] = log.pair_steps
         per_pair += per_pair.T
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, log.min_cos_tilt)))) if scene.body == "quadrotor" else 0.0
+        periods = max(kept - 1, 0)  # control periods simulated (the last sample has none)
+        accel_err = self.a_real[:periods] - self.a_cmd[:periods]
+        max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
+        override, bounds, dt = self.override[:kept], self.bounds, self.sc.physics.control_period
         return BodyRun(
             t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
             contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
@@ -238,8 +395,52 @@ class BodyLoop:
             max_tracking_error=float(err.max()) if err.size else 0.0,
             max_tilt_deg=tilt,
             saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
-            physics_steps=log.steps, contact_check=scene.contact_check,
+            physics_steps=log.steps, contact_check=scene.contact_check, stop_reason=stop_reason,
+            body_filter=self.body_filter, body_filter_override=override, body_filter_active_s=self.active * dt,
+            body_filter_max_override=float(override.max()) if override.size else 0.0,
+            body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),
+            body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
+            max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
+            body_filter_wall_s=self.cert_wall,
         )
+
+
+@dataclass(frozen=True)
+class _Gust:
+    followers: np.ndarray  # follower indices the wind pushes
+    blows: np.ndarray  # [T] bool, per control period
+
+
+def wind_schedule(sc: Scenario, scene: SceneModel, T: int) -> _Gust:
+    """``sc.physics.wind`` as the followers it pushes and, per control sample, whether it blows.
+
+    It blows in the periods from the first sample at or after ``start`` up to (not including) the
+    first at or after ``end``.  InputError for an unknown follower name.
+    """
+    w = sc.physics.wind
+    names = w.followers if w.followers else sc.follower_names
+    for name in names:
+        if name not in sc.follower_names:
+            raise InputError(f"physics.wind.followers: no follower named {name!r}; followers: {list(sc.follower_names)}")
+    who = np.array([sc.follower_names.index(name) for name in names], dtype=int)
+    blows = np.zeros(T, dtype=bool)
+    if w.active:
+        dt = sc.physics.control_period
+        k0 = max(0, math.ceil(w.start / dt - 1e-9))
+        k1 = max(0, math.ceil(w.end / dt - 1e-9)) if math.isfinite(w.end) else T
+        blows[k0:k1] = True
+    return _Gust(who, blows)
+
+
+def max_change_within(a: np.ndarray, lag: float, dt: float) -> float | None:
+    """Largest ``||a[k + s] - a[k]||`` over ``0 < s <= lag / dt`` (``a`` [T, N, 3]); None without a lag."""
+    if lag <= 0.0:
+        return None
+    best = 0.0
+    for s in range(1, min(len(a) - 1, int(math.ceil(lag / dt))) + 1):
+        d = a[s:] - a[:-s]
+        best = max(best, float(np.einsum("tni,tni->tn", d, d).max()))
+    return math.sqrt(best)
 
 
 def weak_motor_schedule(sc: Scenario, scene: SceneModel) -> list[tuple[int, int, float]]:
