@@ -157,10 +157,11 @@ def test_compile_command_leaves_every_kernel_cached(capsys):
     proc = _python("""
 from saar_mj import compiled
 from saar_mj.saar import kernel, stepper
-from saar_mj.sim import certificate, tracking
-fns = (kernel.closed_loop, kernel.closed_loop_batch, stepper.fixed_grid_steps, tracking._point_mass_accel,
-       tracking._se3_force, tracking._se3_commands, certificate._certify)
+from saar_mj.sim import certificate, closed_loop, tracking
+fns = (kernel.closed_loop, kernel.closed_loop_batch, kernel.out_views, stepper.fixed_grid_steps,
+       tracking._point_mass_accel, tracking._se3_force, tracking._se3_commands, certificate._certify,
+       closed_loop._control_period)
 assert not any(fn.overloads for fn in fns)  # nothing compiled or loaded in this process yet
 print([compiled.is_cached(fn) for fn in fns])""")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == str([True] * 7)
+    assert proc.stdout.strip() == str([True] * 9)
