@@ -7,13 +7,14 @@ contents of summary.json and trajectory.npz) and writes them when ``out_dir`` is
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from . import __version__
+from .compiled import announce_run
 from .design import Design, design
 from .errors import InputError
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
@@ -21,9 +22,9 @@ from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
 from .saar.kernel import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
-from .scenario import BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE, Scenario, load_scene, scenario_arrays
+from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
 
-EXIT_STATUS = {"completed": 0, "non-finite": 3, "interrupted": 130}
+EXIT_STATUS = {"completed": 0, "non-finite": 3, "physics-fault": 3, "interrupted": 130}
 
 
 @dataclass
@@ -51,9 +52,10 @@ def resolve_scene(scene: str | Path | Scenario | None) -> Scenario:
 
 def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOptions | None = None,
               body: str = "pointmass", duration: float | None = None, out_dir: str | Path | None = None,
-              progress: bool | None = None, compress: bool = False) -> RunResult:
+              progress: bool | None = None, compress: bool = False, body_filter: bool | None = None) -> RunResult:
     """Run one scenario; ``progress=None`` shows progress only on a terminal; ``compress`` deflates
-    trajectory.npz."""
+    trajectory.npz; ``body_filter`` overrides the scene's ``physics.body_filter`` (the body
+    certificate) when given."""
     options = options or ControllerOptions()
     if body not in BODY_TYPES:
         raise InputError(f"--body: must be one of {', '.join(BODY_TYPES)}; got {body!r}")
@@ -62,6 +64,8 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
         if not duration > 0 or not np.isfinite(duration):
             raise InputError(f"--duration: must be a positive number of seconds, got {duration}")
         sc = sc.with_(duration=float(duration))
+    if body_filter is not None:
+        sc = sc.with_(physics=replace(sc.physics, body_filter=bool(body_filter)))
     if sc.physics.loop == "closed" and body == "none":
         raise InputError(f'{sc.path or "scene"}: physics.loop = "closed" runs the controller on measured bodies; '
                          "choose --body pointmass or quadrotor")
@@ -77,7 +81,7 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
     system = build_reference(sc, dz, options, d_s_reference)
-    _announce_compile(system, sc, body)
+    announce_run(system, sc, body)
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
@@ -112,37 +116,13 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     return result
 
 
-def _announce_compile(system, sc: Scenario, body: str) -> None:
-    """One line before the compiled functions this run calls are compiled (not when cached)."""
-    from .compiled import announce_compile
-
-    entries = []
-    if sc.physics.loop == "closed":
-        from .saar.kernel import out_views
-        from .sim.closed_loop import _control_period
-
-        entries += [_control_period, out_views]
-    elif isinstance(system, FastReferenceSystem):
-        from .saar import kernel
-
-        entries += [kernel.closed_loop, kernel.closed_loop_batch]
-        if sc.integration.method in FIXED_STEP_METHODS:
-            from .saar.stepper import fixed_grid_steps
-
-            entries.append(fixed_grid_steps)
-    if body != "none":
-        from .sim import tracking
-
-        entries.append(tracking._point_mass_forces if body == "pointmass" else tracking._se3_commands)
-    announce_compile(entries)
-
-
 def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, ref: ReferenceRun, bodies: Any,
               d_s_reference: float, decimate: int, wall_s: float) -> tuple[dict, dict]:
     status, stopped_at, reason = ref.status, ref.stopped_at, ref.stop_reason
     n_kept = len(ref.t)
-    if bodies is not None and bodies.status != "completed" and status == "completed":
-        status, reason = bodies.status, "interrupted by the user"
+    if bodies is not None and bodies.status != "completed" and (status == "completed"
+                                                               or len(bodies.body_pos) < n_kept):
+        status, stopped_at, reason = bodies.status, None, bodies.stop_reason  # the bodies stopped first
     if bodies is not None:
         n_kept = min(n_kept, len(bodies.body_pos))
         if status != "completed" and stopped_at is None:
@@ -166,7 +146,9 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "ec_norm_final": float(ec_n[-1]), "ec_norm_tail_max": tail_max(ec_n, t),
         "min_pair_distance": min_pair_distance(ref.x[:n_kept]),
         "min_pair_distance_body": None, "contacts_pairs": None, "contacts_floor": None,
-        "max_tracking_error": None, "d_s": sc.d_s, "d_s_reference": d_s_reference, "cbf": options.cbf,
+        "max_tracking_error": None, "ec_norm_tail_max_body": None, "body_filter": None,
+        "body_filter_active_s": None, "body_filter_max_override": None, "body_filter_backup_steps": None,
+        "max_accel_error": None, "d_s": sc.d_s, "d_s_reference": d_s_reference, "cbf": options.cbf,
         "observer": options.observer, "compensation": options.compensation, "status": status,
         "stopped_at": stopped_at, "qp_infeasible": int(ref.infeasible[:n_kept].astype(bool).sum()),
         "stop_reason": reason, "simulated_s": float(t[-1]), "tail_start_s": 0.75 * float(t[-1]),
@@ -184,17 +166,28 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
     }
     if bodies is not None:
         traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
-                    tracking_error=bodies.tracking_error[idx])
+                    tracking_error=bodies.tracking_error[idx], body_filter_override=bodies.body_filter_override[idx])
+        e_c_body = containment_error(bodies.body_pos[:n_kept] - sc.origin, ref.leaders[:n_kept], dz.W)
         for key in ("contacts_pair_steps", "contacts_floor_steps"):
-            if hasattr(bodies, key):
-                traj[key] = getattr(bodies, key)[idx]
+            # Counts are the most over each output sample's window (to the next output sample), so
+            # an output rate below the control rate loses no contact.
+            traj[key] = np.maximum.reduceat(getattr(bodies, key)[:n_kept], np.arange(0, n_kept, decimate))
         summary.update(
             min_pair_distance_body=float(bodies.min_pair_distance_body), contacts_pairs=int(bodies.contacts_pairs),
             contacts_floor=int(bodies.contacts_floor), max_tracking_error=float(bodies.max_tracking_error),
             max_tilt_deg=float(bodies.max_tilt_deg), saturated_s=float(bodies.saturated_s),
             physics_timestep=sc.physics.timestep, control_period=sc.physics.control_period,
             physics_wall_s=float(bodies.physics_wall_s), contact_check=bodies.contact_check,
-            measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor])
+            measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor],
+            wind=asdict(sc.physics.wind) if sc.physics.wind.active else None,
+            ec_norm_tail_max_body=tail_max(ec_norm(e_c_body), t),
+            body_filter=bool(bodies.body_filter), body_filter_active_s=float(bodies.body_filter_active_s),
+            body_filter_max_override=float(bodies.body_filter_max_override),
+            body_filter_backup_steps=int(bodies.body_filter_backup_steps),
+            body_filter_distance=float(bodies.body_filter_distance), body_filter_alpha=float(bodies.body_filter_alpha),
+            body_filter_lag_s=float(bodies.body_filter_lag), max_accel_error=float(bodies.max_accel_error),
+            max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag),
+            body_filter_wall_s=float(bodies.body_filter_wall_s))
     return summary, traj
 
 
