@@ -1,7 +1,8 @@
 """Command line: ``saar-mj run | figures | bench | margin | scene generate | sweep``.
 
-Exit status: 0 completed, 2 bad input (nothing written), 3 stopped by a numerical guard and
-130 interrupted (both with the outputs up to that time).
+Exit status: 0 completed, 1 an engine that fails the shells' self-test, 2 bad input (nothing
+written), 3 stopped by a numerical guard or a MuJoCo warning, 130 interrupted (the last two with
+the outputs up to that time).
 """
 
 from __future__ import annotations
