@@ -20,8 +20,8 @@ from saar_mj.errors import InputError, SceneError
 from saar_mj.runner import run_scene
 from saar_mj.saar.kernel import build_reference
 from saar_mj.saar.reference import ControllerOptions, ReferenceRun, integrate
-from saar_mj.scenario import (PAPER_SCENE, MeasurementNoise, PhysicsSettings, WeakMotor, load_scene, parse_scene,
-                              scenario_arrays)
+from saar_mj.scenario import (PAPER_SCENE, MeasurementNoise, PhysicsSettings, WeakMotor, Wind, load_scene,
+                              parse_scene, scenario_arrays)
 from saar_mj.sim.physics import simulate_bodies
 from saar_mj.sim.scene import build_model
 from saar_mj.sim.tracking import MeasurementNoise as Noise, make_tracker
@@ -75,6 +75,12 @@ def test_fault_keys_parse_and_survive_the_trajectory_file():
     assert one.physics.weak_motor == (WeakMotor("1", 2, 0.5, 5.0),)
     plain = load_scene(PAPER_SCENE).physics
     assert not plain.noise.active and plain.weak_motor == ()
+    assert plain.body_filter and not plain.wind.active
+    windy = parse_scene(_toml(wind={"force": [0.0, 0.1, 0.0], "start": 1.0, "followers": ["2"]}), PAPER_SCENE)
+    assert windy.physics.wind == Wind(force=(0.0, 0.1, 0.0), start=1.0, end=math.inf, followers=("2",))
+    assert windy.physics.wind.active and not windy.physics.body_filter  # _toml switches the certificate off
+    stored = PhysicsSettings(**json.loads(scenario_arrays(windy)["physics_json"]))
+    assert stored == windy.physics
 
 
 @pytest.mark.parametrize("physics, field, words", [
@@ -91,6 +97,11 @@ def test_fault_keys_parse_and_survive_the_trajectory_file():
     ({"weak_motor": [{"follower": "1", "motor": 1, "factor": 0.5}, {"follower": "1", "motor": 1, "factor": 0.2}]},
      "physics.weak_motor[1].motor", ["weakened twice"]),
     ({"weak_motor": [3]}, "physics.weak_motor[0]", ["must be a table"]),
+    ({"wind": {"force": [0.1, 0.0, 0.0], "start": 2.0, "end": 1.0}}, "physics.wind.end", ["must come after start"]),
+    ({"wind": {"force": [0.1, 0.0, 0.0], "followers": ["7"]}}, "physics.wind.followers", ["no follower named '7'"]),
+    ({"wind": {"force": [0.1, 0.0]}}, "physics.wind.force", ["3"]),
+    ({"wind": {"force": [0.1, 0.0, 0.0], "gust": 1}}, "physics.wind.gust", ["unknown key"]),
+    ({"body_filter": "on"}, "physics.body_filter", ["true or false"]),
 ])
 def test_bad_fault_keys_name_the_file_and_field(physics, field, words):
     with pytest.raises(SceneError) as err:
