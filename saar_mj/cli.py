@@ -1,8 +1,9 @@
 """Command line: ``saar-mj run | figures | bench | margin | scene generate | sweep``.
 
-Exit status: 0 completed, 2 bad input (nothing written), 3 stopped by a numerical guard or
-inaccurate (the run reached its end, but its integrator or the neighbourhood scheme's speed bound
-says its numbers are not to be trusted) and 130 interrupted (all with the outputs written).
+Exit status: 0 completed, 1 an engine that fails the shells' self-test, 2 bad input (nothing
+written), 3 stopped by a numerical guard or a MuJoCo warning, or inaccurate (the run reached its
+end, but its integrator or the neighbourhood scheme's speed bound says its numbers are not to be
+trusted), 130 interrupted (3 and 130 with the outputs up to that time).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import sys
 from pathlib import Path
 
 from .errors import InputError, SaarError
-from .scenario import BODY_TYPES, FIXED_STEP_METHODS, LOOPS, PAPER_SCENE
+from .scenario import BODY_TYPES, CBF_SCHEMES, FIXED_STEP_METHODS, LOOPS, PAPER_SCENE
 
 DEFAULT_CASES = ("reference", "pointmass", "pointmass+off", "quadrotor", "quadrotor+off", "pointmass+rerun",
                  "pointmass+video", "N10", "N30", "N100+nb")
@@ -66,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: the scene's physics.body_filter, on)")
     run.add_argument("--qp", choices=("exact", "osqp"), default=None,
                      help="CBF QP solver (default: the scene's integration.qp_solver)")
+    run.add_argument("--cbf-scheme", choices=CBF_SCHEMES, default=None,
+                     help="CBF scheme (default: the scene's controller.cbf_scheme; all-pairs is the paper's "
+                          "sequential scheme, joint solves one QP over all followers, beyond the paper)")
     run.add_argument("--loop", choices=LOOPS, default=None,
                      help="reference: the bodies follow the integrated SAAR reference; closed: the SAAR controller "
                           "runs every control period on the measured body states (default: the scene's physics.loop)")
@@ -95,10 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
     bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
                        help=f"comma-separated cases (default {','.join(DEFAULT_CASES)}; also N<k> for k "
-                            "generated followers and N<k>+nb with the neighbourhood filter, e.g. N100+nb; "
-                            "+quadrotor for quadrotor followers, +off with the body certificate off)")
+                            "generated followers, N<k>@<s> with targets s d_s apart, +nb for the neighbourhood "
+                            "filter, +joint for the joint QP, e.g. N100+nb, N30@2.2+joint; +quadrotor for "
+                            "quadrotor followers, +off with the body certificate off)")
     bench.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per case")
     bench.add_argument("--no-convergence", action="store_true", help="skip the reference-layer convergence table")
+    bench.add_argument("--no-schemes", action="store_true",
+                       help="skip the table of CBF schemes (sequential, neighbourhood, joint) at N = 30 and 100")
     bench.add_argument("--no-whole-process", action="store_true",
                        help="skip the table of whole `saar-mj` processes timed from outside")
     bench.add_argument("--warm-runs", type=int, default=5, metavar="K",
@@ -147,6 +154,10 @@ def cmd_run(args) -> int:
                              f'"{sc.integration.method}", which solves its QPs on the compiled kernel only '
                              f'(--qp exact); the scipy methods (Radau, BDF, LSODA) take either solver')
         sc = sc.with_(integration=replace(sc.integration, qp_solver=args.qp))
+    if args.cbf_scheme is not None:
+        from dataclasses import replace
+
+        sc = sc.with_(safety=replace(sc.safety, scheme=args.cbf_scheme))
     if args.layer_floor is not None:
         sc = sc.with_(layer_floor=args.layer_floor)
     if args.loop is not None:
@@ -216,7 +227,7 @@ def cmd_bench(args) -> int:
 
     run_bench(None, cases=[c for c in args.cases.split(",") if c], duration=args.duration,
               convergence=not args.no_convergence, whole_process=not args.no_whole_process,
-              warm_runs=args.warm_runs, cold_runs=args.cold_runs)
+              warm_runs=args.warm_runs, cold_runs=args.cold_runs, schemes=not args.no_schemes)
     return 0
 
 

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
+from .compiled import announce_run
 from .design import Design, design
 from .errors import InputError
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
@@ -21,8 +22,7 @@ from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
 from .saar.kernel import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
-from .scenario import (BODY_TYPES, FIXED_STEP_METHODS, PAPER_SCENE, Scenario, check_sample_period, load_scene,
-                       scenario_arrays)
+from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, check_sample_period, load_scene, scenario_arrays
 
 # "inaccurate": the run reached its end, but its integrator or the neighbourhood scheme's speed bound
 # says the numbers are not to be trusted (stop_reason says why)
@@ -85,7 +85,7 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
     system = build_reference(sc, dz, options, d_s_reference)
-    _announce_compile(system, sc, body)
+    announce_run(system, sc, body)
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
@@ -118,36 +118,6 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     if out_dir is not None:
         result.out_dir = write_outputs(out_dir, summary, trajectory, compress=compress)
     return result
-
-
-def _announce_compile(system, sc: Scenario, body: str) -> None:
-    """One line before the compiled functions this run calls are compiled (not when cached)."""
-    from .compiled import announce_compile
-
-    entries = []
-    if sc.physics.loop == "closed":
-        from .saar.kernel import out_views
-        from .sim.closed_loop import _control_period
-
-        entries += [_control_period, out_views]
-    elif isinstance(system, FastReferenceSystem):
-        from .saar import kernel
-
-        entries += [kernel.closed_loop, kernel.closed_loop_batch]
-        if sc.integration.method in FIXED_STEP_METHODS:
-            from .saar.stepper import fixed_grid_steps
-
-            entries.append(fixed_grid_steps)
-    if body != "none":
-        from .sim import tracking
-
-        entries += [tracking._point_mass_accel] if body == "pointmass" else [tracking._se3_force,
-                                                                            tracking._se3_commands]
-        if sc.physics.body_filter:
-            from .sim.certificate import _certify
-
-            entries.append(_certify)
-    announce_compile(entries)
 
 
 def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, ref: ReferenceRun, bodies: Any,
@@ -193,7 +163,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses,
             "newton_unresolved": ref.newton_unresolved, "wall_s": ref.wall_s},
         "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
-        if sc.safety.scheme == "neighbourhood" else None,
+        if sc.safety.neighbourhood else None,
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
         "max_rhohat": float(ref.rhohat[:n_kept].max()), "max_input_norm": float(
             np.linalg.norm(ref.u[:n_kept], axis=-1).max()),
