@@ -213,16 +213,17 @@ if AVAILABLE:
         rhs = np.zeros(m + 1)
         rhs[m] = 1.0
         y, converged = _nnls(Ebig, rhs, 50 * (k + m + 1))
-        if not converged:
-            return QP_NNLS_LIMIT, np.zeros(m), np.zeros(k)
+        # at the iteration limit the iterate is still checked below (feasible: used; otherwise it
+        # proves nothing, so the limit is reported instead of infeasibility)
         r = _mv(Ebig, y) - rhs
+        failed = 0 if converged else QP_NNLS_LIMIT
         if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12 * (1.0 + np.abs(y).sum()):
-            return 0, np.zeros(m), np.zeros(k)
+            return failed, np.zeros(m), np.zeros(k)
         zn = -r[:m] / r[m]
         # feasibility relative to the size of the answer (rows have unit norm, |fn| <= 1)
         slack = LDP_TOL * (1.0 + np.sqrt((zn * zn).sum()))
         if np.any(_mv(En, zn) - fn < -slack):
-            return 0, np.zeros(m), np.zeros(k)
+            return failed, np.zeros(m), np.zeros(k)
         mu = np.zeros(k)
         for j in range(k):
             if norm[j] > 0:
