@@ -326,10 +326,8 @@ if AVAILABLE:
                 u_out[:] = u
                 lam_out[j] = viol[j] / gg * 2.0
                 return 0
-        ok, z, mu = _ldp(-G, viol)
-        if ok < 0:
-            return ok
-        if ok:
+        ok, z, mu = _ldp(-G, viol)  # (an unverified iterate at NNLS's limit goes on to the relaxation)
+        if ok > 0:
             u_out[:] = ubar + z
             lam_out[:] = 2.0 * mu
             # polish on the active set NNLS found (its normal equations square the rounding)
