@@ -170,7 +170,7 @@ def _ldp(E: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     except RuntimeError as exc:  # scipy: "Maximum number of iterations reached."
         raise QPFailure(f"{NNLS_LIMIT_MESSAGE} ({exc})") from None
     r = Ebig @ y - rhs
-    if np.linalg.norm(r) <= 1e-12 or r[m] >= -1e-12 * (1.0 + np.abs(y).sum()):
+    if np.linalg.norm(r) <= 1e-12 or r[m] >= -1e-12:
         return None
     zn = -r[:m] / r[m]
     if np.any(En @ zn - fn < -LDP_TOL * (1.0 + np.linalg.norm(zn))):

@@ -217,7 +217,7 @@ if AVAILABLE:
         # proves nothing, so the limit is reported instead of infeasibility)
         r = _mv(Ebig, y) - rhs
         failed = 0 if converged else QP_NNLS_LIMIT
-        if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12 * (1.0 + np.abs(y).sum()):
+        if np.sqrt((r * r).sum()) <= 1e-12 or r[m] >= -1e-12:
             return failed, np.zeros(m), np.zeros(k)
         zn = -r[:m] / r[m]
         # feasibility relative to the size of the answer (rows have unit norm, |fn| <= 1)
