@@ -156,6 +156,8 @@ if AVAILABLE:
             if j < 0:
                 break
             passive[j] = True
+            entering = True
+            rejected = False
             while it < maxiter:
                 it += 1
                 idx = np.flatnonzero(passive)
@@ -163,13 +165,25 @@ if AVAILABLE:
                     return x, True
                 Ep = np.ascontiguousarray(E[:, idx])
                 zp = _lstsq(Ep, f)
-                if np.all(zp > tol):
+                if entering:
+                    entering = False
+                    # Lawson-Hanson: an index whose own coefficient is not positive in the least
+                    # squares with it (rounding) does not enter (w_j = 0, pick the next); else it
+                    # would leave at a zero step and be picked again, a cycle to the limit.
+                    # Coefficients are tested against 0, not against tol (a bound on gradients
+                    # w, in other units): a true coefficient under tol is an answer, not a zero.
+                    if zp[np.searchsorted(idx, j)] <= 0.0:
+                        passive[j] = False
+                        w[j] = 0.0
+                        rejected = True
+                        break
+                if np.all(zp > 0.0):
                     x[:] = 0.0
                     x[idx] = zp
                     break
                 step = np.inf
                 for a in range(len(idx)):
-                    if zp[a] <= tol:
+                    if zp[a] <= 0.0:
                         denom = x[idx[a]] - zp[a]
                         if denom > 0:
                             step = min(step, x[idx[a]] / denom)
@@ -181,7 +195,8 @@ if AVAILABLE:
                     if x[idx[a]] <= tol:
                         x[idx[a]] = 0.0
                         passive[idx[a]] = False
-            w = _mtv(E, f - _mv(E, x))
+            if not rejected:
+                w = _mtv(E, f - _mv(E, x))
         return x, it < maxiter
 
     @njit

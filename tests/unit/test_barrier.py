@@ -288,3 +288,20 @@ def test_nnls_iteration_limit_is_a_qp_failure(monkeypatch):
     assert converged
     err = qp_failure(QP_NNLS_LIMIT)
     assert isinstance(err, barrier.QPFailure) and "iteration limit" in str(err)
+
+
+def test_nnls_entering_index_with_a_tiny_coefficient_does_not_cycle():
+    """An index with a positive gradient whose own least-squares coefficient falls under the
+    tolerance would leave at a zero step and be picked again until the iteration limit; by
+    Lawson-Hanson's rule it does not enter, and NNLS ends with an answer as good as scipy's."""
+    import scipy.optimize
+
+    from saar_mj.saar.kernel import _nnls
+
+    E = np.array([[1e8, 1.0], [0.0, 1.0]])
+    f = np.array([1.0, 0.0])
+    y, converged = _nnls(E, f, 200)
+    assert converged
+    ys, _ = scipy.optimize.nnls(E, f)
+    assert np.all(y >= 0.0)
+    assert np.linalg.norm(E @ y - f) <= np.linalg.norm(E @ ys - f) + 1e-12
