@@ -199,8 +199,8 @@ def cmd_run(args) -> int:
                 "min_pair_distance_body", "contacts_pairs", "contacts_floor", "max_tracking_error",
                 "body_filter", "body_filter_active_s", "body_filter_backup_steps", "qp_infeasible",
                 "speed_bound_violations", "wall_s", "real_time_factor")
-        counters = ("method", "steps", "rejected_steps", "steps_at_min", "newton_misses", "newton_unresolved",
-                    "rhs_evaluations")
+        counters = ("method", "steps", "rejected_steps", "steps_at_min", "qp_switch_steps", "newton_misses",
+                    "newton_unresolved", "rhs_evaluations")
         shown = {k: s[k] for k in keys if k in s}
         shown["integrator"] = {k: s["integrator"][k] for k in counters if k in s["integrator"]}
         print(json.dumps(shown, indent=1))

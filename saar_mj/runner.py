@@ -161,7 +161,8 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             "max_step": sc.integration.max_step, "step": sc.integration.step, "step_tol": sc.integration.step_tol,
             "steps": ref.n_steps, "rejected_steps": ref.rejected_steps, "steps_at_min": ref.steps_at_min,
             "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses,
-            "newton_unresolved": ref.newton_unresolved, "wall_s": ref.wall_s},
+            "newton_unresolved": ref.newton_unresolved, "qp_switch_steps": ref.qp_switch_steps,
+            "qp_switch_worst": ref.qp_switch_worst, "wall_s": ref.wall_s},
         "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
         if sc.safety.neighbourhood else None,
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),

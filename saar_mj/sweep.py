@@ -51,8 +51,8 @@ d_s are redrawn (from the same stream, so deterministically).
 Outputs: ``runs.csv`` (one row per run, sorted by run index: ``run``, ``seed``, ``kappa``, the
 drawn values, ``x0_shift_max``/``x0_min_separation``/``x0_redraws`` and the per-follower offsets
 ``dx0_<follower>_<axis>``, then the run's summary fields, ``speed_bound_violations``, the
-integrator's counters ``steps``, ``rejected_steps``, ``steps_at_min``, ``newton_misses`` and
-``newton_unresolved``, ``stopped_at``, ``max_theta``, ``max_rhohat``, ``max_input_norm`` and
+integrator's counters ``steps``, ``rejected_steps``, ``steps_at_min``, ``qp_switch_steps``,
+``newton_misses`` and ``newton_unresolved``, ``stopped_at``, ``max_theta``, ``max_rhohat``, ``max_input_norm`` and
 ``error``; ``status`` is ``error`` when the run raised); ``sweep.json`` (``spec``, ``backend``,
 ``aggregate``); ``sweep.png``.  Files are written to a temporary name and renamed, and
 ``runs.csv`` is checkpointed every 30 s during a long sweep.  The aggregate counts runs by status
@@ -102,7 +102,7 @@ MAX_REDRAWS = 1000  # attempts at initial positions at least d_s apart
 SUMMARY_COLUMNS = ("status", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance", "min_pair_distance_body",
                    "contacts_pairs", "contacts_floor", "max_tracking_error", "qp_infeasible", "wall_s")
 # the integrator's counters (summary.json "integrator") and the neighbourhood scheme's speed-bound checks
-COUNTER_COLUMNS = ("steps", "rejected_steps", "steps_at_min", "newton_misses", "newton_unresolved")
+COUNTER_COLUMNS = ("steps", "rejected_steps", "steps_at_min", "qp_switch_steps", "newton_misses", "newton_unresolved")
 EXTRA_COLUMNS = ("speed_bound_violations", *COUNTER_COLUMNS, "stopped_at", "max_theta", "max_rhohat",
                  "max_input_norm", "body_filter", "body_filter_active_s", "body_filter_backup_steps",
                  "max_accel_error", "error")
@@ -654,6 +654,7 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
                                    and r["min_pair_distance_body"] < d_s),
         "runs_with_qp_infeasible": sum(1 for r in rows if (r["qp_infeasible"] or 0) > 0),
         "runs_with_steps_at_min": runs_with("steps_at_min"),
+        "runs_with_qp_switch_steps": runs_with("qp_switch_steps"),
         "runs_with_newton_misses": runs_with("newton_misses"),
         "runs_with_newton_unresolved": runs_with("newton_unresolved"),
         "runs_with_speed_bound_violations": runs_with("speed_bound_violations"),

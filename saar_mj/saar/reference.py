@@ -220,7 +220,9 @@ class ReferenceRun:
     newton_misses: int = 0  # fixed grid: follower Newton solves that missed their tolerance (the step is halved)
     newton_unresolved: int = 0  # fixed grid: steps kept at the smallest size with a Newton miss
     rejected_steps: int = 0  # fixed grid: steps rejected by the error indicators or a Newton miss, and halved
-    steps_at_min: int = 0  # fixed grid: steps accepted at the smallest size above the tolerance
+    steps_at_min: int = 0  # fixed grid: steps accepted at the smallest size above the tolerance, not at a QP switch
+    qp_switch_steps: int = 0  # fixed grid: steps accepted at the smallest size above the tolerance across a QP switch
+    qp_switch_worst: float = 0.0  # the largest error indicator / step_tol of those steps
 
     @property
     def dt(self) -> float:
@@ -395,15 +397,17 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     except KeyboardInterrupt:
         status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
     system.segment = None
-    counters = dict(newton_misses=0, newton_unresolved=0, rejected_steps=0, steps_at_min=0)
+    counters = dict(newton_misses=0, newton_unresolved=0, rejected_steps=0, steps_at_min=0, qp_switch_steps=0,
+                    qp_switch_worst=0.0)
     events = {}  # what kept the run from being accurate: count and first time
     if fixed is not None:
-        from .stepper import ABOVE_TOL, MAX_HALVINGS, NEWTON_UNRESOLVED, REJECTED, SPEED_BOUND
+        from .stepper import ABOVE_TOL, EVENT_COUNTS, MAX_HALVINGS, NEWTON_UNRESOLVED, QP_SWITCH, REJECTED, SPEED_BOUND
 
         counters = dict(newton_misses=int(fixed.stats[:, 1].sum()),
                         newton_unresolved=int(fixed.counts[NEWTON_UNRESOLVED]),
-                        rejected_steps=int(fixed.counts[REJECTED]), steps_at_min=int(fixed.counts[ABOVE_TOL]))
-        for e, k in enumerate((ABOVE_TOL, NEWTON_UNRESOLVED, SPEED_BOUND)):
+                        rejected_steps=int(fixed.counts[REJECTED]), steps_at_min=int(fixed.counts[ABOVE_TOL]),
+                        qp_switch_steps=int(fixed.counts[QP_SWITCH]), qp_switch_worst=float(fixed.switch_worst[0]))
+        for e, k in enumerate(EVENT_COUNTS):
             if fixed.counts[k]:
                 events[k] = (int(fixed.counts[k]), float(fixed.events[e]))
         if SPEED_BOUND in events:

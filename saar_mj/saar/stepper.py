@@ -43,9 +43,10 @@ from ..scenario import BDF2_METHOD
 NON_FINITE, EXP_CAPPED = -10, -11
 MAX_HALVINGS = 10  # the smallest step is the largest / 2^10
 # FixedGrid.counts: accepted, rejected, accepted at the smallest step above the tolerance, implicit
-# solves, accepted at the smallest step with a Newton miss, faster than the speed bound, frozen checks
-(ACCEPTED, REJECTED, ABOVE_TOL, SOLVES, NEWTON_UNRESOLVED, SPEED_BOUND, CHECKS) = range(7)
-EVENT_COUNTS = (ABOVE_TOL, NEWTON_UNRESOLVED, SPEED_BOUND)  # the counts whose first time is kept
+# solves, accepted at the smallest step with a Newton miss, faster than the speed bound, frozen checks,
+# accepted at the smallest step above the tolerance across a switch of a CBF QP's active set
+(ACCEPTED, REJECTED, ABOVE_TOL, SOLVES, NEWTON_UNRESOLVED, SPEED_BOUND, CHECKS, QP_SWITCH) = range(8)
+EVENT_COUNTS = (ABOVE_TOL, NEWTON_UNRESOLVED, SPEED_BOUND, QP_SWITCH)  # the counts whose first time is kept
 
 
 if AVAILABLE:
@@ -188,10 +189,11 @@ if AVAILABLE:
                 J[a, b] = (1.0 if a == b else 0.0) - h * acc
 
     @njit
-    def _follower_newton(D, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, tol, work, mwork, nwork):
+    def _follower_newton(D, e, gh0, dxk, A_i, K_i, BPi, BtP_i, rho_i, layer, h, comp, tol, max_it, work, mwork,
+                         nwork):
         """Damped Newton on F(D) = 0 from D = 0 (its first step, always taken, is the linearly
-        implicit step); the Jacobian is formed only where another step is needed.  Returns the
-        number of residual evaluations, negative when |F| did not reach ``tol``."""
+        implicit step), at most ``max_it`` steps; the Jacobian is formed only where another step is
+        needed.  Returns the number of residual evaluations k, or -k - 1 when |F| did not reach ``tol``."""
         n = len(D)
         F, Fn, step, d_try, w, gh = work[0], work[1], work[2], work[3], work[4], work[5]
         J, Mx = nwork[0], nwork[1]
@@ -204,7 +206,7 @@ if AVAILABLE:
             res = max(res, abs(F[a]))
         wn = _compensation(e, D, BtP_i, g_rho, layer, w, gh) if comp else 0.0
         evals = 0
-        for it in range(50):
+        for it in range(max_it):
             if res <= tol and it > 0:  # at least one Newton step: BDF2 starts from a close predictor
                 return evals
             _jacobian(w, wn, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, Gam, J)
@@ -221,16 +223,18 @@ if AVAILABLE:
             D[:] = d_try
             F[:] = Fn
             res = res_try
-        return evals if res <= tol else -evals
+        return evals if res <= tol else -evals - 1
 
     @njit
-    def _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton_tol, Jf):
+    def _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton, Jf, frozen_qp):
         """Solve y_new = y_c + h f(t1, y_new) into y, with the explicit parts of f (the S zeta_i term,
         the gains exp(theta_i) and exp(rhohat_i), the CBF QP's rows) frozen at y's value on entry.
         With y_c = y this is one implicit Euler step (y_c may alias y); BDF2 passes its history
-        combination as y_c, the extrapolated state as y, and gamma h as h.  Adds the follower Newton
+        combination as y_c, the extrapolated state as y, and gamma h as h.  newton = (relative tolerance,
+        iteration limit) of the follower Newton solves.  Adds the follower Newton
         solves' residual evaluations to stats[0] and those that hit the iteration limit to
-        stats[1], and leaves each follower's Newton matrix dF/dD in Jf [N, n, n].  Returns the number
+        stats[1], leaves each follower's Newton matrix dF/dD in Jf [N, n, n] and the number of
+        infeasible QPs at the frozen point in frozen_qp[0] (their active rows are in hint).  Returns the number
         of follower Newton solves that missed their tolerance (0 when all converged), or the
         negative status of a failed CBF QP."""
         N, n, m, M = dims[0], dims[1], dims[2], dims[3]
@@ -294,6 +298,7 @@ if AVAILABLE:
         qp = filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx)
         if qp < 0:
             return qp
+        frozen_qp[0] = qp
         # 4. each follower: implicit in x_i, Newton on F(D) = 0 with D = x_{k+1} - x (x frozen),
         #    F(D) = D - (y_c,x_i - x_i) - h (dx + A D + B Pi (K D - gammahat(e + D) + gammahat(e)))
         G = np.empty((N + n_box, m))
@@ -338,13 +343,13 @@ if AVAILABLE:
             for a in range(n):
                 e[a] = x[i, a] - zeta[i, a]
                 scale = max(scale, abs(x[i, a]))
-            tol = newton_tol * scale
+            tol = newton[0] * scale
             for a in range(n):  # y_c enters F as a constant: F(D) = D - (y_c,i - x_i) - h (...)
                 dx[i, a] += (cx[i, a] - x[i, a]) / h
             evals = _follower_newton(D, e, gammahat[i], dx[i], A[i], K[i], BPi, BtP[i], rho[i], layer, h, comp, tol,
-                                     work, Gam, nwork)
+                                     int(newton[1]), work, Gam, nwork)
             Jf[i] = nwork[0]
-            stats[0] += abs(evals)
+            stats[0] += evals if evals >= 0 else -evals - 1
             if evals < 0:
                 stats[1] += 1
                 misses += 1
@@ -391,6 +396,19 @@ if AVAILABLE:
                 r[i * n + a] = out[a]
 
     @njit
+    def _qp_switched(hint, hint_frozen, qp, qp_frozen):
+        """Whether the CBF QPs' active rows (hint) or their number of infeasible ones differ between
+        the frozen point of an implicit solve and the re-evaluation at its answer: the right-hand
+        side is then on another piece of the QP's piecewise-smooth answer at each end of the step."""
+        if qp != qp_frozen:
+            return True
+        for i in range(hint.shape[0]):
+            for j in range(hint.shape[1]):
+                if hint[i, j] != hint_frozen[i, j]:
+                    return True
+        return False
+
+    @njit
     def _max_speed2(out, dims):
         """max_i ||dx_i||^2 of an evaluated closed loop (the neighbourhood scheme's speed bound)."""
         N, n = dims[0], dims[1]
@@ -404,7 +422,8 @@ if AVAILABLE:
 
     @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
     def fixed_grid_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
-                         in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history, speed2, events):
+                         in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history, speed2, events,
+                         switch_worst, newton_iterations, switch_events):
         """Advance y (in place) over the intervals [ts[s-1], ts[s]], storing y into the next row of
         Y_out at every ts[s] with keep[s].  Returns the number of intervals done (all of them when it
         succeeds) and a status: 0, or a negative code (NON_FINITE, EXP_CAPPED or one of the kernel's
@@ -436,18 +455,33 @@ if AVAILABLE:
         max_v e_v / (tol (1 + |y_v|)) above one, or in which a follower Newton solve missed its
         tolerance, is rejected and halved (at most MAX_HALVINGS times below the interval); the step
         doubles again once the estimate falls below a quarter, on the dyadic grid of the interval.
+        A BDF2 step rejected at the smallest size is retried there once without its history.
+        (newton_iterations: the follower Newton solves' iteration limit.)
+
+        QP switches: where a CBF QP's active rows (or its number of infeasible QPs) differ between a
+        solve's frozen point and its answer, the right-hand side jumps inside the step, and the
+        defect of a step across the jump is about h times the jump: halving shrinks it only in
+        proportion, and a large jump (the higher-index followers' inputs carry gains up to 1e6)
+        stays above the tolerance at the smallest size.  The halving is then a bisection that
+        locates the switch to within the smallest step; with ``switch_events`` such a step is counted
+        apart (counts[QP_SWITCH], its indicator in switch_worst[0]) instead of as a step above the
+        tolerance, and the BDF2 history restarts after it, as at a segment boundary.  A step above
+        the tolerance at the smallest size whose QPs keep their active rows is counted as such.
+
         counts += [accepted steps, rejected steps, steps accepted at the smallest size above the
-        tolerance, implicit solves, steps accepted at the smallest size with a Newton miss, steps
-        at which a follower was faster than sqrt(speed2) (the neighbourhood scheme's bound; inf:
-        unchecked), closed-loop evaluations of the frozen check]; events[k] is the end time of the
-        first step counted in counts[EVENT_COUNTS[k]] (left as it is when none).
+        tolerance (not at a QP switch), implicit solves, steps accepted at the smallest size with a
+        Newton miss, steps at which a follower was faster than sqrt(speed2) (the neighbourhood
+        scheme's bound; inf: unchecked), closed-loop evaluations of the frozen check, steps accepted
+        at the smallest size above the tolerance across a QP switch]; events[k] is the end time of
+        the first step counted in counts[EVENT_COUNTS[k]] (left as it is when none).
 
         The closed-loop signals of each stored sample s with in_segment[s] (its switches are the
         segment's) go to rec_out/rec_status, evaluated on the other thread during the next step
         (rows left out keep their status)."""
         N = dims[0]
         Nn = N * dims[1]
-        newton_tol = 1e-3 * min(tol, 1e-3)  # the Newton residual stays far below the allowed local error
+        # the Newton residual stays far below the allowed local error
+        newton = np.array([1e-3 * min(tol, 1e-3), float(newton_iterations)])
         row = 0
         y_whole = np.empty_like(y)
         y_start = np.empty_like(y)
@@ -458,6 +492,9 @@ if AVAILABLE:
         status = np.zeros(2, dtype=np.int64)
         misses = np.zeros(2, dtype=np.int64)
         fast = np.zeros(2)  # max_i ||dx_i||^2 at the solves' answers, per thread
+        switched = np.zeros(2, dtype=np.bool_)  # a solve's QP active set differs at its two ends, per thread
+        fqp = np.zeros((2, 1), dtype=np.int64)  # infeasible QPs at each thread's last frozen point
+        hint_fz = np.empty_like(hint)  # and their active rows
         full = 1 << MAX_HALVINGS
         level = 0  # current step = interval / 2^level, kept from one interval to the next
         pending = np.full(1, -1, dtype=np.int64)  # stored row whose signals are still to be evaluated
@@ -485,39 +522,47 @@ if AVAILABLE:
                 for b in numba.prange(2):
                     if b == 0 and multistep:  # y = c + gamma h f(y), frozen at y~
                         r = _implicit_step(t0 + h, gh, y, c_hist, fp, off, dims, seg, order, out[0], hint[0],
-                                           stats[0], newton_tol, Jf[0])
+                                           stats[0], newton, Jf[0], fqp[0])
                         if r >= 0:
                             misses[0] = r
+                            hint_fz[0][:, :] = hint[0]
                             r = _frozen_defect(t0 + h, gh, y, c_hist, fp, off, dims, seg, out[0], hint[0], r_w)
+                            switched[0] = _qp_switched(hint[0], hint_fz[0], r, fqp[0, 0])
                             _filter_defect(r_w, Jf[0], dims)
                             fast[0] = _max_speed2(out[0], dims)
                         status[0] = r
                     elif b == 0:  # the whole implicit Euler step
                         r = _implicit_step(t0 + h, h, y_whole, y_whole, fp, off, dims, seg, order, out[0],
-                                           hint[0], stats[0], newton_tol, Jf[0])
+                                           hint[0], stats[0], newton, Jf[0], fqp[0])
                         if r >= 0:
                             misses[0] = r
+                            hint_fz[0][:, :] = hint[0]
                             r = _frozen_defect(t0 + h, h, y_whole, y_start, fp, off, dims, seg, out[0], hint[0],
                                                r_w)
+                            switched[0] = _qp_switched(hint[0], hint_fz[0], r, fqp[0, 0])
                             _filter_defect(r_w, Jf[0], dims)
                             fast[0] = _max_speed2(out[0], dims)
                         status[0] = r
                     elif not multistep:  # the two halves
                         r = _implicit_step(t0 + 0.5 * h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
-                                           stats[1], newton_tol, Jf[1])
+                                           stats[1], newton, Jf[1], fqp[1])
                         if r >= 0:
                             misses[1] = r
+                            hint_fz[1][:, :] = hint[1]
                             r = _frozen_defect(t0 + 0.5 * h, 0.5 * h, y, y_start, fp, off, dims, seg, out[1],
                                                hint[1], r_1)
+                            switched[1] = _qp_switched(hint[1], hint_fz[1], r, fqp[1, 0])
                             _filter_defect(r_1, Jf[1], dims)
                             fast[1] = _max_speed2(out[1], dims)
                         if r >= 0:
                             y_mid[:] = y
                             r = _implicit_step(t0 + h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
-                                               stats[1], newton_tol, Jf[1])
+                                               stats[1], newton, Jf[1], fqp[1])
                         if r >= 0:
                             misses[1] += r
+                            hint_fz[1][:, :] = hint[1]
                             r = _frozen_defect(t0 + h, 0.5 * h, y, y_mid, fp, off, dims, seg, out[1], hint[1], r_2)
+                            switched[1] = switched[1] or _qp_switched(hint[1], hint_fz[1], r, fqp[1, 0])
                             _filter_defect(r_2, Jf[1], dims)
                             fast[1] = max(fast[1], _max_speed2(out[1], dims))
                         status[1] = r
@@ -525,6 +570,7 @@ if AVAILABLE:
                         status[1] = 0
                         misses[1] = 0
                         fast[1] = 0.0
+                        switched[1] = False
                     if pending[0] >= 0 and b == (1 if multistep else 0):  # the thread with time to spare
                         rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
                                                              rec_out[pending[0]], hint_rec)
@@ -541,10 +587,10 @@ if AVAILABLE:
                     frozen = abs(r_w[v]) if multistep else abs(2.0 * (r_1[v] + r_2[v]) - r_w[v])
                     err = max(err, max(scale * abs(y[v] - y_whole[v]), frozen) / (tol * (1.0 + abs(y[v]))))
                 newton_miss = misses[0] + misses[1] > 0
-                if (newton_miss or not err <= 1.0) and level < MAX_HALVINGS:
+                if (newton_miss or not err <= 1.0) and (level < MAX_HALVINGS or multistep):
                     y[:] = y_start  # reject: the same step in two halves, without history
-                    history[1] = 0.0
-                    level += 1
+                    history[1] = 0.0  # (at the smallest size: the same step again, without history)
+                    level = min(level + 1, MAX_HALVINGS)
                     counts[REJECTED] += 1
                     continue
                 if not multistep:
@@ -560,8 +606,13 @@ if AVAILABLE:
                 history[0] = h
                 history[1] = 1.0
                 counts[ACCEPTED] += 1
-                flags = (not err <= 1.0, newton_miss, max(fast[0], fast[1]) > speed2)
-                for e in range(3):  # events[e] and counts[EVENT_COUNTS[e]]
+                above = not err <= 1.0
+                at_switch = above and switch_events and (switched[0] or switched[1])
+                if at_switch:  # an event: located to the smallest step, the multistep history restarts
+                    switch_worst[0] = max(switch_worst[0], err)
+                    history[1] = 0.0
+                flags = (above and not at_switch, newton_miss, max(fast[0], fast[1]) > speed2, at_switch)
+                for e in range(4):  # events[e] and counts[EVENT_COUNTS[e]]
                     if flags[e]:
                         if counts[EVENT_COUNTS[e]] == 0:
                             events[e] = t0 + h
@@ -623,6 +674,9 @@ class FixedGrid:
     """Drives :func:`fixed_grid_steps` for a compiled reference system over its segments
     (``method`` "implicit-euler" or "bdf2")."""
 
+    newton_iterations = 50  # the follower Newton solves' iteration limit
+    switch_events = True  # a step kept above the tolerance across a QP switch is an event (QP_SWITCH)
+
     def __init__(self, system, method: str):
         if not AVAILABLE or not hasattr(system, "fp"):
             raise ImportError(f'integration.method = "{method}" needs the compiled kernel (numba)')
@@ -631,8 +685,9 @@ class FixedGrid:
         self.hint = np.zeros((2, *system.hint.shape))
         self.hint_rec = np.zeros(system.hint.shape)
         self.stats = np.zeros((2, 2), dtype=np.int64)  # Newton residual evaluations, Newton misses
-        self.counts = np.zeros(7, dtype=np.int64)  # see ACCEPTED ... CHECKS
-        self.events = np.full(3, np.nan)  # first times of the counts EVENT_COUNTS
+        self.counts = np.zeros(8, dtype=np.int64)  # see ACCEPTED ... QP_SWITCH
+        self.events = np.full(len(EVENT_COUNTS), np.nan)  # first times of the counts EVENT_COUNTS
+        self.switch_worst = np.zeros(1)  # the largest error indicator / tolerance of a QP_SWITCH step
         safety = system.sc.safety
         self.speed2 = safety.speed_bound ** 2 if system.neighbourhood else np.inf
         self.tol = float(system.sc.integration.step_tol)
@@ -669,7 +724,8 @@ class FixedGrid:
         done, status = fixed_grid_steps(np.ascontiguousarray(ts, dtype=float), y, sysm.fp, sysm.off, sysm.dims, seg,
                                         self._order[1], keep, Y, self.out, self.hint, self.stats, self.tol,
                                         self.counts, in_segment, rec_out, rec_status, self.hint_rec, self.bdf2,
-                                        self.y_prev, self.history, self.speed2, self.events)
+                                        self.y_prev, self.history, self.speed2, self.events, self.switch_worst,
+                                        self.newton_iterations, self.switch_events)
         # closed-loop evaluations: one per implicit solve and one per frozen check
         sysm.n_rhs += int(self.counts[SOLVES] + self.counts[CHECKS]) - before
         kept = int(keep[1:done + 1].sum())

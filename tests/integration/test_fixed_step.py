@@ -16,10 +16,10 @@ from saar_mj.saar.reference import ControllerOptions, integrate
 from saar_mj.scenario import parse_scene
 
 
-def run(sc, duration, **integration):
+def run(sc, duration, options=ControllerOptions(), **integration):
     sc = sc.with_(duration=duration, integration=replace(sc.integration, **integration))
     dz = design(sc)
-    return integrate(build_reference(sc, dz, ControllerOptions()), duration, 1e-3), dz
+    return integrate(build_reference(sc, dz, options), duration, 1e-3), dz
 
 
 METHODS = ("implicit-euler", "bdf2")
@@ -145,19 +145,52 @@ def test_signals_recorded_by_the_stepper_match_a_recomputation(method):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_a_step_kept_above_tolerance_is_not_completed(method):
-    """At step_tol 1e-15 no step can meet the tolerance, and the Newton tolerance (1e-3 step_tol)
-    is below rounding: every step is halved down to the smallest size and kept there.  The run
-    reaches its end but says "inaccurate", with the counters and the first time in its reason;
-    the same run at step_tol 1e-4 is "completed"."""
+    """With the CBF off there is no QP to switch, and at step_tol 1e-15 no step meets the
+    tolerance: every step is halved down to the smallest size and kept there above it (the
+    follower Newton solves still converge).  The run reaches its end but says "inaccurate", with
+    the count and the first time in its reason; the same run at step_tol 1e-4 is "completed"."""
     sc = resolve_scene(None)
-    bad, _ = run(sc, 0.004, method=method, step=1e-3, step_tol=1e-15)
-    assert bad.status == "inaccurate" and bad.stopped_at is None and len(bad.t) == 5
-    assert bad.steps_at_min > 0 and bad.newton_unresolved > 0 and bad.newton_misses >= bad.newton_unresolved
+    no_cbf = ControllerOptions(cbf=False)
+    bad, _ = run(sc, 0.002, no_cbf, method=method, step=1e-3, step_tol=1e-15)
+    assert bad.status == "inaccurate" and bad.stopped_at is None and len(bad.t) == 3
+    assert bad.steps_at_min > 0 and bad.qp_switch_steps == 0 and bad.newton_unresolved == 0
     assert bad.rejected_steps >= stepper.MAX_HALVINGS
-    assert "step_tol = 1e-15" in bad.stop_reason and "Newton" in bad.stop_reason and "first at t =" in bad.stop_reason
-    good, _ = run(sc, 0.004, method=method, step=1e-3, step_tol=1e-4)
+    assert "step_tol = 1e-15" in bad.stop_reason and "first at t =" in bad.stop_reason
+    assert "Newton" not in bad.stop_reason
+    good, _ = run(sc, 0.002, no_cbf, method=method, step=1e-3, step_tol=1e-4)
     assert good.status == "completed" and good.stop_reason is None
     assert good.steps_at_min == good.newton_unresolved == 0
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_an_unresolved_newton_miss_is_not_completed(method, monkeypatch):
+    """A follower Newton solve allowed no iteration misses its tolerance at every size down to the
+    smallest, where the step is kept with the miss: "inaccurate", the reason naming the Newton
+    solve.  At the default limit the same run converges and completes."""
+    sc = resolve_scene(None)
+    good, _ = run(sc, 0.002, method=method, step=1e-3, step_tol=1e-4)
+    assert good.status == "completed" and good.newton_misses == good.newton_unresolved == 0
+    monkeypatch.setattr(stepper.FixedGrid, "newton_iterations", 0)
+    bad, _ = run(sc, 0.002, method=method, step=1e-3, step_tol=1e-4)
+    assert bad.status == "inaccurate" and bad.stopped_at is None
+    assert bad.newton_unresolved > 0 and bad.newton_misses >= bad.newton_unresolved
+    assert "Newton solve that missed its tolerance" in bad.stop_reason and "first at t =" in bad.stop_reason
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_qp_switch_is_located_and_not_an_inaccuracy(method, packed_n10, monkeypatch):
+    """On the packed swarm the attack onset makes CBF QPs switch between infeasible and feasible
+    within a step: the defect of a step across the jump only halves per halving, so the step is
+    bisected down to the smallest size and kept there above the tolerance.  Counted as a QP switch
+    the run completes (and agrees with its tightened run, test_packed_swarm_where_radau_stalls);
+    with switches not told apart the same steps make it "inaccurate" at the onset."""
+    r, _ = run(packed_n10, 3.2, method=method, step=1e-3, step_tol=1e-3)
+    assert r.status == "completed", r.stop_reason
+    assert r.qp_switch_steps > 0 and r.qp_switch_worst > 1.0 and r.steps_at_min == 0
+    monkeypatch.setattr(stepper.FixedGrid, "switch_events", False)
+    bad, _ = run(packed_n10, 3.2, method=method, step=1e-3, step_tol=1e-3)
+    assert bad.status == "inaccurate" and bad.qp_switch_steps == 0 and bad.steps_at_min > 0
+    assert "first at t = 3.0" in bad.stop_reason
 
 
 @pytest.mark.parametrize("method", ["Radau", "bdf2"])
@@ -190,12 +223,13 @@ def test_cli_inaccurate_run_exits_3_with_its_outputs(tmp_path, capsys):
     path = tmp_path / "tight.toml"
     path.write_text(tomli_w.dumps(data))
     out = tmp_path / "out"
-    assert main(["run", str(path), "--body", "none", "--duration", "0.004", "--out", str(out)]) == 3
+    assert main(["run", str(path), "--body", "none", "--no-cbf", "--duration", "0.002", "--out", str(out)]) == 3
     captured = capsys.readouterr()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "inaccurate" and (out / "trajectory.npz").exists()
     assert summary["integrator"]["steps_at_min"] > 0 and summary["stop_reason"] in captured.err
     shown = json.loads(captured.out[:captured.out.rindex("}") + 1])
     assert shown["integrator"]["steps_at_min"] == summary["integrator"]["steps_at_min"]
-    assert shown["integrator"]["newton_unresolved"] == summary["integrator"]["newton_unresolved"] > 0
+    for key in ("qp_switch_steps", "newton_unresolved", "newton_misses"):
+        assert shown["integrator"][key] == summary["integrator"][key] == 0
 
