@@ -283,6 +283,21 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("saar-mj: interrupted", file=sys.stderr)
         return 130
+    finally:
+        _quick_exit()
+
+
+def _quick_exit() -> None:
+    """Let the interpreter end without scanning every object for reference cycles.
+
+    numba, scipy and MuJoCo leave hundreds of thousands of long-lived objects; the cycle
+    collections the interpreter runs while it tears its modules down took longer than
+    loading them (measured: 0.5 to 1 s of a `saar-mj run`).  Freezing them moves them out
+    of the collector's reach; they are freed as usual, files are closed and atexit handlers
+    (the rerun recording's flush) still run."""
+    import gc
+
+    gc.freeze()
 
 
 if __name__ == "__main__":
