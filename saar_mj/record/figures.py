@@ -58,7 +58,7 @@ def _mpl():
 
 
 def _colors(n: int) -> np.ndarray:
-    from .video import follower_color
+    from .stage import follower_color
 
     return np.array([follower_color(i) for i in range(n)])
 
@@ -307,7 +307,7 @@ def plot_snapshots_3d(panels: Sequence[tuple[str, Mapping[str, Any], float]], st
     hull's edges, the followers (world frame, m) with the last ``trail_s`` s of their paths.
     ``lines[f"{p}/follower{i+1}"]`` holds follower i's marker in panel p (0-based)."""
     _, Figure, _ = _mpl()
-    from .video import hull_edges
+    from .hull import hull_edges
 
     fig = Figure(figsize=(4.0 * len(panels), 4.0))
     lines: dict[str, Any] = {}

@@ -12,7 +12,8 @@ import pytest  # noqa: E402
 
 from saar_mj.design import design  # noqa: E402
 from saar_mj.errors import InputError  # noqa: E402
-from saar_mj.record import video as V  # noqa: E402
+from saar_mj.record import camera as C, stage as S, video as V  # noqa: E402
+from saar_mj.record.hull import hull_edges  # noqa: E402
 from saar_mj.saar.reference import LeaderGenerator  # noqa: E402
 from saar_mj.scenario import PAPER_SCENE, load_scene  # noqa: E402
 
@@ -60,16 +61,16 @@ def read_frames(path):
 
 def test_hull_edges_tetrahedron_cube_and_degenerate_sets():
     tet = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
-    assert V.hull_edges(tet) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    assert hull_edges(tet) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
     cube = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
-    edges = V.hull_edges(cube)
+    edges = hull_edges(cube)
     assert len(edges) == 12  # the face diagonals of the triangulation are dropped
     assert all(np.isclose(np.linalg.norm(cube[a] - cube[b]), 1.0) for a, b in edges)
     square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
-    assert V.hull_edges(square) == [(0, 1), (0, 3), (1, 2), (2, 3)]
-    assert V.hull_edges(square[:3]) == [(0, 1), (0, 2), (1, 2)]
-    assert V.hull_edges(np.array([[0, 0, 0], [1, 0, 0], [3, 0, 0.0]])) == [(0, 2)]
-    assert V.hull_edges(square[:2]) == [(0, 1)]
+    assert hull_edges(square) == [(0, 1), (0, 3), (1, 2), (2, 3)]
+    assert hull_edges(square[:3]) == [(0, 1), (0, 2), (1, 2)]
+    assert hull_edges(np.array([[0, 0, 0], [1, 0, 0], [3, 0, 0.0]])) == [(0, 2)]
+    assert hull_edges(square[:2]) == [(0, 1)]
 
 
 def test_frame_indices_cover_the_run_at_the_frame_rate():
@@ -84,15 +85,15 @@ def test_tracking_camera_keeps_every_agent_in_view(sc):
     # spread the swarm out and back, as the SAAR transient after the attack onset does
     grow = 1.0 + 3.0 * np.exp(-((traj["t"] - 3.5) / 0.6) ** 2)
     traj["x"] = traj["x"] * grow[:, None, None]
-    f, _, lead = V._world_states(sc, traj, "none")
+    f, _, lead = S.world_states(sc, traj, "none")
     tf, idx = V.frame_indices(traj["t"], 10)
     pts = np.concatenate([f[idx], lead[idx]], axis=1)
-    model = V.build_stage(sc, traj, "none", 320, 240).model
-    cams = V.tracking_cameras(pts, 0.1, 0.5 * sc.d_s, float(model.vis.global_.fovy), 320, 240)
+    model = S.build_stage(sc, traj, "none", 320, 240).model
+    cams = C.tracking_cameras(pts, 0.1, 0.5 * sc.d_s, float(model.vis.global_.fovy), 320, 240)
     dists = [c.distance for c in cams]
     assert max(dists) > 1.5 * min(dists)  # it zooms out for the spread ...
     for cam, p in zip(cams, pts):
-        uv = V.camera_view(model, cam, 320, 240).project(p)
+        uv = C.camera_view(model, cam, 320, 240).project(p)
         assert np.all((uv >= 0) & (uv <= (320, 240))), (cam, uv)  # ... and keeps everyone in frame
 
 
@@ -146,7 +147,7 @@ def _nearest_color(pixel):
     px = np.asarray(pixel, float)
     if px.max() - px.min() < 40:
         return None
-    pal = V.FOLLOWER_COLORS[:4] * 255
+    pal = S.FOLLOWER_COLORS[:4] * 255
     chroma = lambda c: c / c.sum(axis=-1, keepdims=True)  # noqa: E731
     return int(np.argmin(np.linalg.norm(chroma(pal) - chroma(px), axis=1)))
 
@@ -157,9 +158,9 @@ def test_snapshot_shows_bodies_at_their_recorded_positions(sc, body):
     snap = V.render_snapshot(sc, traj, SNAP_T, body=body, show_shells=False, trail_s=0, labels=False,
                              show_hull=False, segmentation=True)
     assert snap.t == pytest.approx(SNAP_T) and snap.stage.source == "sim.scene"
-    assert isinstance(snap.camera, V.CameraSpec)
+    assert isinstance(snap.camera, C.CameraSpec)
     pos = traj["body_pos"][snap.index]
-    uv = V.project_to_pixels(snap.view, pos)
+    uv = C.project_to_pixels(snap.view, pos)
     for i in range(sc.N):
         u, v = int(uv[i, 0]), int(uv[i, 1])
         assert 0 <= u < 640 and 0 <= v < 480
@@ -179,7 +180,7 @@ def test_snapshot_applies_the_recorded_orientation(sc):
     recorded quaternion puts them, and the gaps between the arms are empty."""
     traj = synthetic_run(sc)
     k = int(np.argmin(np.abs(traj["t"] - SNAP_T)))
-    cam = V.CameraSpec(tuple(traj["body_pos"][k, 0]), 0.45, 30.0, -60.0)
+    cam = C.CameraSpec(tuple(traj["body_pos"][k, 0]), 0.45, 30.0, -60.0)
     snap = V.render_snapshot(sc, traj, SNAP_T, body="quadrotor", camera=cam, show_shells=False, trail_s=0,
                              labels=False, show_hull=False, segmentation=True)
     R = np.zeros(9)
@@ -188,7 +189,7 @@ def test_snapshot_applies_the_recorded_orientation(sc):
     geoms = snap.stage.follower_geoms[0]
 
     def hit(p_body):
-        u, v = V.project_to_pixels(snap.view, traj["body_pos"][k, 0] + R @ np.asarray(p_body)).astype(int)
+        u, v = C.project_to_pixels(snap.view, traj["body_pos"][k, 0] + R @ np.asarray(p_body)).astype(int)
         objid, objtype = snap.segmentation[v, u]
         return objtype == mujoco.mjtObj.mjOBJ_GEOM and objid in geoms
 
@@ -206,7 +207,7 @@ def test_snapshot_of_the_paper_run_without_bodies(tmp_path, sc, paper_runs):
     png = imageio.imread(tmp_path / "snap.png")
     assert np.array_equal(png[..., :3], snap.image)
     world = traj["origin"] + traj["x"][snap.index]
-    uv = V.project_to_pixels(snap.view, world)
+    uv = C.project_to_pixels(snap.view, world)
     order = np.argsort(-np.linalg.norm(world - snap.view.pos, axis=1))  # far to near
     for i in order[-2:]:  # the two nearest followers cannot be hidden behind another one
         u, v = uv[i].astype(int)
