@@ -36,9 +36,8 @@ from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .runner import resolve_scene, run_scene
 from .saar.kernel import build_reference
 from .saar.reference import ControllerOptions, integrate
+from .bench_cases import DEFAULT_CASES
 from .scenario import FIXED_STEP_METHODS
-
-from .cli import DEFAULT_CASES  # noqa: E402  (one list of cases for the CLI and this module)
 
 
 # ------------------------------------------------------------------------------------------------

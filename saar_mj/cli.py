@@ -15,10 +15,8 @@ import sys
 from pathlib import Path
 
 from .errors import InputError, SaarError
+from .bench_cases import DEFAULT_CASES
 from .scenario import BODY_TYPES, CBF_SCHEMES, FIXED_STEP_METHODS, LOOPS, PAPER_SCENE
-
-DEFAULT_CASES = ("reference", "pointmass", "pointmass+off", "quadrotor", "quadrotor+off", "pointmass+rerun",
-                 "pointmass+video", "N10", "N30", "N100+nb")
 
 
 def _add_controller_flags(p: argparse.ArgumentParser) -> None:
