@@ -34,7 +34,7 @@ import numpy as np
 from .design import design
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .runner import resolve_scene, run_scene
-from .saar.kernel import build_reference
+from .saar.compiled_reference import build_reference
 from .saar.reference import ControllerOptions, integrate
 from .bench_cases import DEFAULT_CASES
 from .scenario import FIXED_STEP_METHODS

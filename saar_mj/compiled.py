@@ -103,6 +103,7 @@ def announce_run(system, sc, body: str) -> bool:
     """:func:`announce_compile` for the compiled functions a run of scenario ``sc`` with reference
     system ``system`` and bodies ``body`` calls from Python."""
     from .saar import kernel
+    from .saar.compiled_reference import FastReferenceSystem
     from .scenario import FIXED_STEP_METHODS
 
     entries = []
@@ -110,7 +111,7 @@ def announce_run(system, sc, body: str) -> bool:
         from .sim.closed_loop import _control_period
 
         entries += [_control_period, kernel.out_views]
-    elif isinstance(system, kernel.FastReferenceSystem):
+    elif isinstance(system, FastReferenceSystem):
         entries += [kernel.closed_loop, kernel.closed_loop_batch]
         if sc.integration.method in FIXED_STEP_METHODS:
             from .saar.stepper import fixed_grid_steps

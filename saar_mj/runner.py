@@ -20,7 +20,7 @@ from .errors import InputError
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .progress import Progress
 from .record.outputs import check_output_dir, write_outputs
-from .saar.kernel import FastReferenceSystem, build_reference
+from .saar.compiled_reference import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
 from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
 

@@ -1,10 +1,10 @@
-"""Compiled closed loop: the same equations as :class:`ReferenceSystem`, in one numba kernel.
+"""Compiled closed loop: the same equations as ``ReferenceSystem``, in one numba kernel.
 
 The plain numpy implementation (``reference.py``, ``observer.py``, ``compensator.py``,
 ``barrier.py``) is the definition; this kernel is its fast path and is tested against it.  One
 kernel call evaluates the whole right-hand side, CBF QPs included, so the Python overhead per
 evaluation is a single call.  Parameters travel in one flat float array whose layout both sides
-derive from (N, n, m, M) in the order of ``_PARAM_ORDER``.
+derive from (N, n, m, M) (``layout.py``); ``compiled_reference.py`` is its Python side.
 """
 
 from __future__ import annotations
@@ -18,53 +18,14 @@ except ImportError:  # pragma: no cover - numba is a dependency, but keep the pl
 
 from .attacks import EXP_CAP
 from .barrier import FEAS_TOL, SLACK_WEIGHT
-from .reference import ReferenceSystem, Signals
+from .layout import (P_A, P_A_AMP, P_A_KIND, P_A_OFFSET, P_A_OMEGA, P_A_PHASE, P_A_RATE, P_A_START, P_ALPHA, P_B,
+                     P_BTP, P_C, P_C_IM, P_C_RE, P_DELTA, P_H, P_K, P_LAM_IM, P_LAM_RE, P_OL_AMP, P_OL_KIND,
+                     P_OL_OFFSET, P_OL_OMEGA, P_OL_PHASE, P_OL_RATE, P_OL_START, P_Q, P_S, P_SCALARS, P_V_IM,
+                     P_V_RE)
 
 AVAILABLE = numba is not None
 HILDRETH_SWEEPS = 30  # joint scheme: dual coordinate sweeps that guess the active set
 ACTIVE_SET_ITERATIONS = 10  # joint scheme: exact active-set iterations from a guess
-
-# name -> shape as a function of (N, n, m, M)
-_PARAM_ORDER = (
-    ("S", lambda N, n, m, M: (n, n)),
-    ("lam_re", lambda N, n, m, M: (n,)), ("lam_im", lambda N, n, m, M: (n,)),
-    ("V_re", lambda N, n, m, M: (n, n)), ("V_im", lambda N, n, m, M: (n, n)),
-    ("c_re", lambda N, n, m, M: (n, M)), ("c_im", lambda N, n, m, M: (n, M)),
-    ("A", lambda N, n, m, M: (N, n, n)), ("B", lambda N, n, m, M: (N, n, m)),
-    ("K", lambda N, n, m, M: (N, m, n)), ("H", lambda N, n, m, M: (N, m, n)),
-    ("BtP", lambda N, n, m, M: (N, m, n)),
-    ("q", lambda N, n, m, M: (N,)), ("alpha", lambda N, n, m, M: (N,)), ("c", lambda N, n, m, M: (N,)),
-    ("delta", lambda N, n, m, M: (N, N)),
-    ("a_kind", lambda N, n, m, M: (N,)), ("a_amp", lambda N, n, m, M: (N, m)), ("a_rate", lambda N, n, m, M: (N, m)),
-    ("a_omega", lambda N, n, m, M: (N, m)), ("a_phase", lambda N, n, m, M: (N, m)),
-    ("a_start", lambda N, n, m, M: (N,)), ("a_offset", lambda N, n, m, M: (N,)),
-    ("ol_kind", lambda N, n, m, M: (N,)), ("ol_amp", lambda N, n, m, M: (N, n)),
-    ("ol_rate", lambda N, n, m, M: (N, n)), ("ol_omega", lambda N, n, m, M: (N, n)),
-    ("ol_phase", lambda N, n, m, M: (N, n)), ("ol_start", lambda N, n, m, M: (N,)),
-    ("ol_offset", lambda N, n, m, M: (N,)),
-    # scalars: layer_floor, c0, resilient, compensation, cbf, d_s, input bound (inf: none), joint scheme
-    ("scalars", lambda N, n, m, M: (8,)),
-)
-# positions in _PARAM_ORDER (compile-time constants of the kernel)
-(P_S, P_LAM_RE, P_LAM_IM, P_V_RE, P_V_IM, P_C_RE, P_C_IM, P_A, P_B, P_K, P_H, P_BTP, P_Q, P_ALPHA, P_C, P_DELTA,
- P_A_KIND, P_A_AMP, P_A_RATE, P_A_OMEGA, P_A_PHASE, P_A_START, P_A_OFFSET, P_OL_KIND, P_OL_AMP, P_OL_RATE,
- P_OL_OMEGA, P_OL_PHASE, P_OL_START, P_OL_OFFSET, P_SCALARS) = range(len(_PARAM_ORDER))
-assert len(_PARAM_ORDER) == P_SCALARS + 1 and _PARAM_ORDER[P_OL_OFFSET][0] == "ol_offset"
-
-
-def param_offsets(dims) -> np.ndarray:
-    """Start of every parameter in the flat array, and its end as the last entry."""
-    sizes = [int(np.prod(shape(*dims))) for _, shape in _PARAM_ORDER]
-    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-
-
-def _pack(values: dict[str, np.ndarray], dims) -> np.ndarray:
-    parts = []
-    for name, shape in _PARAM_ORDER:
-        arr = np.asarray(values[name], dtype=float)
-        assert arr.shape == shape(*dims), (name, arr.shape, shape(*dims))
-        parts.append(arr.ravel())
-    return np.concatenate(parts)
 
 
 if AVAILABLE:
@@ -1178,161 +1139,6 @@ if AVAILABLE:
         return status
 
 
-NOT_EVALUATED = -99  # status of a sample row whose signals are still to be computed
-
-
-class FastReferenceSystem(ReferenceSystem):
-    """ReferenceSystem whose right-hand side and signals come from the compiled kernel."""
-
-    def __init__(self, *args, **kwargs):
-        if not AVAILABLE:
-            raise ImportError("the compiled kernel needs numba (pip install numba)")
-        super().__init__(*args, **kwargs)
-        sc, dz, opt = self.sc, self.dz, self.options
-        N, n, m, M = self.N, self.n, self.m, sc.M
-        self.dims = np.array([N, n, m, M], dtype=np.int64)
-        lam, V = np.linalg.eig(sc.S)
-        cL = np.linalg.solve(V, sc.leaders_x0.T)
-        values = {"S": sc.S, "lam_re": lam.real, "lam_im": lam.imag, "V_re": V.real, "V_im": V.imag,
-                  "c_re": cL.real, "c_im": cL.imag, "A": sc.A, "B": sc.B, "K": dz.K, "H": dz.H, "BtP": dz.BtP,
-                  "q": sc.q, "alpha": sc.alpha, "c": sc.c, "delta": sc.delta,
-                  "scalars": [sc.layer_floor, sc.c0, opt.observer == "resilient", opt.compensation, opt.cbf,
-                              self.d_s_reference,
-                              np.inf if sc.safety.input_bound is None else sc.safety.input_bound,
-                              sc.safety.joint]}
-        for layer, att in (("a", self.attacks.a), ("ol", self.attacks.ol)):
-            values.update({f"{layer}_kind": att.kind[:, 0], f"{layer}_amp": att.amp, f"{layer}_rate": att.rate,
-                           f"{layer}_omega": att.omega, f"{layer}_phase": att.phase, f"{layer}_start": att.start,
-                           f"{layer}_offset": att.exp_offset[:, 0]})
-        self.fp = _pack(values, (N, n, m, M))
-        self.off = param_offsets((N, n, m, M))
-        self.ny = 2 * N * n + 2 * N
-        self.n_out = self.ny + M * n + 4 * N * m + N * n + N * N + N * n
-        self.out = np.empty(self.n_out)
-        self._seg_cache: dict = {}
-        self._seg_pairs: dict = {}  # id -> the pair mask the cache entries were built with
-        self._all_pairs = np.triu(np.ones((N, N), dtype=bool), 1)
-        self.hint = np.zeros((N, N + 2 * m))  # the QP active rows of the last evaluation (a warm start)
-
-    def _seg(self, segment) -> np.ndarray:
-        on, adjacency, pinning = segment
-        pairs = self._all_pairs if self.pairs is None else self.pairs
-        # the nominal digraph is keyed by identity (GraphSchedule.at returns it unchanged), the
-        # neighbour list by the array the current segment holds
-        graph = "nominal" if adjacency is self.graph.adjacency and pinning is self.graph.pinning else \
-            (adjacency.tobytes(), pinning.tobytes())
-        key = (on[0].tobytes(), on[1].tobytes(), graph, id(pairs))
-        if self._seg_pairs.get(id(pairs)) is not pairs:  # a new neighbour list: the old entries go
-            self._seg_cache.clear()
-            self._seg_pairs = {id(pairs): pairs}
-        seg = self._seg_cache.get(key)
-        if seg is None:
-            if len(self._seg_cache) > 64:
-                self._seg_cache.clear()
-            seg = np.concatenate([on[0], on[1], adjacency.ravel(), pinning.ravel(), pairs.ravel()]).astype(float)
-            self._seg_cache[key] = seg
-        return seg
-
-    def start_segment(self, t: float, y: np.ndarray) -> None:
-        super().start_segment(t, y)
-        self._segment_seg = self._seg(self.segment)
-
-    def _eval(self, t: float, y: np.ndarray, segment) -> int:
-        if segment is None:
-            seg = self._seg((self.attacks.onsets(t), *self.graph.at(t)))
-        else:
-            seg = self._segment_seg if segment is self.segment else self._seg(segment)
-        status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.off, self.dims, seg,
-                             self.out, self.hint)
-        if status < 0:
-            from .barrier import QPFailure
-
-            raise QPFailure("the slack relaxation of a CBF QP could not be solved")
-        return status
-
-    def _evaluate_rows(self, ts, Y, out, status) -> None:
-        K = len(ts)
-        # samples share the switches of their time; group runs of equal switch state (a step
-        # ends at a breakpoint at most, so usually the first and last sample agree)
-        first, last = (self._seg((self.attacks.onsets(t), *self.graph.at(t))) for t in (ts[0], ts[-1]))
-        keys = [first] * K if first is last else [self._seg((self.attacks.onsets(t), *self.graph.at(t)))
-                                                  for t in ts]
-        start = 0
-        for k in range(1, K + 1):
-            if k == K or keys[k] is not keys[start]:
-                status[start:k] = closed_loop_batch(np.ascontiguousarray(ts[start:k], dtype=float),
-                                                    np.ascontiguousarray(Y[start:k], dtype=float), self.fp,
-                                                    self.off, self.dims, keys[start], out[start:k], self.hint)
-                start = k
-
-    def signals_batch(self, ts: np.ndarray, Y: np.ndarray, out: np.ndarray | None = None,
-                      status: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Signals at the samples (ts[k], Y[k]).  ``out`` [K, n_out] and ``status`` [K] may bring rows
-        the integrator evaluated already; rows with status NOT_EVALUATED are computed here."""
-        N, n, m, M = (int(v) for v in self.dims)
-        K = len(ts)
-        if out is None:
-            out = np.empty((K, self.n_out))
-            status = np.full(K, NOT_EVALUATED, dtype=np.int64)
-        todo = np.flatnonzero(status == NOT_EVALUATED)
-        for run in np.split(todo, np.flatnonzero(np.diff(todo) > 1) + 1) if len(todo) else ():
-            self._evaluate_rows(ts[run[0]:run[-1] + 1], Y[run[0]:run[-1] + 1], out[run[0]:run[-1] + 1],
-                                status[run[0]:run[-1] + 1])
-        if np.any(status < 0):
-            from .barrier import QPFailure
-
-            raise QPFailure("the slack relaxation of a CBF QP could not be solved")
-        res = {"dx": out[:, :N * n].reshape(K, N, n)}
-        p = self.ny
-        for name, size, shape in (("leaders", M * n, (M, n)), ("u", N * m, (N, m)), ("ubar", N * m, (N, m)),
-                                  ("gammahat", N * m, (N, m)), ("gamma_a", N * m, (N, m)),
-                                  ("gamma_ol", N * n, (N, n)), ("active", N * N, (N, N))):
-            res[name] = out[:, p:p + size].reshape(K, *shape)
-            p += size
-        res["active"] = res["active"].astype(bool)
-        res["infeasible"] = status
-        return res
-
-    def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
-        self.n_rhs += 1
-        if not np.all(np.isfinite(y)):
-            from .barrier import QPFailure
-
-            raise QPFailure("the CBF QP received a non-finite state or input")
-        self._eval(t, y, self.segment)
-        return self.out[:self.ny].copy()
-
-    def signals(self, t: float, y: np.ndarray, segment: tuple | None = None) -> Signals:
-        infeasible = self._eval(t, y, segment)
-        N, n, m, M = (int(v) for v in self.dims)
-        o = self.out
-        p = 0
-
-        def take(size, shape):
-            nonlocal p
-            arr = o[p:p + size].reshape(shape).copy()
-            p += size
-            return arr
-
-        dx, dzeta = take(N * n, (N, n)), take(N * n, (N, n))
-        dtheta, drho = take(N, (N,)), take(N, (N,))
-        leaders = take(M * n, (M, n))
-        u, ubar, gammahat, gamma_a = (take(N * m, (N, m)) for _ in range(4))
-        gamma_ol = take(N * n, (N, n))
-        active = take(N * N, (N, N)).astype(bool)
-        xi = take(N * n, (N, n))
-        return Signals(leaders, xi, u, ubar, gammahat, gamma_a, gamma_ol, active, infeasible, dx, dzeta, dtheta,
-                       drho)
-
-
-def build_reference(sc, dz, options, d_s_reference: float | None = None) -> ReferenceSystem:
-    """The reference system of the scene's ``integration.kernel``: "numba" (compiled) or "numpy".
-
-    The compiled kernel answers the CBF QPs with the exact path only; ``qp_solver = "osqp"``
-    therefore selects the numpy implementation."""
-    if sc.integration.kernel == "numba" and sc.integration.qp_solver == "exact" and AVAILABLE:
-        return FastReferenceSystem(sc, dz, options, d_s_reference)
-    return ReferenceSystem(sc, dz, options, d_s_reference)
 
 
 def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None, input_bound=None, scheme="sequential"):

@@ -35,7 +35,8 @@ from __future__ import annotations
 import numpy as np
 
 from .attacks import EXP_CAP
-from .kernel import AVAILABLE, NOT_EVALUATED
+from .kernel import AVAILABLE
+from .layout import NOT_EVALUATED
 from ..scenario import BDF2_METHOD
 
 # status codes of fixed_grid_steps (>= 0: steps completed without trouble)
@@ -46,8 +47,8 @@ MAX_HALVINGS = 10  # the smallest step is the largest / 2^10
 if AVAILABLE:
     import numba
 
-    from .kernel import (P_A, P_ALPHA, P_B, P_BTP, P_C, P_K, P_SCALARS, _param, closed_loop, exogenous, filtered,
-                         inputs, observer, out_views, state_views)
+    from .kernel import _param, closed_loop, exogenous, filtered, inputs, observer, out_views, state_views
+    from .layout import P_A, P_ALPHA, P_B, P_BTP, P_C, P_K, P_SCALARS
 
     njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 

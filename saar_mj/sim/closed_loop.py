@@ -42,7 +42,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..saar.attacks import EXP_CAP
-from ..saar.kernel import AVAILABLE, FastReferenceSystem, out_views
+from ..saar.compiled_reference import FastReferenceSystem
+from ..saar.kernel import AVAILABLE, out_views
 from ..saar.reference import ReferenceRun
 from ..saar.stepper import EXP_CAPPED, NON_FINITE, STATUS_REASONS, topological_order
 from ..scenario import Scenario

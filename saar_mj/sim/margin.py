@@ -23,7 +23,7 @@ from typing import Callable
 
 from ..compiled import announce_run
 from ..design import design
-from ..saar.kernel import build_reference
+from ..saar.compiled_reference import build_reference
 from ..saar.reference import ControllerOptions, integrate
 from ..scenario import Scenario
 from .physics import simulate_bodies

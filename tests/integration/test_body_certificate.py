@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from saar_mj.design import design
-from saar_mj.saar.kernel import build_reference
+from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, ReferenceRun, integrate
 from saar_mj.scenario import PAPER_SCENE, MeasurementNoise, WeakMotor, Wind, load_scene
 from saar_mj.sim import physics

@@ -11,7 +11,7 @@ from saar_mj.generate import generate_scene
 from saar_mj.metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from saar_mj.runner import resolve_scene
 from saar_mj.saar import stepper
-from saar_mj.saar.kernel import build_reference
+from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, integrate
 from saar_mj.scenario import parse_scene
 

@@ -10,7 +10,7 @@ import pytest
 from saar_mj.design import design
 from saar_mj.metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from saar_mj.runner import resolve_scene
-from saar_mj.saar.kernel import FastReferenceSystem, build_reference
+from saar_mj.saar.compiled_reference import FastReferenceSystem, build_reference
 from saar_mj.saar.reference import ControllerOptions, ReferenceSystem, integrate
 from saar_mj.scenario import PAPER_SCENE, parse_scene
 

@@ -10,7 +10,7 @@ import pytest
 
 from saar_mj.design import design
 from saar_mj.errors import InputError
-from saar_mj.saar.kernel import build_reference
+from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, integrate
 from saar_mj.scenario import PAPER_SCENE, PhysicsSettings, load_scene
 from saar_mj.sim.physics import simulate_bodies

@@ -18,7 +18,7 @@ import pytest
 from saar_mj.design import design
 from saar_mj.errors import InputError, SceneError
 from saar_mj.runner import run_scene
-from saar_mj.saar.kernel import build_reference
+from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, ReferenceRun, integrate
 from saar_mj.scenario import (PAPER_SCENE, MeasurementNoise, PhysicsSettings, WeakMotor, Wind, load_scene,
                               parse_scene, scenario_arrays)

@@ -9,7 +9,7 @@ from saar_mj.design import design
 from saar_mj.metrics import ec_norm, pair_distances
 from saar_mj.record.outputs import load_trajectory
 from saar_mj.runner import run_scene
-from saar_mj.saar.kernel import build_reference
+from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, ReferenceSystem, integrate
 from saar_mj.scenario import PAPER_SCENE, load_scene, scenario_from_arrays
 

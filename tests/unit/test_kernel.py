@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from saar_mj.design import design
-from saar_mj.saar.kernel import FastReferenceSystem
+from saar_mj.saar.compiled_reference import FastReferenceSystem
 from saar_mj.saar.reference import ControllerOptions, ReferenceSystem, integrate
 from saar_mj.scenario import PAPER_SCENE, load_scene, parse_scene
 
@@ -68,7 +68,7 @@ def test_trajectories_agree():
 def test_osqp_choice_selects_the_numpy_path():
     from dataclasses import replace
 
-    from saar_mj.saar.kernel import build_reference
+    from saar_mj.saar.compiled_reference import build_reference
 
     sc = load_scene(PAPER_SCENE)
     assert type(build_reference(sc, design(sc), ControllerOptions())) is FastReferenceSystem
