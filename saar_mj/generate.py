@@ -327,6 +327,48 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     ``assignment`` (one of :data:`ASSIGNMENTS`).
     Raises :class:`InputError` naming the command-line flag for a bad N, M, seed or option.
     """
+    N, M, seed, name, assignment, opt = _checked_options(N, M, seed, options)
+    d_s = float(opt["d_s"])
+    s = float(opt["spacing_factor"]) * d_s
+    rng_dyn, rng_att, rng_graph, rng_layout = (np.random.default_rng(ss)
+                                               for ss in np.random.SeedSequence(seed).spawn(4))
+
+    hull = _Hull(_unit_leaders(M))
+    R, Yp, depth_p = _target_points(hull, N, s, rng_layout)  # steps 1-2
+    X0 = np.round(R * hull.unit, _DIGITS_LEADER) + 0.0  # [M, 3]
+    P = Yp @ hull.V.T if hull.k else np.zeros((N, 3))  # [N, 3] target points at t = 0
+    adjacency, pinning = _tree_and_pinning(hull, R, Yp, depth_p, s, opt, rng_graph)  # steps 3-4
+    R0, x0 = _initial_states(P, R, s, opt, assignment, rng_layout)  # step 6
+    followers = _followers(R, x0, opt, rng_dyn, rng_att)
+
+    margin = _paper_margin()
+    physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001}
+    if margin:
+        physics["margin"] = margin
+    target_sep = min_target_distance_arrays(adjacency, pinning, X0)
+    scene = {
+        "scene": {"name": name or f"gen-n{N}-m{M}-s{seed}",
+                  "description": _description(N, M, seed, assignment, options, s, target_sep, R, R0),
+                  "duration": float(opt["duration"]), "d_s": d_s,
+                  "origin": [0.0, 0.0, round(R0 + 5.0, 3)]},  # step 7
+        "integration": dict(GENERATED_INTEGRATION),
+        "physics": physics,
+        "leaders": {"S": [row[:] for row in PAPER_S], "x0": _matrix(X0)},
+        "graph": {"adjacency": _matrix(adjacency), "pinning": _matrix(pinning)},
+        "controller": {"c0": 5.0, "delta": 5.0, "input_bound": float(opt["input_bound"])},
+        "attacks": {"start": 3.0, "exponent": "t"},
+        "followers": followers,
+    }
+
+    # The design's promise (step 5), checked on the numbers that are written.
+    if N > 1 and not target_sep >= 2.0 * d_s:
+        raise RuntimeError(f"generated targets only {target_sep:.4g} m apart (< 2 d_s = {2 * d_s:g} m)")
+    parse_scene(scene)  # controllability, regulator equation, reachability (Assumption 1), ...
+    return scene
+
+
+def _checked_options(N: Any, M: Any, seed: Any, options: dict) -> tuple[int, int, int, Any, str, dict]:
+    """(N, M, seed, name, assignment, all options with their defaults), or InputError naming the flag."""
     N = _check_count(N, "--followers")
     M = _check_count(M, "--leaders")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -349,18 +391,15 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     if M == 1 and N > 1:
         raise InputError(f"--leaders: one leader spans a single point, so {N} followers cannot have "
                          f"targets 2 d_s apart; use --leaders 2 or more")
-    d_s = float(opt["d_s"])
-    s = float(opt["spacing_factor"]) * d_s
-    a_nom, g = float(opt["coupling"]), float(opt["pinning_gain"])
+    return N, M, seed, name, assignment, opt
 
-    rng_dyn, rng_att, rng_graph, rng_layout = (np.random.default_rng(ss)
-                                               for ss in np.random.SeedSequence(seed).spawn(4))
 
-    # Leaders and target lattice.
-    hull = _Hull(_unit_leaders(M))
+def _target_points(hull: _Hull, N: int, s: float, rng: np.random.Generator) -> tuple[float, np.ndarray, np.ndarray]:
+    """Steps 1-2: the smallest leader radius R whose hull holds N lattice points of spacing s at least
+    s/2 deep, and those N deepest points (hull coordinates) with their depths."""
     k = hull.k
-    rot = _rotation(rng_layout, k)
-    offset = rng_layout.random(k)
+    rot = _rotation(rng, k)
+    offset = rng.random(k)
     min_depth = 0.5 * s
     if k == 0:
         R = 0.0
@@ -378,13 +417,16 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
         while len(Yc) < N:  # rounding R down lost a candidate
             R = round(R + 0.001, 3)
             Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
-    order = np.lexsort((rng_layout.random(len(Yc)), -np.round(dc, 9)))  # deepest first, random ties
-    Yp, depth_p = Yc[order[:N]], dc[order[:N]]
+    order = np.lexsort((rng.random(len(Yc)), -np.round(dc, 9)))  # deepest first, random ties
+    return R, Yc[order[:N]], dc[order[:N]]
 
-    X0 = np.round(R * hull.unit, _DIGITS_LEADER) + 0.0  # [M, 3]
-    P = Yp @ hull.V.T if k else np.zeros((N, 3))  # [N, 3] target points at t = 0
 
-    # Follower tree and pinning.
+def _tree_and_pinning(hull: _Hull, R: float, Yp: np.ndarray, depth_p: np.ndarray, s: float, opt: dict,
+                      rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Steps 3-4: a random follower tree (adjacency [N, N]) and the pinning [N, M] that puts every
+    containment target exactly on its lattice point."""
+    N, M = len(Yp), len(hull.unit)
+    a_nom, g = float(opt["coupling"]), float(opt["pinning_gain"])
     adjacency = np.zeros((N, N))
     pinning = np.zeros((N, M))
     for i in range(N):
@@ -392,7 +434,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
         if i > 0:
             dist = np.linalg.norm(Yp[:i] - Yp[i], axis=1)
             near = np.flatnonzero(dist <= opt["link_radius"] * s)
-            j = int(rng_graph.choice(near)) if len(near) else int(np.argmin(dist))
+            j = int(rng.choice(near)) if len(near) else int(np.argmin(dist))
             # a_ij |p_i - p_j| / g <= 0.9 depth(p_i): the aim point stays inside the hull.
             a = min(a_nom, 0.9 * g * depth_p[i] / max(dist[j], 1e-12))
             a = math.floor(a * 10**_DIGITS_WEIGHT) / 10**_DIGITS_WEIGHT
@@ -403,15 +445,20 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
         pinning[i, idx] = np.round(g * w, _DIGITS_WEIGHT)
         if pinning[i].sum() <= 0:  # cannot happen: the weights sum to g
             raise RuntimeError(f"follower {i + 1} has no leader weight")
+    return adjacency, pinning
 
-    # Initial states on a shell outside the hull.
+
+def _initial_states(P: np.ndarray, R: float, s: float, opt: dict, assignment: str,
+                    rng: np.random.Generator) -> tuple[float, np.ndarray]:
+    """Step 6: the shell radius R0 outside the hull and the followers' starts x0 [N, 3] on it."""
+    N = len(P)
     R0 = R + float(opt["shell_gap"])
     if N == 1:
-        U0 = np.array([[1.0, 0.0, 0.0]]) @ _rotation(rng_layout, 3).T
+        U0 = np.array([[1.0, 0.0, 0.0]]) @ _rotation(rng, 3).T
     else:
-        U0 = _fibonacci_sphere(N) @ _rotation(rng_layout, 3).T
+        U0 = _fibonacci_sphere(N) @ _rotation(rng, 3).T
         R0 = max(R0, 1.001 * s / _min_pair_distance(U0))
-    perm = rng_layout.permutation(N)  # drawn in both modes, so the rest of the stream is the same
+    perm = rng.permutation(N)  # drawn in both modes, so the rest of the stream is the same
     if assignment == "random":
         U0 = U0[perm]
     else:  # minimum total squared distance from start to target: few crossing paths
@@ -421,14 +468,18 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
         _, cols = linear_sum_assignment(cost)
         U0 = U0[cols]
     R0 = round(R0, 3)
-    x0 = np.round(R0 * U0, _DIGITS_STATE) + 0.0
+    return R0, np.round(R0 * U0, _DIGITS_STATE) + 0.0
 
-    # Followers' dynamics and attacks.  The observer's adaptation rate dtheta_i = q_i |xi_i|^2 grows
-    # with the square of the hull's size (zeta_i(0) = 0): q_i = 10 (R_paper / R)^2 keeps it at the
-    # paper scene's pace, so a large hull does not make the observer gain exp(theta_i) explode.
+
+def _followers(R: float, x0: np.ndarray, opt: dict, rng_dyn: np.random.Generator,
+               rng_att: np.random.Generator) -> list[dict]:
+    """The followers' tables: drawn dynamics and attacks, the observer rate scaled to the hull."""
+    # The observer's adaptation rate dtheta_i = q_i |xi_i|^2 grows with the square of the hull's
+    # size (zeta_i(0) = 0): q_i = 10 (R_paper / R)^2 keeps it at the paper scene's pace, so a large
+    # hull does not make the observer gain exp(theta_i) explode.
     q_i = round(10.0 * min(1.0, (PAPER_LEADER_RADIUS / R) ** 2), 4) if R > 0 else 10.0
     followers = []
-    for i in range(N):
+    for i in range(len(x0)):
         A = _sample_A(rng_dyn)
         B = _sample_B(rng_dyn, float(opt["cond_max"]))
         att_a = _sample_attack(rng_att, 12.0)
@@ -438,42 +489,23 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
             "Q": _matrix(3.0 * np.eye(3)), "U": _matrix(np.eye(3)), "x0": _vector(x0[i]),
             "q": q_i, "alpha": 1.0, "c": 0.01, "attack_a": att_a, "attack_ol": att_ol,
         })
+    return followers
 
-    margin = _paper_margin()
-    physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001}
-    if margin:
-        physics["margin"] = margin
 
+def _description(N: int, M: int, seed: int, assignment: str, options: dict, s: float, target_sep: float,
+                 R: float, R0: float) -> str:
+    """The scene's description: the command that makes it again and what it holds."""
     flags = f"--followers {N} --leaders {M} --seed {seed}"
     if assignment != "optimal":
         flags += f" --assignment {assignment}"
     for key, value in options.items():
         if value != DEFAULTS[key]:
             flags += f" --{key.replace('_', '-')} {value}" if key in ("d_s", "duration") else f" {key}={value}"
-    target_sep = min_target_distance_arrays(adjacency, pinning, X0)
     plural = lambda n, word: f"{n} {word}" + ("s" if n != 1 else "")  # noqa: E731
     targets = (f"targets on a lattice of spacing {s:g} m (min {target_sep:.4g} m apart)" if N > 1
                else "one target")
-    description = (f"generated by `saar-mj scene generate {flags}`: {plural(N, 'follower')}, "
-                   f"{plural(M, 'leader')} on radius {R:g} m, {targets}, followers starting on a {R0:g} m shell")
-    scene = {
-        "scene": {"name": name or f"gen-n{N}-m{M}-s{seed}", "description": description,
-                  "duration": float(opt["duration"]), "d_s": d_s,
-                  "origin": [0.0, 0.0, round(R0 + 5.0, 3)]},
-        "integration": dict(GENERATED_INTEGRATION),
-        "physics": physics,
-        "leaders": {"S": [row[:] for row in PAPER_S], "x0": _matrix(X0)},
-        "graph": {"adjacency": _matrix(adjacency), "pinning": _matrix(pinning)},
-        "controller": {"c0": 5.0, "delta": 5.0, "input_bound": float(opt["input_bound"])},
-        "attacks": {"start": 3.0, "exponent": "t"},
-        "followers": followers,
-    }
-
-    # The design's promise, checked on the numbers that are written.
-    if N > 1 and not target_sep >= 2.0 * d_s:
-        raise RuntimeError(f"generated targets only {target_sep:.4g} m apart (< 2 d_s = {2 * d_s:g} m)")
-    parse_scene(scene)  # controllability, regulator equation, reachability (Assumption 1), ...
-    return scene
+    return (f"generated by `saar-mj scene generate {flags}`: {plural(N, 'follower')}, "
+            f"{plural(M, 'leader')} on radius {R:g} m, {targets}, followers starting on a {R0:g} m shell")
 
 
 def min_target_distance_arrays(adjacency: np.ndarray, pinning: np.ndarray, leaders_x0: np.ndarray) -> float:
