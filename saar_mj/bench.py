@@ -136,10 +136,13 @@ def run_case(case: str, duration: float | None = None) -> dict:
     body_filter = None if body == "none" else "+off" not in case
     if case.endswith("+closed"):
         sc = sc.with_(physics=replace(sc.physics, loop="closed"))
-    run_scene(sc, body=body, duration=0.05, progress=False, body_filter=body_filter)  # warm-up: compiled kernels
-    t0 = time.perf_counter()
-    result = run_scene(sc, body=body, progress=False, body_filter=body_filter)
-    run_wall = time.perf_counter() - t0
+    # The same work as `saar-mj run`: summary.json and trajectory.npz are written (uncompressed).
+    with tempfile.TemporaryDirectory() as tmp:
+        run_scene(sc, body=body, duration=0.05, progress=False, body_filter=body_filter,
+                  out_dir=Path(tmp) / "warm-up")  # warm-up: compiled kernels, the writer
+        t0 = time.perf_counter()
+        result = run_scene(sc, body=body, progress=False, body_filter=body_filter, out_dir=Path(tmp) / "run")
+        run_wall = time.perf_counter() - t0
     if case.endswith("+closed"):
         return {"case": case, "body": body, "status": result.summary["status"], "run_wall_s": run_wall,
                 "simulated_s": result.summary["simulated_s"]}
@@ -316,6 +319,24 @@ def time_process(args, runs: int, cache_dir: Path | None = None, out: Path | Non
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
     return times
+
+
+def startup_table(body: str, runs: int = 3) -> tuple[dict[str, float], float]:
+    """:func:`saar_mj.bench_startup.startup_phases` in ``runs`` fresh processes: the minimum of each phase, and the
+    minimum of what the process spent outside them (interpreter start and exit)."""
+    best: dict[str, float] = {}
+    outside = float("inf")
+    for _ in range(runs):
+        t0 = time.time()
+        proc = subprocess.run([sys.executable, "-m", "saar_mj.bench_startup", body], capture_output=True, text=True)
+        wall = time.time() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"start-up phases failed: {proc.stderr.strip()[-500:]}")
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        for name, value in r["phases"].items():
+            best[name] = min(best.get(name, value), value)
+        outside = min(outside, wall - sum(r["phases"].values()) - r["setup_s"])
+    return best, outside
 
 
 def help_modules() -> list[str]:
@@ -517,6 +538,18 @@ def print_whole_process(in_process: dict[str, float], duration: float | None, wa
         print(f"{r['command']:<29} {r['warm_min']:10.2f} {r['warm_median']:7.2f} {_fmt(r['cold_min'], '10.2f'):>10} "
               f"{_fmt(r['cold_median'], '7.2f'):>7} {_fmt(r['in_process'], '12.2f'):>12} "
               f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9}", flush=True)
+    print("\nWhere a warm whole process spends its time beyond the in-process run (fresh processes, minimum of 3 "
+          "each; interpreter start and exit measured from outside; writing the outputs is inside both):")
+    print(f"{'phase':<58} {'none s':>7} {'pointmass s':>12} {'quadrotor s':>12}")
+    tables = {body: startup_table(body) for body in ("none", "pointmass", "quadrotor")}
+    names = list(dict.fromkeys(n for phases, _ in tables.values() for n in phases))
+    for name in names:
+        print(f"{name:<58} " + " ".join(f"{_fmt(tables[b][0].get(name), '.3f'):>{w}}" for b, w in
+                                         (("none", 7), ("pointmass", 12), ("quadrotor", 12))))
+    print(f"{'interpreter start and exit':<58} " + " ".join(
+        f"{tables[b][1]:>{w}.3f}" for b, w in (("none", 7), ("pointmass", 12), ("quadrotor", 12))))
+    print(f"{'sum':<58} " + " ".join(f"{sum(tables[b][0].values()) + tables[b][1]:>{w}.3f}" for b, w in
+                                     (("none", 7), ("pointmass", 12), ("quadrotor", 12))), flush=True)
     heavy = help_modules()
     print(f"heavy modules `saar-mj --help` loads: {', '.join(heavy) if heavy else 'none'} "
           f"(checked: {', '.join(HEAVY_MODULES)})")

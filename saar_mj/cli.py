@@ -113,8 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("compile", help="compile the numba kernels now (once per install; scripts/setup.sh runs it)",
                    description="Compile, or load from numba's cache, every kernel a run can use: the reference "
-                               "layer (Radau and the fixed-grid integrators), both body types' tracking laws and "
-                               "SAAR in the loop.")
+                               "layer (Radau with each CBF scheme and the fixed-grid integrators), both body "
+                               "types' tracking laws and SAAR in the loop.")
 
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
@@ -231,6 +231,7 @@ def cmd_compile(args) -> int:
     t0 = time.perf_counter()
     sc = resolve_scene(None)
     run_scene(sc, body="none", duration=0.01, progress=False)
+    run_scene(sc.with_(safety=replace(sc.safety, scheme="joint")), body="none", duration=0.01, progress=False)
     run_scene(sc.with_(integration=replace(sc.integration, method="bdf2")), body="none", duration=0.01,
               progress=False)
     for body in ("pointmass", "quadrotor"):

@@ -99,9 +99,9 @@ def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool
     return bool(missing)
 
 
-def announce_run(system, sc, body: str) -> bool:
-    """:func:`announce_compile` for the compiled functions a run of scenario ``sc`` with reference
-    system ``system`` and bodies ``body`` calls from Python."""
+def run_kernels(system, sc, body: str) -> list:
+    """The compiled functions a run of scenario ``sc`` with reference system ``system`` and bodies
+    ``body`` calls from Python (each loads its own library from numba's cache)."""
     from .saar import kernel
     from .saar.compiled_reference import FastReferenceSystem
     from .scenario import FIXED_STEP_METHODS
@@ -112,7 +112,7 @@ def announce_run(system, sc, body: str) -> bool:
 
         entries += [_control_period, kernel.out_views]
     elif isinstance(system, FastReferenceSystem):
-        entries += [kernel.closed_loop, kernel.closed_loop_batch]
+        entries.append(system.batch)
         if sc.integration.method in FIXED_STEP_METHODS:
             from .saar.stepper import fixed_grid_steps
 
@@ -126,4 +126,21 @@ def announce_run(system, sc, body: str) -> bool:
             from .sim.certificate import _certify
 
             entries.append(_certify)
-    return announce_compile(entries)
+    return entries
+
+
+def announce_run(system, sc, body: str) -> bool:
+    """:func:`announce_compile` for :func:`run_kernels`."""
+    return announce_compile(run_kernels(system, sc, body))
+
+
+def load_cached(dispatcher) -> int:
+    """Load every variant numba's cache holds of ``dispatcher`` (its current source, this
+    machine) without calling it; returns how many it loaded."""
+    cache = dispatcher._cache
+    codegen = dispatcher.targetctx.codegen()
+    _, magic, code = cache._index_key((), codegen)
+    signatures = [key[0] for key in cache._cache_file._load_index() if key[1] == magic and key[2] == code]
+    for sig in signatures:
+        dispatcher.compile(sig)
+    return len(signatures)

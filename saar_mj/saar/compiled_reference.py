@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernel import AVAILABLE, closed_loop, closed_loop_batch
+from .kernel import AVAILABLE, closed_loop_batch, closed_loop_batch_joint
 from .layout import NOT_EVALUATED, pack, param_offsets
 from .reference import ReferenceSystem, Signals
 
@@ -39,6 +39,10 @@ class FastReferenceSystem(ReferenceSystem):
         self.ny = 2 * N * n + 2 * N
         self.n_out = self.ny + M * n + 4 * N * m + N * n + N * N + N * n
         self.out = np.empty(self.n_out)
+        # The scheme's own entry point, for the right-hand side too (on one-sample views): a process
+        # loads one compiled library for the reference layer, and compiles one scheme's QP code.
+        self.batch = closed_loop_batch_joint if sc.safety.joint else closed_loop_batch
+        self._t1, self._out1 = np.empty(1), self.out.reshape(1, -1)
         self._seg_cache: dict = {}
         self._seg_pairs: dict = {}  # id -> the pair mask the cache entries were built with
         self._all_pairs = np.triu(np.ones((N, N), dtype=bool), 1)
@@ -72,8 +76,9 @@ class FastReferenceSystem(ReferenceSystem):
             seg = self._seg((self.attacks.onsets(t), *self.graph.at(t)))
         else:
             seg = self._segment_seg if segment is self.segment else self._seg(segment)
-        status = closed_loop(float(t), np.ascontiguousarray(y, dtype=float), self.fp, self.off, self.dims, seg,
-                             self.out, self.hint)
+        self._t1[0] = t
+        status = int(self.batch(self._t1, np.ascontiguousarray(y, dtype=float).reshape(1, -1), self.fp,
+                                self.off, self.dims, seg, self._out1, self.hint)[0])
         if status < 0:
             from .barrier import QPFailure
 
@@ -90,9 +95,9 @@ class FastReferenceSystem(ReferenceSystem):
         start = 0
         for k in range(1, K + 1):
             if k == K or keys[k] is not keys[start]:
-                status[start:k] = closed_loop_batch(np.ascontiguousarray(ts[start:k], dtype=float),
-                                                    np.ascontiguousarray(Y[start:k], dtype=float), self.fp,
-                                                    self.off, self.dims, keys[start], out[start:k], self.hint)
+                status[start:k] = self.batch(np.ascontiguousarray(ts[start:k], dtype=float),
+                                             np.ascontiguousarray(Y[start:k], dtype=float), self.fp, self.off,
+                                             self.dims, keys[start], out[start:k], self.hint)
                 start = k
 
     def signals_batch(self, ts: np.ndarray, Y: np.ndarray, out: np.ndarray | None = None,

@@ -1059,14 +1059,16 @@ if AVAILABLE:
                 ubar[i, k] = uc - gammahat[i, k] + gamma_a[i, k]
 
     @njit_inline
-    def filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx):
+    def _filtered_by(solve, x, ubar, fp, off, dims, seg, u, active, hint, dx):
         """The CBF filter's u (or ubar when it is off) and dx_i = A_i x_i + B_i u_i
-        (eq: follower dynamics); returns the number of infeasible QPs (-1: failure)."""
+        (eq: follower dynamics), with ``solve`` the scheme's QP filter (backward_filter or
+        joint_filter): a kernel that names one compiles that scheme's QP code alone.  Returns the
+        number of infeasible QPs (-1: failure)."""
         N, n, m, M = dims[0], dims[1], dims[2], dims[3]
         A = _param(fp, off, P_A).reshape(N, n, n)
         B = _param(fp, off, P_B).reshape(N, n, m)
         sc = _param(fp, off, P_SCALARS)
-        cbf, d_s, bound, joint = sc[4] > 0.5, sc[5], sc[6], sc[7] > 0.5
+        cbf, d_s, bound = sc[4] > 0.5, sc[5], sc[6]
         active[:, :] = 0.0
         Ax = np.empty((N, n))
         for i in range(N):
@@ -1079,16 +1081,24 @@ if AVAILABLE:
         if cbf:
             pairs = seg[2 * N + N * N + N * M:2 * N + 2 * N * N + N * M].reshape(N, N)
             delta = _param(fp, off, P_DELTA).reshape(N, N)
-            if joint:
-                infeasible = joint_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
-            else:
-                infeasible = backward_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
+            infeasible = solve(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound)
             if infeasible < 0:
                 return -1
         else:
             u[:, :] = ubar
         _velocity(Ax, B, u, dx)
         return infeasible
+
+    @njit_inline
+    def _joint(fp, off):
+        return _param(fp, off, P_SCALARS)[7] > 0.5
+
+    @njit_inline
+    def filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx):
+        """_filtered_by with the scheme the packed scalars name (both schemes compiled)."""
+        if _joint(fp, off):
+            return _filtered_by(joint_filter, x, ubar, fp, off, dims, seg, u, active, hint, dx)
+        return _filtered_by(backward_filter, x, ubar, fp, off, dims, seg, u, active, hint, dx)
 
     @njit_inline
     def out_views(out, dims):
@@ -1116,29 +1126,44 @@ if AVAILABLE:
         return (y[:N * n].reshape(N, n), y[N * n:2 * N * n].reshape(N, n), y[2 * N * n:2 * N * n + N],
                 y[2 * N * n + N:2 * N * n + 2 * N])
 
-    @njit
-    def closed_loop(t, y, fp, off, dims, seg, out, hint):
-        """Evaluate all signals into ``out`` (see out_views); returns the number of infeasible QPs
-        (-1: failure).  seg = [on_a (N), on_ol (N), adjacency (N*N), pinning (N*M), CBF pairs (N*N)]."""
+    @njit_inline
+    def _closed_loop_by(solve, t, y, fp, off, dims, seg, out, hint):
+        """Evaluate all signals into ``out`` (see out_views) with the QP filter ``solve``; returns
+        the number of infeasible QPs (-1: failure).  seg = [on_a (N), on_ol (N), adjacency (N*N),
+        pinning (N*M), CBF pairs (N*N)]."""
         dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
         x, zeta, theta, rho = state_views(y, dims)
         exogenous(t, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
         observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
         inputs(t, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
-        return filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx)
-
-
-if AVAILABLE:
+        return _filtered_by(solve, x, ubar, fp, off, dims, seg, u, active, hint, dx)
 
     @njit
-    def closed_loop_batch(ts, Y, fp, off, dims, seg, out, hint):
-        """closed_loop at samples (ts[k], Y[k]) into out[k]; returns per-sample statuses."""
+    def closed_loop(t, y, fp, off, dims, seg, out, hint):
+        """_closed_loop_by with the scheme the packed scalars name (the fixed-grid stepper's)."""
+        if _joint(fp, off):
+            return _closed_loop_by(joint_filter, t, y, fp, off, dims, seg, out, hint)
+        return _closed_loop_by(backward_filter, t, y, fp, off, dims, seg, out, hint)
+
+    @njit_inline
+    def _batch_by(solve, ts, Y, fp, off, dims, seg, out, hint):
         status = np.empty(len(ts), dtype=np.int64)
         for k in range(len(ts)):
-            status[k] = closed_loop(ts[k], Y[k], fp, off, dims, seg, out[k], hint)
+            status[k] = _closed_loop_by(solve, ts[k], Y[k], fp, off, dims, seg, out[k], hint)
         return status
 
+    # The reference layer's entry points, one per CBF scheme, so that a run compiles (and loads)
+    # only its own scheme's QP code: the joint scheme's is about half of the kernel's compile.
+    @njit
+    def closed_loop_batch(ts, Y, fp, off, dims, seg, out, hint):
+        """The signals at samples (ts[k], Y[k]) into out[k], sequential scheme (or no CBF);
+        returns per-sample statuses."""
+        return _batch_by(backward_filter, ts, Y, fp, off, dims, seg, out, hint)
 
+    @njit
+    def closed_loop_batch_joint(ts, Y, fp, off, dims, seg, out, hint):
+        """closed_loop_batch with the joint scheme."""
+        return _batch_by(joint_filter, ts, Y, fp, off, dims, seg, out, hint)
 
 
 def compiled_safety_filter(x, ubar, A, B, d_s, delta, pairs=None, input_bound=None, scheme="sequential"):

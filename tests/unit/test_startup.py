@@ -165,3 +165,48 @@ assert not any(fn.overloads for fn in fns)  # nothing compiled or loaded in this
 print([compiled.is_cached(fn) for fn in fns])""")
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == str([True] * 9)
+
+
+def test_a_run_loads_only_the_kernels_it_lists(tmp_path):
+    """A reference-layer run loads one compiled library (closed_loop_batch, also its right-hand
+    side), not closed_loop beside it; compiled.run_kernels names what it loads."""
+    proc = _python(f"""
+from saar_mj import compiled
+from saar_mj.runner import run_scene, resolve_scene
+from saar_mj.saar import kernel
+from saar_mj.saar.compiled_reference import build_reference
+from saar_mj.design import design
+from saar_mj.saar.reference import ControllerOptions
+run_scene(None, body="none", duration=0.05, progress=False, out_dir={str(tmp_path / "run")!r})
+sc = resolve_scene(None)
+listed = compiled.run_kernels(build_reference(sc, design(sc), ControllerOptions()), sc, "none")
+print([fn.__name__ for fn in listed], bool(kernel.closed_loop.overloads), bool(kernel.closed_loop_batch.overloads))""")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "['closed_loop_batch'] False True"
+
+
+def test_cli_freezes_the_collector_before_exit():
+    """main() leaves its objects to the interpreter's exit without cycle collections over them
+    (gc.freeze), on errors too."""
+    import gc
+
+    from saar_mj import cli
+
+    gc.unfreeze()
+    try:
+        assert cli.main(["run", "no-such-scene.toml", "--quiet"]) == 2
+        assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
+
+
+def test_bench_startup_phases_add_up():
+    """The bench's start-up table: every phase of a fresh run process is timed, the run's kernels
+    are loaded from the cache, and what is left (interpreter start, exit) is small and positive."""
+    from saar_mj.bench import startup_table
+
+    phases, outside = startup_table("none", runs=1)
+    assert {"import numpy", "import numba", "import scipy.integrate (Radau)"} <= set(phases)
+    assert all(v > 0 for v in phases.values())
+    assert any(name.startswith("load the run's kernels") for name in phases)
+    assert 0 < outside < sum(phases.values())

@@ -1,0 +1,66 @@
+"""Start-up phases of a ``saar-mj run`` process, timed from inside a fresh interpreter.
+
+``python -m saar_mj.bench_startup BODY`` prints them as JSON; ``saar-mj bench`` runs it in fresh
+processes and prints where a whole process spends its time before the run begins.  This module
+imports nothing heavy itself, so each phase is charged what it imports first.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+
+def startup_phases(body: str) -> dict:
+    """What a fresh ``saar-mj run --body BODY`` process spends before its run starts, phase by
+    phase in the order the run meets them (seconds), how many compiled variants it loaded, and
+    the time it spent on the run's own set-up (scene, design), which is no start-up cost."""
+    import importlib
+
+    from . import compiled
+
+    phases: dict[str, float] = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        value = fn()
+        phases[name] = time.perf_counter() - t0
+        return value
+
+    for module in ("numpy", "scipy.linalg", "numba"):
+        timed(f"import {module}", lambda: importlib.import_module(module))
+    from . import metrics  # a small kernel the run loads too: its first load is numba's own set-up
+
+    timed("numba: target set-up (first kernel from the cache)", lambda: compiled.load_cached(metrics._min_distance2))
+    timed("import scipy.integrate (Radau)", lambda: importlib.import_module("scipy.integrate"))
+    if body != "none":
+        timed("import mujoco", lambda: importlib.import_module("mujoco"))
+
+    def modules():
+        from .runner import run_scene  # noqa: F401
+        if body != "none":
+            from .sim import certificate, physics, tracking  # noqa: F401
+
+    timed("import saar_mj's run modules", modules)
+    from .design import design
+    from .saar.compiled_reference import build_reference
+
+    from .runner import resolve_scene
+    from .saar.reference import ControllerOptions
+
+    t0 = time.perf_counter()  # part of the run itself (run_scene does it): kept out of the phases
+    sc = resolve_scene(None)
+    system = build_reference(sc, design(sc), ControllerOptions())
+    setup_s = time.perf_counter() - t0
+    kernels = compiled.run_kernels(system, sc, body)
+    loaded = timed(f"load the run's kernels from the cache ({len(kernels)} functions)",
+                   lambda: sum(compiled.load_cached(k) for k in kernels))
+    return {"phases": phases, "variants": loaded, "setup_s": setup_s}
+
+
+if __name__ == "__main__":
+    print(json.dumps(startup_phases(sys.argv[1] if len(sys.argv) > 1 else "pointmass")), flush=True)
+    import gc
+
+    gc.freeze()  # as saar-mj's main does before the interpreter ends
