@@ -94,7 +94,7 @@ def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool
     missing = [d for d in dispatchers if d is not None and not is_cached(d)]
     if missing and not _announced:
         _announced = True
-        print(f"saar-mj: compiling {what} ({len(missing)} numba functions; a minute or two). "
+        print(f"saar-mj: compiling {what} ({len(missing)} numba function{'' if len(missing) == 1 else 's'}; a minute or two). "
               f"This happens once: the code is cached in {cache_location()}", file=sys.stderr, flush=True)
     return bool(missing)
 
