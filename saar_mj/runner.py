@@ -1,7 +1,9 @@
-"""One run end to end: scene -> design -> SAAR reference -> bodies -> metrics -> outputs.
+"""One run end to end: scene -> design -> SAAR reference -> bodies -> metrics.
 
-``run_scene`` is what ``saar-mj run`` calls; it returns the summary and the trajectory (the
-contents of summary.json and trajectory.npz) and writes them when ``out_dir`` is given.
+:func:`simulate` runs a checked scene and returns the run (its summary and trajectory are the
+contents of summary.json and trajectory.npz); :func:`run_scene`, what ``saar-mj run`` calls,
+checks its arguments, simulates, and hands the run to :func:`saar_mj.record.outputs.record_run`
+when ``out_dir`` is given.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from .design import Design, design
 from .errors import InputError
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .progress import Progress
-from .record.outputs import check_output_dir, write_outputs
 from .saar.compiled_reference import FastReferenceSystem, build_reference
 from .saar.reference import ControllerOptions, ReferenceRun, integrate
 from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, load_scene, scenario_arrays
@@ -55,8 +56,23 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
               progress: bool | None = None, compress: bool = False, body_filter: bool | None = None) -> RunResult:
     """Run one scenario; ``progress=None`` shows progress only on a terminal; ``compress`` deflates
     trajectory.npz; ``body_filter`` overrides the scene's ``physics.body_filter`` (the body
-    certificate) when given."""
-    options = options or ControllerOptions()
+    certificate) when given.  With ``out_dir`` the run is recorded there (the folder is checked
+    before the run starts)."""
+    sc = checked_scene(scene, body, duration, body_filter)
+    if out_dir is not None:
+        from .record.outputs import check_output_dir, record_run
+
+        check_output_dir(out_dir)
+    result = simulate(sc, options or ControllerOptions(), body, progress)
+    if out_dir is not None:
+        record_run(result, out_dir, compress=compress)
+    return result
+
+
+def checked_scene(scene: str | Path | Scenario | None, body: str, duration: float | None = None,
+                  body_filter: bool | None = None) -> Scenario:
+    """The scene of a run with ``duration`` and ``body_filter`` applied, or InputError where the run's
+    arguments do not fit it."""
     if body not in BODY_TYPES:
         raise InputError(f"--body: must be one of {', '.join(BODY_TYPES)}; got {body!r}")
     sc = resolve_scene(scene)
@@ -69,14 +85,16 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     if sc.physics.loop == "closed" and body == "none":
         raise InputError(f'{sc.path or "scene"}: physics.loop = "closed" runs the controller on measured bodies; '
                          "choose --body pointmass or quadrotor")
-    if out_dir is not None:
-        check_output_dir(out_dir)
     if body == "pointmass":
         for weak in sc.physics.weak_motor:
             if weak.motor > 3:
                 raise InputError(f"{sc.path or 'scene'}: field 'physics.weak_motor': a point mass has actuators "
                                  f"1..3 (forces x, y, z), got motor {weak.motor}")
+    return sc
 
+
+def simulate(sc: Scenario, options: ControllerOptions, body: str, progress: bool | None = None) -> RunResult:
+    """Run the checked scene ``sc`` (see :func:`checked_scene`) and return the run; writes nothing."""
     wall0 = time.perf_counter()
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
@@ -110,10 +128,7 @@ def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOpt
     if x_cmd is not None:
         _closed_loop_outputs(summary, trajectory, x_cmd, decimate)
     summary["kernel"] = "numba" if isinstance(system, FastReferenceSystem) else "numpy"
-    result = RunResult(sc, options, body, dz, ref, bodies, summary, trajectory)
-    if out_dir is not None:
-        result.out_dir = write_outputs(out_dir, summary, trajectory, compress=compress)
-    return result
+    return RunResult(sc, options, body, dz, ref, bodies, summary, trajectory)
 
 
 def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, ref: ReferenceRun, bodies: Any,

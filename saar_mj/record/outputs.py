@@ -84,6 +84,13 @@ def write_outputs(out_dir: str | Path, summary: Mapping[str, Any], trajectory: M
     return out_dir
 
 
+def record_run(result: Any, out_dir: str | Path, compress: bool = False) -> Path:
+    """Write a run (:class:`saar_mj.runner.RunResult`) into ``out_dir``: its summary.json and
+    trajectory.npz (:func:`write_outputs`); sets and returns ``result.out_dir``."""
+    result.out_dir = write_outputs(out_dir, result.summary, result.trajectory, compress=compress)
+    return result.out_dir
+
+
 def load_trajectory(path: str | Path) -> dict[str, np.ndarray]:
     """trajectory.npz (or a run folder holding it) as a dict of arrays."""
     path = Path(path)
