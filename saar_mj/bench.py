@@ -13,6 +13,10 @@ For the cases with bodies it prints the body certificate's cost per control step
 inside the run over the control periods) beside one MuJoCo step of the same scene, and for the
 paper scene's ``pointmass``/``quadrotor`` cases against their ``+off`` twins (body certificate
 off) the ratio of their in-process wall times and of whole ``saar-mj run`` processes.
+
+In-process runs write their outputs, as ``saar-mj run`` does.  The whole-process table times
+``saar-mj`` commands from outside (warm and empty numba cache), and the start-up table below it
+times each phase a fresh run process goes through before its run (``bench_startup.py``).
 """
 
 from __future__ import annotations
