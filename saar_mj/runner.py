@@ -187,7 +187,11 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
             body_filter_distance=float(bodies.body_filter_distance), body_filter_alpha=float(bodies.body_filter_alpha),
             body_filter_lag_s=float(bodies.body_filter_lag), max_accel_error=float(bodies.max_accel_error),
             max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag),
-            body_filter_wall_s=float(bodies.body_filter_wall_s))
+            body_filter_wall_s=float(bodies.body_filter_wall_s),
+            body_filter_projected_s=float(bodies.body_filter_projected_s),
+            body_filter_start_outside=bodies.body_filter_start_outside,
+            body_filter_prediction_error=bodies.body_filter_prediction_error,
+            body_filter_lag_error=bodies.body_filter_lag_error)
     return summary, traj
 
 

@@ -3,98 +3,125 @@
 The paper's CBF certifies the *reference*; nothing in it sees the bodies.  This module certifies
 the bodies themselves.  Every control period it takes the measured positions ``p`` and
 velocities ``v`` of the followers (noise included) and the accelerations their tracking laws
-command, ``a_nom``, and returns the nearest accelerations that keep every pair and every body and
-the floor outside their braking distance.  It never reads the reference, so it holds whatever
-the reference does (the SAAR reference, ``--no-cbf``, the standard controller, faults).
+command, ``a_nom``, and returns the nearest accelerations that the bodies can realise and that
+keep every pair, and every body and the floor, outside their braking distance.  It never reads
+the reference, so it holds whatever the reference does (the SAAR reference, ``--no-cbf``, the
+standard controller, faults).
 
 Construction (after Wang, Ames and Egerstedt, "Safety barrier certificates for collisions-free
 multirobot systems", IEEE Transactions on Robotics 33(3), 2017, written out here for this use)
 --------------------------------------------------------------------------------------------
 
-Treat follower i as a double integrator ``p_i'' = a_i`` that can accelerate at ``alpha_i`` in
-every direction (every ``a`` with ``|a_k| <= alpha_i`` per axis is realised without being cut,
-so in any direction it can brake at ``alpha_i`` or more).  For a pair let ``dp = p_i - p_j``,
-``dv = v_i - v_j``, ``r = ||dp||``, ``n = dp / r`` and ``A = alpha_i + alpha_j``.  The pair closes at
-the normal speed ``s = -n . dv``; braking together at their bounds, the two stop closing after
-``s^2 / (2 A)`` of distance.  So the pair can still keep ``r >= D`` exactly when
-``s <= sqrt(2 A (r - D))``:
+**The realisable set U.**  Each follower is a double integrator ``p'' = a`` whose acceleration
+is confined to a convex polytope ``U = {a : G_U a <= b_U}`` (unit normals; vertices ``V_U``) inside
+the set its tracker realises uncut (:func:`realisable_set`):
 
-    h_ij = sqrt(2 A (r - D)) + n . dv >= 0                                  (braking barrier)
+* point mass: the force box ``|m (a + g e_z)_k| <= f_max`` (exactly what its motors give);
+* quadrotor, with ``f = a + g e_z`` the thrust per mass: the tracker's limits are
+  ``MIN_LIFT g <= f_z <= c`` (``c`` the collective-thrust cap over the mass), the tilt
+  ``|f_h| <= f_z tan(theta)`` and the cap ``|f| <= c``.  U keeps the slab, replaces the tilt cone by
+  the inscribed K-sided pyramid (``K = 12``, facets at ``cos(pi / K)`` of the cone's radius) and the
+  cap's spherical part by the inscribed pyramid on its chord from the cone's rim
+  ``(f_z, |f_h|) = (c cos(theta), c sin(theta))`` to ``(c, 0)``.  U lies inside the tracker's set, so a
+  command in U reaches the mixer uncut (no weight-first cut of the horizontal brake).
 
-Along a trajectory, with ``r' = n . dv`` and ``(n . dv)' = n . (a_i - a_j) + (||dv||^2 - (n . dv)^2) / r``,
+Every command the certificate returns lies in U, every period, whether or not a barrier binds.
 
-    h_ij' = n . (a_i - a_j) + (||dv||^2 - (n . dv)^2) / r + A (n . dv) / sqrt(2 A (r - D)).
+**Direction-dependent braking.**  Along a unit direction ``n`` a body can accelerate at most
+at the support ``s(n) = max_{a in U} n . a`` (attained at a vertex ``w(n)`` of U).  For a pair let
+``dp = p_i - p_j``, ``dv = v_i - v_j``, ``r = ||dp||``, ``n = dp / r``.  Braking apart along ``n``, agent i
+can push at ``s_i(n)`` and agent j at ``s_j(-n)``, so the pair's relative normal deceleration is
+``A(n) = s_i(n) + s_j(-n)`` and a pair closing at ``-n . dv`` stops after ``(n . dv)^2 / (2 A)``.  The
+pair can still keep ``r >= D`` while
+
+    h_ij = sqrt(2 A(n) (r - D)) + n . dv >= 0.                               (braking barrier)
+
+Along a trajectory, ``r' = n . dv``, ``n' = (dv - (n . dv) n) / r`` and ``(n . dv)' = n . (a_i - a_j) +
+(||dv||^2 - (n . dv)^2) / r``; the support is piecewise linear in ``n`` with gradient the active
+vertex, so ``A' = (w_i(n) - w_j(-n)) . n'``.  Hence
+
+    h_ij' = n . (a_i - a_j) + (||dv||^2 - (n . dv)^2) / r + A (n . dv) / sqrt(2 A (r - D))
+            + A' sqrt(2 A (r - D)) / (2 A).
 
 The certificate asks ``h_ij' >= -gamma h_ij^3`` (the cubic class-K function of the paper,
-``gamma = GAMMA``), i.e. ``n . (a_j - a_i) <= c_ij`` with
+``gamma = GAMMA``), i.e. ``n . (a_j - a_i) <= c_ij`` with ``c_ij`` the last three terms plus
+``gamma h_ij^3``, and splits it by the agents' braking shares: agent i takes
+``-n . a_i <= s_i(n) / A c_ij`` and agent j ``n . a_j <= s_j(-n) / A c_ij`` (their sum is the pair's row).
+With A constant (U a ball) this is Wang, Ames and Egerstedt's construction with the shares
+``alpha_i / (alpha_i + alpha_j)``.  At ``h_ij = 0`` both agents braking at their supports meet the
+rows up to the rotation terms; where a QP has no answer the backup below acts.  The floor is one
+more barrier per body with the upward support ``s(e_z)``: ``h_i = sqrt(2 s(e_z) (z - D_floor)) + v_z``,
+row ``-a_z <= gamma h_i^3 + s(e_z) v_z / sqrt(2 s(e_z) (z - D_floor))``.
 
-    c_ij = gamma h_ij^3 + (||dv||^2 - (n . dv)^2) / r + A (n . dv) / sqrt(2 A (r - D)),
+Each agent solves its own small QP, ``min ||a - a_nom,i||^2`` over its barrier rows and the facets
+of U; an agent whose rows all hold at an ``a_nom`` inside U keeps ``a_nom`` untouched.  The QP is
+solved exactly (:func:`_project`, the dual active-set method of Goldfarb and Idnani: the projection
+onto a polytope in R^3 has at most three active rows).
 
-and splits it between the two agents in proportion to their bounds: agent i takes
-``-n . a_i <= alpha_i / A c_ij`` and agent j ``n . a_j <= alpha_j / A c_ij`` (together they give
-the pair's row).  At ``h_ij = 0`` both agents braking at their bounds along ``n`` satisfies the
-rows (the last term of ``c_ij`` is then ``-A`` and the middle one non-negative), so a single pair
-is always feasible.  The floor is one more barrier per body, with ``z`` the height above the
-floor and ``alpha_i`` alone: ``h_i = sqrt(2 alpha_i (z - D_floor)) + v_z``, giving the row
-``-a_z <= gamma h_i^3 + alpha_i v_z / sqrt(2 alpha_i (z - D_floor))``.
-
-Each agent solves its own small QP, ``min ||a - a_nom,i||^2`` over its rows, and, once any barrier
-row binds, also ``|a_k| <= alpha_i`` (so that the body realises the safe acceleration unclipped);
-an agent whose rows all hold at ``a_nom`` keeps ``a_nom`` untouched.  The QP is solved exactly
-(:func:`_project`, the dual active-set method of Goldfarb and Idnani: the projection onto a
-polytope in R^3 has at most three active rows).  Where it is infeasible,
-or a pair is already inside ``D``, no slack is used: the agent and the partners of its violated
-rows *brake*, each axis at ``alpha`` (``a = -clip(v / dt, -alpha, alpha)``), and the control
-period is counted (``backup``).
+**Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
+that agent and the partners of its failing rows brake: each commands ``-v^ / t_brake`` (stopping
+within ``t_brake = max(dt, lag)``, so the pair's relative velocity, normal part included, is
+braked together) plus ``s_max`` along the separating normal of every pair already inside ``D``
+(and ``e_z`` below the floor's distance), scaled along its direction back into U; the control
+period is counted (``backup``).  Scaling rather than projecting keeps the braking direction and
+makes the backup continuous in the state (no switching between U's vertices from one period to
+the next, which the attitude loop could not follow).
+Pairs (and bodies above the floor) that start with ``h < 0`` are counted at the first call
+(``start_outside``): the guarantee below needs them inside the safe set.
 
 Where the numbers come from (:func:`body_bounds`, from the compiled model)
 -------------------------------------------------------------------------
 
-* ``alpha``: point mass, its force limit over its mass, less gravity on the z axis
-  (``f_max / m - g``).  Quadrotor: the half-width of the largest cube of accelerations around
-  hover that the tracker's force limits leave (thrust between ``MIN_LIFT m g`` and the cap, tilt
-  at most ``TILT_MAX``): ``min(g - f_min/m, f_cap/m - g, g tan(tilt) / (sqrt 2 + tan(tilt)),
-  the cube corner on the cap sphere)``.
-* ``a_max``: the largest acceleration the body can realise at all (point mass
-  ``sqrt(2 (f/m)^2 + (f/m + g)^2)``; quadrotor ``f_cap / m + g``).
-* ``lag``: the quadrotor realises a commanded acceleration late: its thrust direction follows
-  through the attitude loop, whose closed-loop polynomial ``tau s^3 + s^2 + 2 zeta w s + w^2``
-  has the mean delay ``2 zeta / w`` (0.15 s), and its thrust magnitude through the motors' lag
-  ``tau`` (``dynprm``).  ``lag = max(2 zeta / w, tau) + dt / 2`` (the hold adds half a period).
-  The point mass's forces act at once: ``lag = dt / 2`` is covered by the term below, so 0.
+* U, as above, from the force limit and mass (point mass) or the thrust cap, the minimum lift
+  and the tilt limit of the tracker (quadrotor).  ``alpha`` (reported) is the smallest braking
+  bound over all directions, ``min(b_U)`` (the distance from hover to the nearest facet);
+  ``a_max`` the largest realisable acceleration, ``max ||V_U||``.
+* ``lag``: the quadrotor realises a command late.  Its thrust direction follows through the
+  attitude loop, whose closed-loop polynomial ``tau s^3 + s^2 + 2 zeta w s + w^2`` has the mean
+  delay ``2 zeta / w`` (0.15 s), its thrust magnitude through the motors' lag ``tau``
+  (``dynprm``); ``lag = M dt`` with ``M = round(max(2 zeta / w, tau) / dt)`` control periods.  The
+  point mass's forces act at once: ``M = 0``.
+
+Prediction over the lag window
+------------------------------
+
+The body is modelled as realising each command ``M`` periods after it was issued.  The last ``M``
+commands (issued, not yet realised) are kept in a buffer ``c_1 .. c_M`` (oldest first), and the
+state at the end of the window is predicted from the measurement with them:
+
+    p^ = p + lag v + sum_m c_m dt (lag - (m - 1/2) dt),    v^ = v + dt sum_m c_m;
+
+the command issued now acts from ``t + lag`` on, so the barriers are posed on ``(p^, v^)``: that is
+the delay-free problem, and its invariance keeps the predicted pair distance at or above ``D`` at
+every predicted instant, so also inside every window.  The real body differs from the model (the
+attitude loop is a filter, not a delay; the mixer saturates): its position at ``t + lag`` misses
+``p^`` by the *prediction error*, which every run measures (``body_filter_prediction_error``, the
+largest ``||p(t + lag) - p^||``).
 
 The distance ``D``, and what is guaranteed
 -----------------------------------------
 
 * Discretisation.  The command is held for one control period ``dt``.  If ``h_ij >= 0`` at a
-  sample, the closing speed is at most ``sqrt(2 A (r - D))``; within the period the pair can close
-  by at most that times ``dt`` plus ``(a_max,i + a_max,j) dt^2 / 2``.  The smallest distance this
-  leaves over all ``r >= D`` is ``D - (A + a_max,i + a_max,j) dt^2 / 2``.  So
-  ``D = d_s + (alpha_i + alpha_j + a_max,i + a_max,j) dt^2 / 2`` (1e-2 m for point masses, whose
-  bound is large; 4e-5 m for quadrotors).
-* Lag.  The barrier is posed on the state one lag ahead, predicted with the measured
-  (realised) acceleration ``a_r``: ``p^ = p + lag v + lag^2 a_r / 2``, ``v^ = v + lag a_r``; an
-  acceleration commanded now acts from then on.  The body's position one lag ahead differs
-  from ``p^`` by at most ``lag^2 / 2`` times the largest change of the realised acceleration
-  within the lag.  Taking that change to be at most ``alpha_i`` adds ``(alpha_i + alpha_j) lag^2 / 2``
-  to ``D`` (0.12 m for the Crazyflie-scale quadrotor).
+  sample the closing speed is at most ``sqrt(2 A (r - D))``; within the period the pair closes by at
+  most that times ``dt`` plus ``(a_max,i + a_max,j) dt^2 / 2``, which leaves at least
+  ``D - (A + a_max,i + a_max,j) dt^2 / 2`` over all ``r >= D``.  So ``D`` carries
+  ``(A_max + 2 a_max) dt^2 / 2`` (``A_max = 2 max s``): 0.02 m for point masses, 1e-4 m for quadrotors.
+* Prediction.  ``D`` carries ``2 e_lag`` (pairs) and ``D_floor`` ``e_lag``, ``e_lag`` the position
+  prediction error per body the certificate allows (:data:`LAG_ERROR`, s^2 times the
+  acceleration mismatch it covers; 0 for point masses).
 
-So for point masses the guarantee is exact up to the stated discretisation term (the command
-is what acts; the realised acceleration equals it unless a force is cut at ``f_max``): the body
-centres stay at least ``d_s`` apart and ``d_s / 2`` above the floor whenever the QPs are feasible
-and the pairs start outside ``D``.  For quadrotors it is conditional on the realised
-acceleration following the prediction (changing by at most ``alpha`` within one lag); the
-physics loop measures it (``max_accel_error``: the largest ``||a_realised - a_commanded||``,
-``max_accel_change_lag``: the largest change of the realised acceleration within one lag) and
-reports both.  The backup brake is safe by construction only in the sense of the stopping
-distance; its periods are counted (``body_filter_backup_steps``) so that no silent slack hides.
+So for point masses the guarantee is exact up to the stated discretisation term: the command is
+what acts (it lies in the force box), so the body centres stay at least ``d_s`` apart and
+``d_s / 2`` above the floor whenever the QPs have answers and the bodies start inside the safe
+set.  For quadrotors it is conditional on the prediction error staying within ``e_lag``
+(``body_filter_prediction_error <= body_filter_lag_error``), which every run measures and reports.
 
 Interface: ``cert = BodyCertificate(bounds, d_s, N)``, then every control period
-``safe = cert(p, v, a_nom, a_real)`` (arrays [N, 3], world frame; ``a_real`` the measured
-realised accelerations, used for the lag prediction) returns a :class:`Certified`: the safe
-accelerations, the rows it changed, ``||a - a_nom||`` per agent and whether a backup was used.
-It holds no reference to MuJoCo, so any loop (the physics layer, a closed loop on measured
-states) can call it.
+``safe = cert(p, v, a_nom)`` (arrays [N, 3], world frame) returns a :class:`Certified`: the safe
+accelerations, the rows it changed, ``||a - a_nom||`` per agent, per agent what it did
+(``code``: 0 kept, 1 brought into U, 2 barrier QP, 3 backup) and whether a backup was used.  The
+buffer of issued commands is the certificate's own: each call appends its answer.  It holds no
+reference to MuJoCo, so any loop (the physics layer, a closed loop on measured states) can call it.
 """
 
 from __future__ import annotations
@@ -105,42 +132,102 @@ from dataclasses import dataclass
 import numpy as np
 
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
+SIDES = 12  # facets of the pyramids that approximate the quadrotor's tilt cone and thrust cap from inside
+# m/s^2: the mismatch between the realised acceleration and the delay model that the lag term of D
+# covers, so e_lag = LAG_MISMATCH lag^2 / 2 per body (see "The distance D" above)
+LAG_MISMATCH = 6.0
 
 
 @dataclass(frozen=True)
 class BodyBounds:
     """What the certificate needs to know of a body type (SI units); see the module docstring."""
 
-    alpha: float  # m/s^2, acceleration the body realises in every direction (cube half-width)
-    a_max: float  # m/s^2, largest acceleration it can realise at all
-    lag: float  # s, delay from commanded to realised acceleration (0: none)
+    G: np.ndarray  # [K, 3] unit outward normals of the realisable set U (accelerations, gravity removed)
+    b: np.ndarray  # [K] offsets: U = {a : G a <= b}
+    V: np.ndarray  # [nv, 3] vertices of U
+    lag: float  # s, delay from command to realised acceleration, a whole number of control periods
     dt: float  # s, control period
+    lag_error: float = 0.0  # m, the position prediction error per body that D allows
     floor_z: float = 0.0  # m, world height of the floor
 
+    @property
+    def alpha(self) -> float:
+        """m/s^2: the smallest braking bound over all directions (hover's distance to U's nearest facet)."""
+        return float(self.b.min())
+
+    @property
+    def a_max(self) -> float:
+        """m/s^2: the largest acceleration in U."""
+        return float(np.sqrt((self.V**2).sum(axis=1)).max())
+
+    @property
+    def up(self) -> float:
+        """m/s^2: the largest upward acceleration in U (the floor barrier's bound)."""
+        return float(self.V[:, 2].max())
+
+    @property
+    def steps(self) -> int:
+        """Control periods between a command and its realisation in the delay model."""
+        return int(round(self.lag / self.dt))
+
+    def support(self, n: np.ndarray) -> float:
+        """``max_{a in U} n . a`` (m/s^2 for a unit ``n``)."""
+        return float((self.V @ np.asarray(n, dtype=float)).max())
+
     def distance(self, d_s: float) -> float:
-        """``D`` of a pair of such bodies: ``d_s`` plus the discretisation and lag terms (m)."""
-        return d_s + (2 * self.alpha + 2 * self.a_max) * self.dt**2 / 2 + 2 * self.alpha * self.lag**2 / 2
+        """``D`` of a pair of such bodies: ``d_s`` plus the discretisation and prediction terms (m)."""
+        return d_s + 4 * self.a_max * self.dt**2 / 2 + 2 * self.lag_error
 
     def floor_distance(self, d_s: float) -> float:
         """``D_floor``: the lowest certified centre height above the floor, ``d_s / 2`` plus the same terms for one body."""
-        return d_s / 2 + (self.alpha + self.a_max) * self.dt**2 / 2 + self.alpha * self.lag**2 / 2
+        return d_s / 2 + (self.up + self.a_max) * self.dt**2 / 2 + self.lag_error
+
+    def contains(self, a: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        """Whether each row of ``a`` [..., 3] lies in U."""
+        return (np.asarray(a) @ self.G.T <= self.b + tol).all(axis=-1)
+
+
+def _unit_rows(G: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    s = np.linalg.norm(G, axis=1)
+    return G / s[:, None], b / s
+
+
+def realisable_set(tracker) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(G, b, V)`` of U for a tracker's body (accelerations, gravity removed; module docstring)."""
+    g, m = tracker.gravity, tracker.mass
+    if tracker.scene.body == "pointmass":
+        fa = tracker.f_max / m
+        G = np.vstack([np.eye(3), -np.eye(3)])
+        b = np.array([fa, fa, fa - g, fa, fa, fa + g])
+        V = np.array([[sx * fa, sy * fa, sz * fa - g] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        return G, b, V
+    c, lift = tracker.thrust_cap / m, tracker._lift_min / m
+    th = tracker.TILT_MAX
+    kappa = math.cos(math.pi / SIDES)
+    psi = 2 * math.pi * (np.arange(SIDES) + 0.5) / SIDES  # facet normals, between the vertices
+    phi = 2 * math.pi * np.arange(SIDES) / SIDES  # vertex directions
+    e = np.c_[np.cos(psi), np.sin(psi)]
+    t_cone, t_cap = kappa * math.tan(th), kappa / math.tan(th / 2)
+    # cone facet: e . f_h <= t_cone f_z; cap facet: e . f_h <= t_cap (c - f_z); f = a + g e_z
+    cone = np.c_[e, np.full(SIDES, -t_cone)], np.full(SIDES, t_cone * g)
+    cap = np.c_[e, np.full(SIDES, t_cap)], np.full(SIDES, t_cap * (c - g))
+    slab = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]), np.array([c - g, g - lift])
+    G, b = _unit_rows(np.vstack([cone[0], cap[0], slab[0]]), np.concatenate([cone[1], cap[1], slab[1]]))
+    ring = lambda fz, R: np.c_[R * np.cos(phi), R * np.sin(phi), np.full(SIDES, fz - g)]  # noqa: E731
+    V = np.vstack([ring(lift, lift * math.tan(th)), ring(c * math.cos(th), c * math.sin(th)), [[0.0, 0.0, c - g]]])
+    shrink = 1 - 1e-9  # strictly inside the tracker's limits, whatever the rounding
+    return G, b * shrink, V * shrink
 
 
 def body_bounds(tracker, control_period: float) -> BodyBounds:
     """The :class:`BodyBounds` of a tracker's body, from the numbers it read from the compiled model."""
-    g, m = tracker.gravity, tracker.mass
     floor_z = float(tracker.scene.model.geom_pos[tracker.scene.floor_geom, 2]) if tracker.scene.floor_geom >= 0 else 0.0
+    G, b, V = realisable_set(tracker)
     if tracker.scene.body == "pointmass":
-        fa = tracker.f_max / m
-        return BodyBounds(alpha=fa - g, a_max=math.sqrt(2 * fa**2 + (fa + g) ** 2), lag=0.0, dt=control_period,
-                          floor_z=floor_z)
-    cap, lift = tracker.thrust_cap / m, tracker._lift_min / m
-    tan = math.tan(tracker.TILT_MAX)
-    # Cube corner (beta, beta, g + beta) on the cap sphere: 3 beta^2 + 2 g beta + g^2 - cap^2 = 0.
-    corner = (-2 * g + math.sqrt(4 * g * g - 12 * (g * g - cap * cap))) / 6
-    alpha = min(g - lift, cap - g, g * tan / (math.sqrt(2.0) + tan), corner) * (1 - 1e-9)
-    lag = max(2 * tracker.zeta_att / tracker.omega_att, tracker.motors.tau) + control_period / 2
-    return BodyBounds(alpha=alpha, a_max=cap + g, lag=lag, dt=control_period, floor_z=floor_z)
+        return BodyBounds(G=G, b=b, V=V, lag=0.0, dt=control_period, floor_z=floor_z)
+    M = int(round(max(2 * tracker.zeta_att / tracker.omega_att, tracker.motors.tau) / control_period))
+    lag = M * control_period
+    return BodyBounds(G=G, b=b, V=V, lag=lag, dt=control_period, lag_error=LAG_MISMATCH * lag**2 / 2, floor_z=floor_z)
 
 
 @dataclass
@@ -148,9 +235,10 @@ class Certified:
     """One control period's answer of :class:`BodyCertificate` (arrays are the certificate's buffers)."""
 
     acc: np.ndarray  # [N, 3] safe accelerations, m/s^2
-    rows: np.ndarray  # [N] bool: agents whose acceleration was changed (QP or backup)
+    rows: np.ndarray  # [N] bool: agents whose acceleration was changed (brought into U, QP or backup)
     override: np.ndarray  # [N] ||acc - a_nom||, m/s^2
     backup: bool  # any agent braked on the backup in this period
+    code: np.ndarray | None = None  # [N] 0 kept, 1 brought into U, 2 barrier QP, 3 backup
 
 
 class BodyCertificate:
@@ -160,40 +248,58 @@ class BodyCertificate:
         self.bounds, self.d_s, self.N, self.gamma = bounds, d_s, N, gamma
         self.D = bounds.distance(d_s)
         self.D_floor = bounds.floor_z + bounds.floor_distance(d_s)
-        self.t_brake = max(bounds.dt, bounds.lag)  # s: the backup brakes v / t_brake, at most alpha per axis
-        self.alpha = np.full(N, bounds.alpha)
-        self.a_max = np.full(N, bounds.a_max)
-        K = N + 7  # rows per agent at most: N - 1 pairs, the floor, 6 box faces
+        self.M = bounds.steps
+        self.UG = np.ascontiguousarray(bounds.G, dtype=float)
+        self.Ub = np.ascontiguousarray(bounds.b, dtype=float)
+        self.UV = np.ascontiguousarray(bounds.V, dtype=float)
+        self.U_diam = float(np.sqrt(((self.UV[:, None] - self.UV[None]) ** 2).sum(axis=2)).max())
+        K = N + 1 + len(self.Ub)  # rows per agent at most: N - 1 pairs, the floor, the facets of U
         self._G = np.zeros((N, K, 3))
         self._b = np.zeros((N, K))
         self._j = np.zeros((N, K), dtype=np.int64)
         self._acc = np.zeros((N, 3))
         self._rows = np.zeros(N, dtype=np.bool_)
+        self._code = np.zeros(N, dtype=np.int64)
         self._override = np.zeros(N)
         self._pv = np.zeros((2, N, 3))  # the predicted positions and velocities of the last call
         self._p, self._v = self._pv[0], self._pv[1]
-        self._prm = np.array([bounds.lag, self.D, self.D_floor, gamma, self.t_brake])
-        self._limits = np.stack([np.full(N, bounds.alpha), np.full(N, bounds.a_max)])  # alpha_i, a_max,i
-        self._work = np.zeros((N, 3))  # per call: the pushes out of D
+        self.pending = np.zeros((max(self.M, 1), N, 3))  # ring buffer of the last M commands
+        self._head = np.zeros(1, dtype=np.int64)  # index of the oldest command in ``pending``
+        m = np.arange(1, self.M + 1)
+        self._w = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
+        self._prm = np.array([self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M),
+                              self.Ub.min(), float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam])
+        self._work = np.zeros((N, 3))  # per call: the separating directions of the braking agents
         self._flags = np.zeros((2, N), dtype=np.bool_)  # per call: violated at a_nom, braking
-        self._zero = np.zeros((N, 3))
-        self._out = Certified(self._acc, self._rows, self._override, False)
+        self._counts = np.zeros(2, dtype=np.int64)  # per call: pairs and floors outside the safe set, braking agents
+        self.start_outside: int | None = None  # pairs and floors with h < 0 at the first call
+        self._out = Certified(self._acc, self._rows, self._override, False, self._code)
 
-    def predict(self, p: np.ndarray, v: np.ndarray, a_real: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """The state one lag ahead: ``p + lag v + lag^2 a_real / 2``, ``v + lag a_real`` (what the kernel
-        computes first; here for inspection)."""
-        L = self.bounds.lag
-        a_real = self._zero if a_real is None else a_real
-        return p + L * v + (0.5 * L * L) * a_real, v + L * a_real
+    def reset(self, a: np.ndarray | None = None) -> None:
+        """Fill the buffer of issued commands with ``a`` [N, 3] (the bodies are trimmed for it; None: hover)."""
+        self.pending[:] = 0.0 if a is None else a
+        self._head[0] = 0
+
+    def predict(self, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The state one lag ahead with the buffered commands (``p^, v^`` of the module docstring)."""
+        M, dt = self.M, self.bounds.dt
+        if M == 0:
+            return p.copy(), v.copy()
+        order = (self._head[0] + np.arange(M)) % M  # oldest first
+        c = self.pending[order]
+        return p + M * dt * v + np.einsum("m,mni->ni", self._w, c), v + dt * c.sum(axis=0)
 
     def __call__(self, p: np.ndarray, v: np.ndarray, a_nom: np.ndarray, a_real: np.ndarray | None = None) -> Certified:
-        """Safe accelerations for measured positions ``p``, velocities ``v``, commanded ``a_nom`` and
-        measured realised accelerations ``a_real`` [N, 3] (float64, C order; None: zero).  The answer
-        lives in the certificate's buffers until the next call."""
+        """Safe accelerations for measured positions ``p``, velocities ``v`` and commanded ``a_nom`` [N, 3]
+        (float64, C order); the answer is appended to the buffer of issued commands and lives in the
+        certificate's buffers until the next call.  (``a_real`` is accepted and not used: the
+        prediction uses the issued commands.)"""
         out = self._out
-        out.backup = _certify(p, v, a_nom, self._zero if a_real is None else a_real, self._prm, self._limits,
-                              self._pv, self._G, self._b, self._j, self._acc, self._rows, self._override,
-                              self._work, self._flags)
+        out.backup = _certify(p, v, a_nom, self.pending, self._head, self._w, self._prm, self.UG, self.Ub, self.UV,
+                              self._pv, self._G, self._b, self._j, self._acc, self._rows, self._code, self._override,
+                              self._work, self._flags, self._counts)
+        if self.start_outside is None:
+            self.start_outside = int(self._counts[0])
         return out
 
 
@@ -204,27 +310,35 @@ import numba  # noqa: E402
 
 
 @numba.njit(cache=True)
-def _pair_radius(v, a_nom, alpha, D, gamma):
-    """Centre distance beyond which no pair row can bind: for r >= R every agent's row holds for any
-    acceleration of norm <= amax (the nominal ones and any QP answer, which stays in the cube)."""
+def _support(V, n0, n1, n2):
+    """``max_k V[k] . n`` and the index of the vertex attaining it."""
+    best, arg = -np.inf, 0
+    for k in range(V.shape[0]):
+        s = V[k, 0] * n0 + V[k, 1] * n1 + V[k, 2] * n2
+        if s > best:
+            best, arg = s, k
+    return best, arg
+
+
+@numba.njit(cache=True)
+def _pair_radius(v, D, gamma, s_min, s_max, diam):
+    """Centre distance beyond which no pair row can bind for any accelerations in U: with speeds at
+    most vmax, c_ij >= gamma (sqrt(2 A_lo u) - 2 vmax)^3 - 2 vmax sqrt(A_hi / (2 u)) - 2 vmax diam / sqrt(2 A_lo u)
+    at r = D + u, and a row binds only if its share of c_ij is below s_max."""
     N = v.shape[0]
     vmax = 0.0
-    amax = 0.0
     for i in range(N):
         vmax = max(vmax, math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2))
-        amax = max(amax, math.sqrt(a_nom[i, 0] ** 2 + a_nom[i, 1] ** 2 + a_nom[i, 2] ** 2))
-    a_lo, a_hi = alpha.min(), alpha.max()
-    amax = max(amax, math.sqrt(3.0) * a_hi)
-    need = 2.0 * amax / (a_lo / (a_lo + a_hi))  # c_ij must exceed this for no row to bind
-    A_lo, A_hi = 2 * a_lo, 2 * a_hi
+    need = s_max * 2.0 * s_max / s_min
+    A_lo, A_hi = 2 * s_min, 2 * s_max
     u = max(1e-3, (2 * vmax) ** 2 / (2 * A_lo))
     for _ in range(200):
-        h = math.sqrt(2 * A_lo * u) - 2 * vmax
-        if h > 0 and gamma * h**3 - 2 * vmax * math.sqrt(A_hi / (2 * u)) >= need:
+        root = math.sqrt(2 * A_lo * u)
+        h = root - 2 * vmax
+        if h > 0 and gamma * h**3 - 2 * vmax * math.sqrt(A_hi / (2 * u)) - 2 * vmax * diam / root >= need:
             return D + u
         u *= 1.5
     return np.inf
-
 
 @numba.njit(cache=True)
 def _tol(b):
@@ -334,25 +448,51 @@ def _project(a0, G, b, K, out):
     return False
 
 
+
+
 @numba.njit(cache=True)
-def _certify(p_meas, v_meas, a_nom, a_real, prm, limits, pv, G, b, J, acc, rows, override, work, flags):
+def _into(a, UG, Ub):
+    """Scale ``a`` towards 0 (which lies inside U) onto U's boundary if it lies outside: its direction is kept."""
+    t = 1.0
+    for q in range(Ub.shape[0]):
+        g = UG[q, 0] * a[0] + UG[q, 1] * a[1] + UG[q, 2] * a[2]
+        if g > Ub[q]:
+            t = min(t, Ub[q] / g)
+    for ax in range(3):
+        a[ax] *= t
+
+
+@numba.njit(cache=True)
+def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
+             push, flags, counts):
     """The certificate's control period (see the module docstring); returns True if a backup braked.
-    ``prm`` = (lag, D, D_floor, gamma, t_brake), ``limits`` = (alpha, a_max) per agent; the barriers are
-    posed on the state one lag ahead, written to ``pv`` (positions, velocities)."""
-    lag, D, D_floor, gamma, t_brake = prm[0], prm[1], prm[2], prm[3], prm[4]
-    alpha, a_max = limits[0], limits[1]
+    ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U); the barriers are posed on the
+    state one lag ahead, written to ``pv`` (positions, velocities); the answer is appended to
+    ``pending`` (ring buffer, oldest at ``head[0]``)."""
+    lag, D, D_floor, gamma, dt = prm[0], prm[1], prm[2], prm[3], prm[4]
+    t_brake = max(dt, lag)
+    M = int(prm[5])
+    s_min, s_max, diam = prm[6], prm[7], prm[8]
+    KU = Ub.shape[0]
     p, v = pv[0], pv[1]
     N = p.shape[0]
     for i in range(N):
         for ax in range(3):
-            p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax] + 0.5 * lag * lag * a_real[i, ax]
-            v[i, ax] = v_meas[i, ax] + lag * a_real[i, ax]
-    work[:] = 0.0
+            p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax]
+            v[i, ax] = v_meas[i, ax]
+    h0 = head[0]
+    for m in range(M):
+        q = (h0 + m) % M
+        for i in range(N):
+            for ax in range(3):
+                p[i, ax] += w[m] * pending[q, i, ax]
+                v[i, ax] += dt * pending[q, i, ax]
+    push[:] = 0.0
     flags[:] = False
-    push = work  # unit directions out of D (pairs inside D, the floor), summed per agent
+    counts[:] = 0
     nrow = np.zeros(N, dtype=np.int64)
     bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
-    R = _pair_radius(v, a_nom, alpha, D, gamma)
+    R = _pair_radius(v, D, gamma, s_min, s_max, diam)
     R2 = R * R
     for i in range(N):
         for j in range(i + 1, N):
@@ -361,7 +501,8 @@ def _certify(p_meas, v_meas, a_nom, a_real, prm, limits, pv, G, b, J, acc, rows,
             if r2 >= R2:
                 continue
             r = math.sqrt(r2)
-            if r <= D:  # already inside the certified distance: no barrier value, both brake and part
+            if r <= D:  # already inside the certified distance: no barrier value, both brake apart
+                counts[0] += 1
                 brake[i] = brake[j] = True
                 if r > 0:
                     for ax in range(3):
@@ -371,77 +512,102 @@ def _certify(p_meas, v_meas, a_nom, a_real, prm, limits, pv, G, b, J, acc, rows,
             n0, n1, n2 = d0 / r, d1 / r, d2 / r
             w0, w1, w2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
             nv = n0 * w0 + n1 * w1 + n2 * w2
-            A = alpha[i] + alpha[j]
+            si, ki = _support(UV, n0, n1, n2)
+            sj, kj = _support(UV, -n0, -n1, -n2)
+            A = si + sj
             root = math.sqrt(2 * A * (r - D))
             h = root + nv
-            c = gamma * h**3 + (w0 * w0 + w1 * w1 + w2 * w2 - nv * nv) / r + A * nv / root
-            # agent i: -n . a_i <= alpha_i / A c;  agent j: n . a_j <= alpha_j / A c
+            if h < 0:
+                counts[0] += 1
+            # A' = (w_i(n) - w_j(-n)) . n' with n' = (dv - (n . dv) n) / r
+            t0, t1, t2 = (w0 - nv * n0) / r, (w1 - nv * n1) / r, (w2 - nv * n2) / r
+            Adot = (UV[ki, 0] - UV[kj, 0]) * t0 + (UV[ki, 1] - UV[kj, 1]) * t1 + (UV[ki, 2] - UV[kj, 2]) * t2
+            c = (gamma * h**3 + (w0 * w0 + w1 * w1 + w2 * w2 - nv * nv) / r + A * nv / root
+                 + Adot * root / (2 * A))
+            # agent i: -n . a_i <= s_i / A c;  agent j: n . a_j <= s_j / A c
             k = nrow[i]
             G[i, k, 0], G[i, k, 1], G[i, k, 2] = -n0, -n1, -n2
-            b[i, k] = alpha[i] / A * c
+            b[i, k] = si / A * c
             J[i, k] = j
             nrow[i] = k + 1
             if -(n0 * a_nom[i, 0] + n1 * a_nom[i, 1] + n2 * a_nom[i, 2]) > b[i, k]:
                 bad[i] = True
             k = nrow[j]
             G[j, k, 0], G[j, k, 1], G[j, k, 2] = n0, n1, n2
-            b[j, k] = alpha[j] / A * c
+            b[j, k] = sj / A * c
             J[j, k] = i
             nrow[j] = k + 1
             if n0 * a_nom[j, 0] + n1 * a_nom[j, 1] + n2 * a_nom[j, 2] > b[j, k]:
                 bad[j] = True
+    up, _ = _support(UV, 0.0, 0.0, 1.0)
     for i in range(N):
         z = p[i, 2] - D_floor
         if z <= 0.0:
+            counts[0] += 1
             brake[i] = True
             push[i, 2] += 1.0
         else:
-            root = math.sqrt(2 * alpha[i] * z)
+            root = math.sqrt(2 * up * z)
             h = root + v[i, 2]
+            if h < 0:
+                counts[0] += 1
             k = nrow[i]
             G[i, k, 0], G[i, k, 1], G[i, k, 2] = 0.0, 0.0, -1.0
-            b[i, k] = gamma * h**3 + alpha[i] * v[i, 2] / root
+            b[i, k] = gamma * h**3 + up * v[i, 2] / root
             J[i, k] = -1
             nrow[i] = k + 1
             if -a_nom[i, 2] > b[i, k]:
                 bad[i] = True
-    any_backup = False
     for i in range(N):
         acc[i] = a_nom[i]
-        rows[i] = False
-        if bad[i] and not brake[i]:
-            k = nrow[i]
-            for ax in range(3):  # the box |a_ax| <= alpha_i, once a barrier row binds
-                for sgn in (1.0, -1.0):
-                    G[i, k, 0], G[i, k, 1], G[i, k, 2] = 0.0, 0.0, 0.0
-                    G[i, k, ax] = sgn
-                    b[i, k] = alpha[i]
-                    J[i, k] = -2
-                    k += 1
-            if _project(a_nom[i], G[i], b[i], k, acc[i]):
-                rows[i] = True
-            else:
-                brake[i] = True
-                for q in range(nrow[i]):  # the partners of its violated pair rows brake too
+        code[i] = 0
+        if brake[i]:
+            continue
+        inside = True
+        for q in range(KU):
+            if UG[q, 0] * a_nom[i, 0] + UG[q, 1] * a_nom[i, 1] + UG[q, 2] * a_nom[i, 2] > Ub[q] + _tol(Ub[q]):
+                inside = False
+                break
+        if inside and not bad[i]:
+            continue
+        k = nrow[i]
+        for q in range(KU):  # the facets of U
+            G[i, k, 0], G[i, k, 1], G[i, k, 2] = UG[q, 0], UG[q, 1], UG[q, 2]
+            b[i, k] = Ub[q]
+            J[i, k] = -2
+            k += 1
+        if _project(a_nom[i], G[i], b[i], k, acc[i]):
+            code[i] = 2 if bad[i] else 1
+        else:
+            brake[i] = True
+            for q in range(nrow[i]):  # the rows that fail: violated at a_nom or asking to part
+                g = G[i, q]
+                if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] or b[i, q] < 0:
                     j = J[i, q]
+                    for ax in range(3):
+                        push[i, ax] -= g[ax]  # agent i parts along -g (n for its pair rows, e_z for the floor)
                     if j >= 0:
-                        g = G[i, q]
-                        if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q]:
-                            brake[j] = True
+                        brake[j] = True
+                        for ax in range(3):
+                            push[j, ax] += g[ax]
+    any_backup = False
     for i in range(N):
-        if brake[i]:  # stop (-v / t_brake) and leave D at alpha; at most a_max in norm (the tracker cuts the rest)
+        if brake[i]:  # stop (-v^ / t_brake) and part from the pairs inside D, scaled back into U
             any_backup = True
-            rows[i] = True
-            out = math.sqrt(push[i, 0] ** 2 + push[i, 1] ** 2 + push[i, 2] ** 2)
+            counts[1] += 1
+            code[i] = 3
             for ax in range(3):
-                acc[i, ax] = -v[i, ax] / t_brake + (alpha[i] * push[i, ax] / out if out > 0 else 0.0)
-            norm = math.sqrt(acc[i, 0] ** 2 + acc[i, 1] ** 2 + acc[i, 2] ** 2)
-            if norm > a_max[i]:
-                for ax in range(3):
-                    acc[i, ax] *= a_max[i] / norm
+                acc[i, ax] = -v[i, ax] / t_brake + s_max * push[i, ax]
+            _into(acc[i], UG, Ub)
+        rows[i] = code[i] > 0
         if rows[i]:
             override[i] = math.sqrt((acc[i, 0] - a_nom[i, 0]) ** 2 + (acc[i, 1] - a_nom[i, 1]) ** 2
                                     + (acc[i, 2] - a_nom[i, 2]) ** 2)
         else:
             override[i] = 0.0
+    if M > 0:
+        for i in range(N):
+            for ax in range(3):
+                pending[h0, i, ax] = acc[i, ax]
+        head[0] = (h0 + 1) % M
     return any_backup

@@ -27,7 +27,11 @@ At every t_k = k T:
 4. the trackers are handed the commanded velocity v_k, its integral x_cmd (x_cmd(0) = x(0),
    x_cmd(t_{k+1}) = x_cmd(t_k) + T v_k) as the position to follow and the low-passed difference
    of v as the acceleration feed-forward, held over the period; the body certificate and the
-   physics steps below are those of the reference loop.
+   physics steps below are those of the reference loop.  Anti-windup: where the body
+   certificate changed a follower's command in the period (brought it into the realisable set,
+   a barrier, a backup), the body did not follow x_cmd, so its integral restarts from the
+   measurement, x_cmd(t_{k+1}) = x_k + T v_k (conditional integration; without it a body held back
+   by the certificate winds its target up, and the tracking law then commands ever more).
 
 The first period's command is computed from the scene's initial states, where the bodies are
 placed (with that command's velocity), so the run starts on the controller's own command.
@@ -223,6 +227,9 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
                 break
             bodies.act(sc.origin + x_cmd, v, a)
             x_cmd = x_cmd + T_c * v
+            held = bodies.changed  # anti-windup: a body whose command the certificate changed restarts
+            if held.any():        # its target from where it was measured
+                x_cmd[held] = bodies.tracker.pos[held] - sc.origin + T_c * v[held]
             if progress is not None and k % every == 0:
                 progress(float(t[k]))
     except _Stop as stop:

@@ -110,6 +110,10 @@ class BodyRun:
     max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
     max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
     body_filter_wall_s: float = 0.0  # s of wall time inside the certificate's calls
+    body_filter_projected_s: float = 0.0  # s of control periods in which it only brought commands into U
+    body_filter_start_outside: int | None = None  # pairs and floors outside the safe set at the first period
+    body_filter_prediction_error: float | None = None  # m, largest ||p(t + lag) - p^|| (None: no lag or off)
+    body_filter_lag_error: float | None = None  # m, the prediction error per body that D allows
     stop_reason: str | None = None  # why the run stopped early (None when completed)
 
 
@@ -252,7 +256,10 @@ class BodyLoop:
         self.bounds = body_bounds(self.tracker, sc.physics.control_period)
         self.cert = BodyCertificate(self.bounds, sc.d_s, N) if self.body_filter else None
         self.override = np.zeros((T, N))  # ||a - a_nominal|| of the period from sample k
-        self.active = self.backups = 0  # control periods with any override, with a backup brake
+        self.active = self.backups = 0  # control periods with a barrier binding or a backup, with a backup brake
+        self.projected = 0  # control periods in which the certificate only brought commands into U
+        self.changed = np.zeros(N, dtype=bool)  # followers whose command the certificate changed in the last act
+        self.predicted = np.full((T, N, 3), np.nan) if self.cert is not None and self.cert.M > 0 else None
         self.cert_wall = 0.0  # s inside the certificate's calls
         self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
         self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
@@ -272,6 +279,8 @@ class BodyLoop:
         data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
         self.tracker.reset(data, a)
         self.a_last[:] = 0.0 if a is None else a  # trimmed for ``a``: the start realises it
+        if self.cert is not None:  # the delay model's buffer: the acceleration the trim realises
+            self.cert.reset(None if a is None else trimmed_acceleration(self.tracker, a))
 
     def sense(self, k: int, leaders: np.ndarray) -> None:
         """Start control period k: faults due, leaders at ``leaders`` [M, 3], kinematics, sample k."""
@@ -316,13 +325,18 @@ class BodyLoop:
             self.a_cmd[k] = acc
         else:
             c0 = time.perf_counter()
-            safe = self.cert(tracker.pos, tracker.vel, acc, self.a_last)
+            safe = self.cert(tracker.pos, tracker.vel, acc)
             self.cert_wall += time.perf_counter() - c0
             self.saturated += tracker.apply(data, safe.acc, safe.rows)
             self.a_cmd[k] = safe.acc
             self.override[k] = safe.override
-            self.active += bool(safe.rows.any())
+            self.changed[:] = safe.rows
+            barrier = bool((safe.code >= 2).any())
+            self.active += barrier
+            self.projected += (not barrier) and bool(safe.rows.any())
             self.backups += safe.backup
+            if self.predicted is not None:
+                self.predicted[k] = self.cert._p
         data.qvel.take(self._vel_idx, out=self._vel0)
         try:
             mujoco.mj_step2(model, data)
@@ -387,6 +401,11 @@ class BodyLoop:
         accel_err = self.a_real[:periods] - self.a_cmd[:periods]
         max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
         override, bounds, dt = self.override[:kept], self.bounds, self.sc.physics.control_period
+        prediction_error = None
+        if self.predicted is not None:
+            M = self.cert.M
+            miss = body_pos[M:] - self.predicted[:max(kept - M, 0)]  # p(t_k + lag) - p^ of period k
+            prediction_error = float(np.sqrt(np.einsum("tni,tni->tn", miss, miss)).max()) if miss.size else 0.0
         return BodyRun(
             t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
             contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
@@ -401,7 +420,10 @@ class BodyLoop:
             body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),
             body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
             max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
-            body_filter_wall_s=self.cert_wall,
+            body_filter_wall_s=self.cert_wall, body_filter_projected_s=self.projected * dt,
+            body_filter_start_outside=None if self.cert is None else self.cert.start_outside,
+            body_filter_prediction_error=prediction_error,
+            body_filter_lag_error=bounds.lag_error if self.cert is not None and self.cert.M > 0 else None,
         )
 
 
@@ -430,6 +452,20 @@ def wind_schedule(sc: Scenario, scene: SceneModel, T: int) -> _Gust:
         k1 = max(0, math.ceil(w.end / dt - 1e-9)) if math.isfinite(w.end) else T
         blows[k0:k1] = True
     return _Gust(who, blows)
+
+
+def trimmed_acceleration(tracker, a: np.ndarray) -> np.ndarray:
+    """The acceleration [N, 3] a body trimmed for ``a`` by ``tracker.reset`` realises: ``a`` after the
+    tracker's force limits (the quadrotor's weight-first limit, the point mass's force box)."""
+    F = tracker.mass * np.array(a, dtype=float)
+    F[:, 2] += tracker.mass * tracker.gravity
+    if tracker.scene.body == "quadrotor":
+        tracker._limit_force(F)
+    else:
+        np.clip(F, -tracker.f_max, tracker.f_max, out=F)
+    F /= tracker.mass
+    F[:, 2] -= tracker.gravity
+    return F
 
 
 def max_change_within(a: np.ndarray, lag: float, dt: float) -> float | None:

@@ -1,4 +1,5 @@
-"""The body certificate's pieces: the barrier rows, the exact QP, the bounds read from the models."""
+"""The body certificate's pieces: the realisable set, the barrier rows, the exact QP, the delay
+model's prediction, the backup, the bounds read from the models."""
 
 from __future__ import annotations
 
@@ -12,46 +13,79 @@ from saar_mj.sim.certificate import BodyBounds, BodyCertificate, _project, body_
 from saar_mj.sim.scene import build_model
 from saar_mj.sim.tracking import make_tracker
 
-BOUNDS = BodyBounds(alpha=5.0, a_max=30.0, lag=0.0, dt=1e-3, floor_z=-100.0)
+
+def _box(lo, hi, lag=0.0, dt=1e-3, floor_z=-100.0):
+    """A box-shaped realisable set lo <= a <= hi (per axis), direction-dependent when off-centre."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    G = np.vstack([np.eye(3), -np.eye(3)])
+    V = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    return BodyBounds(G=G, b=np.concatenate([hi, -lo]), V=V, lag=lag, dt=dt, floor_z=floor_z)
 
 
-def _h(p, v, alpha, D):
+BOX = _box([-5.0, -6.0, -4.0], [7.0, 5.0, 9.0])
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return load_scene(PAPER_SCENE)
+
+
+def _h(bounds, p, v, D):
     dp, dv = p[0] - p[1], v[0] - v[1]
     r = np.linalg.norm(dp)
-    return math.sqrt(2 * 2 * alpha * (r - D)) + dp @ dv / r
+    n = dp / r
+    A = bounds.support(n) + bounds.support(-n)
+    return math.sqrt(2 * A * (r - D)) + n @ dv
 
 
 def test_pair_rows_are_the_barrier_condition():
     """The two rows the kernel builds for a pair, met with equality, make h' = -gamma h^3 along the
-    double integrator (a finite difference of h), and the shares are alpha_i / (alpha_i + alpha_j)."""
+    double integrator (a finite difference of h with the direction-dependent A(n), whose rotation
+    term the rows carry), and the shares are s_i(n) / A and s_j(-n) / A."""
     rng = np.random.default_rng(3)
-    for alpha in (5.0, 50.0):
-        cert = BodyCertificate(BodyBounds(alpha=alpha, a_max=30.0, lag=0.0, dt=1e-3, floor_z=-100.0), 0.3, 2)
-        for _ in range(20):
-            p = np.array([[0.0, 0.0, 0.0], rng.normal(size=3)])
-            p[1] *= rng.uniform(0.4, 1.0) / np.linalg.norm(p[1])
-            v = rng.normal(size=(2, 3))
-            cert(p, v, np.full((2, 3), 1e3))  # large nominal accelerations: no pair is screened out
-            assert cert._j[0, 0] == 1 and cert._j[1, 0] == 0  # each agent holds the pair's row
-            G, b = cert._G[:, 0], cert._b[:, 0]
-            n = (p[0] - p[1]) / np.linalg.norm(p[0] - p[1])
-            np.testing.assert_allclose(G, [-n, n], atol=1e-12)
-            assert b[0] == pytest.approx(b[1])  # equal bounds: equal shares
-            acc = b[:, None] * G  # G . acc = b, each row with equality
-            h = _h(p, v, alpha, cert.D)
-            eps = 1e-6
-            h1 = _h(p + eps * v + 0.5 * eps**2 * acc, v + eps * acc, alpha, cert.D)
-            assert (h1 - h) / eps == pytest.approx(-cert.gamma * h**3, abs=1e-4 * (1 + abs(h) ** 3 + abs(b[0])))
+    cert = BodyCertificate(BOX, 0.3, 2)
+    checked = 0
+    for _ in range(40):
+        p = np.array([[0.0, 0.0, 0.0], rng.normal(size=3)])
+        p[1] *= rng.uniform(0.5, 1.5) / np.linalg.norm(p[1])
+        v = rng.normal(size=(2, 3))
+        cert(p, v, np.full((2, 3), 1e3))  # nominal accelerations far outside U: every row is built
+        assert cert._j[0, 0] == 1 and cert._j[1, 0] == 0  # each agent holds the pair's row
+        G, b = cert._G[:, 0], cert._b[:, 0]
+        n = (p[0] - p[1]) / np.linalg.norm(p[0] - p[1])
+        np.testing.assert_allclose(G, [-n, n], atol=1e-12)
+        si, sj = BOX.support(n), BOX.support(-n)
+        assert b[0] / b[1] == pytest.approx(si / sj)
+        acc = b[:, None] * G  # G . acc = b, each row with equality
+        h = _h(BOX, p, v, cert.D)
+        eps = 1e-7
+        h1 = _h(BOX, p + eps * v + 0.5 * eps**2 * acc, v + eps * acc, cert.D)
+        h_1 = _h(BOX, p - eps * v + 0.5 * eps**2 * acc, v - eps * acc, cert.D)
+        vertex = lambda d: int(np.argmax(BOX.V @ d))  # noqa: E731
+        if vertex(n) != vertex(n + 1e-5 * v[0]) or vertex(-n) != vertex(-n - 1e-5 * v[0]):
+            continue  # on a switch of the support's vertex: no derivative
+        assert (h1 - h_1) / (2 * eps) == pytest.approx(-cert.gamma * h**3, abs=1e-4 * (1 + abs(h) ** 3 + abs(b[0])))
+        checked += 1
+    assert checked > 30
 
 
-def test_a_free_agent_keeps_its_nominal_acceleration_exactly():
-    cert = BodyCertificate(BOUNDS, 0.3, 3)
-    p = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 5.0, 0.0]])
+def test_a_free_agent_inside_U_keeps_its_nominal_acceleration_exactly():
+    cert = BodyCertificate(BOX, 0.3, 3)
+    p = np.array([[0.0, 0.0, 0.0], [50.0, 0.0, 0.0], [0.0, 50.0, 0.0]])
     v = np.zeros((3, 3))
     a_nom = np.array([[1.0, 2.0, 3.0], [0.1, 0.2, 0.3], [-1.0, 0.0, 2.0]])
     out = cert(p, v, a_nom)
-    assert not out.rows.any() and not out.backup
+    assert not out.rows.any() and not out.backup and (out.code == 0).all()
     assert np.array_equal(out.acc, a_nom) and (out.override == 0).all()
+
+
+def test_every_command_is_brought_into_U_whether_or_not_a_barrier_binds():
+    """A nominal outside U is projected onto U (the nearest realisable command), code 1."""
+    cert = BodyCertificate(BOX, 0.3, 2)
+    p = np.array([[0.0, 0.0, 0.0], [50.0, 0.0, 0.0]])
+    out = cert(p, np.zeros((2, 3)), np.array([[30.0, -1.0, 2.0], [1.0, 1.0, -40.0]]))
+    np.testing.assert_allclose(out.acc, [[7.0, -1.0, 2.0], [1.0, 1.0, -4.0]], atol=1e-9)
+    assert out.code.tolist() == [1, 1] and out.rows.all() and not out.backup
 
 
 def test_projection_is_exact():
@@ -80,47 +114,88 @@ def test_projection_is_exact():
 
 
 @pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
-def test_bounds_come_from_the_model_and_the_cube_is_realised_uncut(body):
-    sc = load_scene(PAPER_SCENE)
+def test_U_comes_from_the_model_and_is_realised_uncut(sc, body):
+    """U lies inside what the tracker realises uncut, and its supports along the axes are the
+    tracker's own limits (the thrust cap, the minimum lift, the tilt at the cap)."""
     scene = build_model(sc, body)
     tracker = make_tracker(scene)
     b = body_bounds(tracker, sc.physics.control_period)
     m, g = tracker.mass, tracker.gravity
-    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    rng = np.random.default_rng(1)
+    scale = 2 * b.a_max
+    pts = rng.uniform(-scale, scale, size=(200000, 3))
+    inside = np.vstack([pts[b.contains(pts)], b.V])
+    assert len(inside) > 1000
+    F = m * inside
+    F[:, 2] += m * g
     if body == "pointmass":
-        assert b.alpha == pytest.approx(100.0 / 0.027 - 9.81, rel=1e-3) and b.lag == 0.0
-        assert tracker.f_max == pytest.approx(100.0)
-        F = m * (b.alpha * corners + [0, 0, g])
-        assert (np.abs(F) <= tracker.f_max + 1e-9).all()
-        assert (np.abs(m * (1.01 * b.alpha * corners + [0, 0, g])) > tracker.f_max).any()
+        fa = tracker.f_max / m
+        assert (np.abs(F) <= tracker.f_max * (1 + 1e-12)).all() and b.lag == 0.0
+        assert b.support([1, 0, 0]) == pytest.approx(fa) and b.support([0, 0, 1]) == pytest.approx(fa - g)
+        assert b.support([0, 0, -1]) == pytest.approx(fa + g)
         return
+    limited = F.copy()
+    tracker._limit_force(limited)
+    np.testing.assert_array_equal(limited, F)  # nothing in U is cut
+    c, lift, tilt = tracker.thrust_cap / m, tracker._lift_min / m, tracker.TILT_MAX
+    assert b.support([1, 0, 0]) == pytest.approx(c * math.sin(tilt))
+    assert b.support([0, 0, 1]) == pytest.approx(c - g) and b.support([0, 0, -1]) == pytest.approx(g - lift)
     assert tracker.motors.tau == pytest.approx(0.02)
-    assert b.lag == pytest.approx(2 * 0.9 / 12 + sc.physics.control_period / 2)
-    for scale, cut in ((1.0, False), (1.01, True)):
-        F = m * (scale * b.alpha * corners + [0, 0, g])
-        limited = F.copy()
-        tracker._limit_force(limited)
-        assert (not np.allclose(limited, F, rtol=0, atol=1e-12)) == cut
-    assert 5.0 < b.alpha < 6.0  # the tilt limit at the cube's lower corners binds (g tan60 / (sqrt2 + tan60))
+    assert b.lag == pytest.approx(round(2 * 0.9 / 12 / sc.physics.control_period) * sc.physics.control_period)
+    # just outside the tilt cone along x (at hover's vertical thrust) the tracker cuts
+    out = np.array([[1.01 * g * math.tan(tilt), 0.0, m * g]]) * [[m, 1, 1]]
+    cut = out.copy()
+    tracker._limit_force(cut)
+    assert cut[0, 0] < out[0, 0] and not b.contains(out[:, :] / [[m, 1, m]] - [[0, 0, g]]).any()
 
 
 def test_distance_terms():
-    b = BodyBounds(alpha=5.0, a_max=30.0, lag=0.15, dt=1e-3)
-    assert b.distance(0.3) == pytest.approx(0.3 + (10 + 60) * 1e-6 / 2 + 10 * 0.15**2 / 2)
-    assert b.floor_distance(0.3) == pytest.approx(0.15 + (5 + 30) * 1e-6 / 2 + 5 * 0.15**2 / 2)
+    b = _box([-5.0, -5.0, -5.0], [5.0, 5.0, 5.0], lag=0.15)
+    b = BodyBounds(G=b.G, b=b.b, V=b.V, lag=0.15, dt=1e-3, lag_error=0.05)
+    a_max = 5 * math.sqrt(3)
+    assert b.distance(0.3) == pytest.approx(0.3 + 4 * a_max * 1e-6 / 2 + 2 * 0.05)
+    assert b.floor_distance(0.3) == pytest.approx(0.15 + (5 + a_max) * 1e-6 / 2 + 0.05)
 
 
-def test_inside_D_or_squeezed_the_agents_brake_and_it_is_counted():
-    cert = BodyCertificate(BOUNDS, 0.3, 3)
-    # a pair inside D: both brake as hard as they can (-v / max(dt, lag), at most a_max in norm) and part at alpha
+def test_the_prediction_is_the_delay_model_with_the_pending_commands():
+    """Commands realised M periods after they were issued: after feeding the certificate a
+    sequence of commands, its prediction of the state one lag ahead is the exact double
+    integrator of the pending ones."""
+    M, dt = 5, 0.01
+    b = _box([-50.0] * 3, [50.0] * 3, lag=M * dt, dt=dt)
+    cert = BodyCertificate(b, 0.3, 1)
+    cert.reset(np.zeros((1, 3)))
+    rng = np.random.default_rng(2)
+    issued = [rng.uniform(-3, 3, size=(1, 3)) for _ in range(8)]
+    far = np.array([[0.0, 0.0, 50.0]])
+    for c in issued:
+        out = cert(far, np.zeros((1, 3)), c)
+        np.testing.assert_array_equal(out.acc, c)
+    p0, v0 = np.array([[1.0, 2.0, 3.0]]), np.array([[0.5, -0.2, 0.1]])
+    pred_p, pred_v = cert.predict(p0, v0)
+    p, v = p0.copy(), v0.copy()
+    for c in issued[-M:]:  # oldest pending first, each held for one period
+        p += v * dt + 0.5 * c * dt**2
+        v += c * dt
+    np.testing.assert_allclose(pred_p, p, atol=1e-12)
+    np.testing.assert_allclose(pred_v, v, atol=1e-12)
+    cert(p0, v0, issued[0])  # the kernel predicts the same
+    np.testing.assert_allclose(cert._p, p, atol=1e-12)
+
+
+def test_inside_D_or_squeezed_the_agents_brake_inside_U_and_it_is_counted():
+    cert = BodyCertificate(BOX, 0.3, 3)
+    # a pair inside D: each stops and parts along the separating normal, as hard as U allows
     p = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [9.0, 9.0, 0.0]])
     v = np.array([[1.0, 0.0, 0.0], [-0.01, 0.0, 0.0], [0.0, 0.0, 0.0]])
     out = cert(p, v, np.zeros((3, 3)))
-    assert out.backup and out.rows.tolist() == [True, True, False]
-    np.testing.assert_allclose(out.acc[:2], [[-30.0, 0.0, 0.0], [10.0 + 5.0, 0.0, 0.0]])
+    assert out.backup and out.rows.tolist() == [True, True, False] and out.code.tolist() == [3, 3, 0]
+    assert cert.start_outside == 1  # that pair started outside the safe set, and it is reported
+    np.testing.assert_allclose(out.acc[:2], [[-5.0, 0.0, 0.0], [7.0, 0.0, 0.0]])  # U's extent along -x and +x
     # the middle one of three on a line, squeezed from both sides faster than it can dodge
     p = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     v = np.array([[3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-3.0, 0.0, 0.0]])
     out = cert(p, v, np.zeros((3, 3)))
     assert out.backup and out.rows.all()
-    np.testing.assert_allclose(out.acc[[0, 2], 0], [-30.0, 30.0])
+    np.testing.assert_allclose(out.acc[[0, 2], 0], [-5.0, 7.0])  # the outer ones brake their closing speed
+    assert BOX.contains(out.acc).all()
