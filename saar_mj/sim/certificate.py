@@ -61,8 +61,9 @@ onto a polytope in R^3 has at most three active rows).
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each commands ``-v^ / t_brake`` (stopping
 within ``t_brake = max(dt, lag)``, so the pair's relative velocity, normal part included, is
-braked together) plus ``s_max`` along the separating normal of every pair already inside ``D``
-(and ``e_z`` below the floor's distance), scaled along its direction back into U; the control
+braked together) plus ``s_max`` along the separating normal of every failing pair (already inside
+``D``, or a row its QP cannot meet; ``e_z`` for the floor), scaled along its direction back into U
+(``s_max = max ||V_U||``, so the parting term dominates where a pair is in danger); the control
 period is counted (``backup``).  Scaling rather than projecting keeps the braking direction and
 makes the backup continuous in the state (no switching between U's vertices from one period to
 the next, which the attitude loop could not follow).
@@ -105,10 +106,17 @@ The distance ``D``, and what is guaranteed
   sample the closing speed is at most ``sqrt(2 A (r - D))``; within the period the pair closes by at
   most that times ``dt`` plus ``(a_max,i + a_max,j) dt^2 / 2``, which leaves at least
   ``D - (A + a_max,i + a_max,j) dt^2 / 2`` over all ``r >= D``.  So ``D`` carries
-  ``(A_max + 2 a_max) dt^2 / 2`` (``A_max = 2 max s``): 0.02 m for point masses, 1e-4 m for quadrotors.
+  ``(A_max + 2 a_max) dt^2 / 2 <= 4 a_max dt^2 / 2`` (``A_max <= 2 a_max``): 0.013 m for point masses,
+  4e-5 m for quadrotors.
 * Prediction.  ``D`` carries ``2 e_lag`` (pairs) and ``D_floor`` ``e_lag``, ``e_lag`` the position
-  prediction error per body the certificate allows (:data:`LAG_ERROR`, s^2 times the
-  acceleration mismatch it covers; 0 for point masses).
+  prediction error per body the certificate allows: ``e_lag = alpha lag^2 / 2``, the error of a
+  realised acceleration that misses the delay model by at most ``alpha`` throughout the window
+  (0.077 m for the Crazyflie-scale quadrotor, D = 0.455 m; 0 for point masses).  The worst case of
+  the linearised attitude loop for commands anywhere in U is about three times that (the
+  delay model's error kernel has an L1 norm of 0.0104 s^2 against lag^2 / 2 = 0.01125 s^2, times
+  half of U's 41.6 m/s^2 horizontal width, 0.22 m per horizontal axis): a D covering it (0.73 m
+  from the horizontal axes alone) would keep the swarm from its targets, so the term is the stated
+  condition instead.
 
 So for point masses the guarantee is exact up to the stated discretisation term: the command is
 what acts (it lies in the force box), so the body centres stay at least ``d_s`` apart and
@@ -133,9 +141,6 @@ import numpy as np
 
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
 SIDES = 12  # facets of the pyramids that approximate the quadrotor's tilt cone and thrust cap from inside
-# m/s^2: the mismatch between the realised acceleration and the delay model that the lag term of D
-# covers, so e_lag = LAG_MISMATCH lag^2 / 2 per body (see "The distance D" above)
-LAG_MISMATCH = 6.0
 
 
 @dataclass(frozen=True)
@@ -227,7 +232,8 @@ def body_bounds(tracker, control_period: float) -> BodyBounds:
         return BodyBounds(G=G, b=b, V=V, lag=0.0, dt=control_period, floor_z=floor_z)
     M = int(round(max(2 * tracker.zeta_att / tracker.omega_att, tracker.motors.tau) / control_period))
     lag = M * control_period
-    return BodyBounds(G=G, b=b, V=V, lag=lag, dt=control_period, lag_error=LAG_MISMATCH * lag**2 / 2, floor_z=floor_z)
+    alpha = float(b.min())  # the smallest braking bound: the mismatch the prediction term of D covers
+    return BodyBounds(G=G, b=b, V=V, lag=lag, dt=control_period, lag_error=alpha * lag**2 / 2, floor_z=floor_z)
 
 
 @dataclass

@@ -62,6 +62,8 @@ def test_paper_scene_quadrotors_keep_zero_contacts_with_the_certificate_only(sc,
     assert off.body_filter_active_s == 0 and off.body_filter_override.max() == 0
     assert on.body_filter_override.shape == (len(on.t), sc.N)
     assert on.max_accel_error > 0 and on.max_accel_change_lag > 0  # measured and reported
+    assert on.body_filter_start_outside == 0 and on.body_filter_prediction_error > 0
+    assert off.body_filter_start_outside is None and off.body_filter_prediction_error is None
 
 
 def test_paper_scene_point_masses_keep_zero_contacts_and_the_certificate_barely_acts(sc, references):
@@ -82,7 +84,8 @@ def test_off_is_the_tracking_law_alone(sc, references, monkeypatch):
 
     def ignored(self, p, v, a_nom, a_real=None):
         calls.append(1)
-        return Certified(a_nom, np.zeros(len(a_nom), dtype=bool), np.zeros(len(a_nom)), False)
+        return Certified(a_nom, np.zeros(len(a_nom), dtype=bool), np.zeros(len(a_nom)), False,
+                         np.zeros(len(a_nom), dtype=np.int64))
 
     monkeypatch.setattr(physics.BodyCertificate, "__call__", ignored)
     consulted = simulate_bodies(sc, ref, "quadrotor", body_filter=True)
@@ -176,3 +179,43 @@ def test_faults_on_quadrotors_keep_zero_contacts_with_the_certificate(sc, refere
     run = simulate_bodies(_with(sc, **changes), references("saar"), "quadrotor", body_filter=True)
     assert run.contacts_pairs == 0 and run.contacts_floor == 0
     assert run.min_pair_distance_body >= sc.d_s
+
+
+# ----------------------------------------------------------------------------------------
+# SAAR in the loop and a generated swarm, quadrotors
+
+
+def test_closed_loop_quadrotors_keep_zero_contacts_and_the_target_does_not_wind_up(sc):
+    """SAAR on the measured quadrotors (physics.loop = "closed"), 1.2 s: without the certificate the
+    lag makes the shells touch; with it none do.  Where it changed a command, the tracker's target
+    restarts from the measurement (anti-windup), elsewhere it is the integral of the command."""
+    from saar_mj.runner import run_scene
+
+    closed = _with(sc, loop="closed").with_(duration=1.2)
+    on = run_scene(closed, body="quadrotor", body_filter=True, progress=False)
+    off = run_scene(closed, body="quadrotor", body_filter=False, progress=False)
+    assert off.summary["contacts_pairs"] > 0
+    assert on.summary["contacts_pairs"] == 0 and on.summary["contacts_floor"] == 0
+    assert on.summary["min_pair_distance_body"] >= sc.d_s and on.summary["body_filter_start_outside"] == 0
+    traj, dt = on.trajectory, sc.physics.control_period
+    changed = traj["body_filter_override"][:-1] > 0
+    assert changed.any() and (~changed).any()
+    step = traj["x_cmd"][1:] - traj["x_cmd"][:-1] - dt * traj["v"][:-1]
+    np.testing.assert_allclose(step[~changed], 0.0, atol=1e-12)
+    restart = traj["x_cmd"][1:] - traj["x"][:-1] - dt * traj["v"][:-1]
+    np.testing.assert_allclose(restart[changed], 0.0, atol=1e-12)
+
+
+def test_a_generated_swarm_of_30_quadrotors_keeps_zero_contacts(sc):
+    """A generated scene of 30 followers (targets 2.2 d_s apart) with quadrotors, 0.6 s: the swarm
+    contracts fast at the start, the bodies touch without the certificate; with it they do not.
+    Some pairs start outside the safe set, and the run says so."""
+    from saar_mj.bench import _scene_for
+
+    gen = _scene_for("N30", 0.6)
+    system = build_reference(gen, design(gen), ControllerOptions(), d_s_reference=gen.d_s + gen.margin_for("quadrotor"))
+    ref = integrate(system, gen.duration, gen.physics.control_period)
+    on, off = _both(gen, ref, "quadrotor")
+    assert off.contacts_pairs > 0
+    assert on.contacts_pairs == 0 and on.contacts_floor == 0 and on.min_pair_distance_body >= gen.d_s
+    assert on.body_filter_start_outside > 0 and off.body_filter_start_outside is None
