@@ -13,7 +13,7 @@ from saar_mj.bench import _scene_for
 from saar_mj.runner import resolve_scene, run_scene
 
 DEFAULT = ["paper:6", "closed:1.2", "N30:0.6"]
-KEYS = ["contacts_pairs", "contacts_floor", "min_pair_distance_body", "body_filter_backup_steps",
+KEYS = ["status", "simulated_s", "contacts_pairs", "contacts_floor", "min_pair_distance_body", "body_filter_backup_steps",
         "body_filter_active_s", "body_filter_start_outside", "max_accel_error", "body_filter_prediction_error"]
 
 

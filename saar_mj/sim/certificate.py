@@ -26,6 +26,11 @@ the set its tracker realises uncut (:func:`realisable_set`):
   command in U reaches the mixer uncut (no weight-first cut of the horizontal brake).
 
 Every command the certificate returns lies in U, every period, whether or not a barrier binds.
+Where the body has a lag (the quadrotor), a command whose barriers all hold also moves by at most
+``slew = diam(U) dt / lag`` per axis from the last one (it crosses U in no less than one lag): a
+thrust direction that jumps across U from one period to the next is not what an attitude loop
+realises (it can turn the body past 90 degrees, where the collective thrust along the body axis
+vanishes and the body falls).  Barrier rows that are violated, and the backup, are not slowed.
 
 **Direction-dependent braking.**  Along a unit direction ``n`` a body can accelerate at most
 at the support ``s(n) = max_{a in U} n . a`` (attained at a vertex ``w(n)`` of U).  For a pair let
@@ -259,7 +264,7 @@ class BodyCertificate:
         self.Ub = np.ascontiguousarray(bounds.b, dtype=float)
         self.UV = np.ascontiguousarray(bounds.V, dtype=float)
         self.U_diam = float(np.sqrt(((self.UV[:, None] - self.UV[None]) ** 2).sum(axis=2)).max())
-        K = N + 1 + len(self.Ub)  # rows per agent at most: N - 1 pairs, the floor, the facets of U
+        K = N + 7 + len(self.Ub)  # rows per agent at most: N - 1 pairs, the floor, the facets of U, the slew box
         self._G = np.zeros((N, K, 3))
         self._b = np.zeros((N, K))
         self._j = np.zeros((N, K), dtype=np.int64)
@@ -273,8 +278,10 @@ class BodyCertificate:
         self._head = np.zeros(1, dtype=np.int64)  # index of the oldest command in ``pending``
         m = np.arange(1, self.M + 1)
         self._w = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
+        # the slew bound: a command moves by at most U's diameter per lag (per axis, per period); none without a lag
+        self.slew = self.U_diam / self.M if self.M > 0 else np.inf
         self._prm = np.array([self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M),
-                              self.Ub.min(), float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam])
+                              self.Ub.min(), float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew])
         self._work = np.zeros((N, 3))  # per call: the separating directions of the braking agents
         self._flags = np.zeros((2, N), dtype=np.bool_)  # per call: violated at a_nom, braking
         self._counts = np.zeros(2, dtype=np.int64)  # per call: pairs and floors outside the safe set, braking agents
@@ -478,7 +485,8 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     lag, D, D_floor, gamma, dt = prm[0], prm[1], prm[2], prm[3], prm[4]
     t_brake = max(dt, lag)
     M = int(prm[5])
-    s_min, s_max, diam = prm[6], prm[7], prm[8]
+    s_min, s_max, diam, slew = prm[6], prm[7], prm[8], prm[9]
+    newest = (head[0] + M - 1) % M if M > 0 else 0  # the last command issued
     KU = Ub.shape[0]
     p, v = pv[0], pv[1]
     N = p.shape[0]
@@ -574,6 +582,10 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
             if UG[q, 0] * a_nom[i, 0] + UG[q, 1] * a_nom[i, 1] + UG[q, 2] * a_nom[i, 2] > Ub[q] + _tol(Ub[q]):
                 inside = False
                 break
+        if M > 0 and inside and not bad[i]:
+            for ax in range(3):
+                if abs(a_nom[i, ax] - pending[newest, i, ax]) > slew:
+                    inside = False
         if inside and not bad[i]:
             continue
         k = nrow[i]
@@ -582,6 +594,14 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
             b[i, k] = Ub[q]
             J[i, k] = -2
             k += 1
+        if M > 0 and not bad[i]:  # no barrier is violated: the slew box around the last command
+            for ax in range(3):
+                for sgn in (1.0, -1.0):
+                    G[i, k, 0], G[i, k, 1], G[i, k, 2] = 0.0, 0.0, 0.0
+                    G[i, k, ax] = sgn
+                    b[i, k] = sgn * pending[newest, i, ax] + slew
+                    J[i, k] = -3
+                    k += 1
         if _project(a_nom[i], G[i], b[i], k, acc[i]):
             code[i] = 2 if bad[i] else 1
         else:
