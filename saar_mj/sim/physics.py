@@ -40,13 +40,15 @@ Faults of the physics layer (beyond the paper), from ``sc.physics``:
 
 The body certificate (:mod:`saar_mj.sim.certificate`, ``[physics] body_filter``, on by default):
 each control period the tracker forms its commanded accelerations from the measured states
-(``tracker.command``), the certificate replaces those of the agents whose braking barriers
-bind (``BodyCertificate.__call__``, invoked in one place, :meth:`BodyLoop.act`, so the
-closed loop of :mod:`saar_mj.sim.closed_loop` gets it too), and the tracker turns them
-into actuator commands (``tracker.apply``).  Off, the loop calls ``apply(command(...))``, the
-tracking law exactly as without a certificate.  Either way the realised acceleration of every
-control period, ``(v(t + dt) - v(t)) / dt`` of the true body velocities, is compared with the
-commanded one (``max_accel_error``); the certificate predicts with the last period's.
+(``tracker.command``), the certificate brings them into the body's realisable set and replaces
+those of the agents whose braking barriers bind (``BodyCertificate.__call__``, invoked in one
+place, :meth:`BodyLoop.act`, so the closed loop of :mod:`saar_mj.sim.closed_loop` gets it too),
+and the tracker turns them into actuator commands (``tracker.apply``).  Off, the loop calls
+``apply(command(...))``, the tracking law exactly as without a certificate.  Either way the
+realised acceleration of every control period, ``(v(t + dt) - v(t)) / dt`` of the true body
+velocities, is compared with the commanded one (``max_accel_error``); with the certificate on,
+its prediction of every body's position one lag ahead is compared with where the body was then
+(``body_filter_prediction_error``).
 """
 
 from __future__ import annotations
@@ -101,11 +103,11 @@ class BodyRun:
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
     body_filter: bool = False  # the body certificate was on
     body_filter_override: np.ndarray | None = None  # [T, N] ||a - a_nominal|| of the period from sample k, m/s^2
-    body_filter_active_s: float = 0.0  # s of control periods in which it changed any acceleration
+    body_filter_active_s: float = 0.0  # s of control periods in which a barrier bound or a backup braked
     body_filter_max_override: float = 0.0  # m/s^2, largest ||a - a_nominal||
     body_filter_backup_steps: int = 0  # control periods with a backup brake
     body_filter_distance: float | None = None  # m, the certificate's pair distance D
-    body_filter_alpha: float | None = None  # m/s^2, the acceleration bound alpha of the bodies
+    body_filter_alpha: float | None = None  # m/s^2, the bodies' smallest braking bound over all directions
     body_filter_lag: float | None = None  # s, the lag the certificate predicts over
     max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
     max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
@@ -263,7 +265,7 @@ class BodyLoop:
         self.cert_wall = 0.0  # s inside the certificate's calls
         self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
         self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
-        self.a_last = np.zeros((N, 3))  # the realised acceleration the certificate predicts with
+        self.a_last = np.zeros((N, 3))  # the realised acceleration of the last period
         self._vel_idx = scene.qvel_adr[:, None] + np.arange(3)
         self._vel0 = np.empty((N, 3))
         self.k = 0  # the current control period
@@ -278,7 +280,6 @@ class BodyLoop:
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
         data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
         self.tracker.reset(data, a)
-        self.a_last[:] = 0.0 if a is None else a  # trimmed for ``a``: the start realises it
         if self.cert is not None:  # the delay model's buffer: the acceleration the trim realises
             self.cert.reset(None if a is None else trimmed_acceleration(self.tracker, a))
 
