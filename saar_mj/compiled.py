@@ -123,7 +123,7 @@ def announce_run(system, sc, body: str) -> bool:
         entries += [tracking._point_mass_accel] if body == "pointmass" else [tracking._se3_force,
                                                                             tracking._se3_commands]
         if sc.physics.body_filter:
-            from .sim.certificate import _certify
+            from .sim.certificate import _certify_packed
 
-            entries.append(_certify)
+            entries.append(_certify_packed)
     return announce_compile(entries)

@@ -145,6 +145,7 @@ from dataclasses import dataclass
 import numpy as np
 
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
+CHANGED, BARRIER, BACKUP = 1, 2, 4  # the bits of BodyCertificate.flags: any command changed, a barrier or backup acted, a backup
 SIDES = 12  # facets of the pyramids that approximate the quadrotor's tilt cone and thrust cap from inside
 
 
@@ -249,7 +250,7 @@ class Certified:
     rows: np.ndarray  # [N] bool: agents whose acceleration was changed (brought into U, QP or backup)
     override: np.ndarray  # [N] ||acc - a_nom||, m/s^2
     backup: bool  # any agent braked on the backup in this period
-    code: np.ndarray | None = None  # [N] 0 kept, 1 brought into U, 2 barrier QP, 3 backup
+    code: np.ndarray | None = None  # [N] 0 kept, 1 brought into U (or slowed), 2 barrier QP, 3 backup
 
 
 class BodyCertificate:
@@ -265,27 +266,25 @@ class BodyCertificate:
         self.UV = np.ascontiguousarray(bounds.V, dtype=float)
         self.U_diam = float(np.sqrt(((self.UV[:, None] - self.UV[None]) ** 2).sum(axis=2)).max())
         K = N + 7 + len(self.Ub)  # rows per agent at most: N - 1 pairs, the floor, the facets of U, the slew box
-        self._G = np.zeros((N, K, 3))
-        self._b = np.zeros((N, K))
-        self._j = np.zeros((N, K), dtype=np.int64)
-        self._acc = np.zeros((N, 3))
-        self._rows = np.zeros(N, dtype=np.bool_)
-        self._code = np.zeros(N, dtype=np.int64)
-        self._override = np.zeros(N)
-        self._pv = np.zeros((2, N, 3))  # the predicted positions and velocities of the last call
-        self._p, self._v = self._pv[0], self._pv[1]
-        self.pending = np.zeros((max(self.M, 1), N, 3))  # ring buffer of the last M commands
-        self._head = np.zeros(1, dtype=np.int64)  # index of the oldest command in ``pending``
         m = np.arange(1, self.M + 1)
-        self._w = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
         # the slew bound: a command moves by at most U's diameter per lag (per axis, per period); none without a lag
         self.slew = self.U_diam / self.M if self.M > 0 else np.inf
-        self._prm = np.array([self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M),
-                              self.Ub.min(), float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew])
-        self._work = np.zeros((N, 3))  # per call: the separating directions of the braking agents
-        self._flags = np.zeros((2, N), dtype=np.bool_)  # per call: violated at a_nom, braking
-        self._counts = np.zeros(2, dtype=np.int64)  # per call: pairs and floors outside the safe set, braking agents
+        # Every array the kernel reads or writes lives in three flat buffers (one float, one integer, one
+        # boolean), so that a call passes six arrays: numba's dispatch costs about a microsecond per argument.
+        dims = np.array([N, self.M, K, len(self.Ub), len(self.UV)], dtype=np.int64)
+        nF, nI, nB = _sizes(dims)
+        self._F, self._I, self._B = np.zeros(nF), np.zeros(nI, dtype=np.int64), np.zeros(nB, dtype=np.bool_)
+        self._I[:5] = dims
+        (self.pending, self._w, self._prm, UG, Ub, UV, self._pv, self._G, self._b, self._acc, self._override,
+         self._work, self._head, self._j, self._code, self._counts, self._rows, self._flags) = \
+            _views.py_func(self._F, self._I, self._B)
+        UG[:], Ub[:], UV[:] = self.UG, self.Ub, self.UV
+        self._w[:self.M] = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
+        self._prm[:] = [self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M), self.Ub.min(),
+                        float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew]
+        self._p, self._v = self._pv[0], self._pv[1]
         self.start_outside: int | None = None  # pairs and floors with h < 0 at the first call
+        self.flags = 0  # the last call's CHANGED | BARRIER | BACKUP bits
         self._out = Certified(self._acc, self._rows, self._override, False, self._code)
 
     def reset(self, a: np.ndarray | None = None) -> None:
@@ -308,9 +307,8 @@ class BodyCertificate:
         certificate's buffers until the next call.  (``a_real`` is accepted and not used: the
         prediction uses the issued commands.)"""
         out = self._out
-        out.backup = _certify(p, v, a_nom, self.pending, self._head, self._w, self._prm, self.UG, self.Ub, self.UV,
-                              self._pv, self._G, self._b, self._j, self._acc, self._rows, self._code, self._override,
-                              self._work, self._flags, self._counts)
+        self.flags = _certify_packed(p, v, a_nom, self._F, self._I, self._B)
+        out.backup = bool(self.flags & BACKUP)
         if self.start_outside is None:
             self.start_outside = int(self._counts[0])
         return out
@@ -475,10 +473,64 @@ def _into(a, UG, Ub):
         a[ax] *= t
 
 
+def _sizes(dims):
+    """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv)."""
+    N, M, K, KU, nv = dims
+    Mb = max(M, 1)
+    nF = Mb * N * 3 + Mb + 10 + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3
+    return nF, 5 + 1 + N * K + N + 2, N + 2 * N
+
+
+@numba.njit(cache=True)
+def _views(F, I, B):
+    """The kernel's arrays as views of the three buffers (the layout of :func:`_sizes`)."""
+    N, M, K, KU, nv = I[0], I[1], I[2], I[3], I[4]
+    Mb = max(M, 1)
+    o = 0
+    pending = F[o:o + Mb * N * 3].reshape((Mb, N, 3))
+    o += Mb * N * 3
+    w = F[o:o + Mb]
+    o += Mb
+    prm = F[o:o + 10]
+    o += 10
+    UG = F[o:o + KU * 3].reshape((KU, 3))
+    o += KU * 3
+    Ub = F[o:o + KU]
+    o += KU
+    UV = F[o:o + nv * 3].reshape((nv, 3))
+    o += nv * 3
+    pv = F[o:o + 2 * N * 3].reshape((2, N, 3))
+    o += 2 * N * 3
+    G = F[o:o + N * K * 3].reshape((N, K, 3))
+    o += N * K * 3
+    b = F[o:o + N * K].reshape((N, K))
+    o += N * K
+    acc = F[o:o + N * 3].reshape((N, 3))
+    o += N * 3
+    override = F[o:o + N]
+    o += N
+    push = F[o:o + N * 3].reshape((N, 3))
+    head = I[5:6]
+    J = I[6:6 + N * K].reshape((N, K))
+    code = I[6 + N * K:6 + N * K + N]
+    counts = I[6 + N * K + N:6 + N * K + N + 2]
+    rows = B[:N]
+    flags = B[N:3 * N].reshape((2, N))
+    return pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, head, J, code, counts, rows, flags
+
+
+@numba.njit(cache=True)
+def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
+    """:func:`_certify` on the arrays of the three buffers (one call from Python, six arguments)."""
+    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, head, J, code, counts, rows, flags = _views(F, I, B)
+    return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
+                    override, push, flags, counts)
+
+
 @numba.njit(cache=True)
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
              push, flags, counts):
-    """The certificate's control period (see the module docstring); returns True if a backup braked.
+    """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
     ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U); the barriers are posed on the
     state one lag ahead, written to ``pv`` (positions, velocities); the answer is appended to
     ``pending`` (ring buffer, oldest at ``head[0]``)."""
@@ -616,17 +668,21 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
                         brake[j] = True
                         for ax in range(3):
                             push[j, ax] += g[ax]
-    any_backup = False
+    bits = 0
     for i in range(N):
         if brake[i]:  # stop (-v^ / t_brake) and part from the pairs inside D, scaled back into U
-            any_backup = True
             counts[1] += 1
             code[i] = 3
             for ax in range(3):
                 acc[i, ax] = -v[i, ax] / t_brake + s_max * push[i, ax]
             _into(acc[i], UG, Ub)
         rows[i] = code[i] > 0
+        if code[i] >= 2:
+            bits |= 2
+        if code[i] == 3:
+            bits |= 4
         if rows[i]:
+            bits |= 1
             override[i] = math.sqrt((acc[i, 0] - a_nom[i, 0]) ** 2 + (acc[i, 1] - a_nom[i, 1]) ** 2
                                     + (acc[i, 2] - a_nom[i, 2]) ** 2)
         else:
@@ -636,4 +692,4 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
             for ax in range(3):
                 pending[h0, i, ax] = acc[i, ax]
         head[0] = (h0 + 1) % M
-    return any_backup
+    return bits

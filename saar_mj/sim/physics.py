@@ -64,7 +64,7 @@ import numpy as np
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
-from .certificate import BodyCertificate, body_bounds
+from .certificate import BACKUP, BARRIER, CHANGED, BodyCertificate, body_bounds
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
 
@@ -330,12 +330,13 @@ class BodyLoop:
             self.cert_wall += time.perf_counter() - c0
             self.saturated += tracker.apply(data, safe.acc, safe.rows)
             self.a_cmd[k] = safe.acc
-            self.override[k] = safe.override
-            self.changed[:] = safe.rows
-            barrier = bool((safe.code >= 2).any())
-            self.active += barrier
-            self.projected += (not barrier) and bool(safe.rows.any())
-            self.backups += safe.backup
+            flags = self.cert.flags
+            if flags:
+                self.override[k] = safe.override
+                self.active += bool(flags & BARRIER)
+                self.projected += flags == CHANGED
+                self.backups += bool(flags & BACKUP)
+            self.changed = safe.rows  # the certificate's buffer, until its next call
             if self.predicted is not None:
                 self.predicted[k] = self.cert._p
         data.qvel.take(self._vel_idx, out=self._vel0)
