@@ -123,9 +123,9 @@ def run_kernels(system, sc, body: str) -> list:
         entries += [tracking._point_mass_accel] if body == "pointmass" else [tracking._se3_force,
                                                                             tracking._se3_commands]
         if sc.physics.body_filter:
-            from .sim.certificate import _certify
+            from .sim.certificate import _certify_packed
 
-            entries.append(_certify)
+            entries.append(_certify_packed)
     return entries
 
 

@@ -40,13 +40,15 @@ Faults of the physics layer (beyond the paper), from ``sc.physics``:
 
 The body certificate (:mod:`saar_mj.sim.certificate`, ``[physics] body_filter``, on by default):
 each control period the tracker forms its commanded accelerations from the measured states
-(``tracker.command``), the certificate replaces those of the agents whose braking barriers
-bind (``BodyCertificate.__call__``, invoked in one place, :meth:`BodyLoop.act`, so the
-closed loop of :mod:`saar_mj.sim.closed_loop` gets it too), and the tracker turns them
-into actuator commands (``tracker.apply``).  Off, the loop calls ``apply(command(...))``, the
-tracking law exactly as without a certificate.  Either way the realised acceleration of every
-control period, ``(v(t + dt) - v(t)) / dt`` of the true body velocities, is compared with the
-commanded one (``max_accel_error``); the certificate predicts with the last period's.
+(``tracker.command``), the certificate brings them into the body's realisable set and replaces
+those of the agents whose braking barriers bind (``BodyCertificate.__call__``, invoked in one
+place, :meth:`BodyLoop.act`, so the closed loop of :mod:`saar_mj.sim.closed_loop` gets it too),
+and the tracker turns them into actuator commands (``tracker.apply``).  Off, the loop calls
+``apply(command(...))``, the tracking law exactly as without a certificate.  Either way the
+realised acceleration of every control period, ``(v(t + dt) - v(t)) / dt`` of the true body
+velocities, is compared with the commanded one (``max_accel_error``); with the certificate on,
+its prediction of every body's position one lag ahead is compared with where the body was then
+(``body_filter_prediction_error``).
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ import numpy as np
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
-from .certificate import BodyCertificate, body_bounds
+from .certificate import BACKUP, BARRIER, CHANGED, BodyCertificate, body_bounds
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
 
@@ -101,15 +103,19 @@ class BodyRun:
     contact_check: str = "sensors"  # how contacts were counted: "sensors" or "contact-list"
     body_filter: bool = False  # the body certificate was on
     body_filter_override: np.ndarray | None = None  # [T, N] ||a - a_nominal|| of the period from sample k, m/s^2
-    body_filter_active_s: float = 0.0  # s of control periods in which it changed any acceleration
+    body_filter_active_s: float = 0.0  # s of control periods in which a barrier bound or a backup braked
     body_filter_max_override: float = 0.0  # m/s^2, largest ||a - a_nominal||
     body_filter_backup_steps: int = 0  # control periods with a backup brake
     body_filter_distance: float | None = None  # m, the certificate's pair distance D
-    body_filter_alpha: float | None = None  # m/s^2, the acceleration bound alpha of the bodies
+    body_filter_alpha: float | None = None  # m/s^2, the bodies' smallest braking bound over all directions
     body_filter_lag: float | None = None  # s, the lag the certificate predicts over
     max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
     max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
     body_filter_wall_s: float = 0.0  # s of wall time inside the certificate's calls
+    body_filter_projected_s: float = 0.0  # s of control periods in which it only brought commands into U
+    body_filter_start_outside: int | None = None  # pairs and floors outside the safe set at the first period
+    body_filter_prediction_error: float | None = None  # m, largest ||p(t + lag) - p^|| (None: no lag or off)
+    body_filter_lag_error: float | None = None  # m, the prediction error per body that D allows
     stop_reason: str | None = None  # why the run stopped early (None when completed)
 
 
@@ -252,11 +258,14 @@ class BodyLoop:
         self.bounds = body_bounds(self.tracker, sc.physics.control_period)
         self.cert = BodyCertificate(self.bounds, sc.d_s, N) if self.body_filter else None
         self.override = np.zeros((T, N))  # ||a - a_nominal|| of the period from sample k
-        self.active = self.backups = 0  # control periods with any override, with a backup brake
+        self.active = self.backups = 0  # control periods with a barrier binding or a backup, with a backup brake
+        self.projected = 0  # control periods in which the certificate only brought commands into U
+        self.changed = np.zeros(N, dtype=bool)  # followers whose command the certificate changed in the last act
+        self.predicted = np.full((T, N, 3), np.nan) if self.cert is not None and self.cert.M > 0 else None
         self.cert_wall = 0.0  # s inside the certificate's calls
         self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
         self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
-        self.a_last = np.zeros((N, 3))  # the realised acceleration the certificate predicts with
+        self.a_last = np.zeros((N, 3))  # the realised acceleration of the last period
         self._vel_idx = scene.qvel_adr[:, None] + np.arange(3)
         self._vel0 = np.empty((N, 3))
         self.k = 0  # the current control period
@@ -271,7 +280,8 @@ class BodyLoop:
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
         data.qvel[self.scene.qvel_adr[:, None] + np.arange(3)] = v
         self.tracker.reset(data, a)
-        self.a_last[:] = 0.0 if a is None else a  # trimmed for ``a``: the start realises it
+        if self.cert is not None:  # the delay model's buffer: the acceleration the trim realises
+            self.cert.reset(None if a is None else trimmed_acceleration(self.tracker, a))
 
     def sense(self, k: int, leaders: np.ndarray) -> None:
         """Start control period k: faults due, leaders at ``leaders`` [M, 3], kinematics, sample k."""
@@ -316,13 +326,19 @@ class BodyLoop:
             self.a_cmd[k] = acc
         else:
             c0 = time.perf_counter()
-            safe = self.cert(tracker.pos, tracker.vel, acc, self.a_last)
+            safe = self.cert(tracker.pos, tracker.vel, acc)
             self.cert_wall += time.perf_counter() - c0
             self.saturated += tracker.apply(data, safe.acc, safe.rows)
             self.a_cmd[k] = safe.acc
-            self.override[k] = safe.override
-            self.active += bool(safe.rows.any())
-            self.backups += safe.backup
+            flags = self.cert.flags
+            if flags:
+                self.override[k] = safe.override
+                self.active += bool(flags & BARRIER)
+                self.projected += flags == CHANGED
+                self.backups += bool(flags & BACKUP)
+            self.changed = safe.rows  # the certificate's buffer, until its next call
+            if self.predicted is not None:
+                self.predicted[k] = self.cert._p
         data.qvel.take(self._vel_idx, out=self._vel0)
         try:
             mujoco.mj_step2(model, data)
@@ -387,6 +403,11 @@ class BodyLoop:
         accel_err = self.a_real[:periods] - self.a_cmd[:periods]
         max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
         override, bounds, dt = self.override[:kept], self.bounds, self.sc.physics.control_period
+        prediction_error = None
+        if self.predicted is not None:
+            M = self.cert.M
+            miss = body_pos[M:] - self.predicted[:max(kept - M, 0)]  # p(t_k + lag) - p^ of period k
+            prediction_error = float(np.sqrt(np.einsum("tni,tni->tn", miss, miss)).max()) if miss.size else 0.0
         return BodyRun(
             t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
             contacts_pairs=log.any_pair_steps, contacts_floor=log.floor_steps, contact_steps_per_pair=per_pair,
@@ -401,7 +422,10 @@ class BodyLoop:
             body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),
             body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
             max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
-            body_filter_wall_s=self.cert_wall,
+            body_filter_wall_s=self.cert_wall, body_filter_projected_s=self.projected * dt,
+            body_filter_start_outside=None if self.cert is None else self.cert.start_outside,
+            body_filter_prediction_error=prediction_error,
+            body_filter_lag_error=bounds.lag_error if self.cert is not None and self.cert.M > 0 else None,
         )
 
 
@@ -430,6 +454,20 @@ def wind_schedule(sc: Scenario, scene: SceneModel, T: int) -> _Gust:
         k1 = max(0, math.ceil(w.end / dt - 1e-9)) if math.isfinite(w.end) else T
         blows[k0:k1] = True
     return _Gust(who, blows)
+
+
+def trimmed_acceleration(tracker, a: np.ndarray) -> np.ndarray:
+    """The acceleration [N, 3] a body trimmed for ``a`` by ``tracker.reset`` realises: ``a`` after the
+    tracker's force limits (the quadrotor's weight-first limit, the point mass's force box)."""
+    F = tracker.mass * np.array(a, dtype=float)
+    F[:, 2] += tracker.mass * tracker.gravity
+    if tracker.scene.body == "quadrotor":
+        tracker._limit_force(F)
+    else:
+        np.clip(F, -tracker.f_max, tracker.f_max, out=F)
+    F /= tracker.mass
+    F[:, 2] -= tracker.gravity
+    return F
 
 
 def max_change_within(a: np.ndarray, lag: float, dt: float) -> float | None:
