@@ -94,15 +94,16 @@ def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool
     missing = [d for d in dispatchers if d is not None and not is_cached(d)]
     if missing and not _announced:
         _announced = True
-        print(f"saar-mj: compiling {what} ({len(missing)} numba functions; a minute or two). "
+        print(f"saar-mj: compiling {what} ({len(missing)} numba function{'' if len(missing) == 1 else 's'}; a minute or two). "
               f"This happens once: the code is cached in {cache_location()}", file=sys.stderr, flush=True)
     return bool(missing)
 
 
-def announce_run(system, sc, body: str) -> bool:
-    """:func:`announce_compile` for the compiled functions a run of scenario ``sc`` with reference
-    system ``system`` and bodies ``body`` calls from Python."""
+def run_kernels(system, sc, body: str) -> list:
+    """The compiled functions a run of scenario ``sc`` with reference system ``system`` and bodies
+    ``body`` calls from Python (each loads its own library from numba's cache)."""
     from .saar import kernel
+    from .saar.compiled_reference import FastReferenceSystem
     from .scenario import FIXED_STEP_METHODS
 
     entries = []
@@ -110,8 +111,8 @@ def announce_run(system, sc, body: str) -> bool:
         from .sim.closed_loop import _control_period
 
         entries += [_control_period, kernel.out_views]
-    elif isinstance(system, kernel.FastReferenceSystem):
-        entries += [kernel.closed_loop, kernel.closed_loop_batch]
+    elif isinstance(system, FastReferenceSystem):
+        entries.append(system.batch)
         if sc.integration.method in FIXED_STEP_METHODS:
             from .saar.stepper import fixed_grid_steps
 
@@ -122,7 +123,24 @@ def announce_run(system, sc, body: str) -> bool:
         entries += [tracking._point_mass_accel] if body == "pointmass" else [tracking._se3_force,
                                                                             tracking._se3_commands]
         if sc.physics.body_filter:
-            from .sim.certificate import _certify
+            from .sim.certificate import _certify_packed
 
-            entries.append(_certify)
-    return announce_compile(entries)
+            entries.append(_certify_packed)
+    return entries
+
+
+def announce_run(system, sc, body: str) -> bool:
+    """:func:`announce_compile` for :func:`run_kernels`."""
+    return announce_compile(run_kernels(system, sc, body))
+
+
+def load_cached(dispatcher) -> int:
+    """Load every variant numba's cache holds of ``dispatcher`` (its current source, this
+    machine) without calling it; returns how many it loaded."""
+    cache = dispatcher._cache
+    codegen = dispatcher.targetctx.codegen()
+    _, magic, code = cache._index_key((), codegen)
+    signatures = [key[0] for key in cache._cache_file._load_index() if key[1] == magic and key[2] == code]
+    for sig in signatures:
+        dispatcher.compile(sig)
+    return len(signatures)
