@@ -53,7 +53,7 @@ from ..saar.stepper import EXP_CAPPED, NON_FINITE, STATUS_REASONS, topological_o
 from ..scenario import Scenario
 from .physics import PROGRESS_EVERY, BodyLoop, BodyRun, PhysicsFault, ProgressFn
 
-NEWTON_TOL = 1e-10  # the follower Newton solves' residual, relative to max(1, |x_i|)
+NEWTON = np.array([1e-10, 50.0])  # the follower Newton solves' residual, relative to max(1, |x_i|), and iterations
 
 if AVAILABLE:
     import numba
@@ -73,7 +73,8 @@ if AVAILABLE:
             for a in range(n):
                 y[i * n + a] = x[i, a]
         Jf = np.empty((N, n, n))  # the follower Newton matrices (unused here)
-        status = _implicit_step(t + T, T, y, y, fp, off, dims, seg, order, out, hint, stats, NEWTON_TOL, Jf)
+        status = _implicit_step(t + T, T, y, y, fp, off, dims, seg, order, out, hint, stats, NEWTON, Jf,
+                                np.zeros(1, dtype=np.int64))
         if status < 0:
             return status
         status = 0  # (a non-negative return counts Newton misses, which stats[1] holds already)
