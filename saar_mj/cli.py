@@ -113,8 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("compile", help="compile the numba kernels now (once per install; scripts/setup.sh runs it)",
                    description="Compile, or load from numba's cache, every kernel a run can use: the reference "
-                               "layer (Radau and the fixed-grid integrators), both body types' tracking laws and "
-                               "SAAR in the loop.")
+                               "layer (Radau with each CBF scheme and the fixed-grid integrators), both body "
+                               "types' tracking laws and SAAR in the loop.")
 
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
@@ -231,6 +231,7 @@ def cmd_compile(args) -> int:
     t0 = time.perf_counter()
     sc = resolve_scene(None)
     run_scene(sc, body="none", duration=0.01, progress=False)
+    run_scene(sc.with_(safety=replace(sc.safety, scheme="joint")), body="none", duration=0.01, progress=False)
     run_scene(sc.with_(integration=replace(sc.integration, method="bdf2")), body="none", duration=0.01,
               progress=False)
     for body in ("pointmass", "quadrotor"):
@@ -281,6 +282,21 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("saar-mj: interrupted", file=sys.stderr)
         return 130
+    finally:
+        _quick_exit()
+
+
+def _quick_exit() -> None:
+    """Let the interpreter end without scanning every object for reference cycles.
+
+    numba, scipy and MuJoCo leave hundreds of thousands of long-lived objects; the cycle
+    collections the interpreter runs while it tears its modules down took longer than
+    loading them (measured: 0.5 to 1 s of a `saar-mj run`).  Freezing them moves them out
+    of the collector's reach; they are freed as usual, files are closed and atexit handlers
+    (the rerun recording's flush) still run."""
+    import gc
+
+    gc.freeze()
 
 
 if __name__ == "__main__":
