@@ -370,6 +370,7 @@ class QuadrotorTracker(_Tracker):
         self._Rd = np.empty((self.N, 3, 3))
         self._wrench = np.empty((self.N, 4))
         self._F = np.zeros((self.N, 3))  # desired force of the position loop, before its limits, N
+        self._F_rows = np.zeros((self.N, 3))  # work buffer of _override
         self._qv, self._R = np.zeros((self.N, 6)), np.tile(np.eye(3), (self.N, 1, 1))
         self._params = np.array([self.mass, self.kx, self.kv, self.weight, self._lift_min, self.thrust_cap,
                                  self._cap2, self._tan2_tilt, self._sec2_tilt, self.ctrl_max, *self.kR, *self.kW,
@@ -464,9 +465,9 @@ class QuadrotorTracker(_Tracker):
 
     def _override(self, acc: np.ndarray | None, rows: np.ndarray | None) -> None:
         if rows is not None and rows.any():
-            F = self.mass * acc[rows]
+            F = np.multiply(acc, self.mass, out=self._F_rows)  # every row into a buffer, then the masked ones
             F[:, 2] += self.weight
-            self._F[rows] = F
+            np.copyto(self._F, F, where=rows[:, None])
 
     def update_numpy(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> bool:
         """:meth:`update` written with numpy array operations (the plain definition)."""
