@@ -21,8 +21,8 @@ from .barrier import FEAS_TOL, SLACK_WEIGHT
 from .reference import ReferenceSystem, Signals
 
 AVAILABLE = numba is not None
-HILDRETH_SWEEPS = 30  # joint scheme: dual coordinate sweeps that guess the active set
-ACTIVE_SET_ITERATIONS = 10  # joint scheme: exact active-set iterations from a guess
+HILDRETH_SWEEPS = 10  # joint scheme: dual coordinate sweeps that guess the active set
+ACTIVE_SET_ITERATIONS = 30  # joint scheme: exact active-set iterations from a guess
 
 # name -> shape as a function of (N, n, m, M)
 _PARAM_ORDER = (
@@ -518,50 +518,67 @@ if AVAILABLE:
     # A row r of the joint QP is g_r . u <= hh_r with g_r nonzero in at most two agents' inputs:
     # ga[r] on agent ra[r] and gb[r] on agent rb[r] (rb = -1 for a row of the input bound).
 
+    # (Index loops, not row views: a view costs reference counting per call, and these helpers run
+    # once per row and sweep.)
     @njit_inline
     def _row_dot(r, s, ra, rb, ga, gb):
         """g_r . g_s."""
+        m = ga.shape[1]
         acc = 0.0
         if ra[r] == ra[s]:
-            acc += _dot(ga[r], ga[s])
+            for c in range(m):
+                acc += ga[r, c] * ga[s, c]
         if rb[s] >= 0 and ra[r] == rb[s]:
-            acc += _dot(ga[r], gb[s])
+            for c in range(m):
+                acc += ga[r, c] * gb[s, c]
         if rb[r] >= 0:
             if rb[r] == ra[s]:
-                acc += _dot(gb[r], ga[s])
+                for c in range(m):
+                    acc += gb[r, c] * ga[s, c]
             if rb[s] >= 0 and rb[r] == rb[s]:
-                acc += _dot(gb[r], gb[s])
+                for c in range(m):
+                    acc += gb[r, c] * gb[s, c]
         return acc
 
     @njit_inline
     def _row_apply(r, v, ra, rb, ga, gb):
         """g_r . v for v [N, m]."""
-        acc = _dot(ga[r], v[ra[r]])
-        if rb[r] >= 0:
-            acc += _dot(gb[r], v[rb[r]])
+        m = ga.shape[1]
+        i, j = ra[r], rb[r]
+        acc = 0.0
+        for c in range(m):
+            acc += ga[r, c] * v[i, c]
+        if j >= 0:
+            for c in range(m):
+                acc += gb[r, c] * v[j, c]
         return acc
 
     @njit_inline
     def _row_add(r, coef, v, ra, rb, ga, gb):
         """v += coef g_r."""
-        for c in range(ga.shape[1]):
-            v[ra[r], c] += coef * ga[r, c]
-        if rb[r] >= 0:
-            for c in range(ga.shape[1]):
-                v[rb[r], c] += coef * gb[r, c]
+        m = ga.shape[1]
+        i, j = ra[r], rb[r]
+        for c in range(m):
+            v[i, c] += coef * ga[r, c]
+        if j >= 0:
+            for c in range(m):
+                v[j, c] += coef * gb[r, c]
 
     @njit_inline
-    def _row_holds(r, u, slack, ra, rb, ga, gb, hh, gsum):
-        """g_r . u - slack <= hh_r within the relative tolerance of _feasible."""
+    def _row_holds(r, u, slack, ra, rb, ga, gb, hh, gsum, umax):
+        """g_r . u - slack <= hh_r within the relative tolerance of barrier._violation (umax: the
+        largest |u_ik| over all inputs, as there)."""
         excess = _row_apply(r, u, ra, rb, ga, gb) - hh[r] - slack
-        if excess <= 0.0:
-            return True
-        umax = 0.0
-        for c in range(u.shape[1]):
-            umax = max(umax, abs(u[ra[r], c]))
-            if rb[r] >= 0:
-                umax = max(umax, abs(u[rb[r], c]))
-        return excess / (1.0 + abs(hh[r]) + gsum[r] * (1.0 + umax)) <= FEAS_TOL
+        return excess <= 0.0 or excess / (1.0 + abs(hh[r]) + gsum[r] * (1.0 + umax)) <= FEAS_TOL
+
+    @njit_inline
+    def _abs_max(v):
+        """max |v_ik| over an [N, m] array."""
+        out = 0.0
+        for i in range(v.shape[0]):
+            for c in range(v.shape[1]):
+                out = max(out, abs(v[i, c]))
+        return out
 
     @njit
     def _cholesky_append(L, p, col, diag):
@@ -649,64 +666,212 @@ if AVAILABLE:
         return sweeps
 
     @njit
+    def _rows_by_agent(W, p, ra, rb, N, start, members):
+        """For the working rows W[:p]: members[start[a]:start[a + 1]] are the positions t (into W)
+        of the rows that involve agent a."""
+        start[:] = 0
+        for t in range(p):
+            start[ra[W[t]] + 1] += 1
+            if rb[W[t]] >= 0:
+                start[rb[W[t]] + 1] += 1
+        for a in range(N):
+            start[a + 1] += start[a]
+        fill = start[:N].copy()
+        for t in range(p):
+            members[fill[ra[W[t]]]] = t
+            fill[ra[W[t]]] += 1
+            if rb[W[t]] >= 0:
+                members[fill[rb[W[t]]]] = t
+                fill[rb[W[t]]] += 1
+
+    @njit
+    def _reverse_cuthill_mckee(W, p, ra, rb, start, members, order):
+        """A reverse Cuthill-McKee order of the working rows W[:p] (rows are neighbours when they
+        share an agent): breadth first from a row of least degree, neighbours by increasing degree,
+        reversed.  It keeps the envelope of the rows' Gram matrix narrow."""
+        deg = np.empty(p, dtype=np.int64)
+        for t in range(p):
+            r = W[t]
+            deg[t] = start[ra[r] + 1] - start[ra[r]] - 1
+            if rb[r] >= 0:
+                deg[t] += start[rb[r] + 1] - start[rb[r]] - 1
+        seen = np.zeros(p, dtype=np.bool_)
+        by_degree = np.argsort(deg)
+        q = 0
+        head = 0
+        nxt = 0
+        while q < p:
+            while seen[by_degree[nxt]]:  # a new component starts at its least connected row
+                nxt += 1
+            s = by_degree[nxt]
+            seen[s] = True
+            order[q] = s
+            q += 1
+            while head < q:
+                t = order[head]
+                head += 1
+                first = q
+                for side in range(2):
+                    a = ra[W[t]] if side == 0 else rb[W[t]]
+                    if a < 0:
+                        continue
+                    for e in range(start[a], start[a + 1]):
+                        t2 = members[e]
+                        if not seen[t2]:
+                            seen[t2] = True
+                            order[q] = t2
+                            q += 1
+                for e in range(first + 1, q):  # by increasing degree (insertion sort, short lists)
+                    v = order[e]
+                    f = e - 1
+                    while f >= first and deg[order[f]] > deg[v]:
+                        order[f + 1] = order[f]
+                        f -= 1
+                    order[f + 1] = v
+        for e in range(p // 2):
+            order[e], order[p - 1 - e] = order[p - 1 - e], order[e]
+
+    @njit
+    def _envelope_cholesky(W, p, ra, rb, ga, gb, start, members, order, n_max, fl, frow, lo, off, env,
+                           scratch):
+        """Cholesky factor L of the Gram matrix of the working rows W[:p] taken in ``order``, in
+        envelope storage: row k of L holds columns lo[k]..k at env[off[k]:off[k + 1]].  The Gram
+        matrix is sparse (rows interact only through a shared agent), and in a reverse Cuthill-McKee
+        order so is the envelope, which Cholesky fills no further.  A row (nearly) dependent on the
+        rows before it is left out (fl[t] = -1); at most ``n_max`` rows (the number of inputs) can be
+        independent.  Returns the number of rows factored; frow[k] is the position t in W of
+        factor row k, fl[t] its factor row."""
+        fl[:p] = -1
+        q = 0
+        off[0] = 0
+        for e in range(p):
+            t = order[e]
+            r = W[t]
+            if q == n_max:
+                continue
+            low = q
+            for side in range(2):
+                a = ra[r] if side == 0 else rb[r]
+                if a < 0:
+                    continue
+                for s in range(start[a], start[a + 1]):
+                    k2 = fl[members[s]]
+                    if k2 >= 0 and k2 < low:
+                        low = k2
+            for c in range(low, q):
+                scratch[c] = 0.0
+            for side in range(2):
+                a = ra[r] if side == 0 else rb[r]
+                if a < 0:
+                    continue
+                for s in range(start[a], start[a + 1]):
+                    t2 = members[s]
+                    k2 = fl[t2]
+                    if k2 >= 0 and t2 != t:
+                        scratch[k2] = _row_dot(r, W[t2], ra, rb, ga, gb)
+            diag = _row_dot(r, r, ra, rb, ga, gb)
+            if not diag > 0.0:
+                continue
+            base = off[q] - low
+            for c in range(low, q):  # forward substitution along the envelope
+                acc = scratch[c]
+                c0 = max(low, lo[c])
+                basec = off[c] - lo[c]
+                for b in range(c0, c):
+                    acc -= env[base + b] * env[basec + b]
+                env[base + c] = acc / env[basec + c]
+            acc = diag
+            for c in range(low, q):
+                acc -= env[base + c] * env[base + c]
+            if not acc > 1e-13 * diag:
+                continue  # (nearly) dependent on the rows factored before it
+            env[base + q] = np.sqrt(acc)
+            lo[q] = low
+            off[q + 1] = off[q] + q - low + 1
+            fl[t] = q
+            frow[q] = t
+            q += 1
+        return q
+
+    @njit
+    def _envelope_solve(q, lo, off, env, b, out):
+        """out = (L L^T)^-1 b for the envelope factor of _envelope_cholesky (q rows)."""
+        for k in range(q):
+            acc = b[k]
+            base = off[k] - lo[k]
+            for c in range(lo[k], k):
+                acc -= env[base + c] * out[c]
+            out[k] = acc / env[base + k]
+        for k in range(q - 1, -1, -1):
+            base = off[k] - lo[k]
+            out[k] /= env[base + k]
+            for c in range(lo[k], k):
+                out[c] -= env[base + c] * out[k]
+
+    @njit
     def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
         """Primal active-set iterations from the rows ``inset``: solve the equality-constrained
-        projection on them, drop rows with negative multipliers, add the rows (of all R) it breaks;
-        returns the number of iterations once neither happens (the KKT conditions of the whole QP
-        hold: the answer is exact), 0 when the iteration limit is reached or the rows are (nearly)
-        dependent.  The Cholesky factor of the rows' Gram matrix grows by a row per added row and
-        loses one by Givens rotations per dropped row."""
-        cap = min(R, ubar.size)  # more rows than inputs are dependent
-        L = np.zeros((cap, cap))
-        col = np.empty(cap)
-        order = np.empty(cap, dtype=np.int64)
-        rhs = np.empty(cap)
-        sol = np.empty(cap)
-        p = 0
-        for r in range(R):
-            if inset[r]:
-                for c in range(p):
-                    col[c] = _row_dot(r, order[c], ra, rb, ga, gb)
-                if p == cap or not _cholesky_append(L, p, col, _row_dot(r, r, ra, rb, ga, gb)):
-                    inset[r] = False  # (nearly) dependent on the rows before it: left to the check
-                    continue
-                order[p] = r
-                p += 1
+        projection on them (the sparse Cholesky factor of their Gram matrix in a reverse
+        Cuthill-McKee order), drop the rows with negative multipliers, add the rows (of all R) it
+        breaks; returns the number of iterations once neither happens (the KKT conditions of the
+        whole QP hold: the answer is exact), 0 when the iteration limit is reached or a row the
+        answer breaks is (nearly) dependent on the working rows.  Dependent working rows are left
+        out of the factor; the answer must then meet them like any other row."""
+        N, m = ubar.shape
+        n_u = N * m
+        W = np.empty(R, dtype=np.int64)
+        start = np.empty(N + 1, dtype=np.int64)
+        members = np.empty(2 * R, dtype=np.int64)
+        order = np.empty(R, dtype=np.int64)
+        fl = np.empty(R, dtype=np.int64)
+        frow = np.empty(n_u, dtype=np.int64)
+        lo = np.empty(n_u, dtype=np.int64)
+        off = np.empty(n_u + 1, dtype=np.int64)
+        env = np.empty(n_u * (n_u + 1) // 2)
+        scratch = np.empty(n_u)
+        rhs = np.empty(n_u)
+        sol = np.empty(n_u)
+        dependent = np.zeros(R, dtype=np.bool_)
         for it in range(max_iter):
-            for a in range(p):
-                rhs[a] = viol[order[a]]
-            _cholesky_solve(L, p, rhs, sol)
+            p = 0
+            for r in range(R):
+                dependent[r] = False
+                if inset[r]:
+                    W[p] = r
+                    p += 1
+            _rows_by_agent(W, p, ra, rb, N, start, members)
+            _reverse_cuthill_mckee(W, p, ra, rb, start, members, order)
+            q = _envelope_cholesky(W, p, ra, rb, ga, gb, start, members, order, n_u, fl, frow, lo, off, env,
+                                   scratch)
+            for t in range(p):
+                if fl[t] < 0:
+                    inset[W[t]] = False
+                    dependent[W[t]] = True
+            for k in range(q):
+                rhs[k] = viol[W[frow[k]]]
+            _envelope_solve(q, lo, off, env, rhs, sol)
             u[:, :] = ubar
-            for a in range(p):
-                _row_add(order[a], -sol[a], u, ra, rb, ga, gb)
+            for k in range(q):
+                _row_add(W[frow[k]], -sol[k], u, ra, rb, ga, gb)
             dropped = False
-            for a in range(p - 1, -1, -1):
-                if sol[a] < 0.0:
-                    inset[order[a]] = False
-                    _cholesky_delete(L, p, a)
-                    for b in range(a, p - 1):
-                        order[b] = order[b + 1]
-                    p -= 1
+            for k in range(q):
+                if sol[k] < 0.0:
+                    inset[W[frow[k]]] = False
                     dropped = True
             if dropped:
                 continue
             added = False
+            umax = _abs_max(u)
             for r in range(R):
-                if not inset[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum):
-                    if p == cap:
-                        return 0
-                    for c in range(p):
-                        col[c] = _row_dot(r, order[c], ra, rb, ga, gb)
-                    if not _cholesky_append(L, p, col, _row_dot(r, r, ra, rb, ga, gb)):
+                if not inset[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                    if dependent[r]:
                         return 0
                     inset[r] = True
-                    order[p] = r
-                    p += 1
                     added = True
             if not added:
                 nu[:] = 0.0
-                for a in range(p):
-                    nu[order[a]] = sol[a]
+                for k in range(q):
+                    nu[W[frow[k]]] = sol[k]
                 return it + 1
         return 0
 
@@ -716,8 +881,11 @@ if AVAILABLE:
         Gram form: the NNLS of barrier._ldp, min ||Ebig y - e|| with Ebig = [E^T; f^T] (rows of E the
         unit-scaled -g_r, f their scaled violations), run on Ebig^T Ebig = E E^T + f f^T, whose
         entries need only the rows sharing an agent.  The factor of the passive set grows by one row
-        per added column.  Returns 0 (solved, u and nu filled), 1 (infeasible) or 2 (rounding
-        trouble: the caller takes the dense path)."""
+        per added column and loses one by Givens rotations per dropped column; a column (nearly)
+        dependent on the passive ones, or whose own coefficient is not positive, does not enter.
+        Returns 0 (solved, u and nu filled), 1 (infeasible), 2 (rounding trouble), 3 (iteration
+        limit) or 4 (u and nu filled but not verified: a row broken beyond the tolerance, the
+        normal equations' rounding)."""
         k = len(cl)
         N, m = ubar.shape
         norm = np.empty(k)
@@ -742,47 +910,63 @@ if AVAILABLE:
         rhs = np.empty(cap)
         zp = np.empty(cap)
         tol = 10.0 * 2.220446049250313e-16 * k * (np.sqrt(2.0 * m) + 1.0) * max(n_var + 1, k)
+        rejected = np.zeros(k, dtype=np.bool_)  # no entry until y changes (Lawson-Hanson, ch. 23)
         it = 0
         maxiter = 50 * (k + n_var + 1)
-        while it < maxiter:
+        while True:
+            if it >= maxiter:
+                return 3
             fy = 0.0
             for t in range(k):
                 fy += fn[t] * y[t]
             j = -1
             best = tol
             for t in range(k):  # w = Ebig^T (e - Ebig y) = f - E E^T y - f (f^T y)
-                if not passive[t]:
+                if not passive[t] and not rejected[t]:
                     w = fn[t] - _row_apply(cl[t], vz, ra, rb, ga, gb) / norm[t] - fn[t] * fy
                     if w > best:
                         best = w
                         j = t
-            if j < 0:
+            if j < 0 or p == cap:  # optimal (p == cap: the passive columns span the whole space)
                 break
-            if p == cap:
-                return 2
             for a in range(p):
                 col[a] = _row_dot(cl[P[a]], cl[j], ra, rb, ga, gb) / (norm[P[a]] * norm[j]) + fn[P[a]] * fn[j]
             if not _cholesky_append(L, p, col, 1.0 + fn[j] * fn[j]):
-                return 2
+                rejected[j] = True  # (nearly) dependent on the passive columns: its w is rounding
+                continue
             P[p] = j
             p += 1
             passive[j] = True
-            while it < maxiter:
+            entering = True
+            while True:
                 it += 1
                 for a in range(p):
                     rhs[a] = fn[P[a]]
                 _cholesky_solve(L, p, rhs, zp)
+                if entering:
+                    entering = False
+                    # Lawson-Hanson's entering rule: a column whose own coefficient in the least
+                    # squares with it is not positive (rounding) does not enter; else it would leave
+                    # at a zero step and be picked again, a cycle up to the iteration limit.
+                    # Coefficients are tested against 0: a true coefficient under the gradient
+                    # tolerance ``tol`` is part of the answer, not a zero.
+                    if zp[p - 1] <= 0.0:
+                        p -= 1
+                        passive[j] = False
+                        rejected[j] = True
+                        break
                 ok = True
                 for a in range(p):
-                    if zp[a] <= tol:
+                    if zp[a] <= 0.0:
                         ok = False
                 if ok:
                     for a in range(p):
                         y[P[a]] = zp[a]
+                    rejected[:] = False
                     break
                 step = np.inf
                 for a in range(p):
-                    if zp[a] <= tol:
+                    if zp[a] <= 0.0:
                         denom = y[P[a]] - zp[a]
                         if denom > 0:
                             step = min(step, y[P[a]] / denom)
@@ -790,22 +974,16 @@ if AVAILABLE:
                     step = 0.0
                 for a in range(p):
                     y[P[a]] += step * (zp[a] - y[P[a]])
-                q = 0  # drop the positions that reached zero, and refactor the rest
-                for a in range(p):
+                for a in range(p - 1, -1, -1):  # the positions that reached zero leave the factor
                     if y[P[a]] <= tol:
                         y[P[a]] = 0.0
                         passive[P[a]] = False
-                    else:
-                        P[q] = P[a]
-                        q += 1
-                p = q
-                for a in range(p):
-                    for c in range(a):
-                        col[c] = _row_dot(cl[P[a]], cl[P[c]], ra, rb, ga, gb) / (norm[P[a]] * norm[P[c]]) \
-                            + fn[P[a]] * fn[P[c]]
-                    if not _cholesky_append(L, a, col, 1.0 + fn[P[a]] * fn[P[a]]):
-                        return 2
-                if p == 0:
+                        _cholesky_delete(L, p, a)
+                        for c in range(a, p - 1):
+                            P[c] = P[c + 1]
+                        p -= 1
+                rejected[:] = False
+                if p == 0 or it >= maxiter:
                     break
             vz[:, :] = 0.0
             for a in range(p):
@@ -826,9 +1004,10 @@ if AVAILABLE:
             if y[t] > 0.0:
                 nu[cl[t]] = scale * y[t] / (norm[t] * -r_last)
                 _row_add(cl[t], -nu[cl[t]], u, ra, rb, ga, gb)
+        umax = _abs_max(u)
         for t in range(k):
-            if not _row_holds(cl[t], u, 0.0, ra, rb, ga, gb, hh, gsum):
-                return 2
+            if not _row_holds(cl[t], u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                return 4  # u and nu filled, but a row is broken beyond the tolerance (rounding)
         return 0
 
     @njit
@@ -940,8 +1119,9 @@ if AVAILABLE:
         slack = 0.0
         u[:, :] = ubar
         clean = True
+        umax = _abs_max(ubar)
         for r in range(R):
-            if cand[r] and not _row_holds(r, ubar, 0.0, ra, rb, ga, gb, hh, gsum):
+            if cand[r] and not _row_holds(r, ubar, 0.0, ra, rb, ga, gb, hh, gsum, umax):
                 clean = False
                 break
         if clean:  # ubar meets every row
@@ -958,8 +1138,9 @@ if AVAILABLE:
                 for _ in range(4):  # sweeps over the violated rows; rows they break join
                     _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, HILDRETH_SWEEPS)
                     grew = False
+                    umax = _abs_max(u)
                     for r in range(R):
-                        if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum):
+                        if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
                             cand[r] = True
                             grew = True
                     if not grew:
@@ -971,6 +1152,15 @@ if AVAILABLE:
         while not solved:  # 3. Lawson-Hanson on the candidate rows, then the dense path (which relaxes)
             cl = np.flatnonzero(cand)
             code = _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, N * m)
+            if code == 0 or code == 4:  # polish: exact active-set iterations from its support
+                inset = nu > 0.0
+                u_ldp = u.copy()
+                nu_ldp = nu.copy()
+                if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
+                                     ACTIVE_SET_ITERATIONS) > 0:
+                    break  # the KKT conditions of the whole QP hold
+                u[:, :] = u_ldp
+                nu[:] = nu_ldp
             if code != 0:
                 n_soft = 0
                 for t in range(len(cl)):
@@ -980,8 +1170,9 @@ if AVAILABLE:
                 if status < 0:
                     return -1
             solved = True  # screening: the rows left out are checked at the answer
+            umax = _abs_max(u)
             for r in range(R):
-                if not cand[r] and not _row_holds(r, u, slack if r < P else 0.0, ra, rb, ga, gb, hh, gsum):
+                if not cand[r] and not _row_holds(r, u, slack if r < P else 0.0, ra, rb, ga, gb, hh, gsum, umax):
                     cand[r] = True
                     solved = False
         for i in range(N):
