@@ -241,3 +241,45 @@ def test_sampled_crossing_swarm():
     d_seq, bad_seq = crossing_swarm_loop("sequential")
     assert bad_joint == 0 and d_joint >= d_s - 1e-9
     assert bad_seq > 10 and d_seq < 0.9 * d_s
+
+
+def test_more_tight_rows_than_inputs():
+    """A 19-follower hexagonal patch with every neighbour exactly at d_s, all heading for the centre:
+    42 rows hold with equality at the answer against 38 inputs (dependent rows).  The compiled
+    kernel answers it (no QPFailure) and agrees with the numpy definition and OSQP."""
+    d_s = 0.5
+    x = np.array([[d_s * (a + 0.5 * b), d_s * np.sqrt(3) / 2 * b]
+                  for a in range(-2, 3) for b in range(-2, 3) if abs(a + b) <= 2])
+    N = len(x)
+    A, B = np.zeros((N, 2, 2)), np.tile(np.eye(2), (N, 1, 1))
+    ubar = -3.0 * x
+    (ue, ae, ne), (uo, ao, no), (uc, ac, nc) = all_solvers(x, ubar, A, B, d_s, 3.0)
+    G, h, _ = dense_joint_qp(x, A, B, d_s, 3.0)
+    tight = np.sum(np.abs(G @ ue.ravel() - h) <= 1e-9 * (1 + np.abs(h)))
+    assert tight > 2 * N and ne == no == nc == 0
+    np.testing.assert_allclose(uc, ue, atol=1e-9)
+    np.testing.assert_allclose(uo, ue, atol=1e-6)
+
+
+def test_compiled_joint_answers_the_unbounded_crossing():
+    """The sampled crossing loop without an input bound pins many pairs at d_s at once (more
+    active rows than inputs); the compiled filter answers every period, agrees with the numpy
+    definition, and keeps d_s."""
+    from scipy.spatial.distance import pdist
+
+    N, T, d_s, delta = 30, 0.033, 0.3, 30.0
+    th = 2 * np.pi * np.arange(N) / N + 0.637
+    x = 1.5 * np.stack([np.cos(th), np.sin(th)], axis=1)
+    goal = -x
+    A, B = np.zeros((N, 2, 2)), np.tile(np.eye(2), (N, 1, 1))
+    d_min = pdist(x).min()
+    for _ in range(120):
+        e = goal - x
+        ubar = e * np.minimum(2.0, 3.0 / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9))
+        uc, _, bad = compiled_safety_filter(x, ubar, A, B, d_s, delta, scheme="joint")
+        ue, _, _ = safety_filter(x, ubar, A, B, d_s, delta, scheme="joint")
+        assert bad == 0
+        np.testing.assert_allclose(uc, ue, atol=1e-8)
+        x = x + T * uc
+        d_min = min(d_min, pdist(x).min())
+    assert d_min >= d_s - 1e-9
