@@ -53,7 +53,8 @@ from ..saar.stepper import EXP_CAPPED, NON_FINITE, STATUS_REASONS, topological_o
 from ..scenario import Scenario
 from .physics import PROGRESS_EVERY, BodyLoop, BodyRun, PhysicsFault, ProgressFn
 
-NEWTON = np.array([1e-10, 50.0])  # the follower Newton solves' residual, relative to max(1, |x_i|), and iterations
+NEWTON_TOL = 1e-10  # the follower Newton solves' residual, relative to max(1, |x_i|)
+NEWTON_ITERATIONS = 50
 
 if AVAILABLE:
     import numba
@@ -73,7 +74,8 @@ if AVAILABLE:
             for a in range(n):
                 y[i * n + a] = x[i, a]
         Jf = np.empty((N, n, n))  # the follower Newton matrices (unused here)
-        status = _implicit_step(t + T, T, y, y, fp, off, dims, seg, order, out, hint, stats, NEWTON, Jf,
+        status = _implicit_step(t + T, T, y, y, fp, off, dims, seg, order, out, hint, stats,
+                                np.array([NEWTON_TOL, float(NEWTON_ITERATIONS)]), Jf,
                                 np.zeros(1, dtype=np.int64))
         if status < 0:
             return status
