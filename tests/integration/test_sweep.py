@@ -118,6 +118,7 @@ def test_failed_and_non_finite_runs_are_rows():
 
 def test_exit_status_3_when_a_run_fails(tmp_path, monkeypatch):
     import saar_mj.sweep as sw
+    import saar_mj.sweep.command as command
 
     def fake_pool(tasks, workers, on_row):  # run 1 fails, run 0 "completes" without simulating
         out = []
@@ -129,7 +130,7 @@ def test_exit_status_3_when_a_run_fails(tmp_path, monkeypatch):
             out.append(row)
         return out
 
-    monkeypatch.setattr(sw, "run_pool", fake_pool)
+    monkeypatch.setattr(command, "run_pool", fake_pool)
     out = tmp_path / "fail"
     assert sweep(str(SMALL), "--runs", "2", "--out", str(out), "--quiet") == 3
     table = rows(out)
@@ -193,9 +194,9 @@ def test_initial_positions_closer_than_d_s_are_redrawn(tmp_path):
 
 
 def test_jitter_that_cannot_keep_d_s_is_reported(tmp_path, monkeypatch):
-    import saar_mj.sweep as sw
+    import saar_mj.sweep.tasks as tasks
 
-    monkeypatch.setattr(sw, "MAX_REDRAWS", 1)
+    monkeypatch.setattr(tasks, "MAX_REDRAWS", 1)
     spec = parse_spec({"sweep": {"runs": 50, "scene": str(_close_start_scene(tmp_path))},
                        "perturb": {"x0_jitter": 0.2}}, tmp_path / "spec.toml")
     with pytest.raises(SceneError) as err:
