@@ -40,6 +40,8 @@ from saar_mj.scenario import PAPER_SCENE, load_scene, parse_scene
 
 TIMING_KEYS = ("wall_s", "real_time_factor", "physics_wall_s", "body_filter_wall_s", "saar_mj_version", "scene_path")
 RTOL = 1e-6  # fingerprints: relative to the largest magnitude of the array (or to the value)
+ATOL = 1e-9  # and absolute: quantities that are rounding-level by nature (a point mass's
+             # max_accel_error, about 1e-12) differ in their last bits between builds and orders of summation
 FINGERPRINT_DURATION = 4.0  # s, longest run of a fingerprint (past the attack onset at 3 s)
 
 
@@ -116,11 +118,11 @@ def _close(ref, new, scale: float) -> bool:
         return ref == new
     if math.isinf(ref) or math.isinf(new):
         return ref == new
-    return abs(ref - new) <= RTOL * max(abs(ref), scale, 1e-12)
+    return abs(ref - new) <= max(RTOL * max(abs(ref), scale), ATOL)
 
 
 def differences(ref, new, where: str = "", scale: float = 0.0) -> list[str]:
-    """Where two fingerprints (or hash digests) disagree, beyond RTOL for floats."""
+    """Where two fingerprints (or hash digests) disagree, beyond RTOL (or ATOL) for floats."""
     if isinstance(ref, dict) and isinstance(new, dict):
         if "abs_sum" in ref and "max" in ref:  # a float array: its own magnitude sets the scale
             scale = max(abs(ref["max"]), abs(ref["min"]), ref["abs_sum"] / max(ref["finite"], 1))
