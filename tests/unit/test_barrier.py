@@ -167,7 +167,7 @@ def test_neighbourhood_filter():
 def test_badly_scaled_qps(seed, size):
     """Violations of 1e8 (seen at Radau's trial states) must not break the exact path."""
     from saar_mj.saar.kernel import compiled_safety_filter  # noqa: F401  (compiles the kernel)
-    from saar_mj.saar.kernel import _project
+    from saar_mj.saar.kernel_qp import _project
 
     rng = np.random.default_rng(seed)
     k = int(rng.integers(2, 6))
@@ -223,7 +223,7 @@ def test_input_bound_stays_hard_when_the_cbf_rows_conflict():
 def test_thin_wedge_far_answer(phi):
     """Rows (+-cos phi, sin phi, 0) z >= 1: the answer z = (0, 1 / sin phi, 0) is 1 / sin phi times
     the violation.  Both exact paths find it (not the slack relaxation), however small phi."""
-    from saar_mj.saar.kernel import _project
+    from saar_mj.saar.kernel_qp import _project
 
     G = -np.array([[np.cos(phi), np.sin(phi), 0.0], [-np.cos(phi), np.sin(phi), 0.0]])
     h = -np.ones(2)
@@ -272,7 +272,8 @@ def test_nnls_iteration_limit_is_a_qp_failure(monkeypatch):
     import scipy.optimize
 
     from saar_mj.saar import barrier
-    from saar_mj.saar.kernel import QP_NNLS_LIMIT, _nnls, qp_failure
+    from saar_mj.saar.kernel import QP_NNLS_LIMIT, qp_failure
+    from saar_mj.saar.kernel_qp import _nnls
 
     def stuck(*args, **kwargs):
         raise RuntimeError("Maximum number of iterations reached.")
@@ -296,7 +297,7 @@ def test_nnls_entering_index_with_a_tiny_coefficient_does_not_cycle():
     Lawson-Hanson's rule it does not enter, and NNLS ends with an answer as good as scipy's."""
     import scipy.optimize
 
-    from saar_mj.saar.kernel import _nnls
+    from saar_mj.saar.kernel_qp import _nnls
 
     E = np.array([[1e8, 1.0], [0.0, 1.0]])
     f = np.array([1.0, 0.0])

@@ -1,0 +1,692 @@
+"""The compiled joint CBF QP (beyond the paper): one QP over all followers' inputs, its rows
+touching at most two followers; Hildreth sweeps guess the active set and an exact
+active-set method on a Cholesky factor finishes it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .barrier import FEAS_TOL
+from .jit import AVAILABLE
+from .kernel_qp import _project
+
+HILDRETH_SWEEPS = 10  # joint scheme: dual coordinate sweeps that guess the active set
+ACTIVE_SET_ITERATIONS = 30  # joint scheme: exact active-set iterations from a guess
+
+
+if AVAILABLE:
+    from .jit import njit, njit_inline
+
+    # ---- the joint scheme (beyond the paper): one QP over the stacked inputs ------------------
+    # A row r of the joint QP is g_r . u <= hh_r with g_r nonzero in at most two agents' inputs:
+    # ga[r] on agent ra[r] and gb[r] on agent rb[r] (rb = -1 for a row of the input bound).
+
+    @njit_inline
+    def _abs_max(v):
+        """max |v_ik| over an [N, m] array."""
+        out = 0.0
+        for i in range(v.shape[0]):
+            for c in range(v.shape[1]):
+                out = max(out, abs(v[i, c]))
+        return out
+
+    @njit
+    def _rows_by_agent(W, p, ra, rb, N, start, members):
+        """For the working rows W[:p]: members[start[a]:start[a + 1]] are the positions t (into W)
+        of the rows that involve agent a."""
+        start[:] = 0
+        for t in range(p):
+            start[ra[W[t]] + 1] += 1
+            if rb[W[t]] >= 0:
+                start[rb[W[t]] + 1] += 1
+        for a in range(N):
+            start[a + 1] += start[a]
+        fill = start[:N].copy()
+        for t in range(p):
+            members[fill[ra[W[t]]]] = t
+            fill[ra[W[t]]] += 1
+            if rb[W[t]] >= 0:
+                members[fill[rb[W[t]]]] = t
+                fill[rb[W[t]]] += 1
+
+    @njit
+    def _reverse_cuthill_mckee(W, p, ra, rb, start, members, order):
+        """A reverse Cuthill-McKee order of the working rows W[:p] (rows are neighbours when they
+        share an agent): breadth first from a row of least degree, neighbours by increasing degree,
+        reversed.  It keeps the envelope of the rows' Gram matrix narrow."""
+        deg = np.empty(p, dtype=np.int64)
+        for t in range(p):
+            r = W[t]
+            deg[t] = start[ra[r] + 1] - start[ra[r]] - 1
+            if rb[r] >= 0:
+                deg[t] += start[rb[r] + 1] - start[rb[r]] - 1
+        seen = np.zeros(p, dtype=np.bool_)
+        by_degree = np.argsort(deg)
+        q = 0
+        head = 0
+        nxt = 0
+        while q < p:
+            while seen[by_degree[nxt]]:  # a new component starts at its least connected row
+                nxt += 1
+            s = by_degree[nxt]
+            seen[s] = True
+            order[q] = s
+            q += 1
+            while head < q:
+                t = order[head]
+                head += 1
+                first = q
+                for side in range(2):
+                    a = ra[W[t]] if side == 0 else rb[W[t]]
+                    if a < 0:
+                        continue
+                    for e in range(start[a], start[a + 1]):
+                        t2 = members[e]
+                        if not seen[t2]:
+                            seen[t2] = True
+                            order[q] = t2
+                            q += 1
+                for e in range(first + 1, q):  # by increasing degree (insertion sort, short lists)
+                    v = order[e]
+                    f = e - 1
+                    while f >= first and deg[order[f]] > deg[v]:
+                        order[f + 1] = order[f]
+                        f -= 1
+                    order[f + 1] = v
+        for e in range(p // 2):
+            order[e], order[p - 1 - e] = order[p - 1 - e], order[e]
+
+    @njit
+    def _envelope_cholesky(W, p, ra, rb, ga, gb, start, members, order, n_max, fl, frow, lo, off, env,
+                           scratch):
+        """Cholesky factor L of the Gram matrix of the working rows W[:p] taken in ``order``, in
+        envelope storage: row k of L holds columns lo[k]..k at env[off[k]:off[k + 1]].  The Gram
+        matrix is sparse (rows interact only through a shared agent), and in a reverse Cuthill-McKee
+        order so is the envelope, which Cholesky fills no further.  A row (nearly) dependent on the
+        rows before it is left out (fl[t] = -1); at most ``n_max`` rows (the number of inputs) can be
+        independent.  Returns the number of rows factored; frow[k] is the position t in W of
+        factor row k, fl[t] its factor row."""
+        fl[:p] = -1
+        q = 0
+        off[0] = 0
+        for e in range(p):
+            t = order[e]
+            r = W[t]
+            if q == n_max:
+                continue
+            low = q
+            for side in range(2):
+                a = ra[r] if side == 0 else rb[r]
+                if a < 0:
+                    continue
+                for s in range(start[a], start[a + 1]):
+                    k2 = fl[members[s]]
+                    if k2 >= 0 and k2 < low:
+                        low = k2
+            for c in range(low, q):
+                scratch[c] = 0.0
+            for side in range(2):
+                a = ra[r] if side == 0 else rb[r]
+                if a < 0:
+                    continue
+                for s in range(start[a], start[a + 1]):
+                    t2 = members[s]
+                    k2 = fl[t2]
+                    if k2 >= 0 and t2 != t:
+                        scratch[k2] = _row_dot(r, W[t2], ra, rb, ga, gb)
+            diag = _row_dot(r, r, ra, rb, ga, gb)
+            if not diag > 0.0:
+                continue
+            base = off[q] - low
+            for c in range(low, q):  # forward substitution along the envelope
+                acc = scratch[c]
+                c0 = max(low, lo[c])
+                basec = off[c] - lo[c]
+                for b in range(c0, c):
+                    acc -= env[base + b] * env[basec + b]
+                env[base + c] = acc / env[basec + c]
+            acc = diag
+            for c in range(low, q):
+                acc -= env[base + c] * env[base + c]
+            if not acc > 1e-13 * diag:
+                continue  # (nearly) dependent on the rows factored before it
+            env[base + q] = np.sqrt(acc)
+            lo[q] = low
+            off[q + 1] = off[q] + q - low + 1
+            fl[t] = q
+            frow[q] = t
+            q += 1
+        return q
+
+    @njit
+    def _envelope_solve(q, lo, off, env, b, out):
+        """out = (L L^T)^-1 b for the envelope factor of _envelope_cholesky (q rows)."""
+        for k in range(q):
+            acc = b[k]
+            base = off[k] - lo[k]
+            for c in range(lo[k], k):
+                acc -= env[base + c] * out[c]
+            out[k] = acc / env[base + k]
+        for k in range(q - 1, -1, -1):
+            base = off[k] - lo[k]
+            out[k] /= env[base + k]
+            for c in range(lo[k], k):
+                out[c] -= env[base + c] * out[k]
+
+    # (Index loops, not row views: a view costs reference counting per call, and these helpers run
+    # once per row and sweep.)
+    @njit_inline
+    def _row_dot(r, s, ra, rb, ga, gb):
+        """g_r . g_s."""
+        m = ga.shape[1]
+        acc = 0.0
+        if ra[r] == ra[s]:
+            for c in range(m):
+                acc += ga[r, c] * ga[s, c]
+        if rb[s] >= 0 and ra[r] == rb[s]:
+            for c in range(m):
+                acc += ga[r, c] * gb[s, c]
+        if rb[r] >= 0:
+            if rb[r] == ra[s]:
+                for c in range(m):
+                    acc += gb[r, c] * ga[s, c]
+            if rb[s] >= 0 and rb[r] == rb[s]:
+                for c in range(m):
+                    acc += gb[r, c] * gb[s, c]
+        return acc
+
+    @njit_inline
+    def _row_apply(r, v, ra, rb, ga, gb):
+        """g_r . v for v [N, m]."""
+        m = ga.shape[1]
+        i, j = ra[r], rb[r]
+        acc = 0.0
+        for c in range(m):
+            acc += ga[r, c] * v[i, c]
+        if j >= 0:
+            for c in range(m):
+                acc += gb[r, c] * v[j, c]
+        return acc
+
+    @njit_inline
+    def _row_add(r, coef, v, ra, rb, ga, gb):
+        """v += coef g_r."""
+        m = ga.shape[1]
+        i, j = ra[r], rb[r]
+        for c in range(m):
+            v[i, c] += coef * ga[r, c]
+        if j >= 0:
+            for c in range(m):
+                v[j, c] += coef * gb[r, c]
+
+    @njit_inline
+    def _row_holds(r, u, slack, ra, rb, ga, gb, hh, gsum, umax):
+        """g_r . u - slack <= hh_r within the relative tolerance of barrier._violation (umax: the
+        largest |u_ik| over all inputs, as there)."""
+        excess = _row_apply(r, u, ra, rb, ga, gb) - hh[r] - slack
+        return excess <= 0.0 or excess / (1.0 + abs(hh[r]) + gsum[r] * (1.0 + umax)) <= FEAS_TOL
+
+    @njit
+    def _cholesky_append(L, p, col, diag):
+        """Extend the Cholesky factor L[:p, :p] by one row with the new column ``col`` [p] and
+        diagonal ``diag``; returns False when the new column is (nearly) dependent."""
+        for a in range(p):
+            acc = col[a]
+            for c in range(a):
+                acc -= L[p, c] * L[a, c]
+            L[p, a] = acc / L[a, a]
+        acc = diag
+        for c in range(p):
+            acc -= L[p, c] * L[p, c]
+        if not acc > 1e-13 * diag:
+            return False
+        L[p, p] = np.sqrt(acc)
+        return True
+
+    @njit
+    def _cholesky_delete(L, p, a):
+        """Remove row and column ``a`` from the matrix L L^T (L p x p lower triangular) in place:
+        the rows below move up, and Givens rotations of neighbouring columns make L triangular
+        again (its last column becomes zero)."""
+        for b in range(a, p - 1):
+            for c in range(b + 2):
+                L[b, c] = L[b + 1, c]
+        for c in range(a, p - 1):
+            x, y = L[c, c], L[c, c + 1]
+            r = np.hypot(x, y)
+            if r == 0.0:
+                continue
+            cs, sn = x / r, y / r
+            for b in range(c, p - 1):
+                x, y = L[b, c], L[b, c + 1]
+                L[b, c] = cs * x + sn * y
+                L[b, c + 1] = -sn * x + cs * y
+            if L[c, c] < 0.0:  # keep a positive diagonal
+                for b in range(c, p - 1):
+                    L[b, c] = -L[b, c]
+        for b in range(p):
+            L[b, p - 1] = 0.0
+        for c in range(p):
+            L[p - 1, c] = 0.0
+
+    @njit
+    def _cholesky_solve(L, p, b, out):
+        """out = (L L^T)^-1 b on the leading p x p block."""
+        for a in range(p):
+            acc = b[a]
+            for c in range(a):
+                acc -= L[a, c] * out[c]
+            out[a] = acc / L[a, a]
+        for a in range(p - 1, -1, -1):
+            acc = out[a]
+            for c in range(a + 1, p):
+                acc -= L[c, a] * out[c]
+            out[a] = acc / L[a, a]
+
+    @njit
+    def _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, sweeps):
+        """Dual coordinate ascent (Hildreth's method) on the candidate rows: nu_r <- max(0, nu_r +
+        (g_r . u - hh_r) / ||g_r||^2), u <- u - (change of nu_r) g_r, from the nu and
+        u = ubar - sum nu_r g_r given.  Cheap sweeps that find the active set; the answer itself is
+        then computed and checked exactly (_joint_active_set)."""
+        k = len(cl)
+        gg = np.empty(k)
+        for t in range(k):
+            gg[t] = _row_dot(cl[t], cl[t], ra, rb, ga, gb)
+        for sweep in range(sweeps):
+            change = 0.0
+            size = 1.0
+            for t in range(k):
+                r = cl[t]
+                if gg[t] <= 0.0:
+                    continue
+                new = max(0.0, nu[r] + (_row_apply(r, u, ra, rb, ga, gb) - hh[r]) / gg[t])
+                dn = new - nu[r]
+                if dn != 0.0:
+                    _row_add(r, -dn, u, ra, rb, ga, gb)
+                    nu[r] = new
+                    change = max(change, abs(dn) * np.sqrt(gg[t]))
+                size = max(size, abs(hh[r]))
+            if change <= 1e-9 * size:
+                return sweep + 1
+        return sweeps
+
+    @njit
+    def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
+        """Primal active-set iterations from the rows ``inset``: solve the equality-constrained
+        projection on them (the sparse Cholesky factor of their Gram matrix in a reverse
+        Cuthill-McKee order), drop the rows with negative multipliers, add the rows (of all R) it
+        breaks; returns the number of iterations once neither happens (the KKT conditions of the
+        whole QP hold: the answer is exact), 0 when the iteration limit is reached or a row the
+        answer breaks is (nearly) dependent on the working rows.  Dependent working rows are left
+        out of the factor; the answer must then meet them like any other row."""
+        N, m = ubar.shape
+        n_u = N * m
+        W = np.empty(R, dtype=np.int64)
+        start = np.empty(N + 1, dtype=np.int64)
+        members = np.empty(2 * R, dtype=np.int64)
+        order = np.empty(R, dtype=np.int64)
+        fl = np.empty(R, dtype=np.int64)
+        frow = np.empty(n_u, dtype=np.int64)
+        lo = np.empty(n_u, dtype=np.int64)
+        off = np.empty(n_u + 1, dtype=np.int64)
+        env = np.empty(n_u * (n_u + 1) // 2)
+        scratch = np.empty(n_u)
+        rhs = np.empty(n_u)
+        sol = np.empty(n_u)
+        dependent = np.zeros(R, dtype=np.bool_)
+        for it in range(max_iter):
+            p = 0
+            for r in range(R):
+                dependent[r] = False
+                if inset[r]:
+                    W[p] = r
+                    p += 1
+            _rows_by_agent(W, p, ra, rb, N, start, members)
+            _reverse_cuthill_mckee(W, p, ra, rb, start, members, order)
+            q = _envelope_cholesky(W, p, ra, rb, ga, gb, start, members, order, n_u, fl, frow, lo, off, env,
+                                   scratch)
+            for t in range(p):
+                if fl[t] < 0:
+                    inset[W[t]] = False
+                    dependent[W[t]] = True
+            for k in range(q):
+                rhs[k] = viol[W[frow[k]]]
+            _envelope_solve(q, lo, off, env, rhs, sol)
+            u[:, :] = ubar
+            for k in range(q):
+                _row_add(W[frow[k]], -sol[k], u, ra, rb, ga, gb)
+            dropped = False
+            for k in range(q):
+                if sol[k] < 0.0:
+                    inset[W[frow[k]]] = False
+                    dropped = True
+            if dropped:
+                continue
+            added = False
+            umax = _abs_max(u)
+            for r in range(R):
+                if not inset[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                    if dependent[r]:
+                        return 0
+                    inset[r] = True
+                    added = True
+            if not added:
+                nu[:] = 0.0
+                for k in range(q):
+                    nu[W[frow[k]]] = sol[k]
+                return it + 1
+        return 0
+
+    @njit
+    def _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, n_var):
+        """The least-distance programme of the candidate rows ``cl`` through Lawson-Hanson NNLS in
+        Gram form: the NNLS of barrier._ldp, min ||Ebig y - e|| with Ebig = [E^T; f^T] (rows of E the
+        unit-scaled -g_r, f their scaled violations), run on Ebig^T Ebig = E E^T + f f^T, whose
+        entries need only the rows sharing an agent.  The factor of the passive set grows by one row
+        per added column and loses one by Givens rotations per dropped column; a column (nearly)
+        dependent on the passive ones, or whose own coefficient is not positive, does not enter.
+        Returns 0 (solved, u and nu filled), 1 (infeasible), 2 (rounding trouble), 3 (iteration
+        limit) or 4 (u and nu filled but not verified: a row broken beyond the tolerance, the
+        normal equations' rounding)."""
+        k = len(cl)
+        N, m = ubar.shape
+        norm = np.empty(k)
+        fn = np.empty(k)
+        scale = 1.0
+        for t in range(k):
+            norm[t] = np.sqrt(_row_dot(cl[t], cl[t], ra, rb, ga, gb))
+            if norm[t] <= 1e-300:
+                return 2
+            fn[t] = viol[cl[t]] / norm[t]
+            scale = max(scale, abs(fn[t]))
+        for t in range(k):
+            fn[t] /= scale
+        cap = min(k, n_var + 1)
+        L = np.zeros((cap, cap))
+        P = np.empty(cap, dtype=np.int64)  # passive positions t (into cl), in factor order
+        p = 0
+        passive = np.zeros(k, dtype=np.bool_)
+        y = np.zeros(k)
+        vz = np.zeros((N, m))  # sum_t (y_t / norm_t) g_t, so E^T y = -vz
+        col = np.empty(cap)
+        rhs = np.empty(cap)
+        zp = np.empty(cap)
+        tol = 10.0 * 2.220446049250313e-16 * k * (np.sqrt(2.0 * m) + 1.0) * max(n_var + 1, k)
+        rejected = np.zeros(k, dtype=np.bool_)  # no entry until y changes (Lawson-Hanson, ch. 23)
+        it = 0
+        maxiter = 50 * (k + n_var + 1)
+        while True:
+            if it >= maxiter:
+                return 3
+            fy = 0.0
+            for t in range(k):
+                fy += fn[t] * y[t]
+            j = -1
+            best = tol
+            for t in range(k):  # w = Ebig^T (e - Ebig y) = f - E E^T y - f (f^T y)
+                if not passive[t] and not rejected[t]:
+                    w = fn[t] - _row_apply(cl[t], vz, ra, rb, ga, gb) / norm[t] - fn[t] * fy
+                    if w > best:
+                        best = w
+                        j = t
+            if j < 0 or p == cap:  # optimal (p == cap: the passive columns span the whole space)
+                break
+            for a in range(p):
+                col[a] = _row_dot(cl[P[a]], cl[j], ra, rb, ga, gb) / (norm[P[a]] * norm[j]) + fn[P[a]] * fn[j]
+            if not _cholesky_append(L, p, col, 1.0 + fn[j] * fn[j]):
+                rejected[j] = True  # (nearly) dependent on the passive columns: its w is rounding
+                continue
+            P[p] = j
+            p += 1
+            passive[j] = True
+            entering = True
+            while True:
+                it += 1
+                for a in range(p):
+                    rhs[a] = fn[P[a]]
+                _cholesky_solve(L, p, rhs, zp)
+                if entering:
+                    entering = False
+                    # Lawson-Hanson's entering rule: a column whose own coefficient in the least
+                    # squares with it is not positive (rounding) does not enter; else it would leave
+                    # at a zero step and be picked again, a cycle up to the iteration limit.
+                    # Coefficients are tested against 0: a true coefficient under the gradient
+                    # tolerance ``tol`` is part of the answer, not a zero.
+                    if zp[p - 1] <= 0.0:
+                        p -= 1
+                        passive[j] = False
+                        rejected[j] = True
+                        break
+                ok = True
+                for a in range(p):
+                    if zp[a] <= 0.0:
+                        ok = False
+                if ok:
+                    for a in range(p):
+                        y[P[a]] = zp[a]
+                    rejected[:] = False
+                    break
+                step = np.inf
+                for a in range(p):
+                    if zp[a] <= 0.0:
+                        denom = y[P[a]] - zp[a]
+                        if denom > 0:
+                            step = min(step, y[P[a]] / denom)
+                if not np.isfinite(step):
+                    step = 0.0
+                for a in range(p):
+                    y[P[a]] += step * (zp[a] - y[P[a]])
+                for a in range(p - 1, -1, -1):  # the positions that reached zero leave the factor
+                    if y[P[a]] <= tol:
+                        y[P[a]] = 0.0
+                        passive[P[a]] = False
+                        _cholesky_delete(L, p, a)
+                        for c in range(a, p - 1):
+                            P[c] = P[c + 1]
+                        p -= 1
+                rejected[:] = False
+                if p == 0 or it >= maxiter:
+                    break
+            vz[:, :] = 0.0
+            for a in range(p):
+                _row_add(cl[P[a]], y[P[a]] / norm[P[a]], vz, ra, rb, ga, gb)
+        fy = 0.0
+        for t in range(k):
+            fy += fn[t] * y[t]
+        r_last = fy - 1.0
+        r2 = r_last * r_last
+        for i in range(N):
+            for c in range(m):
+                r2 += vz[i, c] * vz[i, c]
+        if np.sqrt(r2) <= 1e-12 or r_last >= -1e-12:
+            return 1
+        u[:, :] = ubar
+        nu[:] = 0.0
+        for t in range(k):
+            if y[t] > 0.0:
+                nu[cl[t]] = scale * y[t] / (norm[t] * -r_last)
+                _row_add(cl[t], -nu[cl[t]], u, ra, rb, ga, gb)
+        umax = _abs_max(u)
+        for t in range(k):
+            if not _row_holds(cl[t], u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                return 4  # u and nu filled, but a row is broken beyond the tolerance (rounding)
+        return 0
+
+    @njit
+    def _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu):
+        """The candidate rows' QP as a dense problem over the inputs of the agents they involve,
+        solved by _project (which also takes the slack relaxation).  Returns its status and the slack."""
+        N, m = ubar.shape
+        pos = np.full(N, -1, dtype=np.int64)
+        agents = np.empty(N, dtype=np.int64)
+        na = 0
+        for t in range(len(cl)):
+            for a in (ra[cl[t]], rb[cl[t]]):
+                if a >= 0 and pos[a] < 0:
+                    pos[a] = na
+                    agents[na] = a
+                    na += 1
+        kc = len(cl)
+        Gd = np.zeros((kc, na * m))
+        hd = np.empty(kc)
+        ub = np.empty(na * m)
+        for t in range(kc):
+            r = cl[t]
+            for c in range(m):
+                Gd[t, pos[ra[r]] * m + c] = ga[r, c]
+                if rb[r] >= 0:
+                    Gd[t, pos[rb[r]] * m + c] = gb[r, c]
+            hd[t] = hh[r]
+        for a in range(na):
+            for c in range(m):
+                ub[a * m + c] = ubar[agents[a], c]
+        uc = np.empty(na * m)
+        lam = np.empty(kc)
+        status = _project(ub, Gd, hd, n_soft, uc, lam, np.zeros(0, dtype=np.int64))
+        u[:, :] = ubar
+        for a in range(na):
+            for c in range(m):
+                u[agents[a], c] = uc[a * m + c]
+        nu[:] = 0.0
+        slack = 0.0
+        for t in range(kc):
+            nu[cl[t]] = 0.5 * lam[t]
+            if status == 1 and t < n_soft:
+                slack = max(slack, _row_apply(cl[t], u, ra, rb, ga, gb) - hh[cl[t]])
+        return status, slack
+
+    @njit
+    def joint_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound):
+        """The joint CBF QP (same as barrier.SafetyFilter with scheme "joint"), filling u and active
+        (active[i, j], i < j: pair (i, j) active).  Arguments as backward_filter's; ``hint`` holds
+        the previous call's active pairs hint[i, j] and bound rows hint[i, N + r] for every agent.
+        Active-set iterations start from those rows (in a closed loop they rarely change), else
+        from the rows that Hildreth sweeps find active; each ends only at the KKT point of the
+        whole QP.  Where neither ends, Lawson-Hanson NNLS and the dense path solve the rows
+        violated at ubar, and the others are checked at the answer and join when it breaks one.
+        Returns 1 when the slack relaxation was needed, 0 otherwise, -1 on failure."""
+        N, n = x.shape
+        m = ubar.shape[1]
+        n_box = 2 * m if np.isfinite(bound) else 0
+        P = 0
+        for i in range(N):
+            for j in range(i + 1, N):
+                if pairs[i, j] > 0.5:
+                    P += 1
+        R = P + N * n_box
+        ra = np.empty(R, dtype=np.int64)
+        rb = np.empty(R, dtype=np.int64)
+        ga = np.zeros((R, m))
+        gb = np.zeros((R, m))
+        hh = np.empty(R)
+        viol = np.empty(R)
+        gsum = np.empty(R)
+        cand = np.zeros(R, dtype=np.bool_)
+        hinted = np.zeros(R, dtype=np.bool_)
+        r = 0
+        for i in range(N):  # eq: the safety constraints, u_i and u_j both free
+            for j in range(i + 1, N):
+                if pairs[i, j] > 0.5:
+                    dd = 0.0
+                    dA = 0.0
+                    for a in range(n):
+                        da = x[i, a] - x[j, a]
+                        dd += da * da
+                        dA += da * (Ax[i, a] - Ax[j, a])
+                        for c in range(m):
+                            ga[r, c] -= 2.0 * da * B[i, a, c]
+                            gb[r, c] += 2.0 * da * B[j, a, c]
+                    hh[r] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dA
+                    ra[r] = i
+                    rb[r] = j
+                    hinted[r] = hint[i, j] > 0.5
+                    r += 1
+        for i in range(N):  # the input bound, [I; -I] u_i <= bound
+            for q in range(n_box):
+                ra[r] = i
+                rb[r] = -1
+                ga[r, q % m] = 1.0 if q < m else -1.0
+                hh[r] = bound
+                hinted[r] = hint[i, N + q] > 0.5
+                r += 1
+        for r in range(R):
+            viol[r] = _row_apply(r, ubar, ra, rb, ga, gb) - hh[r]
+            s = 0.0
+            for c in range(m):
+                s += abs(ga[r, c]) + abs(gb[r, c])
+            gsum[r] = s
+            cand[r] = viol[r] > 0.0 or hinted[r]
+        nu = np.zeros(R)
+        status = 0
+        slack = 0.0
+        u[:, :] = ubar
+        clean = True
+        umax = _abs_max(ubar)
+        for r in range(R):
+            if cand[r] and not _row_holds(r, ubar, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                clean = False
+                break
+        if clean:  # ubar meets every row
+            solved = True
+        else:
+            # 1. active-set iterations from the previous call's active rows (exact when they end)
+            inset = hinted.copy()
+            solved = inset.any() and _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
+                                                       ACTIVE_SET_ITERATIONS) > 0
+            if not solved:  # 2. from the active set that Hildreth sweeps over the violated rows find
+                cl = np.flatnonzero(cand)
+                nu[:] = 0.0
+                u[:, :] = ubar
+                for _ in range(4):  # sweeps over the violated rows; rows they break join
+                    _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, HILDRETH_SWEEPS)
+                    grew = False
+                    umax = _abs_max(u)
+                    for r in range(R):
+                        if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                            cand[r] = True
+                            grew = True
+                    if not grew:
+                        break
+                    cl = np.flatnonzero(cand)
+                inset = nu > 0.0
+                solved = _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
+                                           ACTIVE_SET_ITERATIONS) > 0
+        while not solved:  # 3. Lawson-Hanson on the candidate rows, then the dense path (which relaxes)
+            cl = np.flatnonzero(cand)
+            code = _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, N * m)
+            if code == 0 or code == 4:  # polish: exact active-set iterations from its support
+                inset = nu > 0.0
+                u_ldp = u.copy()
+                nu_ldp = nu.copy()
+                if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
+                                     ACTIVE_SET_ITERATIONS) > 0:
+                    break  # the KKT conditions of the whole QP hold
+                u[:, :] = u_ldp
+                nu[:] = nu_ldp
+            if code != 0:
+                n_soft = 0
+                for t in range(len(cl)):
+                    if cl[t] < P:
+                        n_soft += 1
+                status, slack = _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu)
+                if status < 0:
+                    return -1
+            solved = True  # screening: the rows left out are checked at the answer
+            umax = _abs_max(u)
+            for r in range(R):
+                if not cand[r] and not _row_holds(r, u, slack if r < P else 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                    cand[r] = True
+                    solved = False
+        for i in range(N):
+            for j in range(N):
+                active[i, j] = 0.0
+                hint[i, j] = 0.0
+        for r in range(R):
+            on = 1.0 if nu[r] > 5e-10 else 0.0
+            if r < P:
+                active[ra[r], rb[r]] = on
+                hint[ra[r], rb[r]] = on
+            else:
+                hint[ra[r], N + (r - P) % n_box] = on
+        return status
