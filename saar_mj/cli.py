@@ -231,22 +231,13 @@ def cmd_bench(args) -> int:
 
 def cmd_compile(args) -> int:
     import time
-    from dataclasses import replace
 
-    from .compiled import cache_location
-    from .runner import resolve_scene, run_scene
+    from .compiled import cache_location, compile_runs
+    from .runner import run_scene
 
     t0 = time.perf_counter()
-    sc = resolve_scene(None)
-    run_scene(sc, body="none", duration=0.01, progress=False)
-    run_scene(sc.with_(safety=replace(sc.safety, scheme="joint")), body="none", duration=0.01, progress=False)
-    run_scene(sc.with_(integration=replace(sc.integration, method="bdf2")), body="none", duration=0.01,
-              progress=False)
-    for body in ("pointmass", "quadrotor"):
+    for sc, body in compile_runs():
         run_scene(sc, body=body, duration=0.01, progress=False)
-    closed = sc.with_(physics=replace(sc.physics, loop="closed"))
-    for body in ("pointmass", "quadrotor"):
-        run_scene(closed, body=body, duration=0.01, progress=False)
     print(f"saar-mj compile: kernels ready after {time.perf_counter() - t0:.1f} s (cached in {cache_location()})")
     return 0
 

@@ -149,22 +149,26 @@ def test_bench_times_whole_processes_and_sees_help_imports():
 
 
 def test_compile_command_leaves_every_kernel_cached(capsys):
-    """After `saar-mj compile` a fresh process finds every kernel a run calls in numba's cache."""
+    """After `saar-mj compile` a fresh process finds in numba's cache every kernel that a run of
+    each configuration it warms calls from Python (compiled.run_kernels)."""
     from saar_mj import cli
 
     assert cli.main(["compile"]) == 0
     assert "kernels ready" in capsys.readouterr().out
     proc = _python("""
 from saar_mj import compiled
-from saar_mj.saar import kernel, stepper
-from saar_mj.sim import certificate, closed_loop, tracking
-fns = (kernel.closed_loop, kernel.closed_loop_batch, kernel.out_views, stepper.fixed_grid_steps,
-       tracking._point_mass_accel, tracking._se3_force, tracking._se3_commands, certificate._certify,
-       closed_loop._control_period)
-assert not any(fn.overloads for fn in fns)  # nothing compiled or loaded in this process yet
-print([compiled.is_cached(fn) for fn in fns])""")
+from saar_mj.design import design
+from saar_mj.saar.compiled_reference import build_reference
+from saar_mj.saar.reference import ControllerOptions
+fns = {}
+for sc, body in compiled.compile_runs():
+    system = build_reference(sc, design(sc), ControllerOptions())
+    fns.update({f"{fn.__module__}.{fn.__name__}": fn for fn in compiled.run_kernels(system, sc, body)})
+assert not any(fn.overloads for fn in fns.values())  # nothing compiled or loaded in this process yet
+print(len(fns), sorted(name for name, fn in fns.items() if not compiled.is_cached(fn)))""")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == str([True] * 9)
+    count, missing = proc.stdout.strip().splitlines()[-1].split(" ", 1)
+    assert int(count) >= 8 and missing == "[]"
 
 
 def test_a_run_loads_only_the_kernels_it_lists(tmp_path):
