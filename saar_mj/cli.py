@@ -232,8 +232,8 @@ def cmd_bench(args) -> int:
 def cmd_compile(args) -> int:
     import time
 
-    from .compiled import cache_location, compile_runs
-    from .runner import run_scene
+    from .compiled import cache_location
+    from .runner import compile_runs, run_scene
 
     t0 = time.perf_counter()
     for sc, body in compile_runs():

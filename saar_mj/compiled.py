@@ -129,20 +129,6 @@ def run_kernels(system, sc, body: str) -> list:
     return entries
 
 
-def compile_runs() -> list:
-    """The (scenario, body) pairs `saar-mj compile` runs for a moment, so that every kernel a run of
-    the paper scene calls (each scheme, each integrator family, each body, both loops) is cached."""
-    from dataclasses import replace
-
-    from .runner import resolve_scene
-
-    sc = resolve_scene(None)
-    closed = sc.with_(physics=replace(sc.physics, loop="closed"))
-    return [(sc, "none"), (sc.with_(safety=replace(sc.safety, scheme="joint")), "none"),
-            (sc.with_(integration=replace(sc.integration, method="bdf2")), "none"),
-            (sc, "pointmass"), (sc, "quadrotor"), (closed, "pointmass"), (closed, "quadrotor")]
-
-
 def announce_run(system, sc, body: str) -> bool:
     """:func:`announce_compile` for :func:`run_kernels`."""
     return announce_compile(run_kernels(system, sc, body))

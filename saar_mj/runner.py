@@ -53,6 +53,18 @@ def resolve_scene(scene: str | Path | Scenario | None) -> Scenario:
     return load_scene(PAPER_SCENE if scene is None else scene)
 
 
+def compile_runs() -> list:
+    """The (scenario, body) pairs `saar-mj compile` runs for a moment, so that every kernel a run of
+    the paper scene calls (each scheme, each integrator family, each body, both loops) is cached."""
+    from dataclasses import replace
+
+    sc = resolve_scene(None)
+    closed = sc.with_(physics=replace(sc.physics, loop="closed"))
+    return [(sc, "none"), (sc.with_(safety=replace(sc.safety, scheme="joint")), "none"),
+            (sc.with_(integration=replace(sc.integration, method="bdf2")), "none"),
+            (sc, "pointmass"), (sc, "quadrotor"), (closed, "pointmass"), (closed, "quadrotor")]
+
+
 def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOptions | None = None,
               body: str = "pointmass", duration: float | None = None, out_dir: str | Path | None = None,
               progress: bool | None = None, compress: bool = False, body_filter: bool | None = None) -> RunResult:

@@ -161,7 +161,8 @@ from saar_mj.design import design
 from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions
 fns = {}
-for sc, body in compiled.compile_runs():
+from saar_mj.runner import compile_runs
+for sc, body in compile_runs():
     system = build_reference(sc, design(sc), ControllerOptions())
     fns.update({f"{fn.__module__}.{fn.__name__}": fn for fn in compiled.run_kernels(system, sc, body)})
 assert not any(fn.overloads for fn in fns.values())  # nothing compiled or loaded in this process yet
