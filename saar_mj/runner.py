@@ -56,8 +56,6 @@ def resolve_scene(scene: str | Path | Scenario | None) -> Scenario:
 def compile_runs() -> list:
     """The (scenario, body) pairs `saar-mj compile` runs for a moment, so that every kernel a run of
     the paper scene calls (each scheme, each integrator family, each body, both loops) is cached."""
-    from dataclasses import replace
-
     sc = resolve_scene(None)
     closed = sc.with_(physics=replace(sc.physics, loop="closed"))
     return [(sc, "none"), (sc.with_(safety=replace(sc.safety, scheme="joint")), "none"),
