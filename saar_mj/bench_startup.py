@@ -28,12 +28,8 @@ def startup_phases(body: str) -> dict:
         phases[name] = time.perf_counter() - t0
         return value
 
-    for module in ("numpy", "scipy.linalg", "numba"):
+    for module in ("numpy", "numba"):
         timed(f"import {module}", lambda: importlib.import_module(module))
-    from . import metrics  # a small kernel the run loads too: its first load is numba's own set-up
-
-    timed("numba: target set-up (first kernel from the cache)", lambda: compiled.load_cached(metrics._min_distance2))
-    timed("import scipy.integrate (Radau)", lambda: importlib.import_module("scipy.integrate"))
     if body != "none":
         timed("import mujoco", lambda: importlib.import_module("mujoco"))
 
@@ -44,9 +40,8 @@ def startup_phases(body: str) -> dict:
 
     timed("import saar_mj's run modules", modules)
     from .design import design
-    from .saar.compiled_reference import build_reference
-
     from .runner import resolve_scene
+    from .saar.compiled_reference import build_reference
     from .saar.reference import ControllerOptions
 
     t0 = time.perf_counter()  # part of the run itself (run_scene does it): kept out of the phases
@@ -54,8 +49,9 @@ def startup_phases(body: str) -> dict:
     system = build_reference(sc, design(sc), ControllerOptions())
     setup_s = time.perf_counter() - t0
     kernels = compiled.run_kernels(system, sc, body)
-    loaded = timed(f"load the run's kernels from the cache ({len(kernels)} functions)",
-                   lambda: sum(compiled.load_cached(k) for k in kernels))
+    loaded = timed(f"numba runtime, the run's kernels from the cache ({len(kernels)} functions)",
+                   lambda: compiled.load_cached(kernels))
+    timed("import scipy.integrate (Radau; scipy.linalg with it)", lambda: importlib.import_module("scipy.integrate"))
     return {"phases": phases, "variants": loaded, "setup_s": setup_s}
 
 

@@ -10,12 +10,18 @@ under the system's temporary folder.
 A compile takes one to two minutes of CPU; :func:`announce_compile` prints one line before it
 so that the first run after an install is not silent.  ``saar-mj compile`` (run by
 ``scripts/setup.sh``) does it once, up front.
+
+When every kernel of a run is cached, :func:`prepare_run` loads them without numba's compiler
+set-up (:func:`load_cached`): before a cache load numba installs the implementations of every
+function its compiler knows (some 250 registries, and scipy.linalg for its BLAS bindings), which a
+kernel loaded from the cache does not use; it needs numba's runtime, which is started here.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -76,10 +82,7 @@ def is_cached(dispatcher) -> bool:
     if dispatcher.overloads:
         return True
     try:
-        cache = dispatcher._cache
-        codegen = dispatcher.targetctx.codegen()
-        _, magic, code = cache._index_key((), codegen)
-        return any(key[1] == magic and key[2] == code for key in cache._cache_file._load_index())
+        return bool(_cached_signatures(dispatcher))
     except Exception:  # pragma: no cover - numba's cache internals moved: say nothing rather than guess
         return True
 
@@ -102,11 +105,12 @@ def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool
 def run_kernels(system, sc, body: str) -> list:
     """The compiled functions a run of scenario ``sc`` with reference system ``system`` and bodies
     ``body`` calls from Python (each loads its own library from numba's cache)."""
+    from . import metrics
     from .saar import kernel
     from .saar.compiled_reference import FastReferenceSystem
     from .scenario import FIXED_STEP_METHODS
 
-    entries = []
+    entries = [metrics._min_distance2] if metrics._min_distance2 is not metrics._min_distance2_numpy else []
     if sc.physics.loop == "closed":
         from .sim.closed_loop import _control_period
 
@@ -129,18 +133,53 @@ def run_kernels(system, sc, body: str) -> list:
     return entries
 
 
-def announce_run(system, sc, body: str) -> bool:
-    """:func:`announce_compile` for :func:`run_kernels`."""
-    return announce_compile(run_kernels(system, sc, body))
+def prepare_run(system, sc, body: str) -> bool:
+    """Before a run: load its kernels (:func:`run_kernels`) when numba's cache holds them all, else
+    print the compile notice (:func:`announce_compile`); returns whether a compile follows."""
+    kernels = run_kernels(system, sc, body)
+    if announce_compile(kernels):
+        return True
+    load_cached(kernels)
+    return False
 
 
-def load_cached(dispatcher) -> int:
-    """Load every variant numba's cache holds of ``dispatcher`` (its current source, this
-    machine) without calling it; returns how many it loaded."""
+def _cached_signatures(dispatcher) -> list:
+    """The argument types of every variant numba's cache holds of ``dispatcher`` (its current
+    source, this machine)."""
     cache = dispatcher._cache
     codegen = dispatcher.targetctx.codegen()
     _, magic, code = cache._index_key((), codegen)
-    signatures = [key[0] for key in cache._cache_file._load_index() if key[1] == magic and key[2] == code]
-    for sig in signatures:
-        dispatcher.compile(sig)
-    return len(signatures)
+    return [key[0] for key in cache._cache_file._load_index() if key[1] == magic and key[2] == code]
+
+
+@contextmanager
+def _runtime_only(targetctx):
+    """numba's cache loads with its runtime started and the compiler's registry refresh skipped
+    (the refresh runs as usual before anything is compiled)."""
+    from numba.core.runtime import nrt
+
+    nrt.rtsys.initialize(targetctx)
+    targetctx.refresh = lambda: None  # shadows the method on this instance only
+    try:
+        yield
+    finally:
+        del targetctx.refresh
+
+
+def load_cached(dispatchers) -> int:
+    """Load every variant numba's cache holds of each of ``dispatchers`` not loaded yet, without
+    calling them; returns how many variants it loaded.  Should numba's internals have moved, they
+    are loaded by numba's own path (its compiler set-up included)."""
+    todo = [(d, _cached_signatures(d)) for d in dispatchers if not d.overloads]
+    if not todo:
+        return 0
+    try:
+        with _runtime_only(todo[0][0].targetctx):
+            for dispatcher, signatures in todo:
+                for sig in signatures:
+                    dispatcher.compile(sig)
+    except Exception:  # pragma: no cover - a numba whose runtime or context changed: its own way
+        for dispatcher, signatures in todo:
+            for sig in signatures:
+                dispatcher.compile(sig)
+    return sum(len(signatures) for _, signatures in todo)

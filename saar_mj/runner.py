@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .compiled import announce_run
+from .compiled import prepare_run
 from .design import Design, design
 from .errors import InputError
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
@@ -112,7 +112,7 @@ def simulate(sc: Scenario, options: ControllerOptions, body: str, progress: bool
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
     system = build_reference(sc, dz, options, d_s_reference)
-    announce_run(system, sc, body)
+    prepare_run(system, sc, body)
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))

@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..compiled import announce_run
+from ..compiled import prepare_run
 from ..design import design
 from ..saar.compiled_reference import build_reference
 from ..saar.reference import ControllerOptions, integrate
@@ -68,7 +68,7 @@ def measure_margin(sc: Scenario, body: str, margin0: float = 0.0, safety: float 
     """
     options = options or ControllerOptions()
     dz = design(sc)
-    announce_run(build_reference(sc, dz, options), sc, body)
+    prepare_run(build_reference(sc, dz, options), sc, body)
     history: list[MarginStep] = []
     margin, converged = ceil_mm(margin0), False
     for _ in range(max_iter):
