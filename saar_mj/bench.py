@@ -399,25 +399,47 @@ def _fmt(v, spec):
 
 def _in_process(case: str, duration: float | None) -> dict | str:
     """One case of the per-case table, in its own process: its figures, or why it failed."""
-    cmd = [sys.executable, "-m", "saar_mj.bench", case] + ([] if duration is None else [str(duration)])
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    return _case_process([case] + ([] if duration is None else [str(duration)]))
+
+
+def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True,
+              whole_process: bool = True, warm_runs: int = 5, cold_runs: int = 2, schemes: bool = True) -> None:
+    """Print the benchmark's tables, one section after another (each case in its own process)."""
+    sc = resolve_scene(scene)
+    print(f"# saar-mj bench (SAAR controller; {sc.duration if duration is None else duration:g} s simulated "
+          f"unless noted)", flush=True)
+    if convergence:
+        print_convergence(sc if duration is None else sc.with_(duration=duration))
+    in_process, results = print_cases(cases, duration)
+    print_body_certificate(results)
+    print_rerun(duration)
+    print_loops(duration)
+    if whole_process:
+        print_whole_process(in_process, duration, warm_runs, cold_runs)
+    print_filter()
+    if schemes:
+        print_schemes()
+
+
+def _case_process(args: list[str]) -> dict | str:
+    """``python -m saar_mj.bench ARGS`` in a fresh process: its figures, or why it failed."""
+    proc = subprocess.run([sys.executable, "-m", "saar_mj.bench", *args], capture_output=True, text=True)
     if proc.returncode != 0:
         return proc.stderr.strip().splitlines()[-1] if proc.stderr else str(proc.returncode)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, convergence: bool = True,
-              whole_process: bool = True, warm_runs: int = 5, cold_runs: int = 2, schemes: bool = True) -> None:
-    sc = resolve_scene(scene)
-    print(f"# saar-mj bench (SAAR controller; {sc.duration if duration is None else duration:g} s simulated "
-          f"unless noted)", flush=True)
-    if convergence:
-        print("\n## Reference-layer convergence, paper scene (tightened tenfold, other implicit solvers)")
-        print(f"{'case':<28} {'wall s':>7} {'RTF':>6} {'tail max |e_c|':>15} {'min d_ij m':>11} "
-              f"{'max|x-x_tight| m':>17}")
-        for r in convergence_table(sc if duration is None else sc.with_(duration=duration)):
-            print(f"{r['case']:<28} {r['wall_s']:7.2f} {r['real_time_factor']:6.2f} {r['ec_tail_max']:15.6f} "
-                  f"{r['min_pair_distance']:11.6f} {r['max_dx_vs_tight']:17.3g}", flush=True)
+def print_convergence(sc) -> None:
+    print("\n## Reference-layer convergence, paper scene (tightened tenfold, other implicit solvers)")
+    print(f"{'case':<28} {'wall s':>7} {'RTF':>6} {'tail max |e_c|':>15} {'min d_ij m':>11} "
+          f"{'max|x-x_tight| m':>17}")
+    for r in convergence_table(sc):
+        print(f"{r['case']:<28} {r['wall_s']:7.2f} {r['real_time_factor']:6.2f} {r['ec_tail_max']:15.6f} "
+              f"{r['min_pair_distance']:11.6f} {r['max_dx_vs_tight']:17.3g}", flush=True)
+
+
+def print_cases(cases, duration: float | None) -> tuple[dict[str, float], list[dict]]:
+    """The per-case table; returns each case's in-process wall time and its figures."""
     print("\n## Whole loop per case (separate process each; accuracy against the integrator's tolerances / 10)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'wall s':>7} {'RTF':>7} {'phys s':>7} {'extra s':>8} {'peak MB':>8} "
           f"{'tail |e_c|':>10} {'tight':>8} {'min d m':>8} {'tight':>8} {'max dx m':>9} {'ok':>3}")
@@ -438,20 +460,24 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{'':<17} stopped early: run {r['status']}, tightened run {r['tight_status']}")
         if "rerun_s" in r:
             print(f"{'':<17} recording overhead {100 * r['rerun_s'] / r['run_wall_s']:.1f} % of the run's wall time")
-    print_body_certificate(results)
+    return in_process, results
+
+
+def print_rerun(duration: float | None) -> None:
     print("\n## Rerun recording of a point-mass run (separate process each; the recording alone is timed)")
     print(f"{'case':<17} {'N':>4} {'sim s':>6} {'samples':>8} {'series pts':>10} {'columns':>8} {'record s':>9} "
           f"{'rrd MB':>8} {'MB per sim s':>13}")
     for case in RERUN_CASES:
-        cmd = [sys.executable, "-m", "saar_mj.bench", "--record", case] + ([] if duration is None else [str(duration)])
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(f"{case:<17} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
+        r = _case_process(["--record", case] + ([] if duration is None else [str(duration)]))
+        if isinstance(r, str):
+            print(f"{case:<17} failed: {r}")
             continue
-        r = json.loads(proc.stdout.strip().splitlines()[-1])
         print(f"{case:<17} {r['N']:>4} {r['simulated_s']:6.2f} {r['samples']:>8} {r['series_points']:>10} "
               f"{r['series_columns']:>8} {r['rerun_s']:9.2f} {r['rrd_mb']:8.2f} {r['mb_per_simulated_s']:13.3f}",
               flush=True)
+
+
+def print_loops(duration: float | None) -> None:
     print("\n## SAAR in the loop against the reference loop (paper scene, T = 1 ms; whole process `saar-mj run`, "
           "and in-process after a warm-up)")
     print(f"{'body':<10} {'loop':<10} {'sim s':>6} {'whole s':>8} {'ratio':>6} {'in-proc s':>10} {'ratio':>6} "
@@ -468,8 +494,9 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
         print(f"{r['body']:<10} {r['loop']:<10} {_fmt(r['simulated_s'], '6.2f')} {r['whole_s']:8.2f} {ratio:6.2f} "
               f"{_fmt(r['in_process_s'], '10.2f')} {_fmt(ratio_in, '6.2f')} {_fmt(per_sim, '9.2f')}"
               + ("" if r["exit"] == 0 else f"  (exit status {r['exit']})"), flush=True)
-    if whole_process:
-        print_whole_process(in_process, duration, warm_runs, cold_runs)
+
+
+def print_filter() -> None:
     print("\n## Safety filter alone: single integrators, d_s = 0.3 m, delta = 5 (median per call, same states)")
     print(f"{'N':>4} {'pairs':>6} {'scheme':>10} {'active':>6} {'infeas':>6} {'compiled us':>12} {'numpy us':>10} "
           f"{'max|u-u_osqp|':>14} {'joint/seq':>9}")
@@ -479,21 +506,21 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
             print(f"{r['N']:>4} {r['pairs']:>6} {scheme:>10} {f['active']:>6} {f['infeasible']:>6} "
                   f"{f['compiled_us']:12.1f} {f['numpy_us']:10.1f} {f['max_du_osqp']:14.2g} "
                   f"{(format(r['ratio'], '9.2f') if scheme == 'joint' else ''):>9}", flush=True)
-    if schemes:
-        print("\n## CBF schemes on generated scenes at 2.2 d_s (reference layer alone, separate process each, "
-              "after a warm-up; +nb: neighbourhood, +joint: the joint QP)")
-        print(f"{'case':<16} {'N':>4} {'scheme':>20} {'sim s':>6} {'wall s':>7} {'RTF':>6} {'min d m':>8} {'d_s':>5} "
-              f"{'infeasible samples':>18} {'max at once':>11} {'status':>10}")
-        for case in SCHEME_CASES:
-            proc = subprocess.run([sys.executable, "-m", "saar_mj.bench", "scheme:" + case], capture_output=True,
-                                  text=True)
-            if proc.returncode != 0:
-                print(f"{case:<16} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}")
-                continue
-            r = json.loads(proc.stdout.strip().splitlines()[-1])
-            print(f"{case:<16} {r['N']:>4} {r['scheme']:>20} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} "
-                  f"{r['real_time_factor']:6.2f} {r['min_d']:8.4f} {r['d_s']:5.2f} {r['qp_infeasible']:>18} "
-                  f"{r['infeasible_max']:>11} {r['status']:>10}", flush=True)
+
+
+def print_schemes() -> None:
+    print("\n## CBF schemes on generated scenes at 2.2 d_s (reference layer alone, separate process each, "
+          "after a warm-up; +nb: neighbourhood, +joint: the joint QP)")
+    print(f"{'case':<16} {'N':>4} {'scheme':>20} {'sim s':>6} {'wall s':>7} {'RTF':>6} {'min d m':>8} {'d_s':>5} "
+          f"{'infeasible samples':>18} {'max at once':>11} {'status':>10}")
+    for case in SCHEME_CASES:
+        r = _case_process(["scheme:" + case])
+        if isinstance(r, str):
+            print(f"{case:<16} failed: {r}")
+            continue
+        print(f"{case:<16} {r['N']:>4} {r['scheme']:>20} {r['simulated_s']:6.2f} {r['wall_s']:7.2f} "
+              f"{r['real_time_factor']:6.2f} {r['min_d']:8.4f} {r['d_s']:5.2f} {r['qp_infeasible']:>18} "
+              f"{r['infeasible_max']:>11} {r['status']:>10}", flush=True)
 
 
 def print_body_certificate(results: list[dict]) -> None:

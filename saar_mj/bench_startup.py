@@ -28,7 +28,7 @@ def startup_phases(body: str) -> dict:
         phases[name] = time.perf_counter() - t0
         return value
 
-    for module in ("numpy", "numba"):
+    for module in ("numpy", "scipy.linalg", "numba"):
         timed(f"import {module}", lambda: importlib.import_module(module))
     if body != "none":
         timed("import mujoco", lambda: importlib.import_module("mujoco"))
@@ -51,7 +51,7 @@ def startup_phases(body: str) -> dict:
     kernels = compiled.run_kernels(system, sc, body)
     loaded = timed(f"numba runtime, the run's kernels from the cache ({len(kernels)} functions)",
                    lambda: compiled.load_cached(kernels))
-    timed("import scipy.integrate (Radau; scipy.linalg with it)", lambda: importlib.import_module("scipy.integrate"))
+    timed("import scipy.integrate (Radau)", lambda: importlib.import_module("scipy.integrate"))
     return {"phases": phases, "variants": loaded, "setup_s": setup_s}
 
 

@@ -213,5 +213,34 @@ def test_bench_startup_phases_add_up():
     phases, outside = startup_table("none", runs=1)
     assert {"import numpy", "import numba", "import scipy.integrate (Radau)"} <= set(phases)
     assert all(v > 0 for v in phases.values())
-    assert any(name.startswith("load the run's kernels") for name in phases)
+    assert any(name.startswith("numba runtime, the run's kernels") for name in phases)
     assert 0 < outside < sum(phases.values())
+
+
+def test_cached_kernels_load_without_the_compiler_setup(tmp_path):
+    """With every kernel of a run cached, a fresh process loads them with numba's compiler
+    registries left alone (no refresh), gets the outputs of this process's run, and can still
+    compile a new function afterwards."""
+    from saar_mj.runner import run_scene
+
+    here = run_scene(None, body="none", duration=0.3, progress=False)  # also caches the run's kernels
+    out = tmp_path / "x.npy"
+    proc = _python(f"""
+import numpy as np
+from numba.core import base
+calls = []
+refresh = base.BaseContext.refresh
+base.BaseContext.refresh = lambda self: (calls.append(1), refresh(self))[1]
+from saar_mj.runner import run_scene
+r = run_scene(None, body="none", duration=0.3, progress=False)
+loaded_without = len(calls)
+np.save({str(out)!r}, r.trajectory["x"])
+import numba
+@numba.njit
+def twice(v):
+    return 2.0 * v
+print(loaded_without, len(calls) > 0, twice(1.5))""")
+    assert proc.returncode == 0, proc.stderr
+    loaded_without, compiled_after, value = proc.stdout.strip().splitlines()[-1].split()
+    assert loaded_without == "0" and compiled_after == "True" and float(value) == 3.0
+    np.testing.assert_array_equal(np.load(out), here.trajectory["x"])
