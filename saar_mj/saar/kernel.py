@@ -179,7 +179,9 @@ if AVAILABLE:
             if infeasible < 0:
                 return infeasible
         else:
-            u[:, :] = ubar
+            for i in range(N):  # (a loop: see kernel_qp on slice assignment)
+                for k in range(m):
+                    u[i, k] = ubar[i, k]
         _velocity(Ax, B, u, dx)
         return infeasible
 

@@ -1,6 +1,12 @@
 """One follower's CBF QP solved exactly on the compiled path: min ||u - ubar||^2 under a few
 half-spaces, as least-distance programming through Lawson-Hanson NNLS, with its small dense
-linear algebra written as loops (numba's ``@`` calls BLAS, whose overhead dominates at 3x3)."""
+linear algebra written as loops (numba's ``@`` calls BLAS, whose overhead dominates at 3x3).
+
+Arrays are copied element by element (:func:`_copy`), not by slice assignment (``a[:] = b``):
+numba compiles a shape-mismatch message for every slice assignment from an array, and with it
+much of its string library, which took about a sixth of the reference layer's first compile;
+the sort of the violated rows is a loop, and the least squares of NNLS a QR without LAPACK's
+fallback, for the same reason (numba's quicksort and lstsq compile slowly)."""
 
 from __future__ import annotations
 
@@ -14,6 +20,12 @@ QP_RELAXATION_FAILED, QP_NNLS_LIMIT = -1, -2
 
 if AVAILABLE:
     from .jit import njit, njit_inline
+
+    @njit_inline
+    def _copy(dst, src):
+        """dst[k] = src[k] (1-D; see the module's note on slice assignment)."""
+        for k in range(src.shape[0]):
+            dst[k] = src[k]
 
     # Small dense products as plain loops: numba's ``@`` calls BLAS, whose per-call overhead
     # dominates at these sizes (3x3).
@@ -46,30 +58,36 @@ if AVAILABLE:
     @njit_inline
     def _lstsq(E, f):
         """min ||E z - f|| for the small tall systems of NNLS: modified Gram-Schmidt QR, twice
-        orthogonalised; LAPACK's lstsq when the columns are (nearly) dependent."""
+        orthogonalised.  A column (nearly) dependent on the kept ones before it gets the
+        coefficient 0, a basic least-squares answer: Lawson-Hanson keeps its passive columns
+        independent, so only rounding gets here, and a zero coefficient takes the column out of
+        the passive set (an entering one is rejected)."""
         p, k = E.shape
-        if k > p:
-            return np.linalg.lstsq(E, f)[0]
         Q = E.copy()
         R = np.zeros((k, k))
+        keep = np.zeros(k, dtype=np.bool_)
         for j in range(k):
             norm0 = np.sqrt((Q[:, j] * Q[:, j]).sum())
             for _ in range(2):
                 for i in range(j):
-                    r = (Q[:, i] * Q[:, j]).sum()
-                    R[i, j] += r
-                    Q[:, j] -= r * Q[:, i]
+                    if keep[i]:
+                        r = (Q[:, i] * Q[:, j]).sum()
+                        R[i, j] += r
+                        for a in range(p):
+                            Q[a, j] -= r * Q[a, i]
             nj = np.sqrt((Q[:, j] * Q[:, j]).sum())
-            if not nj > 1e-10 * norm0:
-                return np.linalg.lstsq(E, f)[0]
-            R[j, j] = nj
-            Q[:, j] /= nj
-        z = np.empty(k)
+            if nj > 1e-10 * norm0:
+                keep[j] = True
+                R[j, j] = nj
+                for a in range(p):
+                    Q[a, j] /= nj
+        z = np.zeros(k)
         for j in range(k - 1, -1, -1):
-            acc = (Q[:, j] * f).sum()
-            for i in range(j + 1, k):
-                acc -= R[j, i] * z[i]
-            z[j] = acc / R[j, j]
+            if keep[j]:
+                acc = (Q[:, j] * f).sum()
+                for i in range(j + 1, k):
+                    acc -= R[j, i] * z[i]
+                z[j] = acc / R[j, j]
         return z
 
     @njit_inline
@@ -115,7 +133,8 @@ if AVAILABLE:
                         break
                 if np.all(zp > 0.0):
                     x[:] = 0.0
-                    x[idx] = zp
+                    for a in range(len(idx)):
+                        x[idx[a]] = zp[a]
                     break
                 step = np.inf
                 for a in range(len(idx)):
@@ -154,13 +173,16 @@ if AVAILABLE:
                 fn[j] = 0.0
             else:
                 norm[j] = nj
-                En[j] = E[j] / nj
+                for c in range(m):
+                    En[j, c] = E[j, c] / nj
                 fn[j] = f[j] / nj
                 scale = max(scale, abs(fn[j]))
         fn /= scale
         Ebig = np.empty((m + 1, k))
-        Ebig[:m, :] = En.T
-        Ebig[m, :] = fn
+        for j in range(k):
+            for c in range(m):
+                Ebig[c, j] = En[j, c]
+            Ebig[m, j] = fn[j]
         rhs = np.zeros(m + 1)
         rhs[m] = 1.0
         y, converged = _nnls(Ebig, rhs, 50 * (k + m + 1))
@@ -197,7 +219,7 @@ if AVAILABLE:
                 return False
         return True
 
-    @njit_inline
+    @njit
     def _project_on(ubar, G, h, guess, u_out, lam_out):
         """Try the active set ``guess`` (indices into the rows of G, at most m of them): the
         projection onto {G_a u = h_a} is the answer of min ||u - ubar||^2 s.t. G u <= h exactly
@@ -212,18 +234,20 @@ if AVAILABLE:
         Q = np.empty((r, m))  # rows: orthonormal basis of the rows G_a
         R = np.zeros((r, r))  # G_a^T = Q^T R
         for a in range(r):
-            Q[a] = G[guess[a]]
+            _copy(Q[a], G[guess[a]])
             norm0 = np.sqrt(_dot(Q[a], Q[a]))
             for _ in range(2):
                 for b in range(a):
                     d = _dot(Q[b], Q[a])
                     R[b, a] += d
-                    Q[a] -= d * Q[b]
+                    for c in range(m):
+                        Q[a, c] -= d * Q[b, c]
             nrm = np.sqrt(_dot(Q[a], Q[a]))
             if not nrm > ACTIVE_RANK_TOL * norm0:  # (nearly) dependent rows: the general path decides
                 return False
             R[a, a] = nrm
-            Q[a] /= nrm
+            for c in range(m):
+                Q[a, c] /= nrm
         w = np.empty(r)  # R^T w = G_a ubar - h_a; then u = ubar - Q^T w and nu = R^-1 w
         for a in range(r):
             acc = _dot(G[guess[a]], ubar) - h[guess[a]]
@@ -244,57 +268,79 @@ if AVAILABLE:
             u -= w[a] * Q[a]
         if not _feasible(G, h, u):
             return False
-        u_out[:] = u
+        _copy(u_out, u)
         lam_out[:] = 0.0
         for a in range(r):
             lam_out[guess[a]] = 2.0 * nu[a]
         return True
 
     @njit_inline
+    def _project_single(ubar, G, h, viol, u_out, lam_out):
+        """The projection onto one violated half-space, the most violated first, when it meets
+        every constraint (then it is the QP's answer: the feasible set lies inside that
+        half-space); returns whether one did."""
+        k, m = G.shape
+        tried = np.zeros(k, dtype=np.bool_)
+        u = np.empty(m)
+        for _ in range(k):
+            j = -1
+            for r in range(k):  # the most violated row not tried yet
+                if not tried[r] and viol[r] > 0 and (j < 0 or viol[r] > viol[j]):
+                    j = r
+            if j < 0:
+                return False
+            tried[j] = True
+            gg = _dot(G[j], G[j])
+            if gg <= 0.0:
+                continue
+            for c in range(m):
+                u[c] = ubar[c] - (viol[j] / gg) * G[j, c]
+            if _feasible(G, h, u):
+                _copy(u_out, u)
+                lam_out[j] = viol[j] / gg * 2.0
+                return True
+        return False
+
+    @njit
     def _project(ubar, G, h, n_soft, u_out, lam_out, guess):
         """Exact projection of ubar onto {G u <= h} (same algorithm as barrier.project_exact),
         first trying the active set ``guess`` (the previous answer's) through its KKT check.  The
         slack of the relaxation acts on the first ``n_soft`` rows only."""
         k, m = G.shape
         lam_out[:] = 0.0
-        u_out[:] = ubar
+        _copy(u_out, ubar)
         if k == 0 or _feasible(G, h, ubar):
             return 0
         if _project_on(ubar, G, h, guess, u_out, lam_out):
             return 0
-        u_out[:] = ubar
+        _copy(u_out, ubar)
         viol = _mv(G, ubar) - h
-        order = np.argsort(-viol)
-        for jj in range(k):
-            j = order[jj]
-            if viol[j] <= 0:
-                break
-            gg = _dot(G[j], G[j])
-            if gg <= 0.0:
-                continue
-            u = ubar - (viol[j] / gg) * G[j]
-            if _feasible(G, h, u):
-                u_out[:] = u
-                lam_out[j] = viol[j] / gg * 2.0
-                return 0
+        if _project_single(ubar, G, h, viol, u_out, lam_out):
+            return 0
         ok, z, mu = _ldp(-G, viol)  # (an unverified iterate at NNLS's limit goes on to the relaxation)
         if ok > 0:
-            u_out[:] = ubar + z
-            lam_out[:] = 2.0 * mu
+            for c in range(m):
+                u_out[c] = ubar[c] + z[c]
+            for j in range(k):
+                lam_out[j] = 2.0 * mu[j]
             # polish on the active set NNLS found (its normal equations square the rounding)
             _project_on(ubar, G, h, np.flatnonzero(mu > 0.0), u_out, lam_out)
             return 0
         sw = np.sqrt(SLACK_WEIGHT)
         E = np.zeros((k + 1, m + 1))
-        E[:k, :m] = -G
+        f = np.zeros(k + 1)
+        for j in range(k):
+            for c in range(m):
+                E[j, c] = -G[j, c]
+            f[j] = viol[j]
         E[:n_soft, m] = 1.0 / sw
         E[k, m] = 1.0
-        f = np.zeros(k + 1)
-        f[:k] = viol
         ok, z, mu = _ldp(E, f)
         if ok <= 0:
             u_out[:] = np.nan
             return ok if ok < 0 else QP_RELAXATION_FAILED
-        u_out[:] = ubar + z[:m]
-        lam_out[:] = 2.0 * mu[:k]
+        for c in range(m):
+            u_out[c] = ubar[c] + z[c]
+        for j in range(k):
+            lam_out[j] = 2.0 * mu[j]
         return 1
