@@ -17,7 +17,7 @@ from .kernel_qp import _project
 
 
 if AVAILABLE:
-    from .jit import njit
+    from .jit import njit, njit_inline
 
     @njit
     def _velocity(Ax, B, u, out):
@@ -31,14 +31,13 @@ if AVAILABLE:
                     acc += B[i, a, c] * u[i, c]
                 out[i, a] = acc
 
-    @njit
-    def _pair_rows(i, x, Ax, B, ubar, xdot, d_s, delta, pairs, hint, js, d_buf, h_all, cand):
+    @njit_inline
+    def _pair_rows(i, x, Ax, B, ubar, xdot, d_s, delta, pairs, hint, js, d_buf, h_all, cand, Bub):
         """Agent i's listed pairs j > i into js, their d_j into d_buf and h_j into h_all, and the
         candidate rows (violated at ubar_i, viol_j = G_j ubar_i - h_j > 0, or active last time)
         into cand; returns how many pairs there are."""
         N, n = x.shape
         m = ubar.shape[1]
-        Bub = np.empty(n)
         for a in range(n):
             acc = 0.0
             for c in range(m):
@@ -62,7 +61,7 @@ if AVAILABLE:
             k += 1
         return k
 
-    @njit
+    @njit_inline
     def _candidate_qp(i, k, js, d_buf, h_all, cand, B, bound, n_box, guess_active, guess_box, G_buf, h_buf,
                       rows, guess_buf):
         """Agent i's QP over its candidate rows (then the input bound's n_box rows) into G_buf and
@@ -98,8 +97,8 @@ if AVAILABLE:
                 n_guess += 1
         return kc, n_guess
 
-    @njit
-    def _screen(i, k, d_buf, h_all, cand, B, u_i):
+    @njit_inline
+    def _screen(i, k, d_buf, h_all, cand, B, u_i, Bu):
         """The left-out rows checked at the QP's answer u_i, G_j u_i - h_j = -2 d_j^T B_i u_i - h_j,
         with the relative tolerance of kernel_qp._feasible; violated rows become candidates.
         Returns whether any did (when none does, the candidate QP's answer meets the full QP's
@@ -109,7 +108,6 @@ if AVAILABLE:
         umax = 0.0
         for c in range(m):
             umax = max(umax, abs(u_i[c]))
-        Bu = np.empty(n)
         for a in range(n):
             acc = 0.0
             for c in range(m):
@@ -135,7 +133,7 @@ if AVAILABLE:
                 grew = True
         return grew
 
-    @njit
+    @njit_inline
     def _record(i, k, kc, n_box, js, rows, lam, u_i, Ax, B, u, xdot, active, hint):
         """Agent i's answer into u and xdot, its active pairs into active and hint, and its active
         bound rows into hint."""
@@ -180,6 +178,7 @@ if AVAILABLE:
         xdot = np.empty((N, n))
         _velocity(Ax, B, u, xdot)
         u_i = np.empty(m)
+        Bu = np.empty(n)  # B_i ubar_i, then B_i u_i
         js = np.empty(N, dtype=np.int64)
         d_buf = np.empty((N, n))
         h_all = np.empty(N)
@@ -193,7 +192,7 @@ if AVAILABLE:
         guess_buf = np.empty(N + n_box, dtype=np.int64)
         infeasible = 0
         for i in range(N - 2, -1, -1):  # u_N = ubar_N, then N-1, ..., 1
-            k = _pair_rows(i, x, Ax, B, ubar, xdot, d_s, delta, pairs, hint, js, d_buf, h_all, cand)
+            k = _pair_rows(i, x, Ax, B, ubar, xdot, d_s, delta, pairs, hint, js, d_buf, h_all, cand, Bu)
             for jj in range(k):  # the first pass guesses the previous call's active set
                 guess_active[jj] = hint[i, js[jj]] > 0.5
             for r in range(n_box):
@@ -212,7 +211,7 @@ if AVAILABLE:
                     guess_active[rows[r]] = lam[r] > 1e-9
                 for r in range(n_box):
                     guess_box[r] = lam[kc + r] > 1e-9
-                if not _screen(i, k, d_buf, h_all, cand, B, u_i):
+                if not _screen(i, k, d_buf, h_all, cand, B, u_i, Bu):
                     break
             infeasible += status
             _record(i, k, kc, n_box, js, rows, lam, u_i, Ax, B, u, xdot, active, hint)
