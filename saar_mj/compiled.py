@@ -168,18 +168,19 @@ def _runtime_only(targetctx):
 
 def load_cached(dispatchers) -> int:
     """Load every variant numba's cache holds of each of ``dispatchers`` not loaded yet, without
-    calling them; returns how many variants it loaded.  Should numba's internals have moved, they
-    are loaded by numba's own path (its compiler set-up included)."""
-    todo = [(d, _cached_signatures(d)) for d in dispatchers if not d.overloads]
+    calling them; returns how many variants it loaded.  Should numba's internals have moved (or a
+    cache file be unreadable), it loads nothing and each kernel is loaded, or compiled, by numba's
+    own path on its first call."""
+    todo = [d for d in dispatchers if not d.overloads]
     if not todo:
         return 0
+    loaded = 0
     try:
-        with _runtime_only(todo[0][0].targetctx):
-            for dispatcher, signatures in todo:
-                for sig in signatures:
+        with _runtime_only(todo[0].targetctx):
+            for dispatcher in todo:
+                for sig in _cached_signatures(dispatcher):
                     dispatcher.compile(sig)
-    except Exception:  # pragma: no cover - a numba whose runtime or context changed: its own way
-        for dispatcher, signatures in todo:
-            for sig in signatures:
-                dispatcher.compile(sig)
-    return sum(len(signatures) for _, signatures in todo)
+                    loaded += 1
+    except Exception:  # pragma: no cover - a numba whose cache or context changed
+        pass
+    return loaded
