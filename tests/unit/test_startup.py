@@ -173,8 +173,9 @@ print(len(fns), sorted(name for name, fn in fns.items() if not compiled.is_cache
 
 
 def test_a_run_loads_only_the_kernels_it_lists(tmp_path):
-    """A reference-layer run loads one compiled library (closed_loop_batch, also its right-hand
-    side), not closed_loop beside it; compiled.run_kernels names what it loads."""
+    """A reference-layer run loads one compiled library for its reference layer (closed_loop_batch,
+    also its right-hand side), not closed_loop beside it, and the distance metric's;
+    compiled.run_kernels names what it loads."""
     proc = _python(f"""
 from saar_mj import compiled
 from saar_mj.runner import run_scene, resolve_scene
@@ -187,7 +188,7 @@ sc = resolve_scene(None)
 listed = compiled.run_kernels(build_reference(sc, design(sc), ControllerOptions()), sc, "none")
 print([fn.__name__ for fn in listed], bool(kernel.closed_loop.overloads), bool(kernel.closed_loop_batch.overloads))""")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip().splitlines()[-1] == "['closed_loop_batch'] False True"
+    assert proc.stdout.strip().splitlines()[-1] == "['_min_distance2', 'closed_loop_batch'] False True"
 
 
 def test_cli_freezes_the_collector_before_exit():
