@@ -571,15 +571,15 @@ def print_whole_process(in_process: dict[str, float], duration: float | None, wa
               f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9}", flush=True)
     print("\nWhere a warm whole process spends its time beyond the in-process run (fresh processes, minimum of 3 "
           "each; interpreter start and exit measured from outside; writing the outputs is inside both):")
-    print(f"{'phase':<58} {'none s':>7} {'pointmass s':>12} {'quadrotor s':>12}")
+    print(f"{'phase':<64} {'none s':>7} {'pointmass s':>12} {'quadrotor s':>12}")
     tables = {body: startup_table(body) for body in ("none", "pointmass", "quadrotor")}
     names = list(dict.fromkeys(n for phases, _ in tables.values() for n in phases))
     for name in names:
-        print(f"{name:<58} " + " ".join(f"{_fmt(tables[b][0].get(name), '.3f'):>{w}}" for b, w in
+        print(f"{name:<64} " + " ".join(f"{_fmt(tables[b][0].get(name), '.3f'):>{w}}" for b, w in
                                          (("none", 7), ("pointmass", 12), ("quadrotor", 12))))
-    print(f"{'interpreter start and exit':<58} " + " ".join(
+    print(f"{'interpreter start and exit':<64} " + " ".join(
         f"{tables[b][1]:>{w}.3f}" for b, w in (("none", 7), ("pointmass", 12), ("quadrotor", 12))))
-    print(f"{'sum':<58} " + " ".join(f"{sum(tables[b][0].values()) + tables[b][1]:>{w}.3f}" for b, w in
+    print(f"{'sum':<64} " + " ".join(f"{sum(tables[b][0].values()) + tables[b][1]:>{w}.3f}" for b, w in
                                      (("none", 7), ("pointmass", 12), ("quadrotor", 12))), flush=True)
     heavy = help_modules()
     print(f"heavy modules `saar-mj --help` loads: {', '.join(heavy) if heavy else 'none'} "

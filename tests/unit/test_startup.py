@@ -240,7 +240,8 @@ import numba
 @numba.njit
 def twice(v):
     return 2.0 * v
-print(loaded_without, len(calls) > 0, twice(1.5))""")
+value = twice(1.5)
+print(loaded_without, len(calls) > 0, value)""")
     assert proc.returncode == 0, proc.stderr
     loaded_without, compiled_after, value = proc.stdout.strip().splitlines()[-1].split()
     assert loaded_without == "0" and compiled_after == "True" and float(value) == 3.0
