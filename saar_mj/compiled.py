@@ -105,12 +105,12 @@ def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool
 def run_kernels(system, sc, body: str) -> list:
     """The compiled functions a run of scenario ``sc`` with reference system ``system`` and bodies
     ``body`` calls from Python (each loads its own library from numba's cache)."""
-    from . import metrics
+    from .metrics import _min_distance2, _min_distance2_numpy
     from .saar import kernel
     from .saar.compiled_reference import FastReferenceSystem
     from .scenario import FIXED_STEP_METHODS
 
-    entries = [metrics._min_distance2] if metrics._min_distance2 is not metrics._min_distance2_numpy else []
+    entries = [_min_distance2] if _min_distance2 is not _min_distance2_numpy else []
     if sc.physics.loop == "closed":
         from .sim.closed_loop import _control_period
 
