@@ -160,6 +160,7 @@ class BodyBounds:
     dt: float  # s, control period
     lag_error: float = 0.0  # m, the position prediction error per body that D allows
     floor_z: float = 0.0  # m, world height of the floor
+    plant: "AttitudePlant | None" = None  # the quadrotor's attitude loop, for the prediction (None: delay model)
 
     @property
     def alpha(self) -> float:
@@ -239,7 +240,48 @@ def body_bounds(tracker, control_period: float) -> BodyBounds:
     M = int(round(max(2 * tracker.zeta_att / tracker.omega_att, tracker.motors.tau) / control_period))
     lag = M * control_period
     alpha = float(b.min())  # the smallest braking bound: the mismatch the prediction term of D covers
-    return BodyBounds(G=G, b=b, V=V, lag=lag, dt=control_period, lag_error=alpha * lag**2 / 2, floor_z=floor_z)
+    return BodyBounds(G=G, b=b, V=V, lag=lag, dt=control_period, lag_error=alpha * lag**2 / 2, floor_z=floor_z,
+                      plant=AttitudePlant.of(tracker, lag))
+
+
+@dataclass(frozen=True)
+class AttitudePlant:
+    """What the prediction needs of a quadrotor's attitude loop, motors and rigid body (from its tracker).
+
+    ``prm`` is the tracker's own parameter vector (its gains, limits and thrust floor), ``mix`` and
+    ``mix_t`` its mixer, ``alloc`` the map from motor states to (collective thrust, body moments),
+    ``J`` the principal inertia, ``tau`` the motors' lag; ``steps`` substeps of ``lag / steps`` s."""
+
+    prm: np.ndarray
+    mix: np.ndarray
+    mix_t: np.ndarray
+    alloc: np.ndarray
+    J: np.ndarray
+    mass: float
+    gravity: float
+    tau: float
+    steps: int
+    act: np.ndarray  # [N, 4] indices of the motors' states in mjData.act
+
+    SUBSTEP = 0.01  # s, at most: the attitude loop's fastest pole is near 25 rad/s, the motors' at 50 (exact)
+
+    @classmethod
+    def of(cls, tracker, lag: float) -> "AttitudePlant":
+        model = tracker.scene.model
+        return cls(prm=tracker._params.copy(), mix=tracker.mix.copy(), mix_t=tracker._mix_t.copy(),
+                   alloc=tracker.alloc.copy(), J=model.body_inertia[tracker.scene.follower_body[0]].copy(),
+                   mass=tracker.mass, gravity=tracker.gravity, tau=tracker.motors.tau,
+                   steps=max(1, int(math.ceil(lag / cls.SUBSTEP - 1e-9))),
+                   act=model.actuator_actadr[tracker.scene.actuators].astype(np.int64))
+
+    def vector(self, lag: float) -> np.ndarray:
+        """The flat parameters of :func:`_predict_attitude`: mass, g, substep, motor decay over it, its mean
+        factor, steps, J, then prm, mix, mix_t, alloc."""
+        h = lag / self.steps
+        decay = math.exp(-h / self.tau) if self.tau > 0 else 0.0
+        mean = self.tau / h * (1 - decay) if self.tau > 0 else 0.0  # mean of e^(-s / tau) over the substep
+        return np.concatenate([[self.mass, self.gravity, h, decay, mean, self.steps], self.J, self.prm,
+                               self.mix.ravel(), self.mix_t.ravel(), self.alloc.ravel()])
 
 
 @dataclass
@@ -276,9 +318,15 @@ class BodyCertificate:
         self._F, self._I, self._B = np.zeros(nF), np.zeros(nI, dtype=np.int64), np.zeros(nB, dtype=np.bool_)
         self._I[:5] = dims
         (self.pending, self._w, self._prm, UG, Ub, UV, self._pv, self._G, self._b, self._acc, self._override,
-         self._work, self._head, self._j, self._code, self._counts, self._rows, self._flags) = \
+         self._work, plant, self._head, self._j, act_i, self._code, self._counts, self._rows, self._flags) = \
             _views.py_func(self._F, self._I, self._B)
         UG[:], Ub[:], UV[:] = self.UG, self.Ub, self.UV
+        self.plant = bounds.plant if self.M > 0 else None
+        if self.plant is not None:  # the prediction from the attitude loop's state (else: the delay model)
+            plant[:] = self.plant.vector(self.M * bounds.dt)
+            act_i[:] = self.plant.act
+        # what a call passes for a body without attitude state (point masses; the delay model)
+        self._no_attitude = (np.zeros((N, 3, 3)), np.zeros((N, 6)), np.zeros(1))
         self._w[:self.M] = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
         self._prm[:] = [self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M), self.Ub.min(),
                         float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew]
@@ -301,23 +349,46 @@ class BodyCertificate:
         c = self.pending[order]
         return p + M * dt * v + np.einsum("m,mni->ni", self._w, c), v + dt * c.sum(axis=0)
 
-    def __call__(self, p: np.ndarray, v: np.ndarray, a_nom: np.ndarray, a_real: np.ndarray | None = None) -> Certified:
+    def __call__(self, p: np.ndarray, v: np.ndarray, a_nom: np.ndarray,
+                 attitude: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Certified:
         """Safe accelerations for measured positions ``p``, velocities ``v`` and commanded ``a_nom`` [N, 3]
         (float64, C order); the answer is appended to the buffer of issued commands and lives in the
-        certificate's buffers until the next call.  (``a_real`` is accepted and not used: the
-        prediction uses the issued commands.)"""
+        certificate's buffers until the next call.  ``attitude`` = (R [N, 3, 3], qv [N, 6], mjData.act) is
+        the quadrotors' attitude, body rates (qv[:, 3:6]) and motor states, which the prediction starts
+        from; without it a quadrotor is taken as trimmed for its last command (:meth:`trimmed`)."""
         out = self._out
-        self.flags = _certify_packed(p, v, a_nom, self._F, self._I, self._B)
+        if self.plant is None:
+            attitude = self._no_attitude
+        elif attitude is None:
+            attitude = self.trimmed()
+        self.flags = _certify_packed(p, v, a_nom, *attitude, self._F, self._I, self._B)
         out.backup = bool(self.flags & BACKUP)
         if self.start_outside is None:
             self.start_outside = int(self._counts[0])
         return out
+
+    def trimmed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The attitude state of quadrotors trimmed for their last issued commands: thrust axis along
+        ``c + g e_z``, body x axis towards world x projected off it, no rotation, motors at the share of
+        the thrust the mixer gives each (the argument :meth:`__call__` takes)."""
+        pl, N = self.plant, self.N
+        c = self.pending[(self._head[0] + self.M - 1) % self.M]
+        F = pl.mass * (c + np.array([0.0, 0.0, pl.gravity]))
+        b3 = F / np.linalg.norm(F, axis=1)[:, None]
+        b1 = np.array([1.0, 0.0, 0.0]) - b3[:, :1] * b3
+        b1 /= np.linalg.norm(b1, axis=1)[:, None]
+        R = np.stack([b1, np.cross(b3, b1), b3], axis=2)
+        act = np.zeros(int(pl.act.max()) + 1)
+        act[pl.act] = np.linalg.norm(F, axis=1)[:, None] * pl.mix[:, 0]
+        return R, np.zeros((N, 6)), act
 
 
 # ------------------------------------------------------------------------------------------------
 # compiled kernels (numba is a dependency; the definitions are plain loops)
 
 import numba  # noqa: E402
+
+from .tracking import _se3_body  # noqa: E402
 
 
 @numba.njit(cache=True)
@@ -473,12 +544,15 @@ def _into(a, UG, Ub):
         a[ax] *= t
 
 
+PLANT = 77  # length of AttitudePlant.vector
+
+
 def _sizes(dims):
     """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv)."""
     N, M, K, KU, nv = dims
     Mb = max(M, 1)
-    nF = Mb * N * 3 + Mb + 10 + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3
-    return nF, 5 + 1 + N * K + N + 2, N + 2 * N
+    nF = Mb * N * 3 + Mb + 10 + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3 + PLANT
+    return nF, 5 + 1 + N * K + N + 2 + N * 4, N + 2 * N
 
 
 @numba.njit(cache=True)
@@ -510,26 +584,95 @@ def _views(F, I, B):
     override = F[o:o + N]
     o += N
     push = F[o:o + N * 3].reshape((N, 3))
+    o += N * 3
+    plant = F[o:o + PLANT]
     head = I[5:6]
     J = I[6:6 + N * K].reshape((N, K))
     code = I[6 + N * K:6 + N * K + N]
     counts = I[6 + N * K + N:6 + N * K + N + 2]
+    act = I[8 + N * K + N:8 + N * K + N + N * 4].reshape((N, 4))
     rows = B[:N]
     flags = B[N:3 * N].reshape((2, N))
-    return pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, head, J, code, counts, rows, flags
+    return pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, head, J, act, code, counts, rows, flags
 
 
 @numba.njit(cache=True)
-def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
-    """:func:`_certify` on the arrays of the three buffers (one call from Python, six arguments)."""
-    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, head, J, code, counts, rows, flags = _views(F, I, B)
+def _certify_packed(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
+    """:func:`_certify` on the arrays of the three buffers (one call from Python, nine arguments): the
+    measured positions, velocities and commanded accelerations [N, 3], and for a quadrotor its
+    attitudes R [N, 3, 3], velocities qv [N, 6] (body rates in 3:6) and mjData.act."""
+    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, head, J, act_i, code, counts, rows, flags = \
+        _views(F, I, B)
+    M = int(prm[5])
+    if M > 0 and plant[5] > 0:  # the state one lag ahead from the attitude loop's own state
+        newest = (head[0] + M - 1) % M
+        _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1])
     return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
-                    override, push, flags, counts)
+                    override, push, flags, counts, plant[5] > 0)
+
+
+@numba.njit(cache=True)
+def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out):
+    """Each quadrotor's position and velocity one lag ahead (into p_out, v_out [N, 3]), simulated from its
+    measured state: position and velocity, attitude R, body rates qv[:, 3:6], motor states act[act_i],
+    with its tracker's law (:func:`~saar_mj.sim.tracking._se3_body`) holding the last issued command c
+    [N, 3] throughout.  Substeps of pp[2] s: the motors exactly (constant control over a substep), the
+    body rates by Euler's equations, the attitude by the exponential of the mean rate, the thrust
+    along the mean of the body axes.  The heading is the body's own x axis (yaw is held)."""
+    mass, g, h, decay, mean, steps = pp[0], pp[1], pp[2], pp[3], pp[4], int(pp[5])
+    J = pp[6:9]
+    prm = pp[9:29]
+    mix = pp[29:45].reshape((4, 4))
+    mix_t = pp[45:61].reshape((4, 4))
+    alloc = pp[61:77].reshape((4, 4))
+    Rs, Rn = np.empty((3, 3)), np.empty((3, 3))
+    W, hd, F, u, a4, am, wr = np.empty(3), np.empty(3), np.empty(3), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
+    for i in range(p_meas.shape[0]):
+        Rs[:] = R[i]
+        W[:] = qv[i, 3:6]
+        for m in range(4):
+            a4[m] = act[act_i[i, m]]
+        for k in range(3):
+            hd[k] = Rs[k, 0]
+            p_out[i, k] = p_meas[i, k]
+            v_out[i, k] = v_meas[i, k]
+        for _ in range(steps):
+            F[0], F[1], F[2] = mass * c[i, 0], mass * c[i, 1], mass * (c[i, 2] + g)
+            _se3_body(F, Rs, W, hd, prm, mix, mix_t, u)
+            for m in range(4):
+                am[m] = u[m] + (a4[m] - u[m]) * mean  # the motor states' mean over the substep
+                a4[m] = u[m] + (a4[m] - u[m]) * decay
+            for r in range(4):
+                wr[r] = alloc[r, 0] * am[0] + alloc[r, 1] * am[1] + alloc[r, 2] * am[2] + alloc[r, 3] * am[3]
+            # Euler's equations J W' = M - W x J W (principal axes), then R <- R exp(h [W_mean]x)
+            d0 = (wr[1] - (W[1] * W[2] * (J[2] - J[1]))) / J[0]
+            d1 = (wr[2] - (W[2] * W[0] * (J[0] - J[2]))) / J[1]
+            d2 = (wr[3] - (W[0] * W[1] * (J[1] - J[0]))) / J[2]
+            x0, x1, x2 = h * (W[0] + 0.5 * h * d0), h * (W[1] + 0.5 * h * d1), h * (W[2] + 0.5 * h * d2)
+            W[0] += h * d0
+            W[1] += h * d1
+            W[2] += h * d2
+            th = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            sa = math.sin(th) / th if th > 1e-12 else 1.0
+            ca = (1.0 - math.cos(th)) / (th * th) if th > 1e-12 else 0.5
+            # exp([x]x) = I + sa [x]x + ca [x]x^2 (Rodrigues)
+            E = ((1 - ca * (x1 * x1 + x2 * x2), -sa * x2 + ca * x0 * x1, sa * x1 + ca * x0 * x2),
+                 (sa * x2 + ca * x0 * x1, 1 - ca * (x0 * x0 + x2 * x2), -sa * x0 + ca * x1 * x2),
+                 (-sa * x1 + ca * x0 * x2, sa * x0 + ca * x1 * x2, 1 - ca * (x0 * x0 + x1 * x1)))
+            for r in range(3):
+                for q in range(3):
+                    Rn[r, q] = Rs[r, 0] * E[0][q] + Rs[r, 1] * E[1][q] + Rs[r, 2] * E[2][q]
+            f = wr[0] / mass
+            for k in range(3):
+                a = 0.5 * f * (Rs[k, 2] + Rn[k, 2]) - (g if k == 2 else 0.0)
+                p_out[i, k] += h * v_out[i, k] + 0.5 * h * h * a
+                v_out[i, k] += h * a
+            Rs[:] = Rn
 
 
 @numba.njit(cache=True)
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
-             push, flags, counts):
+             push, flags, counts, predicted):
     """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
     ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U); the barriers are posed on the
     state one lag ahead, written to ``pv`` (positions, velocities); the answer is appended to
@@ -542,17 +685,18 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     KU = Ub.shape[0]
     p, v = pv[0], pv[1]
     N = p.shape[0]
-    for i in range(N):
-        for ax in range(3):
-            p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax]
-            v[i, ax] = v_meas[i, ax]
     h0 = head[0]
-    for m in range(M):
-        q = (h0 + m) % M
+    if not predicted:  # the delay model: the pending commands are realised over the lag window
         for i in range(N):
             for ax in range(3):
-                p[i, ax] += w[m] * pending[q, i, ax]
-                v[i, ax] += dt * pending[q, i, ax]
+                p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax]
+                v[i, ax] = v_meas[i, ax]
+        for m in range(M):
+            q = (h0 + m) % M
+            for i in range(N):
+                for ax in range(3):
+                    p[i, ax] += w[m] * pending[q, i, ax]
+                    v[i, ax] += dt * pending[q, i, ax]
     push[:] = 0.0
     flags[:] = False
     counts[:] = 0

@@ -326,7 +326,7 @@ class BodyLoop:
             self.a_cmd[k] = acc
         else:
             c0 = time.perf_counter()
-            safe = self.cert(tracker.pos, tracker.vel, acc)
+            safe = self.cert(tracker.pos, tracker.vel, acc, tracker.attitude(data))
             self.cert_wall += time.perf_counter() - c0
             self.saturated += tracker.apply(data, safe.acc, safe.rows)
             self.a_cmd[k] = safe.acc

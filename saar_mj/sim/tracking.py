@@ -217,6 +217,10 @@ class _Tracker:
     def reset(self, data: mujoco.MjData, a: np.ndarray | None = None) -> None:
         """Prepare the initial state for the reference acceleration ``a`` [N, 3] (nothing here)."""
 
+    def attitude(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The attitude state of the last :meth:`command` (R [N, 3, 3], qv [N, 6], mjData.act); None here."""
+        return None
+
 
 class PointMassTracker(_Tracker):
     """PD plus feed-forward on a point mass, gravity compensated.
@@ -327,6 +331,7 @@ class QuadrotorTracker(_Tracker):
     TILT_MAX = math.radians(60.0)
     THRUST_SHARE = 0.9
     MIN_LIFT = 0.3
+    THRUST_FLOOR = 0.3  # share of the weight: the collective thrust never falls below it (see apply_numpy)
 
     def __init__(self, scene: SceneModel, noise: MeasurementNoise | None = None, motors: MotorModel | None = None):
         super().__init__(scene, noise, motors)
@@ -349,8 +354,8 @@ class QuadrotorTracker(_Tracker):
         self.ctrl_max = float(m.ctrl_max.min())  # per-motor control limit, the mixer's bound
         self.f_max = float((gear[:, 2] * m.ctrl_max).min())  # N, the weakest motor's largest thrust
         # (f, Mx, My, Mz) = alloc @ motor controls, each thrust along the body z axis.
-        alloc = np.stack([gear[:, 2], rotor[:, 1] * gear[:, 2], -rotor[:, 0] * gear[:, 2], gear[:, 5]])
-        self.mix = np.linalg.inv(alloc)  # [4 motors, (f, Mx, My, Mz)]
+        self.alloc = np.stack([gear[:, 2], rotor[:, 1] * gear[:, 2], -rotor[:, 0] * gear[:, 2], gear[:, 5]])
+        self.mix = np.linalg.inv(self.alloc)  # [4 motors, (f, Mx, My, Mz)]
         self._mix_t = self.mix.T.copy()
         self.kx = self.mass * self.omega_pos**2
         self.kv = self.mass * 2 * self.zeta_pos * self.omega_pos
@@ -362,6 +367,7 @@ class QuadrotorTracker(_Tracker):
         self.weight = self.mass * self.gravity
         self.thrust_cap = self.THRUST_SHARE * 4 * self.f_max
         self._lift_min = self.MIN_LIFT * self.weight
+        self.thrust_floor = self.THRUST_FLOOR * self.weight  # N, the least collective thrust the mixer is given
         self._cap2 = self.thrust_cap**2
         self._tan2_tilt = math.tan(self.TILT_MAX) ** 2
         self._sec2_tilt = 1.0 + self._tan2_tilt  # |F|^2 <= sec^2 * Fz^2  <=>  tilt <= TILT_MAX
@@ -374,7 +380,7 @@ class QuadrotorTracker(_Tracker):
         self._qv, self._R = np.zeros((self.N, 6)), np.tile(np.eye(3), (self.N, 1, 1))
         self._params = np.array([self.mass, self.kx, self.kv, self.weight, self._lift_min, self.thrust_cap,
                                  self._cap2, self._tan2_tilt, self._sec2_tilt, self.ctrl_max, *self.kR, *self.kW,
-                                 *self._gyro])
+                                 *self._gyro, self.thrust_floor])
 
     @property
     def hover_thrust(self) -> float:
@@ -402,6 +408,11 @@ class QuadrotorTracker(_Tracker):
         self.ctrl[:] = np.linalg.norm(F, axis=1)[:, None] * self.mix[:, 0]
         data.act[self.scene.model.actuator_actadr[self._ctrl]] = self.ctrl
         self._write(data)
+
+    def attitude(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the last :meth:`command` read of the bodies' attitude loops: attitudes R [N, 3, 3] (exact),
+        velocities qv [N, 6] (body rates in 3:6, exact) and the motors' states (``data.act``)."""
+        return self._R, self._qv, data.act
 
     def _desired_rotation(self, F: np.ndarray, F2: np.ndarray) -> np.ndarray:
         """R_d [N, 3, 3]: columns b1_d (heading projected normal to b3_d), b3_d x b1_d, b3_d = F / |F|."""
@@ -499,7 +510,9 @@ class QuadrotorTracker(_Tracker):
         e_R = 0.5 * (E[:, _VEE_A] - E[:, _VEE_B])
         wrench[:, 1:] = -self.kR * e_R - self.kW * W + W[:, _P] * W[:, _Q] * self._gyro
         wrench[:, 0] = np.einsum("ni,ni->n", F, R[:, :, 2])
-        np.maximum(wrench[:, 0], 0.0, out=wrench[:, 0])  # at most the cap: F was limited
+        # at most the cap (F was limited) and at least the floor: a body turned far from F (F . R e_z near
+        # zero) keeps thrust for its attitude moments; at zero the mixer leaves it no moment and it falls
+        np.maximum(wrench[:, 0], self.thrust_floor, out=wrench[:, 0])
         u = wrench @ self._mix_t
         if u.min() < 0.0 or u.max() > self.ctrl_max:
             # Only the rows that leave [0, ctrl_max]: the others keep the exact same numbers, so
@@ -570,72 +583,81 @@ if numba is not None:
             F[i, 2] += weight
 
     @numba.njit(cache=True)
-    def _fit_row(base, delta, u_max):
-        lam = np.inf
-        for k in range(base.shape[0]):
-            if delta[k] > 0:
-                lam = min(lam, (u_max - base[k]) / delta[k])
-            elif delta[k] < 0:
-                lam = min(lam, -base[k] / delta[k])
-        return min(max(lam, 0.0), 1.0)
+    def _se3_body(F, R, W, heading, prm, mix, mix_t, u):
+        """QuadrotorTracker.apply_numpy's control law for one follower: desired force F [3] (limited in
+        place), attitude R [3, 3], body rates W [3], heading [3]; motor controls into u [4].  Returns
+        cut.  No arrays are allocated (the body certificate's prediction runs it many times a period)."""
+        lift_min, cap, cap2, tan2, sec2, u_max, f_floor = prm[4], prm[5], prm[6], prm[7], prm[8], prm[9], prm[19]
+        cut = False
+        F2 = F[0] ** 2 + F[1] ** 2 + F[2] ** 2
+        if F[2] < lift_min or F2 > min(cap2, F[2] ** 2 * sec2):  # _limit_force: weight first, then tilt and cap
+            cut = True
+            Fz = min(max(F[2], lift_min), cap)
+            F[2] = Fz
+            h2 = F[0] ** 2 + F[1] ** 2
+            h2_max = min(Fz * Fz * tan2, cap2 - Fz * Fz)
+            if h2 > h2_max:
+                scale = np.sqrt(h2_max / h2)
+                F[0] *= scale
+                F[1] *= scale
+        Fn = np.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2)
+        b30, b31, b32 = F[0] / Fn, F[1] / Fn, F[2] / Fn
+        hb = heading[0] * b30 + heading[1] * b31 + heading[2] * b32
+        b10, b11, b12 = heading[0] - hb * b30, heading[1] - hb * b31, heading[2] - hb * b32
+        nb = np.sqrt(b10**2 + b11**2 + b12**2)
+        b10, b11, b12 = b10 / nb, b11 / nb, b12 / nb
+        b20, b21, b22 = b31 * b12 - b32 * b11, b32 * b10 - b30 * b12, b30 * b11 - b31 * b10
+        # E = Rd^T R with Rd = [b1 b2 b3]; e_R = vee(E - E^T) / 2
+        E21 = b30 * R[0, 1] + b31 * R[1, 1] + b32 * R[2, 1]
+        E02 = b10 * R[0, 2] + b11 * R[1, 2] + b12 * R[2, 2]
+        E12 = b20 * R[0, 2] + b21 * R[1, 2] + b22 * R[2, 2]
+        E20 = b30 * R[0, 0] + b31 * R[1, 0] + b32 * R[2, 0]
+        E10 = b20 * R[0, 0] + b21 * R[1, 0] + b22 * R[2, 0]
+        E01 = b10 * R[0, 1] + b11 * R[1, 1] + b12 * R[2, 1]
+        e0, e1, e2 = 0.5 * (E21 - E12), 0.5 * (E02 - E20), 0.5 * (E10 - E01)
+        w1 = -prm[10] * e0 - prm[13] * W[0] + W[1] * W[2] * prm[16]
+        w2 = -prm[11] * e1 - prm[14] * W[1] + W[2] * W[0] * prm[17]
+        w3 = -prm[12] * e2 - prm[15] * W[2] + W[0] * W[1] * prm[18]
+        # collective thrust F . R e_z, at least f_floor: a body turned far from F keeps the thrust its
+        # attitude moments need (at zero thrust the mixer leaves it no moment, and it falls)
+        w0 = max(F[0] * R[0, 2] + F[1] * R[1, 2] + F[2] * R[2, 2], f_floor)
+        lo, hi = np.inf, -np.inf
+        for m in range(4):
+            u[m] = w0 * mix_t[0, m] + w1 * mix_t[1, m] + w2 * mix_t[2, m] + w3 * mix_t[3, m]
+            lo, hi = min(lo, u[m]), max(hi, u[m])
+        if lo < 0.0 or hi > u_max:  # _desaturate: roll-pitch first, then yaw
+            cut = True
+            lam = np.inf
+            for m in range(4):
+                base, rp = w0 * mix[m, 0], w1 * mix_t[1, m] + w2 * mix_t[2, m]
+                if rp > 0:
+                    lam = min(lam, (u_max - base) / rp)
+                elif rp < 0:
+                    lam = min(lam, -base / rp)
+            lam = min(max(lam, 0.0), 1.0)
+            lam_y = np.inf
+            for m in range(4):
+                base = w0 * mix[m, 0] + lam * (w1 * mix_t[1, m] + w2 * mix_t[2, m])
+                yaw = w3 * mix[m, 3]
+                if yaw > 0:
+                    lam_y = min(lam_y, (u_max - base) / yaw)
+                elif yaw < 0:
+                    lam_y = min(lam_y, -base / yaw)
+            lam_y = min(max(lam_y, 0.0), 1.0)
+            for m in range(4):
+                base = w0 * mix[m, 0] + lam * (w1 * mix_t[1, m] + w2 * mix_t[2, m]) + lam_y * w3 * mix[m, 3]
+                u[m] = min(max(base, 0.0), u_max)
+        return cut
 
     @numba.njit(cache=True)
     def _se3_commands(F_in, qv, R, heading, prm, mix, mix_t, u_out):
-        """QuadrotorTracker.apply_numpy's control law on the desired forces F_in, one follower at a time;
-        returns cut."""
-        mass, kx, kv, weight, lift_min, cap, cap2, tan2, sec2, u_max = (prm[0], prm[1], prm[2], prm[3], prm[4],
-                                                                       prm[5], prm[6], prm[7], prm[8], prm[9])
-        kR, kW, gyro = prm[10:13], prm[13:16], prm[16:19]
-        N = F_in.shape[0]
-        F = F_in.copy()
+        """QuadrotorTracker.apply_numpy's control law on the desired forces F_in, one follower at a time
+        (:func:`_se3_body`); returns cut."""
+        F = np.empty(3)
         cut = False
-        for i in range(N):
-            F2 = F[i, 0] ** 2 + F[i, 1] ** 2 + F[i, 2] ** 2
-            if F[i, 2] < lift_min or F2 > min(cap2, F[i, 2] ** 2 * sec2):
-                cut = True
-        for i in range(N):
-            if cut:  # _limit_force: weight support first, then tilt and thrust cap
-                Fz = min(max(F[i, 2], lift_min), cap)
-                F[i, 2] = Fz
-                h2 = F[i, 0] ** 2 + F[i, 1] ** 2
-                h2_max = min(Fz * Fz * tan2, cap2 - Fz * Fz)
-                if h2 > h2_max:
-                    scale = np.sqrt(h2_max / h2)
-                    F[i, 0] *= scale
-                    F[i, 1] *= scale
-            Fn = np.sqrt(F[i, 0] ** 2 + F[i, 1] ** 2 + F[i, 2] ** 2)
-            b3 = F[i] / Fn
-            hb = heading[i, 0] * b3[0] + heading[i, 1] * b3[1] + heading[i, 2] * b3[2]
-            b1 = heading[i] - hb * b3
-            b1 /= np.sqrt(b1[0] ** 2 + b1[1] ** 2 + b1[2] ** 2)
-            b2 = np.array([b3[1] * b1[2] - b3[2] * b1[1], b3[2] * b1[0] - b3[0] * b1[2],
-                           b3[0] * b1[1] - b3[1] * b1[0]])
-            E = np.empty((3, 3))  # Rd^T R with Rd = [b1 b2 b3]
-            for c in range(3):
-                E[0, c] = b1[0] * R[i, 0, c] + b1[1] * R[i, 1, c] + b1[2] * R[i, 2, c]
-                E[1, c] = b2[0] * R[i, 0, c] + b2[1] * R[i, 1, c] + b2[2] * R[i, 2, c]
-                E[2, c] = b3[0] * R[i, 0, c] + b3[1] * R[i, 1, c] + b3[2] * R[i, 2, c]
-            e_R = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-            W = qv[i, 3:6]
-            wrench = np.empty(4)
-            wrench[1] = -kR[0] * e_R[0] - kW[0] * W[0] + W[1] * W[2] * gyro[0]
-            wrench[2] = -kR[1] * e_R[1] - kW[1] * W[1] + W[2] * W[0] * gyro[1]
-            wrench[3] = -kR[2] * e_R[2] - kW[2] * W[2] + W[0] * W[1] * gyro[2]
-            wrench[0] = max(F[i, 0] * R[i, 0, 2] + F[i, 1] * R[i, 1, 2] + F[i, 2] * R[i, 2, 2], 0.0)
-            u = np.zeros(4)
-            for mtr in range(4):
-                for k in range(4):
-                    u[mtr] += wrench[k] * mix_t[k, mtr]
-            if u.min() < 0.0 or u.max() > u_max:  # _desaturate: roll-pitch first, then yaw
-                cut = True
-                base = wrench[0] * mix[:, 0]
-                rp = wrench[1] * mix_t[1] + wrench[2] * mix_t[2]
-                base = base + _fit_row(base, rp, u_max) * rp
-                yaw = wrench[3] * mix[:, 3]
-                base = base + _fit_row(base, yaw, u_max) * yaw
-                for mtr in range(4):
-                    u[mtr] = min(max(base[mtr], 0.0), u_max)
-            u_out[i] = u
+        for i in range(F_in.shape[0]):
+            F[:] = F_in[i]
+            cut |= _se3_body(F, R[i], qv[i, 3:6], heading[i], prm, mix, mix_t, u_out[i])
         return cut
 
 

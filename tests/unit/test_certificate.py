@@ -183,6 +183,63 @@ def test_the_prediction_is_the_delay_model_with_the_pending_commands():
     np.testing.assert_allclose(cert._p, p, atol=1e-12)
 
 
+def _held_command_run(sc, tilt_deg: float, rates, c, lag_steps=None):
+    """Quadrotors of the paper scene's model started tilted, turning and with unequal motor states, then
+    driven by their tracker holding the command c [3] for one lag: (their attitude state at the start,
+    their positions and velocities at the start and one lag later)."""
+    import mujoco
+
+    scene = build_model(sc, "quadrotor")
+    tracker = make_tracker(scene)
+    model, data = scene.model, mujoco.MjData(scene.model)
+    N, dt = scene.N, sc.physics.control_period
+    for i in range(N):
+        a = scene.qpos_adr[i]
+        data.qpos[a:a + 3] = [3.0 * i, 0.0, 5.0]
+        axis = np.array([math.cos(i), math.sin(i), 0.0])
+        q = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(q, axis, math.radians(tilt_deg))
+        data.qpos[a + 3:a + 7] = q
+        data.qvel[scene.qvel_adr[i]:scene.qvel_adr[i] + 6] = [0.5, -0.3, 0.2, *rates]
+    data.act[model.actuator_actadr[scene.actuators]] = np.linspace(0.03, 0.12, 4 * N).reshape(N, 4)
+    acc = np.tile(c, (N, 1))
+    mujoco.mj_forward(model, data)
+    steps = lag_steps or int(round(body_bounds(tracker, dt).lag / dt))
+    start = None
+    for k in range(steps):
+        mujoco.mj_step1(model, data)
+        tracker.command(data, data.xpos[scene.follower_body], np.zeros((N, 3)), np.zeros((N, 3)))
+        if k == 0:
+            R, qv, act = (x.copy() for x in tracker.attitude(data))
+            start = (tracker.pos.copy(), tracker.vel.copy())
+        tracker.apply(data, acc, np.ones(N, dtype=bool))
+        mujoco.mj_step2(model, data)
+    mujoco.mj_forward(model, data)
+    return tracker, (R, qv, act), start, (data.xpos[scene.follower_body].copy(), data.qvel[scene.qvel_adr[:, None] + np.arange(3)].copy())
+
+
+@pytest.mark.parametrize("tilt_deg, rates", [(25.0, (2.0, -1.0, 0.5)), (50.0, (-4.0, 3.0, 0.0))])
+def test_the_quadrotor_prediction_is_its_attitude_loop_run_ahead(sc, tilt_deg, rates):
+    """From a tilted, turning body with unequal motors, holding a command for one lag: the prediction
+    from the attitude loop's state lands within a few millimetres of where MuJoCo takes the bodies; the
+    delay model (no attitude state, the buffer of issued commands) misses by decimetres."""
+    from dataclasses import replace
+
+    c = np.array([4.0, -3.0, 1.0])
+    tracker, attitude, (p0, v0), (p1, v1) = _held_command_run(sc, tilt_deg, rates, c)
+    bounds = body_bounds(tracker, sc.physics.control_period)
+    N = len(p0)
+    cert = BodyCertificate(bounds, sc.d_s, N)
+    cert.reset(np.tile(c, (N, 1)))
+    cert(p0, v0, np.tile(c, (N, 1)), attitude)
+    miss = np.linalg.norm(cert._p - p1, axis=1).max()
+    assert miss < 0.01 and np.abs(cert._v - v1).max() < 0.05
+    delay = BodyCertificate(replace(bounds, plant=None), sc.d_s, N)
+    delay.reset(np.tile(c, (N, 1)))
+    delay(p0, v0, np.tile(c, (N, 1)))
+    assert np.linalg.norm(delay._p - p1, axis=1).max() > 10 * max(miss, 1e-3)
+
+
 def test_inside_D_or_squeezed_the_agents_brake_inside_U_and_it_is_counted():
     cert = BodyCertificate(BOX, 0.3, 3)
     # a pair inside D: each stops and parts along the separating normal, as hard as U allows

@@ -328,3 +328,37 @@ def test_mixer_saturation_priority(scene):
     assert 0.0 <= got[1, 3] <= requests[1, 3]
     # (the compiled control law's desaturation is checked against this one in
     # test_compiled_control_law_matches_the_numpy_definition, which reaches saturation)
+
+
+@pytest.mark.parametrize("floor", [True, False])
+def test_a_body_turned_upside_down_rights_itself_on_the_thrust_floor(floor):
+    """A quadrotor turned 150 degrees from the commanded thrust direction: F . R e_z is negative, so
+    without a floor on the collective thrust every motor stops, the mixer has no room for a moment and
+    the body falls like a stone; with the floor (a share of the weight) it turns back and holds."""
+    sc = load_scene(PAPER_SCENE)
+    scene = build_model(sc, "quadrotor")
+    tracker = make_tracker(scene)
+    if not floor:
+        tracker._params[19] = 0.0  # the law as it was: thrust F . R e_z, cut at zero
+    model, data = scene.model, mujoco.MjData(scene.model)
+    N = scene.N
+    start = np.array([[3.0 * i, 0.0, 3.0] for i in range(N)])
+    for i in range(N):
+        a = scene.qpos_adr[i]
+        data.qpos[a:a + 3] = start[i]
+        q = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(q, np.array([1.0, 0.0, 0.0]), math.radians(150.0))
+        data.qpos[a + 3:a + 7] = q
+    zero = np.zeros((N, 3))
+    lowest, upright = np.inf, None
+    for k in range(1500):  # 1.5 s of hover commands at the start position
+        mujoco.mj_step1(model, data)
+        tracker.update(data, start, zero, zero)
+        mujoco.mj_step2(model, data)
+        lowest = min(lowest, data.xpos[scene.follower_body, 2].min())
+        if k == 750:
+            upright = data.xmat[scene.follower_body, 8].copy()
+    if floor:
+        assert lowest > 1.0 and (upright > 0.9).all()  # upright again within 0.75 s, having lost < 2 m
+    else:
+        assert data.xpos[scene.follower_body, 2].max() < 0.3  # fell to the floor
