@@ -813,13 +813,16 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
                         for ax in range(3):
                             push[j, ax] += g[ax]
     bits = 0
+    want = np.empty(3)
     for i in range(N):
         if brake[i]:  # stop (-v^ / t_brake) and part from the pairs inside D, scaled back into U
             counts[1] += 1
             code[i] = 3
             for ax in range(3):
-                acc[i, ax] = -v[i, ax] / t_brake + s_max * push[i, ax]
-            _into(acc[i], UG, Ub)
+                want[ax] = -v[i, ax] / t_brake + s_max * push[i, ax]
+            if not _project(want, UG, Ub, KU, acc[i]):
+                _into(want, UG, Ub)
+                acc[i] = want
         rows[i] = code[i] > 0
         if code[i] >= 2:
             bits |= 2
