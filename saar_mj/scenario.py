@@ -154,6 +154,7 @@ class SafetySettings:
 CBF_SCHEMES = ("all-pairs", "neighbourhood", "joint", "joint-neighbourhood")
 CONTACT_CHECKS = ("auto", "sensors", "contact-list")
 LOOPS = ("reference", "closed")  # physics.loop: bodies follow the integrated reference, or SAAR runs on them
+STARTS = ("reference", "hover")  # physics.start: bodies start on the reference's motion, or at rest at its start
 
 
 @dataclass(frozen=True)
@@ -220,6 +221,9 @@ class PhysicsSettings:
     ``loop``: "reference" (the SAAR reference is integrated first and the bodies follow it) or
     "closed" (the SAAR controller runs every control period on the measured body states;
     :mod:`saar_mj.sim.closed_loop`).
+
+    ``start``: "reference" (the bodies start on the reference: its position, velocity and
+    acceleration) or "hover" (at the reference's initial positions, at rest and level).
     """
 
     timestep: float = 0.001  # s
@@ -231,6 +235,7 @@ class PhysicsSettings:
     loop: str = "reference"
     body_filter: bool = True  # the body certificate (saar_mj.sim.certificate) in the physics loop
     wind: Wind = Wind()
+    start: str = "reference"
 
     def __post_init__(self) -> None:
         # Accept the plain dicts and lists of the JSON stored in trajectory.npz (physics_json).
@@ -572,10 +577,10 @@ def _read_integration(integ: TomlTable) -> IntegrationSettings:
 def _read_physics(phys: TomlTable, integration: IntegrationSettings, names: list[str] | None) -> PhysicsSettings:
     """[physics]: timestep and control period (each a whole multiple of the one below it, down to the
     fixed-grid step), margins, noise, weak motors and wind (naming followers in ``names``), the contact
-    check, the loop and the body certificate."""
+    check, the loop, the bodies' start and the body certificate."""
     path = phys.path
     phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check", "loop",
-                     "body_filter", "wind"})
+                     "body_filter", "wind", "start"})
     pd = PhysicsSettings()
     timestep = phys.number("timestep", pd.timestep, positive=True)
     control_period = phys.number("control_period", pd.control_period, positive=True)
@@ -605,7 +610,8 @@ def _read_physics(phys: TomlTable, integration: IntegrationSettings, names: list
                            weak_motor=tuple(weak_motor),
                            contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS),
                            loop=phys.string("loop", pd.loop, LOOPS),
-                           body_filter=phys.boolean("body_filter", pd.body_filter), wind=wind)
+                           body_filter=phys.boolean("body_filter", pd.body_filter), wind=wind,
+                           start=phys.string("start", pd.start, STARTS))
 
 
 def _declared_names(data: dict) -> list[str] | None:

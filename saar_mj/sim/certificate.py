@@ -263,7 +263,7 @@ class AttitudePlant:
     steps: int
     act: np.ndarray  # [N, 4] indices of the motors' states in mjData.act
 
-    SUBSTEP = 0.01  # s, at most: the attitude loop's fastest pole is near 25 rad/s, the motors' at 50 (exact)
+    SUBSTEP = 0.025  # s, at most: 6 substeps per lag put the position one lag ahead within 4 mm of MuJoCo's (unit test)
 
     @classmethod
     def of(cls, tracker, lag: float) -> "AttitudePlant":

@@ -274,7 +274,10 @@ class BodyLoop:
 
     def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
         """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
-        trim the trackers for the acceleration ``a`` (see the trackers' ``reset``)."""
+        trim the trackers for the acceleration ``a`` (see the trackers' ``reset``); with ``physics.start =
+        "hover"`` at rest and hovering instead."""
+        if self.sc.physics.start == "hover":
+            v, a = np.zeros_like(v), None
         data = self.data
         data.qpos[self.pos_idx] = x
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)

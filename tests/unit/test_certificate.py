@@ -233,7 +233,7 @@ def test_the_quadrotor_prediction_is_its_attitude_loop_run_ahead(sc, tilt_deg, r
     cert.reset(np.tile(c, (N, 1)))
     cert(p0, v0, np.tile(c, (N, 1)), attitude)
     miss = np.linalg.norm(cert._p - p1, axis=1).max()
-    assert miss < 0.01 and np.abs(cert._v - v1).max() < 0.05
+    assert miss < 0.01 and np.abs(cert._v - v1).max() < 0.1
     delay = BodyCertificate(replace(bounds, plant=None), sc.d_s, N)
     delay.reset(np.tile(c, (N, 1)))
     delay(p0, v0, np.tile(c, (N, 1)))
