@@ -318,10 +318,10 @@ class BodyCertificate:
         self._F, self._I, self._B = np.zeros(nF), np.zeros(nI, dtype=np.int64), np.zeros(nB, dtype=np.bool_)
         self._I[:5] = dims
         (self.pending, self._w, self._prm, UG, Ub, UV, self._pv, self._G, self._b, self._acc, self._override,
-         self._work, plant, self._head, self._j, act_i, self._code, self._counts, self._rows, self._flags) = \
+         self._work, plant, self._a_end, self._head, self._j, act_i, self._code, self._counts, self._rows, self._flags) = \
             _views.py_func(self._F, self._I, self._B)
         UG[:], Ub[:], UV[:] = self.UG, self.Ub, self.UV
-        self.plant = bounds.plant if self.M > 0 else None
+        self.plant, self._plant = (bounds.plant if self.M > 0 else None), plant
         if self.plant is not None:  # the prediction from the attitude loop's state (else: the delay model)
             plant[:] = self.plant.vector(self.M * bounds.dt)
             act_i[:] = self.plant.act
@@ -329,7 +329,9 @@ class BodyCertificate:
         self._no_attitude = (np.zeros((N, 3, 3)), np.zeros((N, 6)), np.zeros(1))
         self._w[:self.M] = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
         self._prm[:] = [self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M), self.Ub.min(),
-                        float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew]
+                        float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew, 0, 0, 0, 0, 0, 0]
+        if self.plant is not None:
+            self._prm[10:16] = self._jump_gains()
         self._p, self._v = self._pv[0], self._pv[1]
         self.start_outside: int | None = None  # pairs and floors with h < 0 at the first call
         self.flags = 0  # the last call's CHANGED | BARRIER | BACKUP bits
@@ -367,12 +369,36 @@ class BodyCertificate:
             self.start_outside = int(self._counts[0])
         return out
 
+    def _jump_gains(self, step: float = 0.1) -> np.ndarray:
+        """Per axis, how far p^ and v^ move per unit change of the held command (s^2, s): the prediction
+        from hover trimmed, with a small step of the command along each axis, less the one without."""
+        pl, N = self.plant, self.N
+        out = np.zeros(6)
+        for ax in range(4):
+            c = np.zeros((N, 3))
+            if ax < 3:
+                c[:, ax] = step
+            self.pending[:] = c
+            R, qv, act = self._trim_for(np.zeros((N, 3)))
+            p, v, a = np.zeros((N, 3)), np.zeros((N, 3)), np.zeros((N, 3))
+            _predict_attitude(np.zeros((N, 3)), np.zeros((N, 3)), R, qv, act, pl.act, c, self._plant, p, v, a)
+            if ax == 3:
+                base = p[0], v[0]
+            else:
+                out[ax], out[3 + ax] = p[0, ax], v[0, ax]
+        self.pending[:] = 0.0
+        out[:3] = (out[:3] - base[0]) / step
+        out[3:] = (out[3:] - base[1]) / step
+        return out
+
     def trimmed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The attitude state of quadrotors trimmed for their last issued commands: thrust axis along
         ``c + g e_z``, body x axis towards world x projected off it, no rotation, motors at the share of
         the thrust the mixer gives each (the argument :meth:`__call__` takes)."""
+        return self._trim_for(self.pending[(self._head[0] + self.M - 1) % self.M])
+
+    def _trim_for(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pl, N = self.plant, self.N
-        c = self.pending[(self._head[0] + self.M - 1) % self.M]
         F = pl.mass * (c + np.array([0.0, 0.0, pl.gravity]))
         b3 = F / np.linalg.norm(F, axis=1)[:, None]
         b1 = np.array([1.0, 0.0, 0.0]) - b3[:, :1] * b3
@@ -551,7 +577,7 @@ def _sizes(dims):
     """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv)."""
     N, M, K, KU, nv = dims
     Mb = max(M, 1)
-    nF = Mb * N * 3 + Mb + 10 + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3 + PLANT
+    nF = Mb * N * 3 + Mb + 16 + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3 + PLANT + N * 3
     return nF, 5 + 1 + N * K + N + 2 + N * 4, N + 2 * N
 
 
@@ -565,8 +591,8 @@ def _views(F, I, B):
     o += Mb * N * 3
     w = F[o:o + Mb]
     o += Mb
-    prm = F[o:o + 10]
-    o += 10
+    prm = F[o:o + 16]
+    o += 16
     UG = F[o:o + KU * 3].reshape((KU, 3))
     o += KU * 3
     Ub = F[o:o + KU]
@@ -586,6 +612,8 @@ def _views(F, I, B):
     push = F[o:o + N * 3].reshape((N, 3))
     o += N * 3
     plant = F[o:o + PLANT]
+    o += PLANT
+    ahold = F[o:o + N * 3].reshape((N, 3))
     head = I[5:6]
     J = I[6:6 + N * K].reshape((N, K))
     code = I[6 + N * K:6 + N * K + N]
@@ -593,7 +621,7 @@ def _views(F, I, B):
     act = I[8 + N * K + N:8 + N * K + N + N * 4].reshape((N, 4))
     rows = B[:N]
     flags = B[N:3 * N].reshape((2, N))
-    return pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, head, J, act, code, counts, rows, flags
+    return pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows, flags
 
 
 @numba.njit(cache=True)
@@ -601,21 +629,21 @@ def _certify_packed(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
     """:func:`_certify` on the arrays of the three buffers (one call from Python, nine arguments): the
     measured positions, velocities and commanded accelerations [N, 3], and for a quadrotor its
     attitudes R [N, 3, 3], velocities qv [N, 6] (body rates in 3:6) and mjData.act."""
-    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, head, J, act_i, code, counts, rows, flags = \
-        _views(F, I, B)
+    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows, \
+        flags = _views(F, I, B)
     M = int(prm[5])
     if M > 0 and plant[5] > 0:  # the state one lag ahead from the attitude loop's own state
         newest = (head[0] + M - 1) % M
-        _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1])
+        _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1], ahold)
     return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
-                    override, push, flags, counts, plant[5] > 0)
+                    override, push, flags, counts, plant[5] > 0, ahold)
 
 
 @numba.njit(cache=True)
-def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out):
+def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_out):
     """Each quadrotor's position and velocity one lag ahead (into p_out, v_out [N, 3]), simulated from its
-    measured state: position and velocity, attitude R, body rates qv[:, 3:6], motor states act[act_i],
-    with its tracker's law (:func:`~saar_mj.sim.tracking._se3_body`) holding the last issued command c
+    measured state: position and velocity, attitude R, body rates qv[:, 3:6], motor states act[act_i]
+    (a_out: the acceleration at the end of the lag), with its tracker's law (:func:`~saar_mj.sim.tracking._se3_body`) holding the last issued command c
     [N, 3] throughout.  Substeps of pp[2] s: the motors exactly (constant control over a substep), the
     body rates by Euler's equations, the attitude by the exponential of the mean rate, the thrust
     along the mean of the body axes.  The heading is the body's own x axis (yaw is held)."""
@@ -667,12 +695,13 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out):
                 a = 0.5 * f * (Rs[k, 2] + Rn[k, 2]) - (g if k == 2 else 0.0)
                 p_out[i, k] += h * v_out[i, k] + 0.5 * h * h * a
                 v_out[i, k] += h * a
+                a_out[i, k] = a
             Rs[:] = Rn
 
 
 @numba.njit(cache=True)
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
-             push, flags, counts, predicted):
+             push, flags, counts, predicted, ahold):
     """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
     ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U); the barriers are posed on the
     state one lag ahead, written to ``pv`` (positions, velocities); the answer is appended to
@@ -681,6 +710,8 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     t_brake = max(dt, lag)
     M = int(prm[5])
     s_min, s_max, diam, slew = prm[6], prm[7], prm[8], prm[9]
+    Y, Yv = prm[10:13], prm[13:16]  # per axis: the shift of p^ and v^ per unit change of the command
+    last = pending[(head[0] + M - 1) % M] if M > 0 else a_nom  # the last command issued
     newest = (head[0] + M - 1) % M if M > 0 else 0  # the last command issued
     KU = Ub.shape[0]
     p, v = pv[0], pv[1]
@@ -734,20 +765,38 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
             Adot = (UV[ki, 0] - UV[kj, 0]) * t0 + (UV[ki, 1] - UV[kj, 1]) * t1 + (UV[ki, 2] - UV[kj, 2]) * t2
             c = (gamma * h**3 + (w0 * w0 + w1 * w1 + w2 * w2 - nv * nv) / r + A * nv / root
                  + Adot * root / (2 * A))
-            # agent i: -n . a_i <= s_i / A c;  agent j: n . a_j <= s_j / A c
+            q0, q1, q2 = n0, n1, n2
+            bi, bj = si / A * c, sj / A * c
+            if predicted:
+                # (p^, v^) flows with the acceleration at the lag's end, and a change of the command shifts
+                # it at once (Y, Yv): h' = grad h . (v^, a_end) + (Y g_p + Yv n) . (change) / dt, with g_p
+                # the gradient of h in dp (the root's, n.dv's and A's terms)
+                e0, e1, e2 = UV[ki, 0] - UV[kj, 0], UV[ki, 1] - UV[kj, 1], UV[ki, 2] - UV[kj, 2]
+                en = e0 * n0 + e1 * n1 + e2 * n2
+                f = root / (2 * A * r)
+                g0 = A / root * n0 + t0 + f * (e0 - en * n0)
+                g1 = A / root * n1 + t1 + f * (e1 - en * n1)
+                g2 = A / root * n2 + t2 + f * (e2 - en * n2)
+                q0, q1, q2 = (Y[0] * g0 + Yv[0] * n0) / dt, (Y[1] * g1 + Yv[1] * n1) / dt, (Y[2] * g2 + Yv[2] * n2) / dt
+                qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+                C = c + n0 * (ahold[i, 0] - ahold[j, 0]) + n1 * (ahold[i, 1] - ahold[j, 1]) + n2 * (ahold[i, 2] - ahold[j, 2])
+                bi = (si / A * C - (q0 * last[i, 0] + q1 * last[i, 1] + q2 * last[i, 2])) / qn
+                bj = (sj / A * C + (q0 * last[j, 0] + q1 * last[j, 1] + q2 * last[j, 2])) / qn
+                q0, q1, q2 = q0 / qn, q1 / qn, q2 / qn
+            # agent i: -q . a_i <= b_i;  agent j: q . a_j <= b_j (q = n, b = s / A c without the prediction)
             k = nrow[i]
-            G[i, k, 0], G[i, k, 1], G[i, k, 2] = -n0, -n1, -n2
-            b[i, k] = si / A * c
+            G[i, k, 0], G[i, k, 1], G[i, k, 2] = -q0, -q1, -q2
+            b[i, k] = bi
             J[i, k] = j
             nrow[i] = k + 1
-            if -(n0 * a_nom[i, 0] + n1 * a_nom[i, 1] + n2 * a_nom[i, 2]) > b[i, k]:
+            if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > b[i, k]:
                 bad[i] = True
             k = nrow[j]
-            G[j, k, 0], G[j, k, 1], G[j, k, 2] = n0, n1, n2
-            b[j, k] = sj / A * c
+            G[j, k, 0], G[j, k, 1], G[j, k, 2] = q0, q1, q2
+            b[j, k] = bj
             J[j, k] = i
             nrow[j] = k + 1
-            if n0 * a_nom[j, 0] + n1 * a_nom[j, 1] + n2 * a_nom[j, 2] > b[j, k]:
+            if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > b[j, k]:
                 bad[j] = True
     up, _ = _support(UV, 0.0, 0.0, 1.0)
     for i in range(N):
@@ -764,6 +813,9 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
             k = nrow[i]
             G[i, k, 0], G[i, k, 1], G[i, k, 2] = 0.0, 0.0, -1.0
             b[i, k] = gamma * h**3 + up * v[i, 2] / root
+            if predicted:  # as for the pairs: the flow with a_end, a change of the command at once
+                qz = (Y[2] * up / root + Yv[2]) / dt
+                b[i, k] = (b[i, k] + ahold[i, 2]) / qz - last[i, 2]
             J[i, k] = -1
             nrow[i] = k + 1
             if -a_nom[i, 2] > b[i, k]:
