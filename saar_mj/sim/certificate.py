@@ -870,8 +870,15 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
         if brake[i]:  # stop (-v^ / t_brake) and part from the pairs inside D, scaled back into U
             counts[1] += 1
             code[i] = 3
+            # part as hard as U allows along the failing pairs' normals (their sum u), and stop the motion
+            # across u within t_brake (the motion along u is left to the parting)
+            un = math.sqrt(push[i, 0] ** 2 + push[i, 1] ** 2 + push[i, 2] ** 2)
+            vu = 0.0
+            if un > 0:
+                vu = (v[i, 0] * push[i, 0] + v[i, 1] * push[i, 1] + v[i, 2] * push[i, 2]) / un
             for ax in range(3):
-                want[ax] = -v[i, ax] / t_brake + s_max * push[i, ax]
+                u_ax = push[i, ax] / un if un > 0 else 0.0
+                want[ax] = -(v[i, ax] - vu * u_ax) / t_brake + 4 * s_max * u_ax
             if not _project(want, UG, Ub, KU, acc[i]):
                 _into(want, UG, Ub)
                 acc[i] = want

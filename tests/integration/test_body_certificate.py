@@ -82,7 +82,7 @@ def test_off_is_the_tracking_law_alone(sc, references, monkeypatch):
     off = simulate_bodies(sc, ref, "quadrotor", body_filter=False)
     calls = []
 
-    def ignored(self, p, v, a_nom, a_real=None):
+    def ignored(self, p, v, a_nom, attitude=None):
         calls.append(1)
         return Certified(a_nom, np.zeros(len(a_nom), dtype=bool), np.zeros(len(a_nom)), False,
                          np.zeros(len(a_nom), dtype=np.int64))
@@ -206,16 +206,34 @@ def test_closed_loop_quadrotors_keep_zero_contacts_and_the_target_does_not_wind_
     np.testing.assert_allclose(restart[changed], 0.0, atol=1e-12)
 
 
-def test_a_generated_swarm_of_30_quadrotors_keeps_zero_contacts(sc):
-    """A generated scene of 30 followers (targets 2.2 d_s apart) with quadrotors, 0.6 s: the swarm
-    contracts fast at the start, the bodies touch without the certificate; with it they do not.
-    Some pairs start outside the safe set, and the run says so."""
+def _generated(case: str, seconds: float, **physics_fields):
     from saar_mj.bench import _scene_for
 
-    gen = _scene_for("N30", 0.6)
+    gen = _scene_for(case, seconds)
+    gen = _with(gen, **physics_fields) if physics_fields else gen
     system = build_reference(gen, design(gen), ControllerOptions(), d_s_reference=gen.d_s + gen.margin_for("quadrotor"))
-    ref = integrate(system, gen.duration, gen.physics.control_period)
+    return gen, integrate(system, gen.duration, gen.physics.control_period)
+
+
+@pytest.mark.slow
+def test_a_generated_swarm_of_30_quadrotors_keeps_zero_contacts():
+    """A generated scene of 30 followers (targets 2.2 d_s apart) with quadrotors, 2 s: the bodies start
+    on the reference, converging at up to 13 m/s from a shell; they touch without the certificate and
+    not with it.  Some pairs start outside the safe set, and the run says so."""
+    gen, ref = _generated("N30", 2.0)
     on, off = _both(gen, ref, "quadrotor")
     assert off.contacts_pairs > 0
     assert on.contacts_pairs == 0 and on.contacts_floor == 0 and on.min_pair_distance_body >= gen.d_s
     assert on.body_filter_start_outside > 0 and off.body_filter_start_outside is None
+
+
+@pytest.mark.slow
+def test_a_generated_swarm_of_100_quadrotors_started_at_rest_keeps_zero_contacts():
+    """100 generated followers (targets 4 d_s apart), quadrotors starting at rest (physics.start =
+    "hover", inside the safe set), 1.5 s of the contraction: contacts without the certificate, none
+    with it."""
+    gen, ref = _generated("N100", 1.5, start="hover")
+    on, off = _both(gen, ref, "quadrotor")
+    assert off.contacts_pairs > 0
+    assert on.contacts_pairs == 0 and on.contacts_floor == 0 and on.min_pair_distance_body >= gen.d_s
+    assert on.body_filter_start_outside == 0
