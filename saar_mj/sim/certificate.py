@@ -64,14 +64,14 @@ solved exactly (:func:`_project`, the dual active-set method of Goldfarb and Idn
 onto a polytope in R^3 has at most three active rows).
 
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
-that agent and the partners of its failing rows brake: each commands ``-v^ / t_brake`` (stopping
-within ``t_brake = max(dt, lag)``, so the pair's relative velocity, normal part included, is
-braked together) plus ``s_max`` along the separating normal of every failing pair (already inside
-``D``, or a row its QP cannot meet; ``e_z`` for the floor), scaled along its direction back into U
-(``s_max = max ||V_U||``, so the parting term dominates where a pair is in danger); the control
-period is counted (``backup``).  Scaling rather than projecting keeps the braking direction and
-makes the backup continuous in the state (no switching between U's vertices from one period to
-the next, which the attitude loop could not follow).
+that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
+separating normals of its failing pairs (already inside ``D``, or a row its QP cannot meet;
+``e_z`` for the floor), and stops its motion across ``u`` within ``t_brake = max(dt, lag)``: it
+commands ``4 s_max u - (v^ - (v^ . u) u) / t_brake`` projected onto U (``s_max = max ||V_U||``, so
+the parting saturates at U's boundary and the stop takes what room is left; the projection onto a
+convex set is continuous in the state, and unlike a scaling along the command's direction it
+does not let U's smallest facet, 6.9 m/s^2 down, shrink the horizontal parting).  The control
+period is counted (``backup``).
 Pairs (and bodies above the floor) that start with ``h < 0`` are counted at the first call
 (``start_outside``): the guarantee below needs them inside the safe set.
 
@@ -91,18 +91,40 @@ Where the numbers come from (:func:`body_bounds`, from the compiled model)
 Prediction over the lag window
 ------------------------------
 
-The body is modelled as realising each command ``M`` periods after it was issued.  The last ``M``
-commands (issued, not yet realised) are kept in a buffer ``c_1 .. c_M`` (oldest first), and the
-state at the end of the window is predicted from the measurement with them:
+The barriers are posed on the state one lag ahead, ``(p^, v^)``, and the command issued now is
+taken as the acceleration of that state: the delay-free problem, whose invariance keeps the
+predicted pair distance at or above ``D``.
 
-    p^ = p + lag v + sum_m c_m dt (lag - (m - 1/2) dt),    v^ = v + dt sum_m c_m;
+*Quadrotors* (:class:`AttitudePlant`): ``(p^, v^)`` is the body run forward from what it is now,
+its measured position and velocity, its attitude, body rates and motor states, under its own
+tracker's law (:func:`saar_mj.sim.tracking._se3_body`) holding the last issued command for one
+lag (:func:`_predict_attitude`, substeps of at most 25 ms: the motors exactly, Euler's equations,
+the attitude by the exponential map).  That prediction knows where the attitude loop is, so the
+commands already issued cost nothing; what it cannot know is the commands still to come inside
+the window.  Two terms of the rows account for them (:func:`_pair_rows`):
 
-the command issued now acts from ``t + lag`` on, so the barriers are posed on ``(p^, v^)``: that is
-the delay-free problem, and its invariance keeps the predicted pair distance at or above ``D`` at
-every predicted instant, so also inside every window.  The real body differs from the model (the
-attitude loop is a filter, not a delay; the mixer saturates): its position at ``t + lag`` misses
-``p^`` by the *prediction error*, which every run measures (``body_filter_prediction_error``, the
-largest ``||p(t + lag) - p^||``).
+* the predicted state flows with the acceleration at the window's end, ``a_end``, not with the
+  command: ``n . (a_end,i - a_end,j)`` enters ``c_ij``;
+* a change ``Delta`` of the command moves ``(p^, v^)`` at once by ``(Y Delta, Yv Delta)``, the
+  prediction's own step response over the lag per axis (from hover, :meth:`BodyCertificate._jump_gains`:
+  1.6e-3 s^2 and 0.040 s horizontally, 8.7e-3 s^2 and 0.130 s vertically), so
+  ``h_ij`` changes by ``(Y g_p + Yv n) . (Delta_i - Delta_j)`` per period, ``g_p`` the gradient of
+  ``h_ij`` in ``dp``.  The pair's condition reads ``q . (Delta_i - Delta_j) >= -C`` with ``q`` that
+  vector over ``dt`` and ``C = c_ij + n . (a_end,i - a_end,j)``; agent i takes
+  ``-q . a_i <= s_i / A C - q . c_last,i``, agent j ``q . a_j <= s_j / A C + q . c_last,j``
+  (normalised).  So a command moves towards a closing pair only as fast as the barrier allows, and
+  away from it freely.  The floor's row is built the same way.
+
+The body still differs from the prediction by what the commands issued inside the window do
+before its end: its position at ``t + lag`` misses ``p^`` by the *prediction error*, which every
+run measures (``body_filter_prediction_error``, the largest ``||p(t + lag) - p^||``).  A change
+that parts a pair errs on the safe side; one towards it is what the rows slow down.
+
+*Without an attitude model* (``BodyBounds.plant`` None, a body with a pure delay) the body is
+modelled as realising each command ``M`` periods after it was issued; the last ``M`` commands
+``c_1 .. c_M`` (oldest first) give
+
+    p^ = p + lag v + sum_m c_m dt (lag - (m - 1/2) dt),    v^ = v + dt sum_m c_m.
 
 The distance ``D``, and what is guaranteed
 -----------------------------------------
@@ -115,13 +137,12 @@ The distance ``D``, and what is guaranteed
   4e-5 m for quadrotors.
 * Prediction.  ``D`` carries ``2 e_lag`` (pairs) and ``D_floor`` ``e_lag``, ``e_lag`` the position
   prediction error per body the certificate allows: ``e_lag = alpha lag^2 / 2``, the error of a
-  realised acceleration that misses the delay model by at most ``alpha`` throughout the window
-  (0.077 m for the Crazyflie-scale quadrotor, D = 0.455 m; 0 for point masses).  The worst case of
-  the linearised attitude loop for commands anywhere in U is about three times that (the
-  delay model's error kernel has an L1 norm of 0.0104 s^2 against lag^2 / 2 = 0.01125 s^2, times
-  half of U's 41.6 m/s^2 horizontal width, 0.22 m per horizontal axis): a D covering it (0.73 m
-  from the horizontal axes alone) would keep the swarm from its targets, so the term is the stated
-  condition instead.
+  realised acceleration that misses the prediction by at most ``alpha`` throughout the window
+  (0.077 m for the Crazyflie-scale quadrotor, D = 0.455 m; 0 for point masses).  The worst case
+  of commands that jump across U inside the window is larger (``Y`` times U's width: 0.067 m per
+  horizontal axis, 0.18 m vertically, the motors' 20 ms lag letting a vertical change act almost
+  at once): a D covering it would keep the generated swarms from their lattice targets
+  (2.2 d_s = 0.66 m apart), so the term is the stated condition instead.
 
 So for point masses the guarantee is exact up to the stated discretisation term: the command is
 what acts (it lies in the force box), so the body centres stay at least ``d_s`` apart and
@@ -130,7 +151,8 @@ set.  For quadrotors it is conditional on the prediction error staying within ``
 (``body_filter_prediction_error <= body_filter_lag_error``), which every run measures and reports.
 
 Interface: ``cert = BodyCertificate(bounds, d_s, N)``, then every control period
-``safe = cert(p, v, a_nom)`` (arrays [N, 3], world frame) returns a :class:`Certified`: the safe
+``safe = cert(p, v, a_nom, attitude)`` (arrays [N, 3], world frame; ``attitude`` the quadrotors'
+``(R, qv, mjData.act)``, see :meth:`BodyCertificate.__call__`) returns a :class:`Certified`: the safe
 accelerations, the rows it changed, ``||a - a_nom||`` per agent, per agent what it did
 (``code``: 0 kept, 1 brought into U, 2 barrier QP, 3 backup) and whether a backup was used.  The
 buffer of issued commands is the certificate's own: each call appends its answer.  It holds no
@@ -703,36 +725,63 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
              push, flags, counts, predicted, ahold):
     """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
-    ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U); the barriers are posed on the
-    state one lag ahead, written to ``pv`` (positions, velocities); the answer is appended to
-    ``pending`` (ring buffer, oldest at ``head[0]``)."""
-    lag, D, D_floor, gamma, dt = prm[0], prm[1], prm[2], prm[3], prm[4]
-    t_brake = max(dt, lag)
+    ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U, slew, Y [3], Yv [3]); the barriers
+    are posed on the state one lag ahead in ``pv`` (positions, velocities: the attitude prediction's when
+    ``predicted``, else the delay model's, written here); the answer is appended to ``pending`` (ring
+    buffer, oldest at ``head[0]``)."""
     M = int(prm[5])
-    s_min, s_max, diam, slew = prm[6], prm[7], prm[8], prm[9]
-    Y, Yv = prm[10:13], prm[13:16]  # per axis: the shift of p^ and v^ per unit change of the command
-    last = pending[(head[0] + M - 1) % M] if M > 0 else a_nom  # the last command issued
-    newest = (head[0] + M - 1) % M if M > 0 else 0  # the last command issued
-    KU = Ub.shape[0]
-    p, v = pv[0], pv[1]
-    N = p.shape[0]
     h0 = head[0]
-    if not predicted:  # the delay model: the pending commands are realised over the lag window
-        for i in range(N):
-            for ax in range(3):
-                p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax]
-                v[i, ax] = v_meas[i, ax]
-        for m in range(M):
-            q = (h0 + m) % M
-            for i in range(N):
-                for ax in range(3):
-                    p[i, ax] += w[m] * pending[q, i, ax]
-                    v[i, ax] += dt * pending[q, i, ax]
+    last = pending[(h0 + M - 1) % M] if M > 0 else a_nom  # the last command issued
+    p, v = pv[0], pv[1]
+    if not predicted:
+        _predict_delay(p_meas, v_meas, pending, h0, w, prm[0], prm[4], M, p, v)
     push[:] = 0.0
     flags[:] = False
     counts[:] = 0
-    nrow = np.zeros(N, dtype=np.int64)
+    nrow = np.zeros(p.shape[0], dtype=np.int64)
     bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
+    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts)
+    _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts)
+    _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code)
+    bits = _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, counts)
+    if M > 0:
+        pending[h0, :, :] = acc
+        head[0] = (h0 + 1) % M
+    return bits
+
+
+@numba.njit(cache=True)
+def _predict_delay(p_meas, v_meas, pending, h0, w, lag, dt, M, p, v):
+    """The delay model's state one lag ahead: the pending commands realised over the lag window."""
+    for i in range(p.shape[0]):
+        for ax in range(3):
+            p[i, ax] = p_meas[i, ax] + lag * v_meas[i, ax]
+            v[i, ax] = v_meas[i, ax]
+    for m in range(M):
+        q = (h0 + m) % M
+        for i in range(p.shape[0]):
+            for ax in range(3):
+                p[i, ax] += w[m] * pending[q, i, ax]
+                v[i, ax] += dt * pending[q, i, ax]
+
+
+@numba.njit(cache=True)
+def _add_row(G, b, J, nrow, i, g0, g1, g2, rhs, partner):
+    """Append the row ``g . a_i <= rhs`` (of the pair with ``partner``; -1 the floor) to agent i's QP."""
+    k = nrow[i]
+    G[i, k, 0], G[i, k, 1], G[i, k, 2] = g0, g1, g2
+    b[i, k] = rhs
+    J[i, k] = partner
+    nrow[i] = k + 1
+
+
+@numba.njit(cache=True)
+def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts):
+    """Every pair's braking barrier (within the radius where a row can bind) split into its agents' rows;
+    pairs already inside D are marked to brake apart, and pairs with h < 0 counted."""
+    D, gamma, dt, s_min, s_max, diam = prm[1], prm[3], prm[4], prm[6], prm[7], prm[8]
+    Y, Yv = prm[10:13], prm[13:16]  # per axis: the shift of p^ and v^ per unit change of the command
+    N = p.shape[0]
     R = _pair_radius(v, D, gamma, s_min, s_max, diam)
     R2 = R * R
     for i in range(N):
@@ -762,16 +811,15 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
                 counts[0] += 1
             # A' = (w_i(n) - w_j(-n)) . n' with n' = (dv - (n . dv) n) / r
             t0, t1, t2 = (w0 - nv * n0) / r, (w1 - nv * n1) / r, (w2 - nv * n2) / r
-            Adot = (UV[ki, 0] - UV[kj, 0]) * t0 + (UV[ki, 1] - UV[kj, 1]) * t1 + (UV[ki, 2] - UV[kj, 2]) * t2
+            e0, e1, e2 = UV[ki, 0] - UV[kj, 0], UV[ki, 1] - UV[kj, 1], UV[ki, 2] - UV[kj, 2]
             c = (gamma * h**3 + (w0 * w0 + w1 * w1 + w2 * w2 - nv * nv) / r + A * nv / root
-                 + Adot * root / (2 * A))
+                 + (e0 * t0 + e1 * t1 + e2 * t2) * root / (2 * A))
             q0, q1, q2 = n0, n1, n2
             bi, bj = si / A * c, sj / A * c
             if predicted:
                 # (p^, v^) flows with the acceleration at the lag's end, and a change of the command shifts
                 # it at once (Y, Yv): h' = grad h . (v^, a_end) + (Y g_p + Yv n) . (change) / dt, with g_p
                 # the gradient of h in dp (the root's, n.dv's and A's terms)
-                e0, e1, e2 = UV[ki, 0] - UV[kj, 0], UV[ki, 1] - UV[kj, 1], UV[ki, 2] - UV[kj, 2]
                 en = e0 * n0 + e1 * n1 + e2 * n2
                 f = root / (2 * A * r)
                 g0 = A / root * n0 + t0 + f * (e0 - en * n0)
@@ -784,43 +832,48 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
                 bj = (sj / A * C + (q0 * last[j, 0] + q1 * last[j, 1] + q2 * last[j, 2])) / qn
                 q0, q1, q2 = q0 / qn, q1 / qn, q2 / qn
             # agent i: -q . a_i <= b_i;  agent j: q . a_j <= b_j (q = n, b = s / A c without the prediction)
-            k = nrow[i]
-            G[i, k, 0], G[i, k, 1], G[i, k, 2] = -q0, -q1, -q2
-            b[i, k] = bi
-            J[i, k] = j
-            nrow[i] = k + 1
-            if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > b[i, k]:
+            _add_row(G, b, J, nrow, i, -q0, -q1, -q2, bi, j)
+            if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > bi:
                 bad[i] = True
-            k = nrow[j]
-            G[j, k, 0], G[j, k, 1], G[j, k, 2] = q0, q1, q2
-            b[j, k] = bj
-            J[j, k] = i
-            nrow[j] = k + 1
-            if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > b[j, k]:
+            _add_row(G, b, J, nrow, j, q0, q1, q2, bj, i)
+            if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > bj:
                 bad[j] = True
+
+
+@numba.njit(cache=True)
+def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts):
+    """The floor's barrier for every body (upward support s(e_z)); bodies already below D_floor brake up."""
+    D_floor, gamma, dt = prm[2], prm[3], prm[4]
+    Y, Yv = prm[10:13], prm[13:16]
     up, _ = _support(UV, 0.0, 0.0, 1.0)
-    for i in range(N):
+    for i in range(p.shape[0]):
         z = p[i, 2] - D_floor
         if z <= 0.0:
             counts[0] += 1
             brake[i] = True
             push[i, 2] += 1.0
-        else:
-            root = math.sqrt(2 * up * z)
-            h = root + v[i, 2]
-            if h < 0:
-                counts[0] += 1
-            k = nrow[i]
-            G[i, k, 0], G[i, k, 1], G[i, k, 2] = 0.0, 0.0, -1.0
-            b[i, k] = gamma * h**3 + up * v[i, 2] / root
-            if predicted:  # as for the pairs: the flow with a_end, a change of the command at once
-                qz = (Y[2] * up / root + Yv[2]) / dt
-                b[i, k] = (b[i, k] + ahold[i, 2]) / qz - last[i, 2]
-            J[i, k] = -1
-            nrow[i] = k + 1
-            if -a_nom[i, 2] > b[i, k]:
-                bad[i] = True
-    for i in range(N):
+            continue
+        root = math.sqrt(2 * up * z)
+        h = root + v[i, 2]
+        if h < 0:
+            counts[0] += 1
+        rhs = gamma * h**3 + up * v[i, 2] / root
+        if predicted:  # as for the pairs: the flow with a_end, a change of the command at once
+            qz = (Y[2] * up / root + Yv[2]) / dt
+            rhs = (rhs + ahold[i, 2]) / qz - last[i, 2]
+        _add_row(G, b, J, nrow, i, 0.0, 0.0, -1.0, rhs, -1)
+        if -a_nom[i, 2] > rhs:
+            bad[i] = True
+
+
+@numba.njit(cache=True)
+def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code):
+    """Each agent's QP: an a_nom inside U (and the slew box) whose rows hold is kept; else the projection
+    onto its rows, U's facets and, where no barrier is violated, the slew box.  An agent whose QP has no
+    answer brakes, with the partners of its failing rows (violated at a_nom, or asking to part)."""
+    M, slew = int(prm[5]), prm[9]
+    KU = Ub.shape[0]
+    for i in range(a_nom.shape[0]):
         acc[i] = a_nom[i]
         code[i] = 0
         if brake[i]:
@@ -832,7 +885,7 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
                 break
         if M > 0 and inside and not bad[i]:
             for ax in range(3):
-                if abs(a_nom[i, ax] - pending[newest, i, ax]) > slew:
+                if abs(a_nom[i, ax] - last[i, ax]) > slew:
                     inside = False
         if inside and not bad[i]:
             continue
@@ -847,35 +900,40 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
                 for sgn in (1.0, -1.0):
                     G[i, k, 0], G[i, k, 1], G[i, k, 2] = 0.0, 0.0, 0.0
                     G[i, k, ax] = sgn
-                    b[i, k] = sgn * pending[newest, i, ax] + slew
+                    b[i, k] = sgn * last[i, ax] + slew
                     J[i, k] = -3
                     k += 1
         if _project(a_nom[i], G[i], b[i], k, acc[i]):
             code[i] = 2 if bad[i] else 1
-        else:
-            brake[i] = True
-            for q in range(nrow[i]):  # the rows that fail: violated at a_nom or asking to part
-                g = G[i, q]
-                if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] or b[i, q] < 0:
-                    j = J[i, q]
+            continue
+        brake[i] = True
+        for q in range(nrow[i]):  # the rows that fail: violated at a_nom or asking to part
+            g = G[i, q]
+            if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] or b[i, q] < 0:
+                j = J[i, q]
+                for ax in range(3):
+                    push[i, ax] -= g[ax]  # agent i parts along -g (n for its pair rows, e_z for the floor)
+                if j >= 0:
+                    brake[j] = True
                     for ax in range(3):
-                        push[i, ax] -= g[ax]  # agent i parts along -g (n for its pair rows, e_z for the floor)
-                    if j >= 0:
-                        brake[j] = True
-                        for ax in range(3):
-                            push[j, ax] += g[ax]
+                        push[j, ax] += g[ax]
+
+
+@numba.njit(cache=True)
+def _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, counts):
+    """The braking agents' commands (part as hard as U allows along the sum u of their failing pairs'
+    normals, stop the motion across u within t_brake = max(dt, lag), projected onto U); then each agent's
+    report (rows changed, override) and the period's bits."""
+    t_brake, s_max = max(prm[4], prm[0]), prm[7]
+    KU = Ub.shape[0]
     bits = 0
     want = np.empty(3)
-    for i in range(N):
-        if brake[i]:  # stop (-v^ / t_brake) and part from the pairs inside D, scaled back into U
+    for i in range(v.shape[0]):
+        if brake[i]:
             counts[1] += 1
             code[i] = 3
-            # part as hard as U allows along the failing pairs' normals (their sum u), and stop the motion
-            # across u within t_brake (the motion along u is left to the parting)
             un = math.sqrt(push[i, 0] ** 2 + push[i, 1] ** 2 + push[i, 2] ** 2)
-            vu = 0.0
-            if un > 0:
-                vu = (v[i, 0] * push[i, 0] + v[i, 1] * push[i, 1] + v[i, 2] * push[i, 2]) / un
+            vu = (v[i, 0] * push[i, 0] + v[i, 1] * push[i, 1] + v[i, 2] * push[i, 2]) / un if un > 0 else 0.0
             for ax in range(3):
                 u_ax = push[i, ax] / un if un > 0 else 0.0
                 want[ax] = -(v[i, ax] - vu * u_ax) / t_brake + 4 * s_max * u_ax
@@ -884,18 +942,13 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
                 acc[i] = want
         rows[i] = code[i] > 0
         if code[i] >= 2:
-            bits |= 2
+            bits |= BARRIER
         if code[i] == 3:
-            bits |= 4
+            bits |= BACKUP
         if rows[i]:
-            bits |= 1
+            bits |= CHANGED
             override[i] = math.sqrt((acc[i, 0] - a_nom[i, 0]) ** 2 + (acc[i, 1] - a_nom[i, 1]) ** 2
                                     + (acc[i, 2] - a_nom[i, 2]) ** 2)
         else:
             override[i] = 0.0
-    if M > 0:
-        for i in range(N):
-            for ax in range(3):
-                pending[h0, i, ax] = acc[i, ax]
-        head[0] = (h0 + 1) % M
     return bits
