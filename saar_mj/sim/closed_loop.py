@@ -181,52 +181,76 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
         raise InputError('physics.loop = "closed": the controller runs on measured bodies; choose --body '
                          'pointmass or quadrotor')
     T_c = sc.physics.control_period
-    ctrl = SampledController(system, T_c)
     n_samples = int(math.floor(sc.duration / T_c + 1e-9)) + 1
-    t = np.arange(n_samples) * T_c
-    N, n, m, M = sc.N, sc.n, sc.m, sc.M
-    rec = {"x": np.empty((n_samples, N, n)), "x_cmd": np.empty((n_samples, N, n)), "v": np.empty((n_samples, N, n)),
-           "leaders": np.empty((n_samples, M, n)), "zeta": np.empty((n_samples, N, n)),
-           "theta": np.empty((n_samples, N)), "rhohat": np.empty((n_samples, N)), "u": np.empty((n_samples, N, m)),
-           "ubar": np.empty((n_samples, N, m)), "gammahat": np.empty((n_samples, N, m)),
-           "gamma_a": np.empty((n_samples, N, m)), "gamma_ol": np.empty((n_samples, N, n)),
-           "cbf_active": np.empty((n_samples, N, N), bool), "infeasible": np.empty(n_samples, int)}
-    # periods at whose start the switches may change (attack onsets, link changes, neighbour lists)
-    breaks = {int(math.ceil(b / T_c - 1e-9)) for b in system.breakpoints(0.0, sc.duration)}
-    _, _, _, _, leaders_v, _, ubar_v, gammahat_v, gamma_a_v, gamma_ol_v, active_v, _ = ctrl.views
-
+    sampler = _Sampler(sc, system, n_samples)
     bodies = BodyLoop(sc, body, n_samples)
-    tau = bodies.tracker.accel_tau
-    a = np.zeros((N, n))
-    x_cmd = np.array(sc.x0, dtype=float)
-    every = max(1, round(PROGRESS_EVERY / T_c))
-    status, stopped_at, reason, kept = "completed", None, None, 0
+    wall0 = time.perf_counter()
+    status, stopped_at, reason, kept = _drive(sc, sampler, bodies, progress)
+    wall = time.perf_counter() - wall0
+    kept = max(kept, 1)
+    rec, t = sampler.rec, sampler.t
+    run = ReferenceRun(t=t[:kept], **{key: val[:kept] for key, val in rec.items() if key != "x_cmd"}, status=status,
+                       stopped_at=stopped_at, stop_reason=reason, n_rhs=kept, n_steps=kept,
+                       newton_misses=int(sampler.ctrl.stats[1]), wall_s=wall)
+    followed = sc.origin + rec["x_cmd"][:bodies.kept]  # the bodies may hold one sample more than the controller
+    body_run = bodies.result(t, followed, "completed" if status == "non-finite" else status,
+                             reason if status == "physics-fault" else None)
+    return run, body_run, rec["x_cmd"][:kept]
 
-    def control(k: int, x: np.ndarray) -> np.ndarray:
-        """One controller period from the measurement x; records sample k (and the leaders of
-        k + 1, which the step evaluated) and returns v_k."""
-        _, zeta, theta, rho = system.unpack(ctrl.y)
+
+class _Sampler:
+    """The sampled controller and its record, one sample per control period."""
+
+    def __init__(self, sc: Scenario, system: FastReferenceSystem, n_samples: int):
+        T_c = sc.physics.control_period
+        self.system, self.ctrl = system, SampledController(system, T_c)
+        self.n_samples, self.t = n_samples, np.arange(n_samples) * T_c
+        N, n, m, M = sc.N, sc.n, sc.m, sc.M
+        T = n_samples
+        self.rec = {"x": np.empty((T, N, n)), "x_cmd": np.empty((T, N, n)), "v": np.empty((T, N, n)),
+                    "leaders": np.empty((T, M, n)), "zeta": np.empty((T, N, n)), "theta": np.empty((T, N)),
+                    "rhohat": np.empty((T, N)), "u": np.empty((T, N, m)), "ubar": np.empty((T, N, m)),
+                    "gammahat": np.empty((T, N, m)), "gamma_a": np.empty((T, N, m)), "gamma_ol": np.empty((T, N, n)),
+                    "cbf_active": np.empty((T, N, N), bool), "infeasible": np.empty(T, int)}
+        # periods at whose start the switches may change (attack onsets, link changes, neighbour lists)
+        self.breaks = {int(math.ceil(b / T_c - 1e-9)) for b in system.breakpoints(0.0, sc.duration)}
+        self.rec["leaders"][0] = system.leaders(0.0)
+
+    def __call__(self, k: int, x: np.ndarray, x_cmd: np.ndarray) -> np.ndarray:
+        """One controller period from the measurement x (the trackers following x_cmd); records
+        sample k (and the leaders of k + 1, which the step evaluated) and returns v_k."""
+        rec, ctrl = self.rec, self.ctrl
+        _, _, _, _, leaders_v, _, ubar_v, gammahat_v, gamma_a_v, gamma_ol_v, active_v, _ = ctrl.views
+        _, zeta, theta, rho = self.system.unpack(ctrl.y)
         rec["x"][k], rec["x_cmd"][k] = x, x_cmd
         rec["zeta"][k], rec["theta"][k], rec["rhohat"][k] = zeta, theta, rho
-        rec["infeasible"][k] = ctrl.step(float(t[k]), x, k == 0 or k in breaks)
+        rec["infeasible"][k] = ctrl.step(float(self.t[k]), x, k == 0 or k in self.breaks)
         rec["v"][k], rec["u"][k] = ctrl.v, ctrl.u
         rec["ubar"][k], rec["gammahat"][k], rec["gamma_a"][k] = ubar_v, gammahat_v, gamma_a_v
         rec["gamma_ol"][k], rec["cbf_active"][k] = gamma_ol_v, active_v > 0.5
-        if k + 1 < n_samples:
+        if k + 1 < self.n_samples:
             rec["leaders"][k + 1] = leaders_v  # x_r(t_k + T)
         return ctrl.v.copy()
 
-    wall0 = time.perf_counter()
+
+def _drive(sc: Scenario, control: _Sampler, bodies: BodyLoop, progress: ProgressFn | None):
+    """The periods of the closed loop (module docstring, steps 1-4); returns (status, stopped_at,
+    reason, samples kept)."""
+    T_c, n_samples, t, leaders = sc.physics.control_period, control.n_samples, control.t, control.rec["leaders"]
+    tau = bodies.tracker.accel_tau
+    a = np.zeros((sc.N, sc.n))
+    x_cmd = np.array(sc.x0, dtype=float)
+    every = max(1, round(PROGRESS_EVERY / T_c))
+    kept = 0
     try:
-        rec["leaders"][0] = system.leaders(0.0)
-        v = control(0, np.array(sc.x0, dtype=float))
+        v = control(0, np.array(sc.x0, dtype=float), x_cmd)
         bodies.place(sc.origin + sc.x0, v, None)
         for k in range(n_samples):
-            bodies.sense(k, sc.origin + rec["leaders"][k])
+            bodies.sense(k, sc.origin + leaders[k])
             if k > 0:
                 pos, _ = bodies.measured()
                 v_prev = v
-                v = control(k, pos - sc.origin)
+                v = control(k, pos - sc.origin, x_cmd)
                 a += T_c / (tau + T_c) * ((v - v_prev) / T_c - a)
             kept = k + 1
             if k == n_samples - 1:
@@ -239,19 +263,11 @@ def simulate_closed_loop(sc: Scenario, system: FastReferenceSystem, body: str,
             if progress is not None and k % every == 0:
                 progress(float(t[k]))
     except _Stop as stop:
-        status, stopped_at, reason = "non-finite", float(stop.t), stop.reason
+        return "non-finite", float(stop.t), stop.reason, kept
     except KeyboardInterrupt:
-        status, stopped_at, reason = "interrupted", float(t[max(kept - 1, 0)]), "interrupted by the user"
+        return "interrupted", float(t[max(kept - 1, 0)]), "interrupted by the user", kept
     except PhysicsFault as fault:  # a MuJoCo warning: the states before it are kept
-        status, stopped_at, reason = "physics-fault", float(t[max(kept - 1, 0)]), fault.reason
+        return "physics-fault", float(t[max(kept - 1, 0)]), fault.reason, kept
     finally:
         bodies.restore()
-    wall = time.perf_counter() - wall0
-    kept = max(kept, 1)
-    run = ReferenceRun(t=t[:kept], **{key: val[:kept] for key, val in rec.items() if key != "x_cmd"}, status=status,
-                       stopped_at=stopped_at, stop_reason=reason, n_rhs=kept, n_steps=kept,
-                       newton_misses=int(ctrl.stats[1]), wall_s=wall)
-    followed = sc.origin + rec["x_cmd"][:bodies.kept]  # the bodies may hold one sample more than the controller
-    body_run = bodies.result(t, followed, "completed" if status == "non-finite" else status,
-                             reason if status == "physics-fault" else None)
-    return run, body_run, rec["x_cmd"][:kept]
+    return "completed", None, None, kept
