@@ -232,13 +232,15 @@ def cmd_bench(args) -> int:
 def cmd_compile(args) -> int:
     import time
 
-    from .compiled import cache_location
+    from .compiled import cache_location, prune_stale
     from .runner import compile_runs, run_scene
 
     t0 = time.perf_counter()
     for sc, body in compile_runs():
         run_scene(sc, body=body, duration=0.01, progress=False)
-    print(f"saar-mj compile: kernels ready after {time.perf_counter() - t0:.1f} s (cached in {cache_location()})")
+    stale = prune_stale()
+    print(f"saar-mj compile: kernels ready after {time.perf_counter() - t0:.1f} s (cached in {cache_location()}"
+          + (f"; {len(stale)} stale cache entries of other sources removed)" if stale else ")"))
     return 0
 
 

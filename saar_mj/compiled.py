@@ -1,11 +1,15 @@
 """Where numba keeps the compiled kernels, and the notice printed before they are compiled.
 
-numba caches compiled code beside the sources (``__pycache__``), so a kernel is compiled once per
-install and machine and loaded from disk afterwards.  When the package folder cannot be written
-(a system-wide or read-only install) and ``NUMBA_CACHE_DIR`` is not set, :func:`configure_cache`
-(called by ``import saar_mj``, before numba loads) points ``NUMBA_CACHE_DIR`` at a folder the
-user can write: ``$XDG_CACHE_HOME/saar-mj/numba`` (default ``~/.cache/saar-mj/numba``), else one
-under the system's temporary folder.
+numba checks a cached kernel against its own source file only, not against the files of the
+kernels it calls and inlines: an edit of ``kernel_qp.py`` would leave ``kernel.py``'s cached
+``closed_loop_batch`` running the old QP code.  So :func:`configure_cache` (called by ``import
+saar_mj``, before numba loads) points ``NUMBA_CACHE_DIR`` at a folder named after a digest of every
+source file that holds compiled code (:func:`kernel_digest`): any edit of any of them starts an
+empty folder, and a folder is never read by other sources than its own.  The folder is
+``saar_mj/__pycache__/numba-<digest>`` where the package can be written, else
+``$XDG_CACHE_HOME/saar-mj/numba-<digest>`` (default ``~/.cache``), else one under the system's
+temporary folder.  A ``NUMBA_CACHE_DIR`` set by the user is left alone.  ``saar-mj compile``
+removes the folders of other digests (:func:`prune_stale`).
 
 A compile takes one to two minutes of CPU; :func:`announce_compile` prints one line before it
 so that the first run after an install is not silent.  ``saar-mj compile`` (run by
@@ -29,7 +33,7 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 
 def _package_writable() -> bool:
     """Whether numba can cache beside the sources (checked without touching the disk)."""
-    folder = PACKAGE_DIR / "saar" / "__pycache__"
+    folder = PACKAGE_DIR / "__pycache__"
     probe = folder if folder.is_dir() else folder.parent
     return os.access(probe, os.W_OK | os.X_OK)
 
@@ -49,20 +53,40 @@ def _writable(folder: Path) -> bool:
 
 def user_cache_dir() -> Path:
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "saar-mj" / "numba"
+    return Path(base) / "saar-mj"
 
 
-def configure_cache() -> str | None:
-    """Point NUMBA_CACHE_DIR at a writable folder when the package's own cannot be written.
+def kernel_digest() -> str:
+    """A digest of every source file of the package that holds compiled code (files that use
+    ``njit``), their relative paths included."""
+    import hashlib
 
-    Returns the folder it chose, or None when it left numba's choice alone (NUMBA_CACHE_DIR set by
-    the user, or a writable package folder)."""
-    if os.environ.get("NUMBA_CACHE_DIR") or _package_writable():
-        return None
+    digest = hashlib.sha1()
+    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+        text = path.read_bytes()
+        if b"njit" in text:
+            digest.update(path.relative_to(PACKAGE_DIR).as_posix().encode() + b"\0" + text)
+    return digest.hexdigest()[:16]
+
+
+def _cache_parents() -> list[Path]:
     import tempfile
 
     uid = os.getuid() if hasattr(os, "getuid") else "user"
-    for folder in (user_cache_dir(), Path(tempfile.gettempdir()) / f"saar-mj-{uid}" / "numba"):
+    parents = [user_cache_dir(), Path(tempfile.gettempdir()) / f"saar-mj-{uid}"]
+    return ([PACKAGE_DIR / "__pycache__"] if _package_writable() else []) + parents
+
+
+def configure_cache() -> str | None:
+    """Point NUMBA_CACHE_DIR at ``numba-<kernel_digest()>`` in the first writable parent.
+
+    Returns the folder it chose, or None when it left numba's choice alone (NUMBA_CACHE_DIR set by
+    the user, or no folder could be written)."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return None
+    name = f"numba-{kernel_digest()}"
+    for parent in _cache_parents():
+        folder = parent / name
         if _writable(folder):
             os.environ["NUMBA_CACHE_DIR"] = str(folder)
             if "numba" in sys.modules:  # numba read the environment already; its locators read this
@@ -71,9 +95,31 @@ def configure_cache() -> str | None:
     return None
 
 
+def prune_stale() -> list[str]:
+    """Remove the cache folders of other kernel sources next to the one in use, and the cache
+    files numba wrote beside the sources before (``*.nbi``, ``*.nbc``); returns what it removed."""
+    import shutil
+
+    current = os.environ.get("NUMBA_CACHE_DIR")
+    if not current or not Path(current).name.startswith("numba-"):
+        return []
+    removed = []
+    if _package_writable():
+        for pattern in ("*/__pycache__/*.nbi", "*/__pycache__/*.nbc", "__pycache__/*.nb[ic]"):
+            for path in PACKAGE_DIR.glob(pattern):
+                path.unlink(missing_ok=True)
+                removed.append(str(path))
+    for parent in _cache_parents():
+        for folder in parent.glob("numba-*"):
+            if folder.is_dir() and folder != Path(current):
+                shutil.rmtree(folder, ignore_errors=True)
+                removed.append(str(folder))
+    return removed
+
+
 def cache_location() -> str:
     """Where the compiled kernels are cached, in words."""
-    return os.environ.get("NUMBA_CACHE_DIR") or f"{PACKAGE_DIR}/**/__pycache__"
+    return os.environ.get("NUMBA_CACHE_DIR") or f"{PACKAGE_DIR}/**/__pycache__ (numba's default)"
 
 
 def is_cached(dispatcher) -> bool:

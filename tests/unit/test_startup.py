@@ -69,7 +69,7 @@ print(json.dumps(sorted(sys.modules)))"""
 
 def test_read_only_package_caches_in_the_user_cache(tmp_path):
     """Where numba cannot write beside the sources, the kernels are cached (and found again) in
-    $XDG_CACHE_HOME/saar-mj/numba.  The check's answer is forced to "read-only", since a
+    $XDG_CACHE_HOME/saar-mj/numba-<digest of the kernel sources>.  The check's answer is forced to "read-only", since a
     permission bit does not stop root, who runs CI."""
     env = {"XDG_CACHE_HOME": str(tmp_path / "cache"), "NUMBA_CACHE_DIR": ""}
     code = """
@@ -86,7 +86,9 @@ print(chosen, announced, d)"""
     first = _python(code, env)
     assert first.returncode == 0, first.stderr
     chosen, announced, d = first.stdout.split()
-    assert Path(chosen) == tmp_path / "cache" / "saar-mj" / "numba"
+    import saar_mj.compiled as c
+
+    assert Path(chosen) == tmp_path / "cache" / "saar-mj" / f"numba-{c.kernel_digest()}"
     assert announced == "True" and "compiling the distance kernel" in first.stderr
     assert "happens once" in first.stderr and "NumbaWarning" not in first.stderr
     assert float(d) == 5.0
@@ -96,15 +98,64 @@ print(chosen, announced, d)"""
     assert second.stdout.split()[1] == "False" and "compiling" not in second.stderr  # loaded, not compiled
 
 
-def test_writable_package_leaves_numba_alone():
+def test_writable_package_caches_beside_the_sources_per_digest():
     import saar_mj.compiled as c
 
     if not c._package_writable():
         pytest.skip("this install's package folder is read-only")
-    proc = _python("import os, saar_mj.compiled as c; print(c.configure_cache(), os.environ.get('NUMBA_CACHE_DIR') or None)",
-                   {"NUMBA_CACHE_DIR": ""})
+    code = "import os, saar_mj, numba; print(os.environ['NUMBA_CACHE_DIR'], numba.config.CACHE_DIR)"
+    proc = _python(code, {"NUMBA_CACHE_DIR": ""})  # import saar_mj chooses
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == ["None", "None"]
+    assert proc.stdout.split() == [str(c.PACKAGE_DIR / "__pycache__" / f"numba-{c.kernel_digest()}")] * 2
+    proc = _python(code, {"NUMBA_CACHE_DIR": "/somewhere/chosen"})
+    assert proc.stdout.split() == ["/somewhere/chosen"] * 2  # the user's choice is left alone
+
+
+def _package_copy(tmp_path) -> Path:
+    import shutil
+
+    import saar_mj.compiled as c
+
+    pkg = tmp_path / "saar_mj"
+    shutil.copytree(c.PACKAGE_DIR, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    return pkg
+
+
+def test_any_kernel_source_edit_moves_the_cache(tmp_path, monkeypatch):
+    """numba checks a cached kernel against its own file only; the cache folder's digest covers
+    every file with compiled code, so an edit of a callee's file (kernel_qp.py, inlined into
+    kernel.py's entry points) starts a new folder, while an edit of plain Python does not."""
+    import saar_mj.compiled as c
+
+    pkg = _package_copy(tmp_path)
+    monkeypatch.setattr(c, "PACKAGE_DIR", pkg)
+    before = c.kernel_digest()
+    assert before == c.kernel_digest()
+    (pkg / "cli.py").write_text((pkg / "cli.py").read_text() + "\n# a comment\n")
+    assert c.kernel_digest() == before
+    (pkg / "saar" / "kernel_qp.py").write_text((pkg / "saar" / "kernel_qp.py").read_text().replace("    ", "    ", 1) + "\n")
+    assert c.kernel_digest() != before
+
+
+def test_compile_prunes_the_caches_of_other_sources(tmp_path, monkeypatch):
+    import saar_mj.compiled as c
+
+    pkg = _package_copy(tmp_path)
+    monkeypatch.setattr(c, "PACKAGE_DIR", pkg)
+    monkeypatch.setattr(c, "_package_writable", lambda: True)
+    monkeypatch.setattr(c, "_cache_parents", lambda: [pkg / "__pycache__"])
+    current = pkg / "__pycache__" / f"numba-{c.kernel_digest()}"
+    old = pkg / "__pycache__" / "numba-0123456789abcdef"
+    legacy = pkg / "saar" / "__pycache__" / "kernel.closed_loop-670.py311.1.nbc"
+    for folder in (current, old, legacy.parent):
+        folder.mkdir(parents=True, exist_ok=True)
+    (current / "keep.nbi").write_text("")
+    (old / "stale.nbi").write_text("")
+    legacy.write_text("")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(current))
+    removed = c.prune_stale()
+    assert sorted(removed) == sorted([str(old), str(legacy)])
+    assert (current / "keep.nbi").exists() and not old.exists() and not legacy.exists()
 
 
 @pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes through permission bits")
@@ -112,14 +163,14 @@ def test_package_check_sees_a_read_only_folder(tmp_path, monkeypatch):
     import saar_mj.compiled as c
 
     pkg = tmp_path / "pkg"
-    (pkg / "saar" / "__pycache__").mkdir(parents=True)
+    (pkg / "__pycache__").mkdir(parents=True)
     monkeypatch.setattr(c, "PACKAGE_DIR", pkg)
     assert c._package_writable()
-    (pkg / "saar" / "__pycache__").chmod(0o555)
+    (pkg / "__pycache__").chmod(0o555)
     try:
         assert not c._package_writable()
     finally:
-        (pkg / "saar" / "__pycache__").chmod(0o755)
+        (pkg / "__pycache__").chmod(0o755)
 
 
 def test_trajectory_npz_uncompressed_by_default_and_compressed_on_request(tmp_path):
