@@ -379,46 +379,95 @@ if AVAILABLE:
         return 0
 
     @njit
-    def _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, n_var):
-        """The least-distance programme of the candidate rows ``cl`` through Lawson-Hanson NNLS in
-        Gram form: the NNLS of barrier._ldp, min ||Ebig y - e|| with Ebig = [E^T; f^T] (rows of E the
-        unit-scaled -g_r, f their scaled violations), run on Ebig^T Ebig = E E^T + f f^T, whose
-        entries need only the rows sharing an agent.  The factor of the passive set grows by one row
-        per added column and loses one by Givens rotations per dropped column; a column (nearly)
-        dependent on the passive ones, or whose own coefficient is not positive, does not enter.
-        Returns 0 (solved, u and nu filled), 1 (infeasible), 2 (rounding trouble), 3 (iteration
-        limit) or 4 (u and nu filled but not verified: a row broken beyond the tolerance, the
-        normal equations' rounding)."""
+    def _ldp_columns(cl, viol, ra, rb, ga, gb):
+        """The columns of _joint_ldp's NNLS: the norms ||g_r|| of the candidate rows and their
+        violations at ubar per unit row, divided by ``scale`` (the largest, at least 1).  Returns
+        (norm, fn, scale); scale is 0 when a row is zero."""
         k = len(cl)
-        N, m = ubar.shape
         norm = np.empty(k)
         fn = np.empty(k)
         scale = 1.0
         for t in range(k):
             norm[t] = np.sqrt(_row_dot(cl[t], cl[t], ra, rb, ga, gb))
             if norm[t] <= 1e-300:
-                return 2
+                return norm, fn, 0.0
             fn[t] = viol[cl[t]] / norm[t]
             scale = max(scale, abs(fn[t]))
         for t in range(k):
             fn[t] /= scale
+        return norm, fn, scale
+
+    @njit
+    def _nnls_shrink(cl, norm, fn, P, p, L, y, passive, tol, zp, rhs, entering):
+        """Lawson-Hanson's inner loop after column P[p - 1] entered the passive set P[:p]: the
+        least squares on the passive columns (through their factor L), stepping back along the
+        segment from y while a coefficient is not positive; the columns that reach zero leave
+        (Givens deletion).  Returns the new p; -1 when the entering column's own coefficient is
+        not positive (it does not enter, p - 1 columns stay).  Counts iterations in it[0]."""
+        while True:
+            for a in range(p):
+                rhs[a] = fn[P[a]]
+            _cholesky_solve(L, p, rhs, zp)
+            if entering:
+                entering = False
+                # Lawson-Hanson's entering rule: a column whose own coefficient in the least squares
+                # with it is not positive (rounding) does not enter; else it would leave at a zero
+                # step and be picked again, a cycle up to the iteration limit.  Coefficients are
+                # tested against 0: a true coefficient under the gradient tolerance is part of the
+                # answer, not a zero.
+                if zp[p - 1] <= 0.0:
+                    return -1
+            ok = True
+            for a in range(p):
+                if zp[a] <= 0.0:
+                    ok = False
+            if ok:
+                for a in range(p):
+                    y[P[a]] = zp[a]
+                return p
+            step = np.inf
+            for a in range(p):
+                if zp[a] <= 0.0:
+                    denom = y[P[a]] - zp[a]
+                    if denom > 0:
+                        step = min(step, y[P[a]] / denom)
+            if not np.isfinite(step):
+                step = 0.0
+            for a in range(p):
+                y[P[a]] += step * (zp[a] - y[P[a]])
+            for a in range(p - 1, -1, -1):  # the positions that reached zero leave the factor
+                if y[P[a]] <= tol:
+                    y[P[a]] = 0.0
+                    passive[P[a]] = False
+                    _cholesky_delete(L, p, a)
+                    for c in range(a, p - 1):
+                        P[c] = P[c + 1]
+                    p -= 1
+            if p == 0:
+                return 0
+
+    @njit
+    def _nnls_gram(cl, norm, fn, ra, rb, ga, gb, n_var, y, vz, entering_rule):
+        """Lawson-Hanson NNLS min ||Ebig y - e||, y >= 0, in Gram form (see _joint_ldp) into y, with
+        vz = sum_t (y_t / norm_t) g_t.  The factor of the passive set grows by one row per entering
+        column and loses one by Givens rotations per leaving column; a column (nearly) dependent on
+        the passive ones, or (with ``entering_rule``) whose own coefficient is not positive, does
+        not enter until y changes.  Returns the number of column entries tried, -1 at the
+        iteration limit."""
+        k = len(cl)
+        m = ga.shape[1]
         cap = min(k, n_var + 1)
         L = np.zeros((cap, cap))
         P = np.empty(cap, dtype=np.int64)  # passive positions t (into cl), in factor order
         p = 0
         passive = np.zeros(k, dtype=np.bool_)
-        y = np.zeros(k)
-        vz = np.zeros((N, m))  # sum_t (y_t / norm_t) g_t, so E^T y = -vz
         col = np.empty(cap)
         rhs = np.empty(cap)
         zp = np.empty(cap)
         tol = 10.0 * 2.220446049250313e-16 * k * (np.sqrt(2.0 * m) + 1.0) * max(n_var + 1, k)
         rejected = np.zeros(k, dtype=np.bool_)  # no entry until y changes (Lawson-Hanson, ch. 23)
-        it = 0
         maxiter = 50 * (k + n_var + 1)
-        while True:
-            if it >= maxiter:
-                return 3
+        for it in range(maxiter):
             fy = 0.0
             for t in range(k):
                 fy += fn[t] * y[t]
@@ -431,66 +480,43 @@ if AVAILABLE:
                         best = w
                         j = t
             if j < 0 or p == cap:  # optimal (p == cap: the passive columns span the whole space)
-                break
+                return it
             for a in range(p):
                 col[a] = _row_dot(cl[P[a]], cl[j], ra, rb, ga, gb) / (norm[P[a]] * norm[j]) + fn[P[a]] * fn[j]
             if not _cholesky_append(L, p, col, 1.0 + fn[j] * fn[j]):
                 rejected[j] = True  # (nearly) dependent on the passive columns: its w is rounding
                 continue
             P[p] = j
-            p += 1
             passive[j] = True
-            entering = True
-            while True:
-                it += 1
-                for a in range(p):
-                    rhs[a] = fn[P[a]]
-                _cholesky_solve(L, p, rhs, zp)
-                if entering:
-                    entering = False
-                    # Lawson-Hanson's entering rule: a column whose own coefficient in the least
-                    # squares with it is not positive (rounding) does not enter; else it would leave
-                    # at a zero step and be picked again, a cycle up to the iteration limit.
-                    # Coefficients are tested against 0: a true coefficient under the gradient
-                    # tolerance ``tol`` is part of the answer, not a zero.
-                    if zp[p - 1] <= 0.0:
-                        p -= 1
-                        passive[j] = False
-                        rejected[j] = True
-                        break
-                ok = True
-                for a in range(p):
-                    if zp[a] <= 0.0:
-                        ok = False
-                if ok:
-                    for a in range(p):
-                        y[P[a]] = zp[a]
-                    rejected[:] = False
-                    break
-                step = np.inf
-                for a in range(p):
-                    if zp[a] <= 0.0:
-                        denom = y[P[a]] - zp[a]
-                        if denom > 0:
-                            step = min(step, y[P[a]] / denom)
-                if not np.isfinite(step):
-                    step = 0.0
-                for a in range(p):
-                    y[P[a]] += step * (zp[a] - y[P[a]])
-                for a in range(p - 1, -1, -1):  # the positions that reached zero leave the factor
-                    if y[P[a]] <= tol:
-                        y[P[a]] = 0.0
-                        passive[P[a]] = False
-                        _cholesky_delete(L, p, a)
-                        for c in range(a, p - 1):
-                            P[c] = P[c + 1]
-                        p -= 1
-                rejected[:] = False
-                if p == 0 or it >= maxiter:
-                    break
+            p_new = _nnls_shrink(cl, norm, fn, P, p + 1, L, y, passive, tol, zp, rhs, entering_rule)
+            if p_new < 0:
+                passive[j] = False
+                rejected[j] = True
+                continue
+            p = p_new
+            rejected[:] = False
             vz[:, :] = 0.0
             for a in range(p):
                 _row_add(cl[P[a]], y[P[a]] / norm[P[a]], vz, ra, rb, ga, gb)
+        return -1
+
+    @njit
+    def _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, n_var, entering_rule=True):
+        """The least-distance programme of the candidate rows ``cl`` through Lawson-Hanson NNLS in
+        Gram form: the NNLS of barrier._ldp, min ||Ebig y - e|| with Ebig = [E^T; f^T] (rows of E the
+        unit-scaled -g_r, f their scaled violations), run on Ebig^T Ebig = E E^T + f f^T, whose
+        entries need only the rows sharing an agent (_nnls_gram).  Returns 0 (solved, u and nu
+        filled), 1 (infeasible), 2 (rounding trouble), 3 (iteration limit) or 4 (u and nu filled
+        but not verified: a row broken beyond the tolerance, the normal equations' rounding)."""
+        k = len(cl)
+        N, m = ubar.shape
+        norm, fn, scale = _ldp_columns(cl, viol, ra, rb, ga, gb)
+        if scale == 0.0:
+            return 2
+        y = np.zeros(k)
+        vz = np.zeros((N, m))  # sum_t (y_t / norm_t) g_t, so E^T y = -vz
+        if _nnls_gram(cl, norm, fn, ra, rb, ga, gb, n_var, y, vz, entering_rule) < 0:
+            return 3
         fy = 0.0
         for t in range(k):
             fy += fn[t] * y[t]
@@ -557,17 +583,13 @@ if AVAILABLE:
         return status, slack
 
     @njit
-    def joint_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound):
-        """The joint CBF QP (same as barrier.SafetyFilter with scheme "joint"), filling u and active
-        (active[i, j], i < j: pair (i, j) active).  Arguments as backward_filter's; ``hint`` holds
-        the previous call's active pairs hint[i, j] and bound rows hint[i, N + r] for every agent.
-        Active-set iterations start from those rows (in a closed loop they rarely change), else
-        from the rows that Hildreth sweeps find active; each ends only at the KKT point of the
-        whole QP.  Where neither ends, Lawson-Hanson NNLS and the dense path solve the rows
-        violated at ubar, and the others are checked at the answer and join when it breaks one.
-        Returns 1 when the slack relaxation was needed, 0 otherwise, -1 on failure."""
+    def _joint_rows(x, Ax, B, d_s, delta, pairs, hint, bound):
+        """The rows g_r . u <= hh_r of the joint QP: one per listed pair i < j (eq: the safety
+        constraints, u_i and u_j both free), then the input bound's [I; -I] u_i <= bound for every
+        agent.  Returns (ra, rb, ga, gb, hh, hinted, P): hinted[r] when the previous call's answer
+        (``hint``) had row r active; P pair rows come first."""
         N, n = x.shape
-        m = ubar.shape[1]
+        m = B.shape[2]
         n_box = 2 * m if np.isfinite(bound) else 0
         P = 0
         for i in range(N):
@@ -580,12 +602,9 @@ if AVAILABLE:
         ga = np.zeros((R, m))
         gb = np.zeros((R, m))
         hh = np.empty(R)
-        viol = np.empty(R)
-        gsum = np.empty(R)
-        cand = np.zeros(R, dtype=np.bool_)
         hinted = np.zeros(R, dtype=np.bool_)
         r = 0
-        for i in range(N):  # eq: the safety constraints, u_i and u_j both free
+        for i in range(N):
             for j in range(i + 1, N):
                 if pairs[i, j] > 0.5:
                     dd = 0.0
@@ -602,7 +621,7 @@ if AVAILABLE:
                     rb[r] = j
                     hinted[r] = hint[i, j] > 0.5
                     r += 1
-        for i in range(N):  # the input bound, [I; -I] u_i <= bound
+        for i in range(N):
             for q in range(n_box):
                 ra[r] = i
                 rb[r] = -1
@@ -610,49 +629,38 @@ if AVAILABLE:
                 hh[r] = bound
                 hinted[r] = hint[i, N + q] > 0.5
                 r += 1
-        for r in range(R):
-            viol[r] = _row_apply(r, ubar, ra, rb, ga, gb) - hh[r]
-            s = 0.0
-            for c in range(m):
-                s += abs(ga[r, c]) + abs(gb[r, c])
-            gsum[r] = s
-            cand[r] = viol[r] > 0.0 or hinted[r]
-        nu = np.zeros(R)
-        status = 0
-        slack = 0.0
-        u[:, :] = ubar
-        clean = True
-        umax = _abs_max(ubar)
-        for r in range(R):
-            if cand[r] and not _row_holds(r, ubar, 0.0, ra, rb, ga, gb, hh, gsum, umax):
-                clean = False
+        return ra, rb, ga, gb, hh, hinted, P
+
+    @njit
+    def _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu):
+        """Hildreth sweeps over the candidate rows from ubar (u in, u and nu out); the rows their
+        answer breaks become candidates and the sweeps go on, up to four rounds.  Returns the
+        guessed active set nu > 0."""
+        R = len(hh)
+        cl = np.flatnonzero(cand)
+        nu[:] = 0.0
+        for _ in range(4):
+            _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, HILDRETH_SWEEPS)
+            grew = False
+            umax = _abs_max(u)
+            for r in range(R):
+                if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                    cand[r] = True
+                    grew = True
+            if not grew:
                 break
-        if clean:  # ubar meets every row
-            solved = True
-        else:
-            # 1. active-set iterations from the previous call's active rows (exact when they end)
-            inset = hinted.copy()
-            solved = inset.any() and _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
-                                                       ACTIVE_SET_ITERATIONS) > 0
-            if not solved:  # 2. from the active set that Hildreth sweeps over the violated rows find
-                cl = np.flatnonzero(cand)
-                nu[:] = 0.0
-                u[:, :] = ubar
-                for _ in range(4):  # sweeps over the violated rows; rows they break join
-                    _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, HILDRETH_SWEEPS)
-                    grew = False
-                    umax = _abs_max(u)
-                    for r in range(R):
-                        if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
-                            cand[r] = True
-                            grew = True
-                    if not grew:
-                        break
-                    cl = np.flatnonzero(cand)
-                inset = nu > 0.0
-                solved = _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
-                                           ACTIVE_SET_ITERATIONS) > 0
-        while not solved:  # 3. Lawson-Hanson on the candidate rows, then the dense path (which relaxes)
+            cl = np.flatnonzero(cand)
+        return nu > 0.0
+
+    @njit
+    def _joint_fallback(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu):
+        """Lawson-Hanson on the candidate rows (polished by active-set iterations from its support),
+        else the dense path (which takes the slack relaxation); the rows left out are checked at
+        the answer and join the candidates when it breaks one.  Returns (status, stage): status 1
+        when the slack was needed, 0 otherwise, -1 on failure; stage 3 (NNLS) or 4 (dense)."""
+        N, m = ubar.shape
+        R = len(hh)
+        while True:
             cl = np.flatnonzero(cand)
             code = _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, N * m)
             if code == 0 or code == 4:  # polish: exact active-set iterations from its support
@@ -661,32 +669,101 @@ if AVAILABLE:
                 nu_ldp = nu.copy()
                 if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
                                      ACTIVE_SET_ITERATIONS) > 0:
-                    break  # the KKT conditions of the whole QP hold
+                    return 0, 3  # the KKT conditions of the whole QP hold
                 u[:, :] = u_ldp
                 nu[:] = nu_ldp
+            status, slack, stage = 0, 0.0, 3
             if code != 0:
                 n_soft = 0
                 for t in range(len(cl)):
                     if cl[t] < P:
                         n_soft += 1
                 status, slack = _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu)
+                stage = 4
                 if status < 0:
-                    return -1
+                    return -1, stage
             solved = True  # screening: the rows left out are checked at the answer
             umax = _abs_max(u)
             for r in range(R):
                 if not cand[r] and not _row_holds(r, u, slack if r < P else 0.0, ra, rb, ga, gb, hh, gsum, umax):
                     cand[r] = True
                     solved = False
+            if solved:
+                return status, stage
+
+    @njit
+    def _joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, stats):
+        """The joint QP on the rows of _joint_rows into u and the multipliers nu.  Active-set
+        iterations start from the hinted rows (in a closed loop they rarely change), else from the
+        rows that Hildreth sweeps find active; each ends only at the KKT point of the whole QP.
+        Where neither ends, _joint_fallback.  Returns 1 when the slack relaxation was needed, 0
+        otherwise, -1 on failure; stats[0] += 1 and stats[stage] += 1 for the stage that answered
+        (1 ubar meets every row, 2 from the hint, 3 from Hildreth's guess, 4 NNLS, 5 dense)."""
+        R = len(hh)
+        m = ubar.shape[1]
+        viol = np.empty(R)
+        gsum = np.empty(R)
+        cand = np.empty(R, dtype=np.bool_)
+        for r in range(R):
+            viol[r] = _row_apply(r, ubar, ra, rb, ga, gb) - hh[r]
+            s = 0.0
+            for c in range(m):
+                s += abs(ga[r, c]) + abs(gb[r, c])
+            gsum[r] = s
+            cand[r] = viol[r] > 0.0 or hinted[r]
+        stats[0] += 1
+        u[:, :] = ubar
+        nu[:] = 0.0
+        umax = _abs_max(ubar)
+        clean = True
+        for r in range(R):
+            if cand[r] and not _row_holds(r, ubar, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                clean = False
+                break
+        if clean:  # ubar meets every row
+            stats[1] += 1
+            return 0
+        inset = hinted.copy()
+        if inset.any() and _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
+                                             ACTIVE_SET_ITERATIONS) > 0:
+            stats[2] += 1
+            return 0
+        u[:, :] = ubar
+        inset = _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu)
+        if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, ACTIVE_SET_ITERATIONS) > 0:
+            stats[3] += 1
+            return 0
+        status, stage = _joint_fallback(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu)
+        stats[1 + stage] += 1
+        return status
+
+    @njit
+    def _joint_report(nu, ra, rb, P, n_box, active, hint):
+        """active[i, j] (pair rows) and hint (pairs, then hint[i, N + q] for bound row q of agent i)
+        from the rows with a positive multiplier; the rest zero."""
+        N = active.shape[0]
         for i in range(N):
             for j in range(N):
                 active[i, j] = 0.0
                 hint[i, j] = 0.0
-        for r in range(R):
+        for r in range(len(nu)):
             on = 1.0 if nu[r] > 5e-10 else 0.0
             if r < P:
                 active[ra[r], rb[r]] = on
                 hint[ra[r], rb[r]] = on
             else:
                 hint[ra[r], N + (r - P) % n_box] = on
+
+    @njit
+    def joint_filter(x, Ax, B, ubar, d_s, delta, pairs, u, active, hint, bound):
+        """The joint CBF QP (same as barrier.SafetyFilter with scheme "joint"), filling u and active
+        (active[i, j], i < j: pair (i, j) active).  Arguments as backward_filter's; ``hint`` holds
+        the previous call's active pairs hint[i, j] and bound rows hint[i, N + r] for every agent,
+        and receives this call's.  Returns 1 when the slack relaxation was needed, 0 otherwise, -1
+        on failure."""
+        ra, rb, ga, gb, hh, hinted, P = _joint_rows(x, Ax, B, d_s, delta, pairs, hint, bound)
+        nu = np.zeros(len(hh))
+        status = _joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, np.zeros(6, dtype=np.int64))
+        if status >= 0:
+            _joint_report(nu, ra, rb, P, 2 * B.shape[2] if np.isfinite(bound) else 0, active, hint)
         return status
