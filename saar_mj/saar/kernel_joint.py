@@ -1,6 +1,7 @@
 """The compiled joint CBF QP (beyond the paper): one QP over all followers' inputs, its rows
-touching at most two followers; Hildreth sweeps guess the active set and an exact
-active-set method on a Cholesky factor finishes it."""
+touching at most two followers.  Active-set iterations from the previous call's active rows answer
+most calls of a closed loop; Goldfarb and Idnani's dual method, which cannot cycle, answers the
+rest; both end only at the KKT point of the whole QP."""
 
 from __future__ import annotations
 
@@ -10,8 +11,7 @@ from .barrier import FEAS_TOL
 from .jit import AVAILABLE
 from .kernel_qp import _project
 
-HILDRETH_SWEEPS = 10  # joint scheme: dual coordinate sweeps that guess the active set
-ACTIVE_SET_ITERATIONS = 30  # joint scheme: exact active-set iterations from a guess
+ACTIVE_SET_ITERATIONS = 10  # joint scheme: active-set iterations from the previous call's rows
 
 
 if AVAILABLE:
@@ -227,89 +227,30 @@ if AVAILABLE:
         return excess <= 0.0 or excess / (1.0 + abs(hh[r]) + gsum[r] * (1.0 + umax)) <= FEAS_TOL
 
     @njit
-    def _cholesky_append(L, p, col, diag):
-        """Extend the Cholesky factor L[:p, :p] by one row with the new column ``col`` [p] and
-        diagonal ``diag``; returns False when the new column is (nearly) dependent."""
-        for a in range(p):
-            acc = col[a]
-            for c in range(a):
-                acc -= L[p, c] * L[a, c]
-            L[p, a] = acc / L[a, a]
-        acc = diag
-        for c in range(p):
-            acc -= L[p, c] * L[p, c]
-        if not acc > 1e-13 * diag:
-            return False
-        L[p, p] = np.sqrt(acc)
-        return True
-
-    @njit
     def _cholesky_delete(L, p, a):
         """Remove row and column ``a`` from the matrix L L^T (L p x p lower triangular) in place:
-        the rows below move up, and Givens rotations of neighbouring columns make L triangular
-        again (its last column becomes zero)."""
+        the rows below move up, and Givens rotations of neighbouring columns (c, c + 1), c >= a,
+        make L triangular again (its last row and column become zero).  Row by row: rotation c is
+        found on row c, after the rotations before it, and applied to the rows below."""
         for b in range(a, p - 1):
             for c in range(b + 2):
                 L[b, c] = L[b + 1, c]
-        for c in range(a, p - 1):
-            x, y = L[c, c], L[c, c + 1]
-            r = np.hypot(x, y)
-            if r == 0.0:
-                continue
-            cs, sn = x / r, y / r
-            for b in range(c, p - 1):
+        cs = np.ones(p)
+        sn = np.zeros(p)
+        for b in range(a, p - 1):
+            for c in range(a, b):
                 x, y = L[b, c], L[b, c + 1]
-                L[b, c] = cs * x + sn * y
-                L[b, c + 1] = -sn * x + cs * y
-            if L[c, c] < 0.0:  # keep a positive diagonal
-                for b in range(c, p - 1):
-                    L[b, c] = -L[b, c]
+                L[b, c] = cs[c] * x + sn[c] * y
+                L[b, c + 1] = -sn[c] * x + cs[c] * y
+            x, y = L[b, b], L[b, b + 1]
+            r = np.hypot(x, y)
+            if r > 0.0:  # the rotated diagonal is r, positive
+                cs[b], sn[b] = x / r, y / r
+                L[b, b], L[b, b + 1] = r, 0.0
         for b in range(p):
             L[b, p - 1] = 0.0
         for c in range(p):
             L[p - 1, c] = 0.0
-
-    @njit
-    def _cholesky_solve(L, p, b, out):
-        """out = (L L^T)^-1 b on the leading p x p block."""
-        for a in range(p):
-            acc = b[a]
-            for c in range(a):
-                acc -= L[a, c] * out[c]
-            out[a] = acc / L[a, a]
-        for a in range(p - 1, -1, -1):
-            acc = out[a]
-            for c in range(a + 1, p):
-                acc -= L[c, a] * out[c]
-            out[a] = acc / L[a, a]
-
-    @njit
-    def _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, sweeps):
-        """Dual coordinate ascent (Hildreth's method) on the candidate rows: nu_r <- max(0, nu_r +
-        (g_r . u - hh_r) / ||g_r||^2), u <- u - (change of nu_r) g_r, from the nu and
-        u = ubar - sum nu_r g_r given.  Cheap sweeps that find the active set; the answer itself is
-        then computed and checked exactly (_joint_active_set)."""
-        k = len(cl)
-        gg = np.empty(k)
-        for t in range(k):
-            gg[t] = _row_dot(cl[t], cl[t], ra, rb, ga, gb)
-        for sweep in range(sweeps):
-            change = 0.0
-            size = 1.0
-            for t in range(k):
-                r = cl[t]
-                if gg[t] <= 0.0:
-                    continue
-                new = max(0.0, nu[r] + (_row_apply(r, u, ra, rb, ga, gb) - hh[r]) / gg[t])
-                dn = new - nu[r]
-                if dn != 0.0:
-                    _row_add(r, -dn, u, ra, rb, ga, gb)
-                    nu[r] = new
-                    change = max(change, abs(dn) * np.sqrt(gg[t]))
-                size = max(size, abs(hh[r]))
-            if change <= 1e-9 * size:
-                return sweep + 1
-        return sweeps
 
     @njit
     def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
@@ -376,167 +317,6 @@ if AVAILABLE:
                 for k in range(q):
                     nu[W[frow[k]]] = sol[k]
                 return it + 1
-        return 0
-
-    @njit
-    def _ldp_columns(cl, viol, ra, rb, ga, gb):
-        """The columns of _joint_ldp's NNLS: the norms ||g_r|| of the candidate rows and their
-        violations at ubar per unit row, divided by ``scale`` (the largest, at least 1).  Returns
-        (norm, fn, scale); scale is 0 when a row is zero."""
-        k = len(cl)
-        norm = np.empty(k)
-        fn = np.empty(k)
-        scale = 1.0
-        for t in range(k):
-            norm[t] = np.sqrt(_row_dot(cl[t], cl[t], ra, rb, ga, gb))
-            if norm[t] <= 1e-300:
-                return norm, fn, 0.0
-            fn[t] = viol[cl[t]] / norm[t]
-            scale = max(scale, abs(fn[t]))
-        for t in range(k):
-            fn[t] /= scale
-        return norm, fn, scale
-
-    @njit
-    def _nnls_shrink(cl, norm, fn, P, p, L, y, passive, tol, zp, rhs, entering):
-        """Lawson-Hanson's inner loop after column P[p - 1] entered the passive set P[:p]: the
-        least squares on the passive columns (through their factor L), stepping back along the
-        segment from y while a coefficient is not positive; the columns that reach zero leave
-        (Givens deletion).  Returns the new p; -1 when the entering column's own coefficient is
-        not positive (it does not enter, p - 1 columns stay).  Counts iterations in it[0]."""
-        while True:
-            for a in range(p):
-                rhs[a] = fn[P[a]]
-            _cholesky_solve(L, p, rhs, zp)
-            if entering:
-                entering = False
-                # Lawson-Hanson's entering rule: a column whose own coefficient in the least squares
-                # with it is not positive (rounding) does not enter; else it would leave at a zero
-                # step and be picked again, a cycle up to the iteration limit.  Coefficients are
-                # tested against 0: a true coefficient under the gradient tolerance is part of the
-                # answer, not a zero.
-                if zp[p - 1] <= 0.0:
-                    return -1
-            ok = True
-            for a in range(p):
-                if zp[a] <= 0.0:
-                    ok = False
-            if ok:
-                for a in range(p):
-                    y[P[a]] = zp[a]
-                return p
-            step = np.inf
-            for a in range(p):
-                if zp[a] <= 0.0:
-                    denom = y[P[a]] - zp[a]
-                    if denom > 0:
-                        step = min(step, y[P[a]] / denom)
-            if not np.isfinite(step):
-                step = 0.0
-            for a in range(p):
-                y[P[a]] += step * (zp[a] - y[P[a]])
-            for a in range(p - 1, -1, -1):  # the positions that reached zero leave the factor
-                if y[P[a]] <= tol:
-                    y[P[a]] = 0.0
-                    passive[P[a]] = False
-                    _cholesky_delete(L, p, a)
-                    for c in range(a, p - 1):
-                        P[c] = P[c + 1]
-                    p -= 1
-            if p == 0:
-                return 0
-
-    @njit
-    def _nnls_gram(cl, norm, fn, ra, rb, ga, gb, n_var, y, vz, entering_rule):
-        """Lawson-Hanson NNLS min ||Ebig y - e||, y >= 0, in Gram form (see _joint_ldp) into y, with
-        vz = sum_t (y_t / norm_t) g_t.  The factor of the passive set grows by one row per entering
-        column and loses one by Givens rotations per leaving column; a column (nearly) dependent on
-        the passive ones, or (with ``entering_rule``) whose own coefficient is not positive, does
-        not enter until y changes.  Returns the number of column entries tried, -1 at the
-        iteration limit."""
-        k = len(cl)
-        m = ga.shape[1]
-        cap = min(k, n_var + 1)
-        L = np.zeros((cap, cap))
-        P = np.empty(cap, dtype=np.int64)  # passive positions t (into cl), in factor order
-        p = 0
-        passive = np.zeros(k, dtype=np.bool_)
-        col = np.empty(cap)
-        rhs = np.empty(cap)
-        zp = np.empty(cap)
-        tol = 10.0 * 2.220446049250313e-16 * k * (np.sqrt(2.0 * m) + 1.0) * max(n_var + 1, k)
-        rejected = np.zeros(k, dtype=np.bool_)  # no entry until y changes (Lawson-Hanson, ch. 23)
-        maxiter = 50 * (k + n_var + 1)
-        for it in range(maxiter):
-            fy = 0.0
-            for t in range(k):
-                fy += fn[t] * y[t]
-            j = -1
-            best = tol
-            for t in range(k):  # w = Ebig^T (e - Ebig y) = f - E E^T y - f (f^T y)
-                if not passive[t] and not rejected[t]:
-                    w = fn[t] - _row_apply(cl[t], vz, ra, rb, ga, gb) / norm[t] - fn[t] * fy
-                    if w > best:
-                        best = w
-                        j = t
-            if j < 0 or p == cap:  # optimal (p == cap: the passive columns span the whole space)
-                return it
-            for a in range(p):
-                col[a] = _row_dot(cl[P[a]], cl[j], ra, rb, ga, gb) / (norm[P[a]] * norm[j]) + fn[P[a]] * fn[j]
-            if not _cholesky_append(L, p, col, 1.0 + fn[j] * fn[j]):
-                rejected[j] = True  # (nearly) dependent on the passive columns: its w is rounding
-                continue
-            P[p] = j
-            passive[j] = True
-            p_new = _nnls_shrink(cl, norm, fn, P, p + 1, L, y, passive, tol, zp, rhs, entering_rule)
-            if p_new < 0:
-                passive[j] = False
-                rejected[j] = True
-                continue
-            p = p_new
-            rejected[:] = False
-            vz[:, :] = 0.0
-            for a in range(p):
-                _row_add(cl[P[a]], y[P[a]] / norm[P[a]], vz, ra, rb, ga, gb)
-        return -1
-
-    @njit
-    def _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, n_var, entering_rule=True):
-        """The least-distance programme of the candidate rows ``cl`` through Lawson-Hanson NNLS in
-        Gram form: the NNLS of barrier._ldp, min ||Ebig y - e|| with Ebig = [E^T; f^T] (rows of E the
-        unit-scaled -g_r, f their scaled violations), run on Ebig^T Ebig = E E^T + f f^T, whose
-        entries need only the rows sharing an agent (_nnls_gram).  Returns 0 (solved, u and nu
-        filled), 1 (infeasible), 2 (rounding trouble), 3 (iteration limit) or 4 (u and nu filled
-        but not verified: a row broken beyond the tolerance, the normal equations' rounding)."""
-        k = len(cl)
-        N, m = ubar.shape
-        norm, fn, scale = _ldp_columns(cl, viol, ra, rb, ga, gb)
-        if scale == 0.0:
-            return 2
-        y = np.zeros(k)
-        vz = np.zeros((N, m))  # sum_t (y_t / norm_t) g_t, so E^T y = -vz
-        if _nnls_gram(cl, norm, fn, ra, rb, ga, gb, n_var, y, vz, entering_rule) < 0:
-            return 3
-        fy = 0.0
-        for t in range(k):
-            fy += fn[t] * y[t]
-        r_last = fy - 1.0
-        r2 = r_last * r_last
-        for i in range(N):
-            for c in range(m):
-                r2 += vz[i, c] * vz[i, c]
-        if np.sqrt(r2) <= 1e-12 or r_last >= -1e-12:
-            return 1
-        u[:, :] = ubar
-        nu[:] = 0.0
-        for t in range(k):
-            if y[t] > 0.0:
-                nu[cl[t]] = scale * y[t] / (norm[t] * -r_last)
-                _row_add(cl[t], -nu[cl[t]], u, ra, rb, ga, gb)
-        umax = _abs_max(u)
-        for t in range(k):
-            if not _row_holds(cl[t], u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
-                return 4  # u and nu filled, but a row is broken beyond the tolerance (rounding)
         return 0
 
     @njit
@@ -632,73 +412,142 @@ if AVAILABLE:
         return ra, rb, ga, gb, hh, hinted, P
 
     @njit
-    def _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu):
-        """Hildreth sweeps over the candidate rows from ubar (u in, u and nu out); the rows their
-        answer breaks become candidates and the sweeps go on, up to four rounds.  Returns the
-        guessed active set nu > 0."""
-        R = len(hh)
-        cl = np.flatnonzero(cand)
-        nu[:] = 0.0
-        for _ in range(4):
-            _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, HILDRETH_SWEEPS)
-            grew = False
+    def _joint_dual(cl, ra, rb, ga, gb, hh, gsum, gnorm, u, nu, W, L, p, work, max_steps):
+        """The dual active-set method of Goldfarb and Idnani ("A numerically stable dual method for
+        solving strictly convex quadratic programs", 1983) on the candidate rows ``cl``, with the
+        joint QP's Hessian I, from the state given (u = ubar - G_W^T nu_W with nu_W >= 0 on the
+        working rows W[:p], work[r] for r in W, L the Cholesky factor of their Gram matrix; u = ubar
+        and p = 0 to start): the most violated candidate row j (per unit row, gnorm = ||g_r||)
+        enters; a step along the primal direction z = g_j - G_W^T r, r = (G_W G_W^T)^-1 G_W g_j,
+        raises nu_j and lowers nu_W by step r, the step the smaller of the full one (row j met with
+        equality: j joins W) and the partial one (a working multiplier reaches zero: that row
+        leaves).  Each full step raises the dual objective, so the method cannot cycle, and rows can
+        join ``cl`` between calls.  L grows by one row per entry and loses one by Givens rotations
+        per exit.  Returns the number p of working rows (every candidate row holds), -1 when the
+        candidates are infeasible (a violated row and no step), -2 after ``max_steps`` steps."""
+        n_var = L.shape[0] - 1
+        r = np.empty(n_var + 1)
+        steps = 0
+        while True:
+            j = -1
+            best = 0.0
             umax = _abs_max(u)
-            for r in range(R):
-                if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
-                    cand[r] = True
-                    grew = True
-            if not grew:
-                break
-            cl = np.flatnonzero(cand)
-        return nu > 0.0
+            for t in range(len(cl)):  # the most violated candidate, per unit row (as _row_holds)
+                s = cl[t]
+                if not work[s]:
+                    excess = _row_apply(s, u, ra, rb, ga, gb) - hh[s]
+                    if excess > 0.0 and excess / (1.0 + abs(hh[s]) + gsum[s] * (1.0 + umax)) > FEAS_TOL \
+                            and excess > best * gnorm[s]:
+                        best = excess / gnorm[s]
+                        j = s
+            if j < 0:
+                return p
+            gg = _row_dot(j, j, ra, rb, ga, gb)
+            while True:
+                steps += 1
+                if steps > max_steps:
+                    return -2
+                for a in range(p):  # L[p, :p] = L^-1 G_W g_j (the factor's next row), r = L^-T of it
+                    acc = _row_dot(W[a], j, ra, rb, ga, gb)
+                    for c in range(a):
+                        acc -= L[p, c] * L[a, c]
+                    L[p, a] = acc / L[a, a]
+                zz = gg  # g_j . z = ||z||^2: the part of g_j orthogonal to the working rows
+                for c in range(p):
+                    zz -= L[p, c] * L[p, c]
+                for a in range(p):
+                    r[a] = L[p, a]
+                for a in range(p - 1, -1, -1):  # by rows of L (its columns are strided)
+                    r[a] /= L[a, a]
+                    for c in range(a):
+                        r[c] -= L[a, c] * r[a]
+                full = np.inf
+                if zz > 1e-13 * gg and p < n_var:
+                    full = (_row_apply(j, u, ra, rb, ga, gb) - hh[j]) / zz
+                part = np.inf
+                leave = -1
+                for a in range(p):
+                    if r[a] > 0.0 and nu[W[a]] / r[a] < part:
+                        part = nu[W[a]] / r[a]
+                        leave = a
+                if not np.isfinite(full) and leave < 0:
+                    return -1  # row j cannot be met without breaking the working rows: infeasible
+                step = min(full, part)
+                _row_add(j, -step, u, ra, rb, ga, gb)  # u -= step z, nu_W -= step r, nu_j += step
+                for a in range(p):
+                    _row_add(W[a], step * r[a], u, ra, rb, ga, gb)
+                    nu[W[a]] = max(0.0, nu[W[a]] - step * r[a])
+                nu[j] += step
+                if full <= part:  # j joins the working rows
+                    L[p, p] = np.sqrt(zz)
+                    W[p] = j
+                    work[j] = True
+                    p += 1
+                    break
+                nu[W[leave]] = 0.0  # the blocking row leaves
+                work[W[leave]] = False
+                _cholesky_delete(L, p, leave)
+                for c in range(leave, p - 1):
+                    W[c] = W[c + 1]
+                p -= 1
 
     @njit
-    def _joint_fallback(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu):
-        """Lawson-Hanson on the candidate rows (polished by active-set iterations from its support),
-        else the dense path (which takes the slack relaxation); the rows left out are checked at
-        the answer and join the candidates when it breaks one.  Returns (status, stage): status 1
-        when the slack was needed, 0 otherwise, -1 on failure; stage 3 (NNLS) or 4 (dense)."""
+    def _screen(cand, P, u, slack, ra, rb, ga, gb, hh, gsum):
+        """Screening: the rows left out of the candidates are checked at the answer u (the pair rows
+        relaxed by ``slack``); those it breaks join.  Returns whether any did."""
+        grew = False
+        umax = _abs_max(u)
+        for r in range(len(hh)):
+            if not cand[r] and not _row_holds(r, u, slack if r < P else 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                cand[r] = True
+                grew = True
+        return grew
+
+    @njit
+    def _joint_exact(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu):
+        """The joint QP by the dual method over the candidate rows, continued while the rows left
+        out that its answer breaks join them, then polished by active-set iterations from its
+        working rows.  Where the candidates are infeasible (or the method stalls) the dense path on
+        them takes the slack relaxation.  Returns (status, stage): status 1 when the slack was
+        needed, 0 otherwise, -1 on failure; stage 3 (dual) or 4 (dense)."""
         N, m = ubar.shape
         R = len(hh)
+        W = np.empty(N * m, dtype=np.int64)
+        L = np.zeros((N * m + 1, N * m + 1))
+        work = np.zeros(R, dtype=np.bool_)
+        gnorm = np.empty(R)
+        for r in range(R):
+            gnorm[r] = np.sqrt(_row_dot(r, r, ra, rb, ga, gb))
+        u[:, :] = ubar
+        nu[:] = 0.0
+        p = 0
+        while p >= 0:
+            p = _joint_dual(np.flatnonzero(cand), ra, rb, ga, gb, hh, gsum, gnorm, u, nu, W, L, p, work,
+                            20 * (N * m + 1))
+            if p >= 0 and not _screen(cand, P, u, 0.0, ra, rb, ga, gb, hh, gsum):
+                inset = work.copy()  # the projection on the working rows, its KKT conditions checked
+                u_dual, nu_dual = u.copy(), nu.copy()
+                if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, 3) == 0:
+                    u[:, :] = u_dual
+                    nu[:] = nu_dual
+                return 0, 3
         while True:
             cl = np.flatnonzero(cand)
-            code = _joint_ldp(cl, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, N * m)
-            if code == 0 or code == 4:  # polish: exact active-set iterations from its support
-                inset = nu > 0.0
-                u_ldp = u.copy()
-                nu_ldp = nu.copy()
-                if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
-                                     ACTIVE_SET_ITERATIONS) > 0:
-                    return 0, 3  # the KKT conditions of the whole QP hold
-                u[:, :] = u_ldp
-                nu[:] = nu_ldp
-            status, slack, stage = 0, 0.0, 3
-            if code != 0:
-                n_soft = 0
-                for t in range(len(cl)):
-                    if cl[t] < P:
-                        n_soft += 1
-                status, slack = _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu)
-                stage = 4
-                if status < 0:
-                    return -1, stage
-            solved = True  # screening: the rows left out are checked at the answer
-            umax = _abs_max(u)
-            for r in range(R):
-                if not cand[r] and not _row_holds(r, u, slack if r < P else 0.0, ra, rb, ga, gb, hh, gsum, umax):
-                    cand[r] = True
-                    solved = False
-            if solved:
-                return status, stage
+            n_soft = 0
+            for t in range(len(cl)):
+                if cl[t] < P:
+                    n_soft += 1
+            status, slack = _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu)
+            if status < 0 or not _screen(cand, P, u, slack, ra, rb, ga, gb, hh, gsum):
+                return status, 4
 
     @njit
     def _joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, stats):
-        """The joint QP on the rows of _joint_rows into u and the multipliers nu.  Active-set
-        iterations start from the hinted rows (in a closed loop they rarely change), else from the
-        rows that Hildreth sweeps find active; each ends only at the KKT point of the whole QP.
-        Where neither ends, _joint_fallback.  Returns 1 when the slack relaxation was needed, 0
+        """The joint QP on the rows of _joint_rows into u and the multipliers nu: active-set
+        iterations from the hinted rows (in a closed loop they rarely change), else the dual
+        method (_joint_exact); each ends only at the KKT point of the whole QP.  Returns 1 when the slack relaxation was needed, 0
         otherwise, -1 on failure; stats[0] += 1 and stats[stage] += 1 for the stage that answered
-        (1 ubar meets every row, 2 from the hint, 3 from Hildreth's guess, 4 NNLS, 5 dense)."""
+        (1 ubar meets every row, 2 from the hint, 3 the dual method, 4 dense)."""
         R = len(hh)
         m = ubar.shape[1]
         viol = np.empty(R)
@@ -728,13 +577,8 @@ if AVAILABLE:
                                              ACTIVE_SET_ITERATIONS) > 0:
             stats[2] += 1
             return 0
-        u[:, :] = ubar
-        inset = _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu)
-        if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, ACTIVE_SET_ITERATIONS) > 0:
-            stats[3] += 1
-            return 0
-        status, stage = _joint_fallback(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu)
-        stats[1 + stage] += 1
+        status, stage = _joint_exact(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu)
+        stats[stage] += 1
         return status
 
     @njit
