@@ -283,3 +283,50 @@ def test_compiled_joint_answers_the_unbounded_crossing():
         x = x + T * uc
         d_min = min(d_min, pdist(x).min())
     assert d_min >= d_s - 1e-9
+
+
+def test_degenerate_rows_that_cycle_a_simultaneous_rule():
+    """Five single integrators, every pair beyond d_s: the ten pair rows are the rigidity matrix of
+    K5 in 3D, of rank 9 (one self-stress), a degenerate QP.  The primal iteration that drops every
+    negative multiplier and adds every broken row at once (the kernel's first try from the
+    previous call's rows, which it bounds) cycles on it between two working sets, from the rows
+    violated at ubar; the compiled filter, whose dual method cannot cycle, still gives the
+    enumerated KKT point (by the dual method itself, not its dense fallback), from no hint and
+    from that cycling start alike."""
+    from saar_mj.saar import kernel_joint as kj
+
+    rng = np.random.default_rng(926)
+    N = int(rng.integers(3, 7))
+    x = rng.normal(size=(N, 3)) * 0.45
+    ubar = -3.0 * x + rng.normal(size=(N, 3))
+    A, B = np.zeros((N, 3, 3)), np.tile(np.eye(3), (N, 1, 1))
+    d_s, delta = 0.5, 3.0
+    G, h, _ = dense_joint_qp(x, A, B, d_s, delta)
+    assert N == 5 and np.linalg.matrix_rank(G) == len(h) - 1
+    assert np.min(np.linalg.norm(x[:, None] - x[None], axis=2)[np.triu_indices(N, 1)]) > d_s
+    viol = G @ ubar.ravel() - h
+    # the simultaneous rule from the violated rows: no answer within 500 iterations (a cycle)
+    ra, rb, ga, gb, hh, _, P = kj._joint_rows(x, np.zeros((N, 3)), B, d_s, np.full((N, N), delta),
+                                               np.triu(np.ones((N, N)), 1), np.zeros((N, N + 6)), np.inf)
+    np.testing.assert_allclose(hh, h, rtol=1e-12)
+    gsum = np.abs(ga).sum(1) + np.abs(gb).sum(1)
+    assert kj._joint_active_set(viol > 0, len(h), ubar, viol, ra, rb, ga, gb, hh, gsum, ubar.copy(),
+                                np.zeros(len(h)), 500) == 0
+    oracle = kkt_enumeration(ubar.ravel(), G, h)
+    assert oracle is not None
+    # the dual method answers it itself (stage 3), not through the dense fallback (stage 4)
+    u = ubar.copy()
+    assert kj._joint_exact(viol > 0, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, np.zeros(len(h))) == (0, 3)
+    np.testing.assert_allclose(u.ravel(), oracle, atol=1e-9)
+    uc, _, nc = compiled_safety_filter(x, ubar, A, B, d_s, delta, scheme="joint")
+    assert nc == 0
+    np.testing.assert_allclose(uc.ravel(), oracle, atol=1e-9)
+    # the filter started from the cycling set (as the closed loop's hint): the same answer
+    from saar_mj.saar.kernel_joint import joint_filter
+
+    hint = np.zeros((N, N + 6))
+    hint[ra[viol > 0], rb[viol > 0]] = 1.0
+    u, active = np.empty_like(ubar), np.zeros((N, N))
+    assert joint_filter(x, np.zeros((N, 3)), B, ubar, d_s, np.full((N, N), delta), np.triu(np.ones((N, N)), 1), u,
+                        active, hint, np.inf) == 0
+    np.testing.assert_allclose(u.ravel(), oracle, atol=1e-9)
