@@ -1,7 +1,7 @@
 """The compiled joint CBF QP (beyond the paper): one QP over all followers' inputs, its rows
-touching at most two followers.  Active-set iterations from the previous call's active rows answer
-most calls of a closed loop; Goldfarb and Idnani's dual method, which cannot cycle, answers the
-rest; both end only at the KKT point of the whole QP."""
+touching at most two followers.  Primal active-set iterations from the previous call's active rows
+(or, cold, from the rows Hildreth sweeps find active) answer most calls; Goldfarb and Idnani's dual
+method, which cannot cycle, answers the rest; each ends only at the KKT point of the whole QP."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ from .barrier import FEAS_TOL
 from .jit import AVAILABLE
 from .kernel_qp import _project
 
-ACTIVE_SET_ITERATIONS = 10  # joint scheme: active-set iterations from the previous call's rows
+HILDRETH_SWEEPS = 10  # joint scheme: dual coordinate sweeps that guess the active set on a cold start
+HINT_ITERATIONS = 10  # joint scheme: primal active-set iterations from the previous call's rows
+ACTIVE_SET_ITERATIONS = 30  # joint scheme: primal active-set iterations from Hildreth's guess
 
 
 if AVAILABLE:
@@ -251,6 +253,34 @@ if AVAILABLE:
             L[b, p - 1] = 0.0
         for c in range(p):
             L[p - 1, c] = 0.0
+
+    @njit
+    def _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, sweeps):
+        """Dual coordinate ascent (Hildreth's method) on the candidate rows: nu_r <- max(0, nu_r +
+        (g_r . u - hh_r) / ||g_r||^2), u <- u - (change of nu_r) g_r, from the nu and
+        u = ubar - sum nu_r g_r given.  Cheap sweeps that find the active set; the answer itself is
+        then computed and checked exactly (_joint_active_set)."""
+        k = len(cl)
+        gg = np.empty(k)
+        for t in range(k):
+            gg[t] = _row_dot(cl[t], cl[t], ra, rb, ga, gb)
+        for sweep in range(sweeps):
+            change = 0.0
+            size = 1.0
+            for t in range(k):
+                r = cl[t]
+                if gg[t] <= 0.0:
+                    continue
+                new = max(0.0, nu[r] + (_row_apply(r, u, ra, rb, ga, gb) - hh[r]) / gg[t])
+                dn = new - nu[r]
+                if dn != 0.0:
+                    _row_add(r, -dn, u, ra, rb, ga, gb)
+                    nu[r] = new
+                    change = max(change, abs(dn) * np.sqrt(gg[t]))
+                size = max(size, abs(hh[r]))
+            if change <= 1e-9 * size:
+                return sweep + 1
+        return sweeps
 
     @njit
     def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
@@ -542,12 +572,34 @@ if AVAILABLE:
                 return status, 4
 
     @njit
+    def _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu):
+        """Hildreth sweeps over the candidate rows from ubar (u in, u and nu out); the rows their
+        answer breaks become candidates and the sweeps go on, up to four rounds.  Returns the
+        guessed active set nu > 0."""
+        R = len(hh)
+        cl = np.flatnonzero(cand)
+        nu[:] = 0.0
+        for _ in range(4):
+            _joint_hildreth(cl, ra, rb, ga, gb, hh, u, nu, HILDRETH_SWEEPS)
+            grew = False
+            umax = _abs_max(u)
+            for r in range(R):
+                if not cand[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                    cand[r] = True
+                    grew = True
+            if not grew:
+                break
+            cl = np.flatnonzero(cand)
+        return nu > 0.0
+
+    @njit
     def _joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, stats):
-        """The joint QP on the rows of _joint_rows into u and the multipliers nu: active-set
-        iterations from the hinted rows (in a closed loop they rarely change), else the dual
-        method (_joint_exact); each ends only at the KKT point of the whole QP.  Returns 1 when the slack relaxation was needed, 0
+        """The joint QP on the rows of _joint_rows into u and the multipliers nu: primal active-set
+        iterations from the hinted rows (in a closed loop they rarely change), else from the rows
+        that Hildreth sweeps find active, else the dual method (_joint_exact), which cannot cycle;
+        each ends only at the KKT point of the whole QP.  Returns 1 when the slack relaxation was needed, 0
         otherwise, -1 on failure; stats[0] += 1 and stats[stage] += 1 for the stage that answered
-        (1 ubar meets every row, 2 from the hint, 3 the dual method, 4 dense)."""
+        (1 ubar meets every row, 2 from the hint, 3 from Hildreth's guess, 4 the dual method, 5 dense)."""
         R = len(hh)
         m = ubar.shape[1]
         viol = np.empty(R)
@@ -574,11 +626,16 @@ if AVAILABLE:
             return 0
         inset = hinted.copy()
         if inset.any() and _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
-                                             ACTIVE_SET_ITERATIONS) > 0:
+                                             HINT_ITERATIONS) > 0:
             stats[2] += 1
             return 0
+        u[:, :] = ubar  # a cold start: from the rows that Hildreth sweeps find active
+        inset = _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu)
+        if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, ACTIVE_SET_ITERATIONS) > 0:
+            stats[3] += 1
+            return 0
         status, stage = _joint_exact(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu)
-        stats[stage] += 1
+        stats[stage + 1] += 1
         return status
 
     @njit
