@@ -55,6 +55,7 @@ if AVAILABLE:
 
     from .kernel import _param, closed_loop, exogenous, filtered, inputs, observer, out_views, state_views
     from .layout import P_A, P_ALPHA, P_B, P_BTP, P_C, P_K, P_SCALARS
+    from .linsolve import solve_pivoted
 
     njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 
@@ -89,34 +90,6 @@ if AVAILABLE:
                 for l in range(m):
                     acc -= beta * w[k] * w[l] * BtP_i[l, a]
                 Gam[k, a] = acc
-
-    @njit
-    def _solve_small(J, b, out, Mx):
-        """out = -J^-1 b by Gaussian elimination with partial pivoting (n x n, n small); Mx is
-        scratch of J's shape."""
-        n = len(b)
-        Mx[:, :] = J
-        for r in range(n):
-            out[r] = -b[r]
-        for col in range(n):
-            piv = col
-            for r in range(col + 1, n):
-                if abs(Mx[r, col]) > abs(Mx[piv, col]):
-                    piv = r
-            if piv != col:
-                for cc in range(n):
-                    Mx[col, cc], Mx[piv, cc] = Mx[piv, cc], Mx[col, cc]
-                out[col], out[piv] = out[piv], out[col]
-            for r in range(col + 1, n):
-                f = Mx[r, col] / Mx[col, col]
-                for cc in range(col, n):
-                    Mx[r, cc] -= f * Mx[col, cc]
-                out[r] -= f * out[col]
-        for r in range(n - 1, -1, -1):
-            acc = out[r]
-            for cc in range(r + 1, n):
-                acc -= Mx[r, cc] * out[cc]
-            out[r] = acc / Mx[r, r]
 
     @njit
     def _null_projector(G, k, Pi):
@@ -211,11 +184,11 @@ if AVAILABLE:
             if res <= tol and it > 0:  # at least one Newton step: BDF2 starts from a close predictor
                 return evals
             _jacobian(w, wn, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, Gam, J)
-            _solve_small(J, F, step, Mx)
+            solve_pivoted(J, F, n, step, Mx)  # the Newton step is -step
             lam = 1.0
             for _ in range(30):  # damping: accept the first step that lowers |F|
                 for a in range(n):
-                    d_try[a] = D[a] + lam * step[a]
+                    d_try[a] = D[a] - lam * step[a]
                 res_try, wn = _residual(d_try, Fn, e, gh0, dxk, A_i, K_i, BPi, BtP_i, g_rho, layer, h, comp, w, gh)
                 evals += 1
                 if res_try < res or lam < 1e-8:
@@ -387,12 +360,10 @@ if AVAILABLE:
         enters through its input channel (the filtered estimate of stiff solvers, e.g. Hairer and
         Wanner, Solving ODEs II, IV.8).  The observer, theta and rhohat parts stay as they are."""
         N, n = dims[0], dims[1]
-        out, b = np.empty(n), np.empty(n)
+        out = np.empty(n)
         Mx = np.empty((n, n))
         for i in range(N):
-            for a in range(n):
-                b[a] = -r[i * n + a]
-            _solve_small(Jf[i], b, out, Mx)  # out = -J^-1 b = J^-1 r
+            solve_pivoted(Jf[i], r[i * n:(i + 1) * n], n, out, Mx)
             for a in range(n):
                 r[i * n + a] = out[a]
 

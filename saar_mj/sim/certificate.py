@@ -144,6 +144,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..saar.linsolve import solve_pivoted
+
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
 CHANGED, BARRIER, BACKUP = 1, 2, 4  # the bits of BodyCertificate.flags: any command changed, a barrier or backup acted, a backup
 SIDES = 12  # facets of the pyramids that approximate the quadrotor's tilt cone and thrust cap from inside
@@ -358,35 +360,6 @@ def _tol(b):
 
 
 @numba.njit(cache=True)
-def _solve_small(M, rhs, m, out):
-    """out[:m] = M[:m, :m]^-1 rhs[:m] by Gaussian elimination with partial pivoting; False if singular."""
-    A = M[:m, :m].copy()
-    y = rhs[:m].copy()
-    for c in range(m):
-        piv = c
-        for r in range(c + 1, m):
-            if abs(A[r, c]) > abs(A[piv, c]):
-                piv = r
-        if abs(A[piv, c]) < 1e-12:
-            return False
-        if piv != c:
-            for k in range(m):
-                A[c, k], A[piv, k] = A[piv, k], A[c, k]
-            y[c], y[piv] = y[piv], y[c]
-        for r in range(c + 1, m):
-            f = A[r, c] / A[c, c]
-            for k in range(c, m):
-                A[r, k] -= f * A[c, k]
-            y[r] -= f * y[c]
-    for c in range(m - 1, -1, -1):
-        acc = y[c]
-        for k in range(c + 1, m):
-            acc -= A[c, k] * out[k]
-        out[c] = acc / A[c, c]
-    return True
-
-
-@numba.njit(cache=True)
 def _project(a0, G, b, K, out):
     """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3 (unit row normals); False when the set
     is empty.  The dual active-set method of Goldfarb and Idnani (Math. Programming 27, 1983) with the
@@ -397,7 +370,7 @@ def _project(a0, G, b, K, out):
     act = np.empty(3, dtype=np.int64)
     u = np.zeros(3)
     m = 0
-    M = np.zeros((3, 3))
+    M, W = np.zeros((3, 3)), np.empty((3, 3))  # the active rows' Gram matrix, the solve's scratch
     rhs = np.zeros(3)
     r = np.zeros(3)
     z = np.empty(3)
@@ -422,7 +395,7 @@ def _project(a0, G, b, K, out):
                 for y1 in range(m):
                     M[x1, y1] = (G[act[x1], 0] * G[act[y1], 0] + G[act[x1], 1] * G[act[y1], 1]
                                  + G[act[x1], 2] * G[act[y1], 2])
-            if m > 0 and not _solve_small(M, rhs, m, r):
+            if m > 0 and solve_pivoted(M, rhs, m, r, W) < 1e-12:  # a (nearly) dependent active row
                 return False
             for k in range(3):
                 z[k] = -G[p, k]

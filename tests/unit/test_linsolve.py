@@ -1,0 +1,45 @@
+"""The kernels' one dense solve: partial pivoting, the leading block only, singularity reported."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from saar_mj.saar.jit import AVAILABLE
+
+pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba is not installed")
+
+
+def _solve(M, rhs, n):
+    from saar_mj.saar.linsolve import solve_pivoted
+
+    out, work = np.full(len(rhs), np.nan), np.full(M.shape, np.nan)
+    M0, rhs0 = M.copy(), rhs.copy()
+    smallest = solve_pivoted(M, rhs, n, out, work)
+    assert np.array_equal(M, M0) and np.array_equal(rhs, rhs0)  # the inputs are left as they are
+    return out, smallest
+
+
+def test_it_agrees_with_lapack_on_the_leading_block():
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 6):
+        M = rng.normal(size=(n + 2, n + 2))
+        rhs = rng.normal(size=n + 2)
+        out, smallest = _solve(M, rhs, n)
+        assert np.allclose(out[:n], np.linalg.solve(M[:n, :n], rhs[:n]), rtol=1e-12, atol=1e-12)
+        assert np.isnan(out[n:]).all()  # nothing past the block is written
+        assert 0.0 < smallest < np.inf
+
+
+def test_a_zero_on_the_diagonal_needs_the_pivot():
+    M = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 2.0]])
+    out, smallest = _solve(M, np.array([1.0, 2.0, 3.0]), 3)
+    assert np.array_equal(out, [2.0, 1.0, 1.5])
+    assert smallest == 1.0
+
+
+def test_a_singular_block_reports_a_zero_pivot():
+    M = np.array([[1.0, 2.0], [2.0, 4.0]])
+    out, smallest = _solve(M, np.array([1.0, 1.0]), 2)
+    assert smallest == 0.0
+    assert not np.isfinite(out).all()
