@@ -46,12 +46,8 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="saar-mj", description=(
-        "Safety-aware and attack-resilient (SAAR) containment control of a heterogeneous swarm, "
-        "simulated on MuJoCo bodies."))
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_run_parser(sub) -> None:
+    """``saar-mj run``: one scene headless, with its recorders."""
     run = sub.add_parser("run", help="run a scene headless and write summary.json and trajectory.npz",
                          description="Run a scene (default: the paper's) and write DIR/summary.json and "
                                      "DIR/trajectory.npz.")
@@ -87,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="deflate trajectory.npz (about a sixth smaller, and slower to write than the run)")
     run.add_argument("--quiet", action="store_true", help="no progress display and no summary print")
 
+
+def _add_figures_parser(sub) -> None:
+    """``saar-mj figures``: the paper's figures from runs of the paper scene."""
     fig = sub.add_parser("figures", help="reproduce the paper's figures (and videos) from runs of the paper scene")
     fig.add_argument("--out", type=Path, default=Path("figures"), help="output folder (default ./figures)")
     fig.add_argument("--body", choices=("pointmass", "quadrotor"), default="pointmass")
@@ -94,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--loop", choices=LOOPS, default=None,
                      help="reference or closed (see run --loop; default: the scene's physics.loop)")
 
+
+def _add_bench_parser(sub) -> None:
+    """``saar-mj bench``: speed, memory and accuracy per case."""
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
     bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
                        help=f"comma-separated cases (default {','.join(DEFAULT_CASES)}; also N<k> for k "
@@ -112,14 +114,30 @@ def build_parser() -> argparse.ArgumentParser:
                        help="whole-process runs per command with an empty numba cache, each compiling "
                             "the kernels (default 2; 0 skips them)")
 
+
+def _add_compile_parser(sub) -> None:
+    """``saar-mj compile``: every kernel a run can use, compiled up front."""
     sub.add_parser("compile", help="compile the numba kernels now (once per install; scripts/setup.sh runs it)",
                    description="Compile, or load from numba's cache, every kernel a run can use: the reference "
                                "layer (Radau with each CBF scheme and the fixed-grid integrators), both body "
                                "types' tracking laws and SAAR in the loop.")
 
+
+def _add_margin_parser(sub) -> None:
+    """``saar-mj margin``: the reference-level safety margin of a body type."""
     margin = sub.add_parser("margin", help="measure the reference-level safety margin of a body type")
     margin.add_argument("scene", nargs="?", default=str(PAPER_SCENE))
     margin.add_argument("--body", choices=("pointmass", "quadrotor"), required=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="saar-mj", description=(
+        "Safety-aware and attack-resilient (SAAR) containment control of a heterogeneous swarm, "
+        "simulated on MuJoCo bodies."))
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    for add in (_add_run_parser, _add_figures_parser, _add_bench_parser, _add_compile_parser, _add_margin_parser):
+        add(sub)
 
     from .generate import add_parser as add_scene_parser
     from .sweep import add_parser as add_sweep_parser

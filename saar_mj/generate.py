@@ -3,8 +3,9 @@
 :func:`generate_scene` returns a TOML-shaped dict that :func:`saar_mj.scenario.parse_scene`
 accepts; :func:`write_scene` writes it (atomically, never over an existing file unless forced).
 The same (N, M, seed, options) give the same dict and the same file, byte for byte.  The TOML
-text comes from a small writer with inline arrays (readable at N = 100, no tomli-w needed at run
-time), checked by reading it back with tomllib.
+text comes from a small writer with inline arrays (:mod:`saar_mj.scenario.writer`; readable at
+N = 100, no tomli-w needed at run time), checked by reading it back with tomllib.  The hull
+geometry lives in :mod:`saar_mj.leader_hull`.
 
 What is drawn and what is designed
 ----------------------------------
@@ -86,9 +87,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -96,7 +95,10 @@ import numpy as np
 
 from .errors import InputError, SceneError
 from .graph import containment_weights
+from .leader_hull import (LeaderHull, ball_volume, fibonacci_sphere, lattice_candidates, min_point_distance,
+                          random_rotation, unit_leaders)
 from .scenario import PAPER_SCENE, parse_scene, read_toml
+from .scenario.writer import dumps_scene, write_scene
 
 PAPER_S = [[0.0, -2.0, 1.0], [2.0, 0.0, 1.0], [-1.0, -1.0, 0.0]]
 
@@ -120,130 +122,6 @@ _DIGITS_MATRIX = 2  # A_i, B_i
 _DIGITS_WEIGHT = 6  # a_ij, g_ir
 _DIGITS_LEADER = 6  # m
 _DIGITS_STATE = 4  # m
-
-
-# --------------------------------------------------------------------------------------------
-# Geometry
-
-
-def _unit_leaders(M: int) -> np.ndarray:
-    """Leader configuration [M, 3]: centroid at the origin, farthest vertex at distance 1."""
-    if M == 1:
-        X = np.zeros((1, 3))
-    elif M == 2:
-        X = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
-    elif M == 3:
-        ang = 2 * np.pi * np.arange(3) / 3
-        X = np.stack([np.cos(ang), np.sin(ang), np.zeros(3)], axis=1)
-    elif M == 4:  # the paper's regular tetrahedron
-        X = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
-    else:
-        X = _fibonacci_sphere(M)
-    X = X - X.mean(axis=0)
-    scale = np.linalg.norm(X, axis=1).max()
-    return X / scale if scale > 0 else X
-
-
-def _fibonacci_sphere(K: int) -> np.ndarray:
-    """K nearly evenly spread unit vectors [K, 3]."""
-    k = np.arange(K) + 0.5
-    z = 1.0 - 2.0 * k / K
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = np.pi * (3.0 - math.sqrt(5.0)) * np.arange(K)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-
-def _rotation(rng: np.random.Generator, k: int) -> np.ndarray:
-    """A random proper rotation of R^k (QR of a Gaussian matrix with the signs fixed)."""
-    if k == 0:
-        return np.zeros((0, 0))
-    Qm, Rm = np.linalg.qr(rng.standard_normal((k, k)))
-    Qm = Qm * np.sign(np.diag(Rm))
-    if np.linalg.det(Qm) < 0:
-        Qm[:, 0] = -Qm[:, 0]
-    return Qm
-
-
-class _Hull:
-    """The leaders' convex hull at radius R, in coordinates y = V^T x of its affine (= linear) hull."""
-
-    def __init__(self, unit: np.ndarray):
-        self.unit = unit
-        _, sv, Vt = np.linalg.svd(unit, full_matrices=True)
-        self.k = int(np.sum(sv > 1e-9))
-        self.V = Vt[: self.k].T  # [3, k]
-        self.Y = unit @ self.V  # [M, k], unit radius
-        if self.k >= 2:
-            from scipy.spatial import ConvexHull
-
-            eq = ConvexHull(self.Y).equations  # n . y + b <= 0 inside, |n| = 1
-            self.normals, self.offsets = eq[:, :-1], eq[:, -1]
-        elif self.k == 1:
-            self.lo, self.hi = float(self.Y.min()), float(self.Y.max())
-
-    def depth(self, y: np.ndarray, R: float) -> np.ndarray:
-        """Distance from points y [P, k] to the boundary of the hull of radius R (negative outside)."""
-        if self.k >= 2:
-            return np.min(-(y @ self.normals.T + R * self.offsets), axis=1)
-        if self.k == 1:
-            return np.minimum(y[:, 0] - R * self.lo, R * self.hi - y[:, 0])
-        return np.zeros(len(y))
-
-    @property
-    def inradius(self) -> float:
-        return float(self.depth(np.zeros((1, self.k)), 1.0)[0]) if self.k else 0.0
-
-    def barycentric(self, q: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
-        """(leader indices, barycentric weights) of a simplex of the leaders that contains q [k]."""
-        if self.k == 0:
-            return np.array([0]), np.array([1.0])
-        if self.k == 1:
-            lo, hi = int(np.argmin(self.Y[:, 0])), int(np.argmax(self.Y[:, 0]))
-            w = (q[0] - R * self.lo) / (R * (self.hi - self.lo))
-            return np.array([lo, hi]), np.array([1.0 - w, w])
-        tri = self._delaunay()
-        s = int(tri.find_simplex((q / R)[None, :])[0])
-        if s < 0:
-            raise RuntimeError("aim point outside the leaders' hull")
-        T = tri.transform[s]
-        b = T[: self.k] @ (q / R - T[self.k])
-        w = np.append(b, 1.0 - b.sum())
-        w = np.clip(w, 0.0, None)
-        return tri.simplices[s], w / w.sum()
-
-    def _delaunay(self):
-        if not hasattr(self, "_tri"):
-            from scipy.spatial import Delaunay
-
-            self._tri = Delaunay(self.Y)
-        return self._tri
-
-
-def _lattice_candidates(hull: _Hull, R: float, s: float, rot: np.ndarray, offset: np.ndarray,
-                        min_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """Lattice points (k-space) at least min_depth inside the hull of radius R, and their depths."""
-    k = hull.k
-    if k == 0:
-        return np.zeros((1, 0)), np.zeros(1)
-    half = int(math.ceil(R / s)) + 2
-    axes = [np.arange(-half, half + 1, dtype=float)] * k
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, k)
-    y = ((grid + offset) * s) @ rot.T
-    d = hull.depth(y, R)
-    keep = d >= min_depth
-    return y[keep], d[keep]
-
-
-def _ball_volume(k: int) -> float:
-    return math.pi ** (k / 2) / math.gamma(k / 2 + 1)
-
-
-def _min_pair_distance(P: np.ndarray) -> float:
-    if len(P) < 2:
-        return math.inf
-    from scipy.spatial.distance import pdist
-
-    return float(pdist(P).min())
 
 
 # --------------------------------------------------------------------------------------------
@@ -333,7 +211,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     rng_dyn, rng_att, rng_graph, rng_layout = (np.random.default_rng(ss)
                                                for ss in np.random.SeedSequence(seed).spawn(4))
 
-    hull = _Hull(_unit_leaders(M))
+    hull = LeaderHull(unit_leaders(M))
     R, Yp, depth_p = _target_points(hull, N, s, rng_layout)  # steps 1-2
     X0 = np.round(R * hull.unit, _DIGITS_LEADER) + 0.0  # [M, 3]
     P = Yp @ hull.V.T if hull.k else np.zeros((N, 3))  # [N, 3] target points at t = 0
@@ -394,34 +272,34 @@ def _checked_options(N: Any, M: Any, seed: Any, options: dict) -> tuple[int, int
     return N, M, seed, name, assignment, opt
 
 
-def _target_points(hull: _Hull, N: int, s: float, rng: np.random.Generator) -> tuple[float, np.ndarray, np.ndarray]:
+def _target_points(hull: LeaderHull, N: int, s: float, rng: np.random.Generator) -> tuple[float, np.ndarray, np.ndarray]:
     """Steps 1-2: the smallest leader radius R whose hull holds N lattice points of spacing s at least
     s/2 deep, and those N deepest points (hull coordinates) with their depths."""
     k = hull.k
-    rot = _rotation(rng, k)
+    rot = random_rotation(rng, k)
     offset = rng.random(k)
     min_depth = 0.5 * s
     if k == 0:
         R = 0.0
-        Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+        Yc, dc = lattice_candidates(hull, R, s, rot, offset, min_depth)
     else:
-        rho = s * (N / _ball_volume(k)) ** (1.0 / k)
+        rho = s * (N / ball_volume(k)) ** (1.0 / k)
         R = max(1.0, 0.8 * (rho + min_depth) / hull.inradius)
         while True:
-            Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+            Yc, dc = lattice_candidates(hull, R, s, rot, offset, min_depth)
             if len(Yc) >= N:
                 break
             R *= 1.02
         R = round(R, 3)
-        Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+        Yc, dc = lattice_candidates(hull, R, s, rot, offset, min_depth)
         while len(Yc) < N:  # rounding R down lost a candidate
             R = round(R + 0.001, 3)
-            Yc, dc = _lattice_candidates(hull, R, s, rot, offset, min_depth)
+            Yc, dc = lattice_candidates(hull, R, s, rot, offset, min_depth)
     order = np.lexsort((rng.random(len(Yc)), -np.round(dc, 9)))  # deepest first, random ties
     return R, Yc[order[:N]], dc[order[:N]]
 
 
-def _tree_and_pinning(hull: _Hull, R: float, Yp: np.ndarray, depth_p: np.ndarray, s: float, opt: dict,
+def _tree_and_pinning(hull: LeaderHull, R: float, Yp: np.ndarray, depth_p: np.ndarray, s: float, opt: dict,
                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Steps 3-4: a random follower tree (adjacency [N, N]) and the pinning [N, M] that puts every
     containment target exactly on its lattice point."""
@@ -454,10 +332,10 @@ def _initial_states(P: np.ndarray, R: float, s: float, opt: dict, assignment: st
     N = len(P)
     R0 = R + float(opt["shell_gap"])
     if N == 1:
-        U0 = np.array([[1.0, 0.0, 0.0]]) @ _rotation(rng, 3).T
+        U0 = np.array([[1.0, 0.0, 0.0]]) @ random_rotation(rng, 3).T
     else:
-        U0 = _fibonacci_sphere(N) @ _rotation(rng, 3).T
-        R0 = max(R0, 1.001 * s / _min_pair_distance(U0))
+        U0 = fibonacci_sphere(N) @ random_rotation(rng, 3).T
+        R0 = max(R0, 1.001 * s / min_point_distance(U0))
     perm = rng.permutation(N)  # drawn in both modes, so the rest of the stream is the same
     if assignment == "random":
         U0 = U0[perm]
@@ -513,107 +391,12 @@ def min_target_distance_arrays(adjacency: np.ndarray, pinning: np.ndarray, leade
 
     S is skew-symmetric in the paper, so this distance is the same at every time."""
     W = containment_weights(np.asarray(adjacency, float), np.asarray(pinning, float))
-    return _min_pair_distance(W @ np.asarray(leaders_x0, float))
+    return min_point_distance(W @ np.asarray(leaders_x0, float))
 
 
 def min_target_distance(scene: dict) -> float:
     """:func:`min_target_distance_arrays` of a TOML-shaped scene dict."""
     return min_target_distance_arrays(scene["graph"]["adjacency"], scene["graph"]["pinning"], scene["leaders"]["x0"])
-
-
-# --------------------------------------------------------------------------------------------
-# Writing
-
-
-def dumps_scene(scene: dict) -> str:
-    """The scene as TOML text, behind a two-line header comment.
-
-    Arrays are written inline (a matrix one row per line when long), so that a 100-follower
-    scene stays readable; the text is read back with tomllib and must give ``scene`` again.
-    """
-    header = f"# {scene['scene'].get('description', 'generated scene')}\n# See saar_mj/generate.py for the design.\n"
-    body = []
-    for key, value in scene.items():
-        if isinstance(value, dict):
-            body.append(f"\n[{_toml_key(key)}]\n" + "".join(_toml_pairs(value)))
-        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
-            body.extend(f"\n[[{_toml_key(key)}]]\n" + "".join(_toml_pairs(v)) for v in value)
-        else:
-            body.insert(0, "".join(_toml_pairs({key: value})))
-    text = header + "".join(body)
-    if tomllib.loads(text) != scene:  # cannot happen for the types generate_scene writes
-        raise RuntimeError("the TOML writer did not reproduce the scene")
-    return text
-
-
-def _toml_key(key: str) -> str:
-    import json
-    import re
-
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
-
-
-def _toml_pairs(table: dict) -> list[str]:
-    return [f"{_toml_key(k)} = {_toml_value(v)}\n" for k, v in table.items()]
-
-
-def _toml_value(v: Any) -> str:
-    import json
-
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        if not math.isfinite(v):
-            raise ValueError(f"non-finite number {v!r} in a scene")
-        return repr(float(v))
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # a valid TOML basic string
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }" if v else "{}"
-    if isinstance(v, (list, tuple)):
-        items = [_toml_value(x) for x in v]
-        inline = "[" + ", ".join(items) + "]"
-        if len(inline) <= 100 or not all(isinstance(x, (list, tuple)) for x in v):
-            return inline
-        return "[\n" + "".join(f"    {item},\n" for item in items) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to a scene file")
-
-
-def write_scene(scene: dict, path: str | Path, force: bool = False) -> Path:
-    """Write ``scene`` to ``path`` atomically (a temporary file in the same folder, then a rename).
-
-    An existing file is only replaced with ``force``; otherwise :class:`InputError` names it."""
-    path = Path(path)
-    text = dumps_scene(scene)
-    if path.is_dir():
-        raise InputError(f"--out {path}: is a folder, not a file")
-    if not path.parent.is_dir():
-        raise InputError(f"--out {path}: folder {path.parent} does not exist")
-    if path.exists() and not force:
-        raise InputError(f"--out {path}: file exists; pass --force to replace it")
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if force:
-            os.replace(tmp, path)
-        else:
-            try:
-                os.link(tmp, path)  # atomic, and never clobbers a file that appeared meanwhile
-            except FileExistsError:
-                raise InputError(f"--out {path}: file exists; pass --force to replace it") from None
-            except OSError:  # no hard links on this file system
-                if path.exists():
-                    raise InputError(f"--out {path}: file exists; pass --force to replace it") from None
-                os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 # --------------------------------------------------------------------------------------------

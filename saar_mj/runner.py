@@ -146,17 +146,9 @@ def simulate(sc: Scenario, options: ControllerOptions, body: str, progress: bool
 
 def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, ref: ReferenceRun, bodies: Any,
               d_s_reference: float, decimate: int, wall_s: float) -> tuple[dict, dict]:
-    status, stopped_at, reason = ref.status, ref.stopped_at, ref.stop_reason
-    n_kept = len(ref.t)
-    if bodies is not None and bodies.status != "completed" and (status in ("completed", "inaccurate")
-                                                               or len(bodies.body_pos) < n_kept):
-        status, stopped_at, reason = bodies.status, None, bodies.stop_reason  # the bodies stopped first
-    if bodies is not None:
-        n_kept = min(n_kept, len(bodies.body_pos))
-        if status not in ("completed", "inaccurate") and stopped_at is None:  # an inaccurate run was not stopped
-            stopped_at = float(ref.t[n_kept - 1])
+    """summary.json's values and trajectory.npz's arrays (every ``decimate``-th sample) of a run."""
+    status, stopped_at, reason, n_kept = _run_end(ref, bodies)
     idx = slice(0, n_kept, decimate)  # a view where nothing is decimated or cut
-
     e_c = containment_error(ref.x[:n_kept], ref.leaders[:n_kept], dz.W)
     ec_n = ec_norm(e_c)
     t = ref.t[:n_kept]
@@ -180,13 +172,7 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "observer": options.observer, "compensation": options.compensation, "status": status,
         "stopped_at": stopped_at, "qp_infeasible": int(ref.infeasible[:n_kept].astype(bool).sum()),
         "stop_reason": reason, "simulated_s": float(t[-1]), "tail_start_s": 0.75 * float(t[-1]),
-        "qp_solver": sc.integration.qp_solver, "integrator": {
-            "method": sc.integration.method, "rtol": sc.integration.rtol, "atol": sc.integration.atol,
-            "max_step": sc.integration.max_step, "step": sc.integration.step, "step_tol": sc.integration.step_tol,
-            "steps": ref.n_steps, "rejected_steps": ref.rejected_steps, "steps_at_min": ref.steps_at_min,
-            "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses,
-            "newton_unresolved": ref.newton_unresolved, "qp_switch_steps": ref.qp_switch_steps,
-            "qp_switch_worst": ref.qp_switch_worst, "wall_s": ref.wall_s},
+        "qp_solver": sc.integration.qp_solver, "integrator": _integrator_summary(sc, ref),
         "cbf_scheme": sc.safety.scheme, "neighbourhood_radius": sc.safety.radius(d_s_reference)
         if sc.safety.neighbourhood else None,
         "speed_bound_violations": ref.speed_bound_violations, "margin": sc.margin_for(body), "max_theta": float(ref.theta[:n_kept].max()),
@@ -195,34 +181,65 @@ def _assemble(sc: Scenario, options: ControllerOptions, body: str, dz: Design, r
         "scene_path": str(sc.path) if sc.path else None, "saar_mj_version": __version__, "loop": sc.physics.loop,
     }
     if bodies is not None:
-        traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
-                    tracking_error=bodies.tracking_error[idx], body_filter_override=bodies.body_filter_override[idx])
-        e_c_body = containment_error(bodies.body_pos[:n_kept] - sc.origin, ref.leaders[:n_kept], dz.W)
-        for key in ("contacts_pair_steps", "contacts_floor_steps"):
-            # Counts are the most over each output sample's window (to the next output sample), so
-            # an output rate below the control rate loses no contact.
-            traj[key] = np.maximum.reduceat(getattr(bodies, key)[:n_kept], np.arange(0, n_kept, decimate))
-        summary.update(
-            min_pair_distance_body=float(bodies.min_pair_distance_body), contacts_pairs=int(bodies.contacts_pairs),
-            contacts_floor=int(bodies.contacts_floor), max_tracking_error=float(bodies.max_tracking_error),
-            max_tilt_deg=float(bodies.max_tilt_deg), saturated_s=float(bodies.saturated_s),
-            physics_timestep=sc.physics.timestep, control_period=sc.physics.control_period,
-            physics_wall_s=float(bodies.physics_wall_s), contact_check=bodies.contact_check,
-            measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor],
-            wind=asdict(sc.physics.wind) if sc.physics.wind.active else None,
-            ec_norm_tail_max_body=tail_max(ec_norm(e_c_body), t),
-            body_filter=bool(bodies.body_filter), body_filter_active_s=float(bodies.body_filter_active_s),
-            body_filter_max_override=float(bodies.body_filter_max_override),
-            body_filter_backup_steps=int(bodies.body_filter_backup_steps),
-            body_filter_distance=float(bodies.body_filter_distance), body_filter_alpha=float(bodies.body_filter_alpha),
-            body_filter_lag_s=float(bodies.body_filter_lag), max_accel_error=float(bodies.max_accel_error),
-            max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag),
-            body_filter_wall_s=float(bodies.body_filter_wall_s),
-            body_filter_projected_s=float(bodies.body_filter_projected_s),
-            body_filter_start_outside=bodies.body_filter_start_outside,
-            body_filter_prediction_error=bodies.body_filter_prediction_error,
-            body_filter_lag_error=bodies.body_filter_lag_error)
+        _body_outputs(sc, dz, ref, bodies, n_kept, decimate, summary, traj)
     return summary, traj
+
+
+def _run_end(ref: ReferenceRun, bodies: Any) -> tuple[str, float | None, str | None, int]:
+    """status, stopped_at, stop_reason and the samples kept: the reference's, unless the bodies stopped first."""
+    status, stopped_at, reason = ref.status, ref.stopped_at, ref.stop_reason
+    n_kept = len(ref.t)
+    if bodies is not None and bodies.status != "completed" and (status in ("completed", "inaccurate")
+                                                               or len(bodies.body_pos) < n_kept):
+        status, stopped_at, reason = bodies.status, None, bodies.stop_reason  # the bodies stopped first
+    if bodies is not None:
+        n_kept = min(n_kept, len(bodies.body_pos))
+        if status not in ("completed", "inaccurate") and stopped_at is None:  # an inaccurate run was not stopped
+            stopped_at = float(ref.t[n_kept - 1])
+    return status, stopped_at, reason, n_kept
+
+
+def _integrator_summary(sc: Scenario, ref: ReferenceRun) -> dict[str, Any]:
+    """summary["integrator"]: the reference integrator's settings and its counts."""
+    integ = sc.integration
+    return {"method": integ.method, "rtol": integ.rtol, "atol": integ.atol, "max_step": integ.max_step,
+            "step": integ.step, "step_tol": integ.step_tol, "steps": ref.n_steps, "rejected_steps": ref.rejected_steps,
+            "steps_at_min": ref.steps_at_min, "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses,
+            "newton_unresolved": ref.newton_unresolved, "qp_switch_steps": ref.qp_switch_steps,
+            "qp_switch_worst": ref.qp_switch_worst, "wall_s": ref.wall_s}
+
+
+def _body_outputs(sc: Scenario, dz: Design, ref: ReferenceRun, bodies: Any, n_kept: int, decimate: int,
+                  summary: dict, traj: dict) -> None:
+    """The bodies' arrays and summary values (contacts, tracking, the body certificate) added to a run's."""
+    idx = slice(0, n_kept, decimate)
+    traj.update(body_pos=bodies.body_pos[idx], body_quat=bodies.body_quat[idx],
+                tracking_error=bodies.tracking_error[idx], body_filter_override=bodies.body_filter_override[idx])
+    e_c_body = containment_error(bodies.body_pos[:n_kept] - sc.origin, ref.leaders[:n_kept], dz.W)
+    for key in ("contacts_pair_steps", "contacts_floor_steps"):
+        # Counts are the most over each output sample's window (to the next output sample), so
+        # an output rate below the control rate loses no contact.
+        traj[key] = np.maximum.reduceat(getattr(bodies, key)[:n_kept], np.arange(0, n_kept, decimate))
+    summary.update(
+        min_pair_distance_body=float(bodies.min_pair_distance_body), contacts_pairs=int(bodies.contacts_pairs),
+        contacts_floor=int(bodies.contacts_floor), max_tracking_error=float(bodies.max_tracking_error),
+        max_tilt_deg=float(bodies.max_tilt_deg), saturated_s=float(bodies.saturated_s),
+        physics_timestep=sc.physics.timestep, control_period=sc.physics.control_period,
+        physics_wall_s=float(bodies.physics_wall_s), contact_check=bodies.contact_check,
+        measurement_noise=asdict(sc.physics.noise), weak_motors=[asdict(w) for w in sc.physics.weak_motor],
+        wind=asdict(sc.physics.wind) if sc.physics.wind.active else None,
+        ec_norm_tail_max_body=tail_max(ec_norm(e_c_body), ref.t[:n_kept]),
+        body_filter=bool(bodies.body_filter), body_filter_active_s=float(bodies.body_filter_active_s),
+        body_filter_max_override=float(bodies.body_filter_max_override),
+        body_filter_backup_steps=int(bodies.body_filter_backup_steps),
+        body_filter_distance=float(bodies.body_filter_distance), body_filter_alpha=float(bodies.body_filter_alpha),
+        body_filter_lag_s=float(bodies.body_filter_lag), max_accel_error=float(bodies.max_accel_error),
+        max_accel_change_lag=None if bodies.max_accel_change_lag is None else float(bodies.max_accel_change_lag),
+        body_filter_wall_s=float(bodies.body_filter_wall_s),
+        body_filter_projected_s=float(bodies.body_filter_projected_s),
+        body_filter_start_outside=bodies.body_filter_start_outside,
+        body_filter_prediction_error=bodies.body_filter_prediction_error,
+        body_filter_lag_error=bodies.body_filter_lag_error)
 
 
 def _closed_loop_outputs(summary: dict, traj: dict, x_cmd: np.ndarray, decimate: int) -> None:

@@ -587,12 +587,37 @@ def _log_filter_markers(log: _Logger, run: _Run, k3: np.ndarray) -> None:
 def _log_series(log: _Logger, run: _Run, hz: float | None) -> tuple[int, int]:
     """Every time series, one ``send_columns`` call each, reduced over windows where the budget
     asks for it (see the module docstring); returns (points per series, columns)."""
-    t, fnames, fcol, T, N = run.t, run.fnames, run.fcol, len(run.t), run.x.shape[1]
-    todo = []  # (path, values [T, k], names, how, style)
+    t, T = run.t, len(run.t)
+    todo = _series(run)
+    columns = sum(v.shape[1] for _, v, _, _, _ in todo)
+    starts = series_windows(T, float(t[1] - t[0]) if T > 1 else 0.0, columns, hz)
+    for path, values, names, how, style in todo:
+        log.series(path, t[starts], reduce_windows(values, starts, how), names, **style)
+    ends = t[[0, -1]]
+    if run.d_s is not None:
+        log.series("series/distance/d_s", ends, [run.d_s] * 2, "d_s", colors=[_DS_COLOR], width=2.0)
+    if run.d_s_reference is not None:
+        log.series("series/distance/d_s_reference", ends, [run.d_s_reference] * 2, "d_s reference (CBF)",
+                   colors=[_DS_REF_COLOR], width=1.0)
+    return len(starts), columns
+
+
+def _series(run: _Run) -> list[tuple]:
+    """The series to log, in order: (path, values [T, k], names, how each window reduces, style)."""
+    T = len(run.t)
+    todo: list[tuple] = []
 
     def add(path, values, names, how, **style):
         todo.append((path, np.asarray(values, dtype=float).reshape(T, -1), names, how, style))
 
+    for part in (_containment_series, _distance_series, _controller_series, _body_series):
+        part(run, add)
+    return todo
+
+
+def _containment_series(run: _Run, add) -> None:
+    """||e_c||, each follower's |e_c,i| and, for small swarms, its components."""
+    fnames, fcol, T, N = run.fnames, run.fcol, len(run.t), run.x.shape[1]
     e_c = run.array("e_c")
     if e_c is not None:
         add("series/containment/norm", np.linalg.norm(e_c.reshape(T, -1), axis=1), "||e_c||", "max",
@@ -601,6 +626,12 @@ def _log_series(log: _Logger, run: _Run, hz: float | None) -> tuple[int, int]:
         for i, name in enumerate(fnames if N <= COMPONENT_SERIES_MAX_N else ()):
             add(f"series/ec_components/{name}", e_c[:, i], [f"{name} {c}" for c in "xyz"], "first",
                 colors=[fcol[i]] * 3)
+
+
+def _distance_series(run: _Run, add) -> None:
+    """Pair distances (or each follower's nearest neighbour in a large swarm) of the reference and
+    the bodies, and the smallest of each."""
+    fnames, fcol = run.fnames, run.fcol
     every_pair = len(run.pairs) <= PAIR_SERIES_MAX
     positions = [("reference", run.x, "", 1.5)] + ([] if run.body_pos is None else [("body", run.body_pos, " body", 1.0)])
     if run.pairs:
@@ -617,6 +648,11 @@ def _log_series(log: _Logger, run: _Run, hz: float | None) -> tuple[int, int]:
             lowest.append(d.min(axis=1))
         add("series/distance/min", np.stack(lowest, axis=1), ["min d_ij", "min d_ij body"][:len(lowest)], "min",
             colors=[(0, 0, 0), (90, 90, 90)][:len(lowest)], width=2.0)
+
+
+def _controller_series(run: _Run, add) -> None:
+    """The adaptive gains, the attack signals and their estimate, and which CBF constraints bind."""
+    fnames, fcol = run.fnames, run.fcol
     for key in ("theta", "rhohat"):
         if run.array(key) is not None:
             add(f"series/gains/{key}", run.array(key), [f"{key} {n}" for n in fnames], "max", colors=fcol)
@@ -627,34 +663,26 @@ def _log_series(log: _Logger, run: _Run, hz: float | None) -> tuple[int, int]:
     active = run.array("cbf_active")
     if active is not None and run.pairs:
         active = active.astype(bool)
-        if every_pair:
+        if len(run.pairs) <= PAIR_SERIES_MAX:
             i, j = np.array(run.pairs).T
             add("series/cbf/active", active[:, i, j] | active[:, j, i], run.pnames, "max", colors=run.pcol,
                 interpolation_mode="StepAfter")
         else:
             add("series/cbf/active", (active | active.transpose(0, 2, 1)).sum(axis=2), fnames, "max", colors=fcol,
                 interpolation_mode="StepAfter")
+
+
+def _body_series(run: _Run, add) -> None:
+    """Contacts, tracking errors and the body certificate's override (runs with bodies)."""
     for key, path, label in (("contacts_pair_steps", "series/contacts/pairs", "pairs in contact"),
                              ("contacts_floor_steps", "series/contacts/floor", "followers on the floor")):
         if run.array(key) is not None:
             add(path, run.array(key), label, "max", interpolation_mode="StepAfter")
     if run.array("tracking_error") is not None:
-        add("series/tracking/error", run.array("tracking_error"), fnames, "max", colors=fcol)
+        add("series/tracking/error", run.array("tracking_error"), run.fnames, "max", colors=run.fcol)
     if run.array("body_filter_override") is not None:
-        add("series/body_filter/override", run.array("body_filter_override"), fnames, "max", colors=fcol,
+        add("series/body_filter/override", run.array("body_filter_override"), run.fnames, "max", colors=run.fcol,
             interpolation_mode="StepAfter")
-
-    columns = sum(v.shape[1] for _, v, _, _, _ in todo)
-    starts = series_windows(T, float(t[1] - t[0]) if T > 1 else 0.0, columns, hz)
-    for path, values, names, how, style in todo:
-        log.series(path, t[starts], reduce_windows(values, starts, how), names, **style)
-    ends = t[[0, -1]]
-    if run.d_s is not None:
-        log.series("series/distance/d_s", ends, [run.d_s] * 2, "d_s", colors=[_DS_COLOR], width=2.0)
-    if run.d_s_reference is not None:
-        log.series("series/distance/d_s_reference", ends, [run.d_s_reference] * 2, "d_s reference (CBF)",
-                   colors=[_DS_REF_COLOR], width=1.0)
-    return len(starts), columns
 
 
 def _log_events(log: _Logger, run: _Run) -> None:

@@ -127,20 +127,12 @@ def render_video(sc: Any, traj: Mapping[str, Any], path: str | Path, *, body: st
     d_s = float(np.asarray(traj.get("d_s", sc.d_s)))
     decor = Decor(d_s=d_s, show_shells=show_shells)
     opt = scene_option(show_shells)
-    fovy = float(stage.model.vis.global_.fovy)
-    if camera is None:
-        pts = np.concatenate([followers[idx], leaders[idx]], axis=1)
-        cams: list[Any] = tracking_cameras(pts, 1.0 / fps, 0.5 * d_s, fovy, width, height,
-                                           orbit_deg_per_s=orbit_deg_per_s)
-    else:
-        cams = [_camera_for(camera, stage, np.zeros((1, 3)), 0.0, width, height)] * len(idx)
+    cams = _frame_cameras(camera, stage, followers, leaders, idx, fps, d_s, width, height, orbit_deg_per_s)
     trail_stride = max(1, int(round(0.05 / max(np.median(np.diff(t)) if len(t) > 1 else 1.0, 1e-9))))
 
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".mp4", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp_name)
-    render_s = encode_s = 0.0
-    frames = 0
     try:
         writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=float(fps), codec="libx264",
                                     pixelformat="yuv420p", macro_block_size=2, quality=None,
@@ -148,22 +140,9 @@ def render_video(sc: Any, traj: Mapping[str, Any], path: str | Path, *, body: st
         try:
             with open_renderer(stage.model, width, height) as renderer:
                 set_flags(renderer, shadows, reflections)
-                for f, k in enumerate(idx):
-                    r0 = time.perf_counter()
-                    stage.pose(followers[k], None if quats is None else quats[k], leaders[k])
-                    _update(renderer, stage, cams[f], opt)
-                    n_model = renderer.scene.ngeom
-                    trails = _trail(followers, t, k, trail_s, trail_stride)
-                    decorate(renderer.scene, stage, decor, followers[k], leaders[k], trails, n_model)
-                    img = renderer.render()
-                    r1 = time.perf_counter()
-                    writer.append_data(img)
-                    r2 = time.perf_counter()
-                    render_s += r1 - r0
-                    encode_s += r2 - r1
-                    frames += 1
-                    if progress is not None:
-                        progress(float(tf[f]))
+                frames, render_s, encode_s = _write_frames(writer, renderer, stage, cams, opt, decor, t, tf, idx,
+                                                           followers, quats, leaders, trail_s, trail_stride,
+                                                           progress)
         finally:
             writer.close()
         publish(tmp, path)
@@ -175,6 +154,41 @@ def render_video(sc: Any, traj: Mapping[str, Any], path: str | Path, *, body: st
             "per_frame_s": render_s / frames if frames else float("nan"), "fps": float(fps),
             "width": width, "height": height, "shadows": bool(shadows), "reflections": bool(reflections),
             "model": stage.source}
+
+
+def _frame_cameras(camera, stage, followers, leaders, idx, fps, d_s, width, height, orbit_deg_per_s) -> list[Any]:
+    """One camera per frame: the smoothed swarm-tracking camera when ``camera`` is None, else the
+    fixed or named one."""
+    if camera is None:
+        fovy = float(stage.model.vis.global_.fovy)
+        pts = np.concatenate([followers[idx], leaders[idx]], axis=1)
+        return tracking_cameras(pts, 1.0 / fps, 0.5 * d_s, fovy, width, height, orbit_deg_per_s=orbit_deg_per_s)
+    return [_camera_for(camera, stage, np.zeros((1, 3)), 0.0, width, height)] * len(idx)
+
+
+def _write_frames(writer, renderer, stage, cams, opt, decor, t, tf, idx, followers, quats, leaders, trail_s,
+                  trail_stride, progress) -> tuple[int, float, float]:
+    """Pose, decorate, render and encode each frame; returns the frames written and the seconds spent
+    rendering and encoding."""
+    render_s = encode_s = 0.0
+    frames = 0
+    for f, k in enumerate(idx):
+        r0 = time.perf_counter()
+        stage.pose(followers[k], None if quats is None else quats[k], leaders[k])
+        _update(renderer, stage, cams[f], opt)
+        n_model = renderer.scene.ngeom
+        trails = _trail(followers, t, k, trail_s, trail_stride)
+        decorate(renderer.scene, stage, decor, followers[k], leaders[k], trails, n_model)
+        img = renderer.render()
+        r1 = time.perf_counter()
+        writer.append_data(img)
+        r2 = time.perf_counter()
+        render_s += r1 - r0
+        encode_s += r2 - r1
+        frames += 1
+        if progress is not None:
+            progress(float(tf[f]))
+    return frames, render_s, encode_s
 
 
 class Snapshot(NamedTuple):

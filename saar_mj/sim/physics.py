@@ -599,12 +599,7 @@ class _StepLog:
     def _push_sensors(self, data: mujoco.MjData) -> None:
         n = self.n
         data.sensordata.take(self._found, out=self.found[n])
-        data.xpos.take(self._xpos, out=self.pos[n].reshape(-1))
-        if self.tilt:
-            data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
-        self.n = n + 1
-        if self.n == self.chunk:
-            self.flush()
+        self._push_poses(data, n)
 
     def _push_list(self, data: mujoco.MjData) -> None:
         n = self.n
@@ -612,6 +607,10 @@ class _StepLog:
             pairs, floor = listed_contacts(self.scene, data.contact.geom)
             self.step_pairs[n], self.step_floor[n] = len(pairs), len(floor)
             self.pair_steps[pairs] += 1
+        self._push_poses(data, n)
+
+    def _push_poses(self, data: mujoco.MjData, n: int) -> None:
+        """Sample n's body positions (and tilts); the chunk is flushed when it is full."""
         data.xpos.take(self._xpos, out=self.pos[n].reshape(-1))
         if self.tilt:
             data.xmat.take(self._cos_tilt, out=self.cos_tilt[n])
