@@ -20,16 +20,17 @@ from .assumptions import (IMAG_AXIS_TOL, RANK_TOL, REGULATOR_TOL, controllable, 
                           regulator_residual, spectrum_meets_assumption2)
 from .model import (ASSETS_DIR, ATTACK_EXPONENTS, ATTACK_KINDS, BDF2_METHOD, BODY_TYPES, CBF_SCHEMES,
                     CONTACT_CHECKS, FIXED_STEP_METHODS, IMPLICIT_EULER_METHOD, INTEGRATION_METHODS, LOOPS,
-                    PAPER_SCENE, PROJECT_ROOT, SCENES_DIR, AttackSet, IntegrationSettings, LinkLoss,
+                    PAPER_SCENE, PROJECT_ROOT, SCENES_DIR, STARTS, AttackSet, IntegrationSettings, LinkLoss,
                     MeasurementNoise, PhysicsSettings, SafetySettings, Scenario, WeakMotor, Wind)
 from .readers import FOLLOWER_FIELDS, check_sample_period, load_scene, parse_scene
 from .toml_table import TomlTable, read_toml
 
 __all__ = [
-    "ASSETS_DIR", "ATTACK_EXPONENTS", "ATTACK_KINDS", "BDF2_METHOD", "BODY_TYPES", "CBF_SCHEMES", "CONTACT_CHECKS",
-    "FIXED_STEP_METHODS", "FOLLOWER_FIELDS", "IMAG_AXIS_TOL", "IMPLICIT_EULER_METHOD", "INTEGRATION_METHODS", "LOOPS",
-    "PAPER_SCENE", "PROJECT_ROOT", "RANK_TOL", "REGULATOR_TOL", "SCENES_DIR", "AttackSet", "IntegrationSettings",
-    "LinkLoss", "MeasurementNoise", "PhysicsSettings", "SafetySettings", "Scenario", "TomlTable", "WeakMotor", "Wind",
-    "check_sample_period", "controllable", "load_scene", "parse_scene", "reachable_followers", "read_toml",
-    "regulator_residual", "scenario_arrays", "scenario_from_arrays", "spectrum_meets_assumption2",
+    "ASSETS_DIR", "ATTACK_EXPONENTS", "ATTACK_KINDS", "BDF2_METHOD", "BODY_TYPES", "CBF_SCHEMES",
+    "CONTACT_CHECKS", "FIXED_STEP_METHODS", "FOLLOWER_FIELDS", "IMAG_AXIS_TOL", "IMPLICIT_EULER_METHOD",
+    "INTEGRATION_METHODS", "LOOPS", "PAPER_SCENE", "PROJECT_ROOT", "RANK_TOL", "REGULATOR_TOL", "SCENES_DIR",
+    "STARTS", "AttackSet", "check_sample_period", "controllable", "IntegrationSettings", "LinkLoss",
+    "load_scene", "MeasurementNoise", "parse_scene", "PhysicsSettings", "reachable_followers", "read_toml",
+    "regulator_residual", "SafetySettings", "Scenario", "scenario_arrays", "scenario_from_arrays",
+    "spectrum_meets_assumption2", "TomlTable", "WeakMotor", "Wind",
 ]

@@ -135,6 +135,7 @@ class SafetySettings:
 CBF_SCHEMES = ("all-pairs", "neighbourhood", "joint", "joint-neighbourhood")
 CONTACT_CHECKS = ("auto", "sensors", "contact-list")
 LOOPS = ("reference", "closed")  # physics.loop: bodies follow the integrated reference, or SAAR runs on them
+STARTS = ("reference", "hover")  # physics.start: bodies start on the reference's motion, or at rest at its start
 
 
 @dataclass(frozen=True)
@@ -201,6 +202,9 @@ class PhysicsSettings:
     ``loop``: "reference" (the SAAR reference is integrated first and the bodies follow it) or
     "closed" (the SAAR controller runs every control period on the measured body states;
     :mod:`saar_mj.sim.closed_loop`).
+
+    ``start``: "reference" (the bodies start on the reference: its position, velocity and
+    acceleration) or "hover" (at the reference's initial positions, at rest and level).
     """
 
     timestep: float = 0.001  # s
@@ -212,6 +216,7 @@ class PhysicsSettings:
     loop: str = "reference"
     body_filter: bool = True  # the body certificate (saar_mj.sim.certificate) in the physics loop
     wind: Wind = Wind()
+    start: str = "reference"
 
     def __post_init__(self) -> None:
         # Accept the plain dicts and lists of the JSON stored in trajectory.npz (physics_json).

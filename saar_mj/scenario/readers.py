@@ -15,7 +15,7 @@ from ..graph import GraphSchedule
 from .assumptions import (REGULATOR_TOL, _is_symmetric_pd, controllable, reachable_followers, regulator_residual,
                           spectrum_meets_assumption2)
 from .model import (ATTACK_EXPONENTS, ATTACK_KINDS, BODY_TYPES, CBF_SCHEMES, CONTACT_CHECKS, FIXED_STEP_METHODS,
-                    INTEGRATION_METHODS, LOOPS, AttackSet, IntegrationSettings, LinkLoss, MeasurementNoise,
+                    INTEGRATION_METHODS, LOOPS, STARTS, AttackSet, IntegrationSettings, LinkLoss, MeasurementNoise,
                     PhysicsSettings, SafetySettings, Scenario, WeakMotor, Wind)
 from .toml_table import TomlTable, read_toml
 
@@ -90,10 +90,10 @@ def _read_integration(integ: TomlTable) -> IntegrationSettings:
 def _read_physics(phys: TomlTable, integration: IntegrationSettings, names: list[str] | None) -> PhysicsSettings:
     """[physics]: timestep and control period (each a whole multiple of the one below it, down to the
     fixed-grid step), margins, noise, weak motors and wind (naming followers in ``names``), the contact
-    check, the loop and the body certificate."""
+    check, the loop, the bodies' start and the body certificate."""
     path = phys.path
     phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check", "loop",
-                     "body_filter", "wind"})
+                     "body_filter", "wind", "start"})
     pd = PhysicsSettings()
     timestep = phys.number("timestep", pd.timestep, positive=True)
     control_period = phys.number("control_period", pd.control_period, positive=True)
@@ -123,7 +123,8 @@ def _read_physics(phys: TomlTable, integration: IntegrationSettings, names: list
                            weak_motor=tuple(weak_motor),
                            contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS),
                            loop=phys.string("loop", pd.loop, LOOPS),
-                           body_filter=phys.boolean("body_filter", pd.body_filter), wind=wind)
+                           body_filter=phys.boolean("body_filter", pd.body_filter), wind=wind,
+                           start=phys.string("start", pd.start, STARTS))
 
 
 def _declared_names(data: dict) -> list[str] | None:

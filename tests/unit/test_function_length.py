@@ -18,8 +18,6 @@ ALLOWED = {
     "saar/stepper.py:fixed_grid_steps": 209,
     "saar/stepper.py:_implicit_step": 140,
     "saar/reference.py:integrate": 189,
-    "sim/certificate.py:_certify": 165,
-    "sim/closed_loop.py:simulate_closed_loop": 90,
     "saar/kernel_backward.py:backward_filter": 149,
     "saar/kernel_joint.py:joint_filter": 133,
     "saar/kernel_joint.py:_joint_ldp": 133,
