@@ -18,10 +18,8 @@ ALLOWED = {
     "saar/stepper.py:fixed_grid_steps": 209,
     "saar/stepper.py:_implicit_step": 140,
     "saar/reference.py:integrate": 189,
-    "saar/kernel_backward.py:backward_filter": 149,
     "saar/kernel_joint.py:joint_filter": 133,
     "saar/kernel_joint.py:_joint_ldp": 133,
-    "bench.py:run_bench": 88,
 }
 
 
