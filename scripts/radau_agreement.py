@@ -39,7 +39,8 @@ CASES = {
 
 
 def measure(sc, T, **integration):
-    sc = sc.with_(duration=T, integration=replace(sc.integration, **integration))
+    # no wall-time limit: on a shared machine a long run must not end on the clock
+    sc = sc.with_(duration=T, integration=replace(sc.integration, wall_timeout=1e9, **integration))
     dz = design(sc)
     t0 = time.perf_counter()
     r = integrate(build_reference(sc, dz, ControllerOptions()), T, 1e-3)

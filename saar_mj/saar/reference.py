@@ -249,6 +249,178 @@ class ReferenceRun:
 ProgressFn = Callable[[float], None]
 
 
+class _Samples:
+    """The output arrays of a run, filled sample by sample (k_next: the next to fill)."""
+
+    FIELDS = ("x", "v", "leaders", "zeta", "theta", "rhohat", "u", "ubar", "gammahat", "gamma_a", "gamma_ol",
+              "cbf_active", "infeasible")
+
+    def __init__(self, system: ReferenceSystem, duration: float, sample_period: float):
+        n_samples = int(math.floor(duration / sample_period + 1e-9)) + 1
+        self.system, self.period = system, sample_period
+        self.t = np.arange(n_samples) * sample_period
+        N, n, m, M = system.N, system.n, system.m, system.sc.M
+        shapes = {"x": (N, n), "v": (N, n), "leaders": (M, n), "zeta": (N, n), "theta": (N,), "rhohat": (N,),
+                  "u": (N, m), "ubar": (N, m), "gammahat": (N, m), "gamma_a": (N, m), "gamma_ol": (N, n),
+                  "cbf_active": (N, N), "infeasible": ()}
+        self.out = {k: np.empty((n_samples, *shapes[k]), bool if k == "cbf_active" else
+                                int if k == "infeasible" else float) for k in self.FIELDS}
+        self.k_next = 0
+        self.speed_first = math.nan  # first sample time faster than the neighbourhood speed bound
+
+    def record(self, Y: np.ndarray, *evaluated) -> None:
+        """Store the states Y [K, ny] as the next samples (with the closed-loop rows the fixed-grid
+        integrator evaluated already)."""
+        system, out = self.system, self.out
+        ks = slice(self.k_next, self.k_next + len(Y))
+        s = system.signals_batch(self.t[ks], Y, *evaluated)
+        if system.neighbourhood:  # the neighbourhood radius argument needs the speed bound
+            speed2 = np.einsum("kni,kni->kn", s["dx"], s["dx"]).max(axis=1)
+            fast = np.flatnonzero(speed2 > system.sc.safety.speed_bound ** 2)
+            system.speed_bound_violations += len(fast)
+            if len(fast) and math.isnan(self.speed_first):
+                self.speed_first = float(self.t[self.k_next + fast[0]])
+        N, n = system.N, system.n
+        x, zeta, theta, rhohat = np.split(Y, [N * n, 2 * N * n, 2 * N * n + N], axis=1)
+        out["x"][ks], out["zeta"][ks] = x.reshape(-1, N, n), zeta.reshape(-1, N, n)
+        out["theta"][ks], out["rhohat"][ks] = theta, rhohat
+        for key, name in (("v", "dx"), ("leaders", "leaders"), ("u", "u"), ("ubar", "ubar"),
+                          ("gammahat", "gammahat"), ("gamma_a", "gamma_a"), ("gamma_ol", "gamma_ol"),
+                          ("cbf_active", "active"), ("infeasible", "infeasible")):
+            out[key][ks] = s[name]
+        self.k_next += len(Y)
+
+    def record_or_stop(self, Y: np.ndarray, *evaluated) -> None:
+        """record, a QP failure at a sample stopping the run there."""
+        try:
+            self.record(Y, *evaluated)
+        except QPFailure as exc:
+            raise _Stop(self.t[self.k_next], str(exc)) from None
+
+    def trimmed(self) -> dict[str, np.ndarray]:
+        """The samples filled so far (no copy of a complete run)."""
+        kept = self.k_next
+        def trim(v):
+            return v if kept == len(v) else v[:kept].copy()
+        return {"t": trim(self.t), **{k: trim(v) for k, v in self.out.items()}}
+
+
+def _unhealthy(system: ReferenceSystem, y: np.ndarray) -> str | None:
+    """Why the state y cannot be continued from (None: it can)."""
+    if not np.all(np.isfinite(y)):
+        return "the state became non-finite"
+    _, _, theta, rhohat = system.unpack(y)
+    if theta.max() >= EXP_CAP or rhohat.max() >= EXP_CAP:
+        return "an adaptive gain exponent (theta_i or rhohat_i) reached the overflow cap"
+    return None
+
+
+def _fixed_grid_segment(fixed, y, t_a, t_b, step, samples: _Samples, progress, deadline) -> np.ndarray:
+    """Step y over the segment [t_a, t_b] on the fixed grid, in chunks of at most 0.05 s (for the
+    progress report and the guards).  Returns the new state."""
+    from .stepper import step_grid
+
+    fixed.restart()
+    ts_all, keep_all = step_grid(t_a, t_b, step, samples.period)
+    chunk = max(1, int(round(0.05 / step)))
+    for j0 in range(0, len(ts_all) - 1, chunk):
+        ts, keep = ts_all[j0:j0 + chunk + 1], keep_all[j0:j0 + chunk + 1]
+        Y, rows, row_status, y, t_reached, bad = fixed.advance(ts, keep, y, t_b)
+        if len(Y):
+            samples.record_or_stop(Y, rows, row_status)
+            if progress is not None:
+                progress(t_reached)
+        if bad:
+            raise _Stop(t_reached, bad)
+        deadline.check(t_reached)
+    return y
+
+
+def _adaptive_segment(system, solver_cls, method, y, t_a, t_b, samples: _Samples, progress, deadline,
+                      rtol, atol, max_step, min_step, steps: list[int]) -> np.ndarray:
+    """Integrate the segment [t_a, t_b] with a scipy solver, sampling through its dense output.
+    Returns the new state; steps[0] counts the steps taken."""
+    solver = solver_cls(system.rhs, t_a, y, t_b, rtol=rtol, atol=atol, max_step=max_step)
+    t_samples = samples.t
+    while solver.status == "running":
+        try:
+            msg = solver.step()
+        except QPFailure as exc:
+            raise _Stop(solver.t, str(exc)) from None
+        steps[0] += 1
+        if solver.status == "failed":
+            raise _Stop(solver.t, f"the {method} solver failed: {msg}")
+        bad = _unhealthy(system, solver.y)
+        if bad:
+            raise _Stop(solver.t, bad)
+        if solver.step_size is not None and solver.step_size < min_step and t_b - solver.t > 1e-6:
+            raise _Stop(solver.t, f"the step size collapsed to {solver.step_size:.3g} s "
+                                  f"({system.diagnose(solver.t, solver.y)})")
+        deadline.check(solver.t)
+        k0 = k_end = samples.k_next
+        while k_end < len(t_samples) and t_samples[k_end] <= solver.t + 1e-12:
+            k_end += 1
+        if k_end > k0:
+            ts = t_samples[k0:k_end]
+            Y = solver.dense_output()(ts).T
+            Y[np.abs(ts - solver.t) <= 1e-12] = solver.y  # a sample on the step's end takes the accepted state
+            samples.record_or_stop(Y)
+            if progress is not None:
+                progress(solver.t)
+    return solver.y
+
+
+class _Deadline:
+    """The wall-time limit of a run."""
+
+    def __init__(self, seconds: float):
+        self.seconds, self.start = seconds, time.perf_counter()
+
+    def check(self, t: float) -> None:
+        if time.perf_counter() - self.start > self.seconds:
+            raise _Stop(t, f"the wall-time limit of {self.seconds:g} s was reached")
+
+
+def _fixed_grid_counters(system: ReferenceSystem, fixed, samples: _Samples) -> tuple[dict, dict]:
+    """The fixed-grid integrator's counters for the ReferenceRun, and its events (count, first
+    time) by kind; the steps faster than the speed bound join the samples' count."""
+    from .stepper import ABOVE_TOL, EVENT_COUNTS, NEWTON_UNRESOLVED, QP_SWITCH, REJECTED, SPEED_BOUND
+
+    counters = dict(newton_misses=0, newton_unresolved=0, rejected_steps=0, steps_at_min=0, qp_switch_steps=0,
+                    qp_switch_worst=0.0)
+    if fixed is None:
+        return counters, {}
+    counters = dict(newton_misses=int(fixed.stats[:, 1].sum()), newton_unresolved=int(fixed.counts[NEWTON_UNRESOLVED]),
+                    rejected_steps=int(fixed.counts[REJECTED]), steps_at_min=int(fixed.counts[ABOVE_TOL]),
+                    qp_switch_steps=int(fixed.counts[QP_SWITCH]), qp_switch_worst=float(fixed.switch_worst[0]))
+    events = {k: (int(fixed.counts[k]), float(fixed.events[e])) for e, k in enumerate(EVENT_COUNTS) if fixed.counts[k]}
+    if SPEED_BOUND in events:
+        system.speed_bound_violations += events[SPEED_BOUND][0]
+        samples.speed_first = float(np.fmin(samples.speed_first, events[SPEED_BOUND][1]))
+    return counters, events
+
+
+def _inaccuracies(system: ReferenceSystem, method: str, events: dict, speed_first: float) -> list[str]:
+    """What keeps a run that reached its end from being accurate (empty: nothing)."""
+    from .stepper import ABOVE_TOL, MAX_HALVINGS, NEWTON_UNRESOLVED
+
+    problems = []
+    if ABOVE_TOL in events:
+        n, t = events[ABOVE_TOL]
+        problems.append(f"the {method} integrator kept {n} step(s) at its smallest size "
+                        f"(step / 2^{MAX_HALVINGS}) with an error indicator above step_tol = "
+                        f"{system.sc.integration.step_tol:g} (first at t = {t:.4f} s)")
+    if NEWTON_UNRESOLVED in events:
+        n, t = events[NEWTON_UNRESOLVED]
+        problems.append(f"{n} step(s) at the smallest size kept a follower Newton solve that missed its "
+                        f"tolerance (first at t = {t:.4f} s)")
+    if system.speed_bound_violations:
+        problems.append(f"a follower moved faster than the neighbourhood scheme's speed_bound = "
+                        f"{system.sc.safety.speed_bound:g} m/s at {system.speed_bound_violations} check(s) "
+                        f"(first at t = {speed_first:.4f} s), so the pair lists do not certify the run")
+    return problems
+
+
 def integrate(system: ReferenceSystem, duration: float, sample_period: float,
               progress: ProgressFn | None = None, rtol: float | None = None, atol: float | None = None,
               method: str | None = None, max_step: float | None = None,
@@ -267,177 +439,48 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     """
     settings = system.sc.integration
     method = method or settings.method
-    rtol = rtol or settings.rtol
-    atol = atol or settings.atol
-    max_step = max_step or settings.max_step
     step = step or settings.step
-    wall_timeout = wall_timeout or settings.wall_timeout
+    fixed = solver_cls = None
     if method in FIXED_STEP_METHODS:
-        solver_cls = None
+        from .stepper import FixedGrid
+
+        fixed = FixedGrid(system, method)
     else:
         import scipy.integrate  # here: the fixed-grid methods run without it (and its scipy.optimize)
 
         solver_cls = getattr(scipy.integrate, method)
-
-    n_samples = int(math.floor(duration / sample_period + 1e-9)) + 1
-    t_samples = np.arange(n_samples) * sample_period
-    N, n, m, M = system.N, system.n, system.m, system.sc.M
-    out = {
-        "x": np.empty((n_samples, N, n)), "v": np.empty((n_samples, N, n)), "leaders": np.empty((n_samples, M, n)),
-        "zeta": np.empty((n_samples, N, n)), "theta": np.empty((n_samples, N)), "rhohat": np.empty((n_samples, N)),
-        "u": np.empty((n_samples, N, m)), "ubar": np.empty((n_samples, N, m)),
-        "gammahat": np.empty((n_samples, N, m)), "gamma_a": np.empty((n_samples, N, m)),
-        "gamma_ol": np.empty((n_samples, N, n)), "cbf_active": np.empty((n_samples, N, N), bool),
-        "infeasible": np.empty(n_samples, int),
-    }
-    k_next = 0  # next sample to fill
-    speed_first = [math.nan]  # first sample time faster than the neighbourhood speed bound
-
-    def record(k0: int, Y: np.ndarray, *evaluated) -> None:
-        """Store samples k0, k0 + 1, ... from the states Y [K, ny] (and the closed-loop rows the
-        fixed-grid integrator evaluated already)."""
-        ks = slice(k0, k0 + len(Y))
-        s = system.signals_batch(t_samples[ks], Y, *evaluated)
-        if system.neighbourhood:  # the neighbourhood radius argument needs the speed bound
-            speed2 = np.einsum("kni,kni->kn", s["dx"], s["dx"]).max(axis=1)
-            fast = np.flatnonzero(speed2 > system.sc.safety.speed_bound ** 2)
-            system.speed_bound_violations += len(fast)
-            if len(fast) and math.isnan(speed_first[0]):
-                speed_first[0] = float(t_samples[k0 + fast[0]])
-        N2n = N * n
-        out["x"][ks] = Y[:, :N2n].reshape(-1, N, n)
-        out["zeta"][ks] = Y[:, N2n:2 * N2n].reshape(-1, N, n)
-        out["theta"][ks] = Y[:, 2 * N2n:2 * N2n + N]
-        out["rhohat"][ks] = Y[:, 2 * N2n + N:]
-        out["v"][ks], out["leaders"][ks], out["u"][ks], out["ubar"][ks] = s["dx"], s["leaders"], s["u"], s["ubar"]
-        out["gammahat"][ks], out["gamma_a"][ks], out["gamma_ol"][ks] = s["gammahat"], s["gamma_a"], s["gamma_ol"]
-        out["cbf_active"][ks], out["infeasible"][ks] = s["active"], s["infeasible"]
-
-    def healthy(y: np.ndarray) -> str | None:
-        if not np.all(np.isfinite(y)):
-            return "the state became non-finite"
-        _, _, theta, rhohat = system.unpack(y)
-        if theta.max() >= EXP_CAP or rhohat.max() >= EXP_CAP:
-            return "an adaptive gain exponent (theta_i or rhohat_i) reached the overflow cap"
-        return None
-
+    samples = _Samples(system, duration, sample_period)
     status, stopped_at, reason = "completed", None, None
-    wall0 = time.perf_counter()
-    n_steps = 0
+    deadline = _Deadline(wall_timeout or settings.wall_timeout)
+    steps = [0]  # the adaptive solver's steps
     system.n_rhs = 0
     system.speed_bound_violations = 0
     y = system.initial_state()
-    record(0, y[None, :])
-    k_next = 1
+    samples.record(y[None, :])
     t_breaks = [0.0] + system.breakpoints(0.0, duration) + [duration]
-    fixed = None
-    if method in FIXED_STEP_METHODS:
-        from .stepper import FixedGrid, step_grid
-
-        fixed = FixedGrid(system, method)
     try:
         for t_a, t_b in zip(t_breaks[:-1], t_breaks[1:]):
             system.start_segment(t_a, y)
-            if fixed is not None:  # fixed steps, in chunks of at most 0.05 s for progress and guards
-                fixed.restart()
-                ts_all, keep_all = step_grid(t_a, t_b, step, sample_period)
-                chunk = max(1, int(round(0.05 / step)))
-                for j0 in range(0, len(ts_all) - 1, chunk):
-                    ts, keep = ts_all[j0:j0 + chunk + 1], keep_all[j0:j0 + chunk + 1]
-                    Y, rows, row_status, y, t_reached, bad = fixed.advance(ts, keep, y, t_b)
-                    n_steps = int(fixed.counts[0])
-                    if len(Y):
-                        try:
-                            record(k_next, Y, rows, row_status)
-                        except QPFailure as exc:
-                            raise _Stop(t_samples[k_next], str(exc)) from None
-                        k_next += len(Y)
-                        if progress is not None:
-                            progress(t_reached)
-                    if bad:
-                        raise _Stop(t_reached, bad)
-                    if time.perf_counter() - wall0 > wall_timeout:
-                        raise _Stop(t_reached, f"the wall-time limit of {wall_timeout:g} s was reached")
-                continue
-            solver = solver_cls(system.rhs, t_a, y, t_b, rtol=rtol, atol=atol, max_step=max_step)
-            while solver.status == "running":
-                try:
-                    msg = solver.step()
-                except QPFailure as exc:
-                    raise _Stop(solver.t, str(exc)) from None
-                n_steps += 1
-                if solver.status == "failed":
-                    raise _Stop(solver.t, f"the {method} solver failed: {msg}")
-                bad = healthy(solver.y)
-                if bad:
-                    raise _Stop(solver.t, bad)
-                if solver.step_size is not None and solver.step_size < min_step and t_b - solver.t > 1e-6:
-                    raise _Stop(solver.t, f"the step size collapsed to {solver.step_size:.3g} s "
-                                          f"({system.diagnose(solver.t, solver.y)})")
-                if time.perf_counter() - wall0 > wall_timeout:
-                    raise _Stop(solver.t, f"the wall-time limit of {wall_timeout:g} s was reached")
-                k_end = k_next
-                while k_end < n_samples and t_samples[k_end] <= solver.t + 1e-12:
-                    k_end += 1
-                if k_end > k_next:
-                    ts = t_samples[k_next:k_end]
-                    Y = solver.dense_output()(ts).T
-                    at_end = np.abs(ts - solver.t) <= 1e-12
-                    Y[at_end] = solver.y  # a sample on the step's end takes the accepted state itself
-                    try:
-                        record(k_next, Y)
-                    except QPFailure as exc:
-                        raise _Stop(ts[0], str(exc)) from None
-                    k_next = k_end
-                    if progress is not None:
-                        progress(solver.t)
-            y = solver.y
+            if fixed is not None:
+                y = _fixed_grid_segment(fixed, y, t_a, t_b, step, samples, progress, deadline)
+            else:
+                y = _adaptive_segment(system, solver_cls, method, y, t_a, t_b, samples, progress, deadline,
+                                      rtol or settings.rtol, atol or settings.atol, max_step or settings.max_step,
+                                      min_step, steps)
     except _Stop as stop:
         status, stopped_at, reason = "non-finite", float(stop.t), stop.reason
     except KeyboardInterrupt:
-        status, stopped_at, reason = "interrupted", float(t_samples[k_next - 1]), "interrupted by the user"
+        status, stopped_at, reason = "interrupted", float(samples.t[samples.k_next - 1]), "interrupted by the user"
     system.segment = None
-    counters = dict(newton_misses=0, newton_unresolved=0, rejected_steps=0, steps_at_min=0, qp_switch_steps=0,
-                    qp_switch_worst=0.0)
-    events = {}  # what kept the run from being accurate: count and first time
-    if fixed is not None:
-        from .stepper import ABOVE_TOL, EVENT_COUNTS, MAX_HALVINGS, NEWTON_UNRESOLVED, QP_SWITCH, REJECTED, SPEED_BOUND
-
-        counters = dict(newton_misses=int(fixed.stats[:, 1].sum()),
-                        newton_unresolved=int(fixed.counts[NEWTON_UNRESOLVED]),
-                        rejected_steps=int(fixed.counts[REJECTED]), steps_at_min=int(fixed.counts[ABOVE_TOL]),
-                        qp_switch_steps=int(fixed.counts[QP_SWITCH]), qp_switch_worst=float(fixed.switch_worst[0]))
-        for e, k in enumerate(EVENT_COUNTS):
-            if fixed.counts[k]:
-                events[k] = (int(fixed.counts[k]), float(fixed.events[e]))
-        if SPEED_BOUND in events:
-            system.speed_bound_violations += events[SPEED_BOUND][0]
-            speed_first[0] = np.fmin(speed_first[0], events[SPEED_BOUND][1])
+    n_steps = steps[0] if fixed is None else int(fixed.counts[0])
+    counters, events = _fixed_grid_counters(system, fixed, samples)
     if status == "completed":
-        problems = []
-        if counters["steps_at_min"]:
-            n, t = events[ABOVE_TOL]
-            problems.append(f"the {method} integrator kept {n} step(s) at its smallest size "
-                            f"(step / 2^{MAX_HALVINGS}) with an error indicator above step_tol = "
-                            f"{settings.step_tol:g} (first at t = {t:.4f} s)")
-        if counters["newton_unresolved"]:
-            n, t = events[NEWTON_UNRESOLVED]
-            problems.append(f"{n} step(s) at the smallest size kept a follower Newton solve that missed its "
-                            f"tolerance (first at t = {t:.4f} s)")
-        if system.speed_bound_violations:
-            problems.append(f"a follower moved faster than the neighbourhood scheme's speed_bound = "
-                            f"{system.sc.safety.speed_bound:g} m/s at {system.speed_bound_violations} check(s) "
-                            f"(first at t = {speed_first[0]:.4f} s), so the pair lists do not certify the run")
+        problems = _inaccuracies(system, method, events, samples.speed_first)
         if problems:
             status, reason = "inaccurate", "; ".join(problems)
-    kept = k_next
-    def trim(v):  # a run that stopped early keeps only its samples (no copy of a complete run)
-        return v if kept == len(v) else v[:kept].copy()
-
-    return ReferenceRun(t=trim(t_samples), **{k: trim(v) for k, v in out.items()}, status=status,
-                        stopped_at=stopped_at, stop_reason=reason, n_rhs=system.n_rhs, n_steps=n_steps,
-                        speed_bound_violations=system.speed_bound_violations, **counters,
-                        wall_s=time.perf_counter() - wall0)
+    return ReferenceRun(**samples.trimmed(), status=status, stopped_at=stopped_at, stop_reason=reason,
+                        n_rhs=system.n_rhs, n_steps=n_steps, speed_bound_violations=system.speed_bound_violations,
+                        **counters, wall_s=time.perf_counter() - deadline.start)
 
 
 class _Stop(Exception):
