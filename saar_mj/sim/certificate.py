@@ -365,7 +365,8 @@ class BodyCertificate:
         self._head[0] = 0
 
     def predict(self, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The state one lag ahead with the buffered commands (``p^, v^`` of the module docstring)."""
+        """The delay model's state one lag ahead with the buffered commands (``p^, v^`` of the module
+        docstring, for bounds without an attitude plant; with one, the kernel predicts from the attitude)."""
         M, dt = self.M, self.bounds.dt
         if M == 0:
             return p.copy(), v.copy()
