@@ -13,3 +13,19 @@ def test_naming_followers_in_the_wind_keeps_the_scene_name():
     sc = parse_scene(data, PAPER_SCENE)
     assert sc.physics.wind.followers == ("2", "3")
     assert sc.name == "paper"
+
+
+def test_physics_start_is_read_and_a_bad_one_named():
+    """physics.start: "reference" (the default) or "hover"; anything else is an error naming the field."""
+    import pytest
+
+    from saar_mj.errors import InputError
+
+    with open(PAPER_SCENE, "rb") as fh:
+        data = tomllib.load(fh)
+    assert parse_scene(data, PAPER_SCENE).physics.start == "reference"
+    data["physics"]["start"] = "hover"
+    assert parse_scene(data, PAPER_SCENE).physics.start == "hover"
+    data["physics"]["start"] = "flying"
+    with pytest.raises(InputError, match="physics.start"):
+        parse_scene(data, PAPER_SCENE)
