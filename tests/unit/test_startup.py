@@ -173,8 +173,9 @@ print(len(fns), sorted(name for name, fn in fns.items() if not compiled.is_cache
 
 
 def test_a_run_loads_only_the_kernels_it_lists(tmp_path):
-    """A reference-layer run loads one compiled library (closed_loop_batch, also its right-hand
-    side), not closed_loop beside it; compiled.run_kernels names what it loads."""
+    """A reference-layer run loads one compiled library for its reference layer (closed_loop_batch,
+    also its right-hand side), not closed_loop beside it, and the distance metric's;
+    compiled.run_kernels names what it loads."""
     proc = _python(f"""
 from saar_mj import compiled
 from saar_mj.runner import run_scene, resolve_scene
@@ -187,7 +188,7 @@ sc = resolve_scene(None)
 listed = compiled.run_kernels(build_reference(sc, design(sc), ControllerOptions()), sc, "none")
 print([fn.__name__ for fn in listed], bool(kernel.closed_loop.overloads), bool(kernel.closed_loop_batch.overloads))""")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip().splitlines()[-1] == "['closed_loop_batch'] False True"
+    assert proc.stdout.strip().splitlines()[-1] == "['_min_distance2', 'closed_loop_batch'] False True"
 
 
 def test_cli_freezes_the_collector_before_exit():
@@ -213,5 +214,35 @@ def test_bench_startup_phases_add_up():
     phases, outside = startup_table("none", runs=1)
     assert {"import numpy", "import numba", "import scipy.integrate (Radau)"} <= set(phases)
     assert all(v > 0 for v in phases.values())
-    assert any(name.startswith("load the run's kernels") for name in phases)
+    assert any(name.startswith("numba runtime, the run's kernels") for name in phases)
     assert 0 < outside < sum(phases.values())
+
+
+def test_cached_kernels_load_without_the_compiler_setup(tmp_path):
+    """With every kernel of a run cached, a fresh process loads them with numba's compiler
+    registries left alone (no refresh), gets the outputs of this process's run, and can still
+    compile a new function afterwards."""
+    from saar_mj.runner import run_scene
+
+    here = run_scene(None, body="none", duration=0.3, progress=False)  # also caches the run's kernels
+    out = tmp_path / "x.npy"
+    proc = _python(f"""
+import numpy as np
+from numba.core import base
+calls = []
+refresh = base.BaseContext.refresh
+base.BaseContext.refresh = lambda self: (calls.append(1), refresh(self))[1]
+from saar_mj.runner import run_scene
+r = run_scene(None, body="none", duration=0.3, progress=False)
+loaded_without = len(calls)
+np.save({str(out)!r}, r.trajectory["x"])
+import numba
+@numba.njit
+def twice(v):
+    return 2.0 * v
+value = twice(1.5)
+print(loaded_without, len(calls) > 0, value)""")
+    assert proc.returncode == 0, proc.stderr
+    loaded_without, compiled_after, value = proc.stdout.strip().splitlines()[-1].split()
+    assert loaded_without == "0" and compiled_after == "True" and float(value) == 3.0
+    np.testing.assert_array_equal(np.load(out), here.trajectory["x"])
