@@ -442,6 +442,23 @@ if AVAILABLE:
         return ra, rb, ga, gb, hh, hinted, P
 
     @njit
+    def _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum, gnorm):
+        """The candidate row (of ``cl``, not in the working set) that u breaks most per unit row,
+        broken as _row_holds decides; -1 when u meets them all."""
+        j = -1
+        best = 0.0
+        umax = _abs_max(u)
+        for t in range(len(cl)):
+            s = cl[t]
+            if not work[s]:
+                excess = _row_apply(s, u, ra, rb, ga, gb) - hh[s]
+                if excess > 0.0 and excess / (1.0 + abs(hh[s]) + gsum[s] * (1.0 + umax)) > FEAS_TOL \
+                        and excess > best * gnorm[s]:
+                    best = excess / gnorm[s]
+                    j = s
+        return j
+
+    @njit
     def _joint_dual(cl, ra, rb, ga, gb, hh, gsum, gnorm, u, nu, W, L, p, work, max_steps):
         """The dual active-set method of Goldfarb and Idnani ("A numerically stable dual method for
         solving strictly convex quadratic programs", 1983) on the candidate rows ``cl``, with the
@@ -459,17 +476,7 @@ if AVAILABLE:
         r = np.empty(n_var + 1)
         steps = 0
         while True:
-            j = -1
-            best = 0.0
-            umax = _abs_max(u)
-            for t in range(len(cl)):  # the most violated candidate, per unit row (as _row_holds)
-                s = cl[t]
-                if not work[s]:
-                    excess = _row_apply(s, u, ra, rb, ga, gb) - hh[s]
-                    if excess > 0.0 and excess / (1.0 + abs(hh[s]) + gsum[s] * (1.0 + umax)) > FEAS_TOL \
-                            and excess > best * gnorm[s]:
-                        best = excess / gnorm[s]
-                        j = s
+            j = _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum, gnorm)
             if j < 0:
                 return p
             gg = _row_dot(j, j, ra, rb, ga, gb)
