@@ -17,8 +17,7 @@ LIMIT = 70
 ALLOWED = {
     "saar/stepper.py:fixed_grid_steps": 209,
     "saar/stepper.py:_implicit_step": 140,
-    "saar/kernel_joint.py:joint_filter": 133,
-    "saar/kernel_joint.py:_joint_ldp": 133,
+    "saar/kernel_joint.py:_joint_dual": 78,  # new on main at 10:45 (the joint QP's dual method), not yet split
 }
 
 
