@@ -130,20 +130,34 @@ def _add_margin_parser(sub) -> None:
     margin.add_argument("--body", choices=("pointmass", "quadrotor"), required=True)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _add_scene_parser(sub) -> None:
+    from .generate import add_parser
+
+    add_parser(sub)
+
+
+def _add_sweep_parser(sub) -> None:
+    from .sweep import add_parser
+
+    add_parser(sub)
+
+
+SUB_PARSERS = {"run": _add_run_parser, "figures": _add_figures_parser, "bench": _add_bench_parser,
+               "compile": _add_compile_parser, "margin": _add_margin_parser, "scene": _add_scene_parser,
+               "sweep": _add_sweep_parser}
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The command line's parser; where ``argv`` starts with a sub-command, only that sub-command's
+    parser is built (``scene`` and ``sweep`` import their modules to build theirs)."""
     parser = argparse.ArgumentParser(prog="saar-mj", description=(
         "Safety-aware and attack-resilient (SAAR) containment control of a heterogeneous swarm, "
         "simulated on MuJoCo bodies."))
     sub = parser.add_subparsers(dest="command", required=True)
-
-    for add in (_add_run_parser, _add_figures_parser, _add_bench_parser, _add_compile_parser, _add_margin_parser):
-        add(sub)
-
-    from .generate import add_parser as add_scene_parser
-    from .sweep import add_parser as add_sweep_parser
-
-    add_scene_parser(sub)
-    add_sweep_parser(sub)
+    named = argv[0] if argv and argv[0] in SUB_PARSERS else None
+    for name, add in SUB_PARSERS.items():
+        if named in (None, name):
+            add(sub)
     return parser
 
 
@@ -279,20 +293,29 @@ def cmd_margin(args) -> int:
     return 0 if result.converged else 3
 
 
+def _cmd_scene(args) -> int:
+    from .generate import cmd_scene
+
+    return cmd_scene(args)
+
+
+def _cmd_sweep(args) -> int:
+    from .sweep import cmd_sweep
+
+    return cmd_sweep(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     # Ctrl-C must stop a run even when the parent started us with SIGINT ignored (background jobs).
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    args = build_parser().parse_args(argv)
+    args = build_parser(sys.argv[1:] if argv is None else argv).parse_args(argv)
     # Offscreen rendering must be chosen before mujoco is first imported; a run without a video
     # renders nothing, so it skips loading an OpenGL back end.
     renders = args.command != "run" or args.video is not None
     os.environ.setdefault("MUJOCO_GL", "osmesa" if renders else "disable")
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-    from .generate import cmd_scene
-    from .sweep import cmd_sweep
-
     handler = {"run": cmd_run, "figures": cmd_figures, "bench": cmd_bench, "compile": cmd_compile,
-               "margin": cmd_margin, "scene": cmd_scene, "sweep": cmd_sweep}[args.command]
+               "margin": cmd_margin, "scene": _cmd_scene, "sweep": _cmd_sweep}[args.command]
     try:
         return handler(args)
     except SaarError as err:

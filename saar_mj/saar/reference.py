@@ -445,8 +445,12 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
         from .stepper import FixedGrid
 
         fixed = FixedGrid(system, method)
+    elif method == "Radau":
+        from .radau import Radau  # scipy's Radau without importing scipy.integrate
+
+        solver_cls = Radau
     else:
-        import scipy.integrate  # here: the fixed-grid methods run without it (and its scipy.optimize)
+        import scipy.integrate  # here: the fixed-grid methods and Radau run without it (and its scipy.optimize)
 
         solver_cls = getattr(scipy.integrate, method)
     samples = _Samples(system, duration, sample_period)

@@ -51,6 +51,17 @@ def test_a_run_loads_what_it_needs_only():
     assert "mujoco" in loaded and "scipy.signal" not in loaded
 
 
+def test_a_paper_scene_run_imports_neither_scipy_integrate_nor_the_other_commands(tmp_path):
+    """Radau is saar_mj.saar.radau, so `saar-mj run` of the paper scene does without scipy.integrate
+    (and the scipy.optimize and scipy.special it imports), and it builds no parser of another
+    sub-command (scene, sweep)."""
+    loaded = _loaded_after(f"""
+from saar_mj.cli import main
+assert main(["run", "--body", "none", "--duration", "0.05", "--quiet", "--out", {str(tmp_path / "out")!r}]) == 0""")
+    assert "saar_mj.saar.radau" in loaded and "saar_mj.runner" in loaded
+    assert not {"scipy.integrate", "scipy.optimize", "scipy.special", "saar_mj.sweep", "saar_mj.generate"} & loaded
+
+
 def test_a_run_without_video_loads_no_opengl(tmp_path):
     """`saar-mj run` renders nothing without --video, so MuJoCo is imported without a GL back end."""
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
