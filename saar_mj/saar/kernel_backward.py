@@ -70,7 +70,7 @@ if AVAILABLE:
         returns (candidate rows, guessed rows)."""
         m = B.shape[2]
         n = B.shape[1]
-        kc = 0
+        kc = np.int64(0)  # not the literal 0: numba would compile _project for Literal[int](0) too
         n_guess = 0
         for jj in range(k):
             if not cand[jj]:
