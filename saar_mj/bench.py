@@ -565,26 +565,39 @@ def print_whole_process(in_process: dict[str, float], duration: float | None, wa
           f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each; paper scene, outputs written)")
     print(f"{'command':<29} {'warm min s':>10} {'median':>7} {'cold min s':>10} {'median':>7} "
           f"{'in-process s':>12} {'whole/in':>8} {'cold/warm':>9}")
+    beyond = {}  # body -> warm whole process minus in-process run
     for r in whole_process_table(in_process, warm_runs, cold_runs):
         print(f"{r['command']:<29} {r['warm_min']:10.2f} {r['warm_median']:7.2f} {_fmt(r['cold_min'], '10.2f'):>10} "
               f"{_fmt(r['cold_median'], '7.2f'):>7} {_fmt(r['in_process'], '12.2f'):>12} "
               f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9}", flush=True)
-    print("\nWhere a warm whole process spends its time beyond the in-process run (fresh processes, minimum of 3 "
-          "each; interpreter start and exit measured from outside; writing the outputs is inside both):")
-    print(f"{'phase':<64} {'none s':>7} {'pointmass s':>12} {'quadrotor s':>12}")
-    tables = {body: startup_table(body) for body in ("none", "pointmass", "quadrotor")}
-    names = list(dict.fromkeys(n for phases, _ in tables.values() for n in phases))
-    for name in names:
-        print(f"{name:<64} " + " ".join(f"{_fmt(tables[b][0].get(name), '.3f'):>{w}}" for b, w in
-                                         (("none", 7), ("pointmass", 12), ("quadrotor", 12))))
-    print(f"{'interpreter start and exit':<64} " + " ".join(
-        f"{tables[b][1]:>{w}.3f}" for b, w in (("none", 7), ("pointmass", 12), ("quadrotor", 12))))
-    print(f"{'sum':<64} " + " ".join(f"{sum(tables[b][0].values()) + tables[b][1]:>{w}.3f}" for b, w in
-                                     (("none", 7), ("pointmass", 12), ("quadrotor", 12))), flush=True)
+        if r["in_process"]:
+            beyond[_body_of(r["case"])] = r["warm_min"] - r["in_process"]
+    print_startup_phases(beyond)
     heavy = help_modules()
     print(f"heavy modules `saar-mj --help` loads: {', '.join(heavy) if heavy else 'none'} "
           f"(checked: {', '.join(HEAVY_MODULES)})")
 
+
+def print_startup_phases(beyond: dict[str, float]) -> None:
+    """Where a warm whole process spends its time beyond the in-process run, per body: the start-up
+    phases (:func:`startup_table`), their sum, and what the whole-process table's difference leaves
+    unexplained (``beyond``: warm whole-process minimum minus in-process run, per body)."""
+    bodies = (("none", 7), ("pointmass", 12), ("quadrotor", 12))
+    print("\nWhere a warm whole process spends its time beyond the in-process run (fresh processes, minimum of 3 "
+          "each; interpreter start and exit measured from outside; writing the outputs is inside both):")
+    print(f"{'phase':<64} {'none s':>7} {'pointmass s':>12} {'quadrotor s':>12}")
+    tables = {body: startup_table(body) for body, _ in bodies}
+    names = list(dict.fromkeys(n for phases, _ in tables.values() for n in phases))
+    for name in names:
+        print(f"{name:<64} " + " ".join(f"{_fmt(tables[b][0].get(name), '.3f'):>{w}}" for b, w in bodies))
+    print(f"{'interpreter start and exit':<64} " + " ".join(f"{tables[b][1]:>{w}.3f}" for b, w in bodies))
+    sums = {b: sum(tables[b][0].values()) + tables[b][1] for b, _ in bodies}
+    print(f"{'sum':<64} " + " ".join(f"{sums[b]:>{w}.3f}" for b, w in bodies))
+    print(f"{'whole minus in-process (the table above)':<64} "
+          + " ".join(f"{_fmt(beyond.get(b), '.3f'):>{w}}" for b, w in bodies))
+    print(f"{'not in the phases (first calls, run-to-run spread)':<64} "
+          + " ".join(f"{_fmt(beyond[b] - sums[b] if b in beyond else None, '.3f'):>{w}}" for b, w in bodies),
+          flush=True)
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m saar_mj.bench", description="run one benchmark case")

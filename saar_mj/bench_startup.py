@@ -51,7 +51,7 @@ def startup_phases(body: str) -> dict:
     kernels = compiled.run_kernels(system, sc, body)
     loaded = timed(f"numba runtime, the run's kernels from the cache ({len(kernels)} functions)",
                    lambda: compiled.load_cached(kernels))
-    timed("import scipy.integrate (Radau)", lambda: importlib.import_module("scipy.integrate"))
+    timed("import the Radau solver (saar_mj.saar.radau)", lambda: importlib.import_module("saar_mj.saar.radau"))
     return {"phases": phases, "variants": loaded, "setup_s": setup_s}
 
 
