@@ -5,11 +5,11 @@ paper scene's reference layer."""
 
 from __future__ import annotations
 
+from saar_mj.saar import radau  # first: importing saar_mj sets one BLAS thread before scipy loads OpenBLAS
+
 import numpy as np
 import pytest
 import scipy.integrate
-
-from saar_mj.saar import radau
 
 
 def van_der_pol(t, y, mu=1000.0):

@@ -274,7 +274,7 @@ def test_bench_startup_phases_add_up():
     from saar_mj.bench import startup_table
 
     phases, outside = startup_table("none", runs=1)
-    assert {"import numpy", "import numba", "import scipy.integrate (Radau)"} <= set(phases)
+    assert {"import numpy", "import numba", "import the Radau solver (saar_mj.saar.radau)"} <= set(phases)
     assert all(v > 0 for v in phases.values())
     assert any(name.startswith("numba runtime, the run's kernels") for name in phases)
     assert 0 < outside < sum(phases.values())
