@@ -43,9 +43,11 @@ from ..scenario import BDF2_METHOD
 # failures (QP_FAILURES, -1 and -2) pass through unchanged
 NON_FINITE, EXP_CAPPED = -10, -11
 MAX_HALVINGS = 10  # the smallest step is the largest / 2^10
-# FixedGrid.counts: accepted, rejected, accepted at the smallest step above the tolerance, implicit
-# solves, accepted at the smallest step with a Newton miss, faster than the speed bound, frozen checks,
-# accepted at the smallest step above the tolerance across a switch of a CBF QP's active set
+# FixedGrid.counts: accepted steps, rejected steps, steps accepted at the smallest size above the
+# tolerance (not at a QP switch), implicit solves, steps accepted at the smallest size with a Newton
+# miss, steps at which a follower was faster than the neighbourhood scheme's speed bound, closed-loop
+# evaluations of the frozen check, steps accepted at the smallest size above the tolerance across a
+# switch of a CBF QP's active set
 (ACCEPTED, REJECTED, ABOVE_TOL, SOLVES, NEWTON_UNRESOLVED, SPEED_BOUND, CHECKS, QP_SWITCH) = range(8)
 EVENT_COUNTS = (ABOVE_TOL, NEWTON_UNRESOLVED, SPEED_BOUND, QP_SWITCH)  # the counts whose first time is kept
 
@@ -200,38 +202,18 @@ if AVAILABLE:
         return evals if res <= tol else -evals - 1
 
     @njit
-    def _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton, Jf, frozen_qp):
-        """Solve y_new = y_c + h f(t1, y_new) into y, with the explicit parts of f (the S zeta_i term,
-        the gains exp(theta_i) and exp(rhohat_i), the CBF QP's rows) frozen at y's value on entry.
-        With y_c = y this is one implicit Euler step (y_c may alias y); BDF2 passes its history
-        combination as y_c, the extrapolated state as y, and gamma h as h.  newton = (relative tolerance,
-        iteration limit) of the follower Newton solves.  Adds the follower Newton
-        solves' residual evaluations to stats[0] and those that hit the iteration limit to
-        stats[1], leaves each follower's Newton matrix dF/dD in Jf [N, n, n] and the number of
-        infeasible QPs at the frozen point in frozen_qp[0] (their active rows are in hint).  Returns the number
-        of follower Newton solves that missed their tolerance (0 when all converged), or the
-        negative status of a failed CBF QP."""
-        N, n, m, M = dims[0], dims[1], dims[2], dims[3]
-        A = _param(fp, off, P_A).reshape(N, n, n)
-        B = _param(fp, off, P_B).reshape(N, n, m)
-        K = _param(fp, off, P_K).reshape(N, m, n)
-        BtP = _param(fp, off, P_BTP).reshape(N, m, n)
-        alpha, c = _param(fp, off, P_ALPHA), _param(fp, off, P_C)
+    def _zeta_step(h, zeta, theta, czeta, dzeta, fp, off, dims, seg, order):
+        """zeta_{k+1} - zeta_k from (I + h diag(g_i) (L + G)) Delta = h dzeta + (czeta - zeta), the
+        consensus term implicit with the frozen gains g_i = exp(theta_i) (eq: single agent observer
+        dynamics): forward substitution in a topological ``order`` when the digraph is acyclic, else
+        one N x N solve."""
+        N, n, M = dims[0], dims[1], dims[3]
         sc = _param(fp, off, P_SCALARS)
-        layer_floor, c0 = sc[0], sc[1]
-        resilient, comp, cbf = sc[2] > 0.5, sc[3] > 0.5, sc[4] > 0.5
-        n_box = 2 * m if np.isfinite(sc[6]) else 0
-        joint = sc[7] > 0.5
+        c0, resilient = sc[1], sc[2] > 0.5
         adj = seg[2 * N:2 * N + N * N].reshape(N, N)
         pin = seg[2 * N + N * N:2 * N + N * N + N * M].reshape(N, M)
-        dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
-        x, zeta, theta, rho = state_views(y, dims)
-        cx, czeta, ctheta, crho = state_views(y_c, dims)
-        # 1. observer layer: implicit in zeta's consensus term, with the frozen gains
-        exogenous(t1, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
-        observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
         zeta_step = np.empty((N, n))
-        if len(order) == N:  # acyclic digraph: forward substitution in a topological order
+        if len(order) == N:
             for ii in range(N):
                 i = order[ii]
                 g = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
@@ -248,34 +230,81 @@ if AVAILABLE:
                             zeta_step[i, a] += h * g * a_ij * zeta_step[j, a]
                 for a in range(n):
                     zeta_step[i, a] /= 1.0 + h * g * deg
-        else:
-            Lg = np.empty((N, N))
-            for i in range(N):
-                g = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
-                deg = 0.0
-                for j in range(N):
-                    Lg[i, j] = -h * g * adj[i, j]
-                    deg += adj[i, j]
-                for r in range(M):
-                    deg += pin[i, r]
-                Lg[i, i] += 1.0 + h * g * deg
-            zeta_step[:, :] = np.linalg.solve(Lg, h * dzeta + (czeta - zeta))
+            return zeta_step
+        Lg = np.empty((N, N))
         for i in range(N):
-            for a in range(n):
-                zeta[i, a] += zeta_step[i, a]
-        # 2. theta_{k+1} from xi(zeta_{k+1}) (dtheta does not depend on theta)
-        observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
-        for i in range(N):
-            theta[i] = ctheta[i] + h * dtheta[i]
-        # 3. the inputs at (t_{k+1}, frozen x, zeta_{k+1}): ubar, the CBF filter and its active rows
-        inputs(t1, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
-        qp = filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx)
-        if qp < 0:
-            return qp
-        frozen_qp[0] = qp
-        # 4. each follower: implicit in x_i, Newton on F(D) = 0 with D = x_{k+1} - x (x frozen),
-        #    F(D) = D - (y_c,x_i - x_i) - h (dx + A D + B Pi (K D - gammahat(e + D) + gammahat(e)))
-        G = np.empty((N + n_box, m))
+            g = np.exp(min(theta[i], EXP_CAP)) if resilient else c0
+            deg = 0.0
+            for j in range(N):
+                Lg[i, j] = -h * g * adj[i, j]
+                deg += adj[i, j]
+            for r in range(M):
+                deg += pin[i, r]
+            Lg[i, i] += 1.0 + h * g * deg
+        zeta_step[:, :] = np.linalg.solve(Lg, h * dzeta + (czeta - zeta))
+        return zeta_step
+
+    @njit
+    def _active_rows(i, x, B_i, active, hint, u, sc, G):
+        """The rows of follower i's CBF QP active at the frozen point, into G's first rows: the
+        gradient -2 (x_i - x_j)^T B_i of each active pair (in the joint QP the pairs it belongs to,
+        from either side) and the unit rows of the input bound it meets.  Returns their number."""
+        N, n = x.shape
+        m = B_i.shape[1]
+        if not sc[4] > 0.5:  # no CBF
+            return 0
+        joint = sc[7] > 0.5
+        n_box = 2 * m if np.isfinite(sc[6]) else 0
+        k_act = 0
+        for j in range(N):
+            if active[i, j] > 0.5 or (joint and active[j, i] > 0.5):
+                for cc in range(m):
+                    acc = 0.0
+                    for a in range(n):
+                        acc -= 2.0 * (x[i, a] - x[j, a]) * B_i[a, cc]
+                    G[k_act, cc] = acc
+                k_act += 1
+        for r in range(n_box):
+            if i < N - 1 or joint:
+                on = hint[i, N + r] > 0.5
+            else:  # the last agent's input is ubar clipped to the bound
+                on = u[i, r % m] >= sc[6] if r < m else u[i, r % m] <= -sc[6]
+            if on:
+                G[k_act, :] = 0.0
+                G[k_act, r % m] = 1.0
+                k_act += 1
+        return k_act
+
+    @njit
+    def _input_projector(B_i, G, k_act, Pi, BPi):
+        """BPi = B_i Pi_i, Pi_i the projector onto the orthogonal complement of the first k_act rows
+        of G: the filtered input u_i = u_i(k) + Pi_i (ubar_i(x) - ubar_i(k)) linearised on its active
+        rows (eq: optimization problem to get u_i)."""
+        n, m = B_i.shape
+        if k_act == 0:  # no active row: Pi = I
+            BPi[:, :] = B_i
+            return
+        _null_projector(G, k_act, Pi)
+        for a in range(n):
+            for cc in range(m):
+                acc = 0.0
+                for l in range(m):
+                    acc += B_i[a, l] * Pi[l, cc]
+                BPi[a, cc] = acc
+
+    @njit
+    def _follower_steps(t1, h, x, zeta, rho, cx, dx, gammahat, u, active, hint, fp, off, dims, stats, newton, Jf):
+        """Each follower implicit in x_i: Newton on F(D) = 0 with D = x_{k+1} - x (x frozen),
+        F(D) = D - (y_c,x_i - x_i) - h (dx + A D + B Pi (K D - gammahat(e + D) + gammahat(e))).
+        x is updated in place, each follower's dF/dD left in Jf.  Returns the Newton misses."""
+        N, n, m = dims[0], dims[1], dims[2]
+        A = _param(fp, off, P_A).reshape(N, n, n)
+        B = _param(fp, off, P_B).reshape(N, n, m)
+        K = _param(fp, off, P_K).reshape(N, m, n)
+        BtP = _param(fp, off, P_BTP).reshape(N, m, n)
+        c, sc = _param(fp, off, P_C), _param(fp, off, P_SCALARS)
+        layer_floor, comp = sc[0], sc[3] > 0.5
+        G = np.empty((N + (2 * m if np.isfinite(sc[6]) else 0), m))
         Pi = np.empty((m, m))
         BPi, Gam = np.empty((n, m)), np.empty((m, n))
         work = np.empty((6, max(n, m)))
@@ -284,35 +313,7 @@ if AVAILABLE:
         misses = 0
         for i in range(N):
             layer = max(np.exp(-c[i] * t1 * t1), layer_floor)
-            k_act = 0
-            if cbf:
-                for j in range(N):  # the joint QP's active pairs bind u_i from either side
-                    if active[i, j] > 0.5 or (joint and active[j, i] > 0.5):
-                        for cc in range(m):
-                            acc = 0.0
-                            for a in range(n):
-                                acc -= 2.0 * (x[i, a] - x[j, a]) * B[i, a, cc]
-                            G[k_act, cc] = acc
-                        k_act += 1
-                for r in range(n_box):
-                    if i < N - 1 or joint:
-                        on = hint[i, N + r] > 0.5
-                    else:  # the last agent's input is ubar clipped to the bound
-                        on = u[i, r % m] >= sc[6] if r < m else u[i, r % m] <= -sc[6]
-                    if on:
-                        G[k_act, :] = 0.0
-                        G[k_act, r % m] = 1.0
-                        k_act += 1
-            if k_act == 0:  # no active row: Pi = I
-                BPi[:, :] = B[i]
-            else:
-                _null_projector(G, k_act, Pi)
-                for a in range(n):
-                    for cc in range(m):
-                        acc = 0.0
-                        for l in range(m):
-                            acc += B[i, a, l] * Pi[l, cc]
-                        BPi[a, cc] = acc
+            _input_projector(B[i], G, _active_rows(i, x, B[i], active, hint, u, sc, G), Pi, BPi)
             scale = 1.0
             for a in range(n):
                 e[a] = x[i, a] - zeta[i, a]
@@ -329,16 +330,61 @@ if AVAILABLE:
                 misses += 1
             for a in range(n):
                 x[i, a] += D[a]
+        return misses
+
+    @njit
+    def _rho_step(h, x, zeta, rho, crho, fp, off, dims):
+        """rhohat_{k+1} = crho + h alpha_i ||B_i^T P_i eps_{k+1}|| (eq: adaptively tuned parameter)."""
+        N, n, m = dims[0], dims[1], dims[2]
+        alpha, BtP = _param(fp, off, P_ALPHA), _param(fp, off, P_BTP).reshape(N, m, n)
+        for i in range(N):
+            wn2 = 0.0
+            for k in range(m):
+                acc = 0.0
+                for a in range(n):
+                    acc += BtP[i, k, a] * (x[i, a] - zeta[i, a])
+                wn2 += acc * acc
+            rho[i] = crho[i] + h * alpha[i] * np.sqrt(wn2)
+
+    @njit
+    def _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton, Jf, frozen_qp):
+        """Solve y_new = y_c + h f(t1, y_new) into y, with the explicit parts of f (the S zeta_i term,
+        the gains exp(theta_i) and exp(rhohat_i), the CBF QP's rows) frozen at y's value on entry.
+        With y_c = y this is one implicit Euler step (y_c may alias y); BDF2 passes its history
+        combination as y_c, the extrapolated state as y, and gamma h as h.  newton = (relative tolerance,
+        iteration limit) of the follower Newton solves.  Adds the follower Newton
+        solves' residual evaluations to stats[0] and those that hit the iteration limit to
+        stats[1], leaves each follower's Newton matrix dF/dD in Jf [N, n, n] and the number of
+        infeasible QPs at the frozen point in frozen_qp[0] (their active rows are in hint).  Returns the number
+        of follower Newton solves that missed their tolerance (0 when all converged), or the
+        negative status of a failed CBF QP."""
+        N, n = dims[0], dims[1]
+        dx, dzeta, dtheta, drho, leaders, u, ubar, gammahat, gamma_a, gamma_ol, active, xi = out_views(out, dims)
+        x, zeta, theta, rho = state_views(y, dims)
+        cx, czeta, ctheta, crho = state_views(y_c, dims)
+        # 1. observer layer: implicit in zeta's consensus term, with the frozen gains
+        exogenous(t1, fp, off, dims, seg, leaders, gamma_a, gamma_ol)
+        observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
+        zeta_step = _zeta_step(h, zeta, theta, czeta, dzeta, fp, off, dims, seg, order)
+        for i in range(N):
+            for a in range(n):
+                zeta[i, a] += zeta_step[i, a]
+        # 2. theta_{k+1} from xi(zeta_{k+1}) (dtheta does not depend on theta)
+        observer(zeta, theta, leaders, gamma_ol, fp, off, dims, seg, xi, dzeta, dtheta)
+        for i in range(N):
+            theta[i] = ctheta[i] + h * dtheta[i]
+        # 3. the inputs at (t_{k+1}, frozen x, zeta_{k+1}): ubar, the CBF filter and its active rows
+        inputs(t1, x, zeta, rho, gamma_a, fp, off, dims, gammahat, drho, ubar)
+        qp = filtered(x, ubar, fp, off, dims, seg, u, active, hint, dx)
+        if qp < 0:
+            return qp
+        frozen_qp[0] = qp
+        # 4. each follower implicit in x_i
+        misses = _follower_steps(t1, h, x, zeta, rho, cx, dx, gammahat, u, active, hint, fp, off, dims, stats, newton,
+                                 Jf)
         # 5. rhohat_{k+1} from eps_{k+1}
-        if comp:
-            for i in range(N):
-                wn2 = 0.0
-                for k in range(m):
-                    acc = 0.0
-                    for a in range(n):
-                        acc += BtP[i, k, a] * (x[i, a] - zeta[i, a])
-                    wn2 += acc * acc
-                rho[i] = crho[i] + h * alpha[i] * np.sqrt(wn2)
+        if _param(fp, off, P_SCALARS)[3] > 0.5:
+            _rho_step(h, x, zeta, rho, crho, fp, off, dims)
         return misses
 
     @njit
@@ -392,43 +438,106 @@ if AVAILABLE:
             best = max(best, acc)
         return best
 
-    @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
-    def fixed_grid_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
-                         in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history, speed2, events,
-                         switch_worst, newton_iterations, switch_events):
-        """Advance y (in place) over the intervals [ts[s-1], ts[s]], storing y into the next row of
-        Y_out at every ts[s] with keep[s].  Returns the number of intervals done (all of them when it
-        succeeds) and a status: 0, or a negative code (NON_FINITE, EXP_CAPPED or one of the kernel's
-        QP_FAILURES) for the failing one.
+    @njit
+    def _checked_solve(t1, h, y, y_c, y_entry, fp, off, dims, seg, order, out, hint, hint_fz, stats, newton, Jf, fqp,
+                       r):
+        """One implicit solve (_implicit_step, y_c may alias y) and the check of its frozen parts: the
+        closed loop evaluated afresh at its answer, the residual r of the implicit equation with that f
+        (_frozen_defect, against y_entry, the value y_c had on entry) mapped to the state error it causes
+        through each follower's own implicit loop (_filter_defect).  Returns (status: >= 0 or the
+        negative status of a failed QP, follower Newton misses, whether a QP's active rows switched
+        within the solve, max_i ||dx_i||^2 at its answer)."""
+        status = _implicit_step(t1, h, y, y_c, fp, off, dims, seg, order, out, hint, stats, newton, Jf, fqp)
+        if status < 0:
+            return status, 0, False, 0.0
+        misses = status
+        hint_fz[:, :] = hint
+        status = _frozen_defect(t1, h, y, y_entry, fp, off, dims, seg, out, hint, r)
+        switched = _qp_switched(hint, hint_fz, status, fqp[0])
+        _filter_defect(r, Jf, dims)
+        return status, misses, switched, _max_speed2(out, dims)
 
-        Extrapolated implicit Euler: a step of size h is taken once whole (y_h) and as two halves
-        (y_h/2); the result 2 y_h/2 - y_h is second order and keeps the L-stability of implicit Euler
-        (its stability function 2 / (1 - z/2)^2 - 1 / (1 - z) vanishes as z -> -inf).  The two run
-        on two threads (out [2, n_out], hint [2, N, N + 2m] and stats [2, 2] hold one copy for each).
-        Its curvature indicator is |y_h/2 - y_h| (about h^2 |y''| / 4).
+    @njit
+    def _checked_halves(t0, h, y, y_start, y_mid, fp, off, dims, seg, order, out, hint, hint_fz, stats, newton, Jf,
+                        fqp, r_1, r_2):
+        """The two checked implicit Euler half steps from y = y_start (y_mid: the state between them),
+        their results combined as _checked_solve returns them."""
+        status, misses, switched, fast = _checked_solve(t0 + 0.5 * h, 0.5 * h, y, y, y_start, fp, off, dims, seg,
+                                                        order, out, hint, hint_fz, stats, newton, Jf, fqp, r_1)
+        if status < 0:
+            return status, misses, switched, fast
+        y_mid[:] = y
+        status, misses_2, switched_2, fast_2 = _checked_solve(t0 + h, 0.5 * h, y, y, y_mid, fp, off, dims, seg, order,
+                                                              out, hint, hint_fz, stats, newton, Jf, fqp, r_2)
+        return status, misses + misses_2, switched or switched_2, max(fast, fast_2)
 
-        BDF2 (``bdf2``): once a step has been accepted, the next ones solve the variable-step
-        BDF2 formula y_new = c + gamma h f(y_new), with omega = h / h_prev,
-        c = ((1 + omega)^2 y_n - omega^2 y_prev) / (1 + 2 omega) and gamma = (1 + omega) / (1 + 2 omega),
-        and with the explicit parts of f frozen at the linear extrapolation
-        y~ = y_n + omega (y_n - y_prev), whose O(h^2) error keeps the scheme second order; it is
-        A-stable and its stability function vanishes as z -> -inf.  One implicit solve per step
-        instead of three halves the critical path.  The curvature indicator is
-        |y_new - y~| h / (2 (h + h_prev)), the same h^2 |y''| / 4 as above.  A rejected step drops the
-        history, so the retry (and the first step after every restart) is an extrapolated implicit
-        Euler step.  y_prev and history = [h_prev, has history] carry it from one call to the next.
+    @njit
+    def _frozen_point(y, y_prev, omega, multistep, c_hist, y_tilde):
+        """The point a step freezes its explicit parts at, into y_tilde: y itself for an implicit Euler
+        step; for the variable-step BDF2 formula y_new = c + gamma h f(y_new) (omega = h / h_prev,
+        gamma = (1 + omega) / (1 + 2 omega)) the linear extrapolation y~ = y_n + omega (y_n - y_prev),
+        whose O(h^2) error keeps the scheme second order, also into y, and
+        c = ((1 + omega)^2 y_n - omega^2 y_prev) / (1 + 2 omega) into c_hist.  Returns the
+        denominator of gamma (1 for implicit Euler)."""
+        if not multistep:
+            y_tilde[:] = y
+            return 1.0
+        den = 1.0 + 2.0 * omega
+        for v in range(len(y)):
+            c_hist[v] = ((1.0 + omega) ** 2 * y[v] - omega * omega * y_prev[v]) / den
+            y_tilde[v] = y[v] + omega * (y[v] - y_prev[v])
+            y[v] = y_tilde[v]
+        return den
 
-        The frozen parts (the CBF QPs with the higher-index followers' inputs, the gains exp(theta_i)
-        and exp(rhohat_i)) are checked after every implicit solve: the closed loop is evaluated afresh
-        at its answer, the residual r of the implicit equation with that f (_frozen_defect) is mapped
-        to the state error it causes through each follower's own implicit loop (_filter_defect), and
-        the frozen indicator is |r| for BDF2 and |2 (r_1 + r_2) - r_h| for the extrapolated implicit
-        Euler (the residuals combined as the step combines its solves).  A step whose larger indicator has
-        max_v e_v / (tol (1 + |y_v|)) above one, or in which a follower Newton solve missed its
-        tolerance, is rejected and halved (at most MAX_HALVINGS times below the interval); the step
-        doubles again once the estimate falls below a quarter, on the dyadic grid of the interval.
-        A BDF2 step rejected at the smallest size is retried there once without its history.
-        (newton_iterations: the follower Newton solves' iteration limit.)
+    @njit
+    def _error_ratio(y, y_whole, r_w, r_1, r_2, multistep, h, h_prev, tol):
+        """max_v e_v / (tol (1 + |y_v|)) over the curvature and the frozen indicators.  Curvature:
+        |y_h/2 - y_h| for the extrapolated implicit Euler, |y_new - y~| h / (2 (h + h_prev)) for BDF2,
+        both about h^2 |y''| / 4.  Frozen: the filtered defect |r| for BDF2, |2 (r_1 + r_2) - r_h| for
+        the extrapolated implicit Euler (the residuals combined as the step combines its solves)."""
+        scale = 1.0
+        if multistep:
+            scale = h / (2.0 * (h + h_prev))
+        err = 0.0
+        for v in range(len(y)):
+            frozen = abs(r_w[v]) if multistep else abs(2.0 * (r_1[v] + r_2[v]) - r_w[v])
+            err = max(err, max(scale * abs(y[v] - y_whole[v]), frozen) / (tol * (1.0 + abs(y[v]))))
+        return err
+
+    @njit
+    def _reject(y, y_start, history, counts):
+        """Back to the step's start, without history: the same step is taken next in two halves (at
+        the smallest size, the same step again)."""
+        y[:] = y_start
+        history[1] = 0.0
+        counts[REJECTED] += 1
+
+    @njit
+    def _accept(y, y_whole, y_start, y_prev, history, multistep, h, dims, counts):
+        """Keep the step: the Richardson combination 2 y_h/2 - y_h for the extrapolated implicit
+        Euler, the BDF2 history moved on.  Returns 0, or NON_FINITE / EXP_CAPPED for a state that
+        cannot be continued from."""
+        N = dims[0]
+        Nn = N * dims[1]
+        if not multistep:
+            for v in range(len(y)):
+                y[v] = 2.0 * y[v] - y_whole[v]
+        for v in range(len(y)):
+            if not np.isfinite(y[v]):
+                return NON_FINITE
+        for i in range(N):
+            if y[2 * Nn + i] >= EXP_CAP or y[2 * Nn + N + i] >= EXP_CAP:
+                return EXP_CAPPED
+        y_prev[:] = y_start
+        history[0] = h
+        history[1] = 1.0
+        counts[ACCEPTED] += 1
+        return 0
+
+    @njit
+    def _count_events(t1, err, newton_miss, fast, switched, speed2, switch_events, history, counts, events,
+                      switch_worst):
+        """Count the kept step's events (EVENT_COUNTS; events[k]: the first one's end time t1).
 
         QP switches: where a CBF QP's active rows (or its number of infeasible QPs) differ between a
         solve's frozen point and its answer, the right-hand side jumps inside the step, and the
@@ -436,171 +545,110 @@ if AVAILABLE:
         proportion, and a large jump (the higher-index followers' inputs carry gains up to 1e6)
         stays above the tolerance at the smallest size.  The halving is then a bisection that
         locates the switch to within the smallest step; with ``switch_events`` such a step is counted
-        apart (counts[QP_SWITCH], its indicator in switch_worst[0]) instead of as a step above the
+        apart (QP_SWITCH, its indicator in switch_worst[0]) instead of as a step above the
         tolerance, and the BDF2 history restarts after it, as at a segment boundary.  A step above
-        the tolerance at the smallest size whose QPs keep their active rows is counted as such.
+        the tolerance at the smallest size whose QPs keep their active rows is counted as such."""
+        above = not err <= 1.0
+        at_switch = above and switch_events and (switched[0] or switched[1])
+        if at_switch:
+            switch_worst[0] = max(switch_worst[0], err)
+            history[1] = 0.0
+        flags = (above and not at_switch, newton_miss, max(fast[0], fast[1]) > speed2, at_switch)
+        for e in range(4):  # events[e] and counts[EVENT_COUNTS[e]]
+            if flags[e]:
+                if counts[EVENT_COUNTS[e]] == 0:
+                    events[e] = t1
+                counts[EVENT_COUNTS[e]] += 1
 
-        counts += [accepted steps, rejected steps, steps accepted at the smallest size above the
-        tolerance (not at a QP switch), implicit solves, steps accepted at the smallest size with a
-        Newton miss, steps at which a follower was faster than sqrt(speed2) (the neighbourhood
-        scheme's bound; inf: unchecked), closed-loop evaluations of the frozen check, steps accepted
-        at the smallest size above the tolerance across a QP switch]; events[k] is the end time of
-        the first step counted in counts[EVENT_COUNTS[k]] (left as it is when none).
+    @njit
+    def _workspace(y, hint, dims):
+        """fixed_grid_steps' work arrays: y_whole, y_start, y_mid, c_hist, the defects r_w, r_1, r_2,
+        and per thread the follower Newton matrices, status, Newton misses, max_i ||dx_i||^2 at the
+        solves' answers, whether a solve's QP active rows differ at its two ends, the infeasible QPs at
+        the last frozen point and (hint_fz) their active rows."""
+        return (np.empty_like(y), np.empty_like(y), np.empty_like(y), np.empty_like(y), np.zeros_like(y),
+                np.zeros_like(y), np.zeros_like(y), np.empty((2, dims[0], dims[1], dims[1])),
+                np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64), np.zeros(2), np.zeros(2, dtype=np.bool_),
+                np.zeros((2, 1), dtype=np.int64), np.empty_like(hint))
 
-        The closed-loop signals of each stored sample s with in_segment[s] (its switches are the
-        segment's) go to rec_out/rec_status, evaluated on the other thread during the next step
-        (rows left out keep their status)."""
-        N = dims[0]
-        Nn = N * dims[1]
-        # the Newton residual stays far below the allowed local error
-        newton = np.array([1e-3 * min(tol, 1e-3), float(newton_iterations)])
-        row = 0
-        y_whole = np.empty_like(y)
-        y_start = np.empty_like(y)
-        y_mid = np.empty_like(y)
-        c_hist = np.empty_like(y)
-        r_w, r_1, r_2 = np.zeros_like(y), np.zeros_like(y), np.zeros_like(y)
-        Jf = np.empty((2, dims[0], dims[1], dims[1]))  # each thread's follower Newton matrices
-        status = np.zeros(2, dtype=np.int64)
-        misses = np.zeros(2, dtype=np.int64)
-        fast = np.zeros(2)  # max_i ||dx_i||^2 at the solves' answers, per thread
-        switched = np.zeros(2, dtype=np.bool_)  # a solve's QP active set differs at its two ends, per thread
-        fqp = np.zeros((2, 1), dtype=np.int64)  # infeasible QPs at each thread's last frozen point
-        hint_fz = np.empty_like(hint)  # and their active rows
-        full = 1 << MAX_HALVINGS
-        level = 0  # current step = interval / 2^level, kept from one interval to the next
-        pending = np.full(1, -1, dtype=np.int64)  # stored row whose signals are still to be evaluated
-        pending_t = np.zeros(1)
+    @njit
+    def _evaluate_pending(pending, pending_t, Y_out, rec_out, rec_status, fp, off, dims, seg, hint_rec):
+        """The closed-loop signals of the stored row pending[0] (if any) into rec_out/rec_status."""
+        if pending[0] >= 0:
+            rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
+                                                 rec_out[pending[0]], hint_rec)
+            pending[0] = -1
+
+    @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
+    def fixed_grid_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
+                         in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history, speed2, events,
+                         switch_worst, newton_iterations, switch_events):
+        """Advance y (in place) over the intervals [ts[s-1], ts[s]], storing y into the next row of
+        Y_out at every ts[s] with keep[s].  Returns the number of intervals done and a status: 0, or a
+        negative code (NON_FINITE, EXP_CAPPED or one of the kernel's QP_FAILURES) for the failing one.
+        A step is one checked BDF2 solve (once a step has been kept and h / h_prev <= 2, zero-stable
+        up to 1 + sqrt(2)) or a checked extrapolated implicit Euler step, whole and as two halves on
+        two threads (out, hint, stats: one copy each).  With _error_ratio above one or a Newton miss it
+        is halved (at most MAX_HALVINGS times below the interval; a BDF2 step rejected at the smallest
+        size is retried there once without its history); it doubles again once the ratio is below a
+        quarter, on the interval's dyadic grid.  counts, events: ACCEPTED ... QP_SWITCH, _count_events;
+        y_prev and history = [h_prev, has history] carry BDF2 from one call to the next.  Each stored
+        sample s with in_segment[s] has its closed-loop signals put in rec_out/rec_status by the
+        thread with time to spare during the next step (rows left out keep their status)."""
+        newton = np.array([1e-3 * min(tol, 1e-3), float(newton_iterations)])  # far below the local error
+        (y_whole, y_start, y_mid, c_hist, r_w, r_1, r_2, Jf, status, misses, fast, switched, fqp,
+         hint_fz) = _workspace(y, hint, dims)
+        row, full, level = 0, 1 << MAX_HALVINGS, 0  # the step is interval / 2^level, kept across intervals
+        pending, pending_t = np.full(1, -1, dtype=np.int64), np.zeros(1)  # the stored row still to evaluate
         for s in range(1, len(ts)):
-            t_a = ts[s - 1]
-            H = ts[s] - t_a
-            pos = 0
+            t_a, H, pos = ts[s - 1], ts[s] - ts[s - 1], 0
             while pos < full:
                 size = full >> level
-                h = H * size / full
-                t0 = t_a + H * pos / full
+                h, t0 = H * size / full, t_a + H * pos / full
                 y_start[:] = y
-                omega, den = (h / history[0] if history[1] > 0.5 else 0.0), 1.0
-                multistep = bdf2 and 0.0 < omega <= 2.0 + 1e-9  # zero-stable up to 1 + sqrt(2)
-                if not multistep:
-                    y_whole[:] = y
-                else:
-                    den = 1.0 + 2.0 * omega
-                    for v in range(len(y)):
-                        c_hist[v] = ((1.0 + omega) ** 2 * y[v] - omega * omega * y_prev[v]) / den
-                        y_whole[v] = y[v] + omega * (y[v] - y_prev[v])  # y~, the frozen point
-                        y[v] = y_whole[v]
+                omega = h / history[0] if history[1] > 0.5 else 0.0
+                multistep = bdf2 and 0.0 < omega <= 2.0 + 1e-9
+                den = _frozen_point(y, y_prev, omega, multistep, c_hist, y_whole)
                 gh = h * (1.0 + omega) / den  # BDF2's gamma h
                 for b in numba.prange(2):
                     if b == 0 and multistep:  # y = c + gamma h f(y), frozen at y~
-                        r = _implicit_step(t0 + h, gh, y, c_hist, fp, off, dims, seg, order, out[0], hint[0],
-                                           stats[0], newton, Jf[0], fqp[0])
-                        if r >= 0:
-                            misses[0] = r
-                            hint_fz[0][:, :] = hint[0]
-                            r = _frozen_defect(t0 + h, gh, y, c_hist, fp, off, dims, seg, out[0], hint[0], r_w)
-                            switched[0] = _qp_switched(hint[0], hint_fz[0], r, fqp[0, 0])
-                            _filter_defect(r_w, Jf[0], dims)
-                            fast[0] = _max_speed2(out[0], dims)
-                        status[0] = r
+                        res = _checked_solve(t0 + h, gh, y, c_hist, c_hist, fp, off, dims, seg, order, out[0], hint[0],
+                                             hint_fz[0], stats[0], newton, Jf[0], fqp[0], r_w)
                     elif b == 0:  # the whole implicit Euler step
-                        r = _implicit_step(t0 + h, h, y_whole, y_whole, fp, off, dims, seg, order, out[0],
-                                           hint[0], stats[0], newton, Jf[0], fqp[0])
-                        if r >= 0:
-                            misses[0] = r
-                            hint_fz[0][:, :] = hint[0]
-                            r = _frozen_defect(t0 + h, h, y_whole, y_start, fp, off, dims, seg, out[0], hint[0],
-                                               r_w)
-                            switched[0] = _qp_switched(hint[0], hint_fz[0], r, fqp[0, 0])
-                            _filter_defect(r_w, Jf[0], dims)
-                            fast[0] = _max_speed2(out[0], dims)
-                        status[0] = r
+                        res = _checked_solve(t0 + h, h, y_whole, y_whole, y_start, fp, off, dims, seg, order, out[0],
+                                             hint[0], hint_fz[0], stats[0], newton, Jf[0], fqp[0], r_w)
                     elif not multistep:  # the two halves
-                        r = _implicit_step(t0 + 0.5 * h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
-                                           stats[1], newton, Jf[1], fqp[1])
-                        if r >= 0:
-                            misses[1] = r
-                            hint_fz[1][:, :] = hint[1]
-                            r = _frozen_defect(t0 + 0.5 * h, 0.5 * h, y, y_start, fp, off, dims, seg, out[1],
-                                               hint[1], r_1)
-                            switched[1] = _qp_switched(hint[1], hint_fz[1], r, fqp[1, 0])
-                            _filter_defect(r_1, Jf[1], dims)
-                            fast[1] = _max_speed2(out[1], dims)
-                        if r >= 0:
-                            y_mid[:] = y
-                            r = _implicit_step(t0 + h, 0.5 * h, y, y, fp, off, dims, seg, order, out[1], hint[1],
-                                               stats[1], newton, Jf[1], fqp[1])
-                        if r >= 0:
-                            misses[1] += r
-                            hint_fz[1][:, :] = hint[1]
-                            r = _frozen_defect(t0 + h, 0.5 * h, y, y_mid, fp, off, dims, seg, out[1], hint[1], r_2)
-                            switched[1] = switched[1] or _qp_switched(hint[1], hint_fz[1], r, fqp[1, 0])
-                            _filter_defect(r_2, Jf[1], dims)
-                            fast[1] = max(fast[1], _max_speed2(out[1], dims))
-                        status[1] = r
+                        res = _checked_halves(t0, h, y, y_start, y_mid, fp, off, dims, seg, order, out[1], hint[1],
+                                              hint_fz[1], stats[1], newton, Jf[1], fqp[1], r_1, r_2)
                     else:
-                        status[1] = 0
-                        misses[1] = 0
-                        fast[1] = 0.0
-                        switched[1] = False
-                    if pending[0] >= 0 and b == (1 if multistep else 0):  # the thread with time to spare
-                        rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
-                                                             rec_out[pending[0]], hint_rec)
-                        pending[0] = -1
+                        res = (0, 0, False, 0.0)
+                    status[b], misses[b], switched[b], fast[b] = res[0], res[1], res[2], res[3]
+                    if b == (1 if multistep else 0):  # the thread with time to spare
+                        _evaluate_pending(pending, pending_t, Y_out, rec_out, rec_status, fp, off, dims, seg, hint_rec)
                 counts[SOLVES] += 1 if multistep else 3
                 counts[CHECKS] += 1 if multistep else 3
                 if status[0] < 0 or status[1] < 0:
                     return s - 1, min(status[0], status[1])
-                scale = 1.0
-                if multistep:
-                    scale = h / (2.0 * (h + history[0]))
-                err = 0.0
-                for v in range(len(y)):
-                    frozen = abs(r_w[v]) if multistep else abs(2.0 * (r_1[v] + r_2[v]) - r_w[v])
-                    err = max(err, max(scale * abs(y[v] - y_whole[v]), frozen) / (tol * (1.0 + abs(y[v]))))
+                err = _error_ratio(y, y_whole, r_w, r_1, r_2, multistep, h, history[0], tol)
                 newton_miss = misses[0] + misses[1] > 0
                 if (newton_miss or not err <= 1.0) and (level < MAX_HALVINGS or multistep):
-                    y[:] = y_start  # reject: the same step in two halves, without history
-                    history[1] = 0.0  # (at the smallest size: the same step again, without history)
+                    _reject(y, y_start, history, counts)
                     level = min(level + 1, MAX_HALVINGS)
-                    counts[REJECTED] += 1
                     continue
-                if not multistep:
-                    for v in range(len(y)):
-                        y[v] = 2.0 * y[v] - y_whole[v]
-                for v in range(len(y)):
-                    if not np.isfinite(y[v]):
-                        return s - 1, NON_FINITE
-                for i in range(N):
-                    if y[2 * Nn + i] >= EXP_CAP or y[2 * Nn + N + i] >= EXP_CAP:
-                        return s - 1, EXP_CAPPED
-                y_prev[:] = y_start
-                history[0] = h
-                history[1] = 1.0
-                counts[ACCEPTED] += 1
-                above = not err <= 1.0
-                at_switch = above and switch_events and (switched[0] or switched[1])
-                if at_switch:  # an event: located to the smallest step, the multistep history restarts
-                    switch_worst[0] = max(switch_worst[0], err)
-                    history[1] = 0.0
-                flags = (above and not at_switch, newton_miss, max(fast[0], fast[1]) > speed2, at_switch)
-                for e in range(4):  # events[e] and counts[EVENT_COUNTS[e]]
-                    if flags[e]:
-                        if counts[EVENT_COUNTS[e]] == 0:
-                            events[e] = t0 + h
-                        counts[EVENT_COUNTS[e]] += 1
+                bad = _accept(y, y_whole, y_start, y_prev, history, multistep, h, dims, counts)
+                if bad < 0:
+                    return s - 1, bad
+                _count_events(t0 + h, err, newton_miss, fast, switched, speed2, switch_events, history, counts, events,
+                              switch_worst)
                 pos += size
                 if err < 0.25 and level > 0 and pos % (2 * size) == 0:
                     level -= 1
             if keep[s]:
                 Y_out[row, :] = y
                 if in_segment[s]:
-                    pending[0] = row
-                    pending_t[0] = ts[s]
+                    pending[0], pending_t[0] = row, ts[s]
                 row += 1
-        if pending[0] >= 0:
-            rec_status[pending[0]] = closed_loop(pending_t[0], Y_out[pending[0]], fp, off, dims, seg,
-                                                 rec_out[pending[0]], hint_rec)
+        _evaluate_pending(pending, pending_t, Y_out, rec_out, rec_status, fp, off, dims, seg, hint_rec)
         return len(ts) - 1, 0
 
 

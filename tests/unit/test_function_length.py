@@ -14,10 +14,7 @@ import saar_mj
 PACKAGE = Path(saar_mj.__file__).parent
 LIMIT = 70
 
-ALLOWED = {
-    "saar/stepper.py:fixed_grid_steps": 209,
-    "saar/stepper.py:_implicit_step": 140,
-}
+ALLOWED: dict[str, int] = {}
 
 
 def function_lengths(package: Path) -> dict[str, int]:
