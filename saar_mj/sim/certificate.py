@@ -63,6 +63,18 @@ of U; an agent whose rows all hold at an ``a_nom`` inside U keeps ``a_nom`` unto
 solved exactly (:func:`_project`, the dual active-set method of Goldfarb and Idnani: the projection
 onto a polytope in R^3 has at most three active rows).
 
+**Rows that cannot bind, and the pair radius.**  A row ``g . a <= beta`` (unit ``g``) with ``beta >= s_max =
+max ||V_U||`` holds for every ``a`` in U, so it is left out of the QP (the floor's row ``-a_z <= beta`` where
+``beta >= s(-e_z)``); an answer is the same with or without it.  Pairs far enough apart have only such rows,
+and the kernel does not form them: with ``w = 2 max ||v^||``, ``L = max ||c_last||``, ``a_H = max ||a_end||`` and
+``r = D + u``, the terms of ``C`` are bounded below by ``gamma (sqrt(2 A_lo u) - w)^3 - w sqrt(A_hi / (2 u)) - w k -
+2 a_H`` (``A_lo = 2 s_min``, ``A_hi = 2 s_max``, ``k = diam(U) / (2 sqrt(2 A_lo D))`` bounding the rotation term) and
+``|q|`` above by ``(Y_max (sqrt(A_hi / (2 u)) + w / D + k) + Yv_max) / dt``; each row's right-hand side is at least
+``sigma C / |q| - L`` with the smallest share ``sigma = s_min / (s_min + s_max)``.  So every row of a pair
+beyond ``D + u`` is redundant once ``sigma C_lo >= |q|_hi (s_max + L)`` (without the prediction: ``sigma C_lo
+>= s_max``, no ``L``, no ``a_H``); the bound is monotone in ``u``, and :func:`_pair_radius` finds the smallest such
+``u`` per call to within 1.5 / 2^12.
+
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
 separating normals of its failing pairs (already inside ``D``, or a row its QP cannot meet;
@@ -98,7 +110,7 @@ predicted pair distance at or above ``D``.
 *Quadrotors* (:class:`AttitudePlant`): ``(p^, v^)`` is the body run forward from what it is now,
 its measured position and velocity, its attitude, body rates and motor states, under its own
 tracker's law (:func:`saar_mj.sim.tracking._se3_body`) holding the last issued command for one
-lag (:func:`_predict_attitude`, substeps of at most 25 ms: the motors exactly, Euler's equations,
+lag (:func:`_predict_attitude`, substeps of at most 37.5 ms: the motors exactly, Euler's equations,
 the attitude by the exponential map).  That prediction knows where the attitude loop is, so the
 commands already issued cost nothing; what it cannot know is the commands still to come inside
 the window.  Two terms of the rows account for them (:func:`_pair_rows`):
@@ -287,7 +299,7 @@ class AttitudePlant:
     steps: int
     act: np.ndarray  # [N, 4] indices of the motors' states in mjData.act
 
-    SUBSTEP = 0.025  # s, at most: 6 substeps per lag put the position one lag ahead within 4 mm of MuJoCo's (unit test)
+    SUBSTEP = 0.0375  # s, at most: 4 substeps per lag put the position one lag ahead within 6 mm of MuJoCo's (unit test)
 
     @classmethod
     def of(cls, tracker, lag: float) -> "AttitudePlant":
@@ -443,6 +455,19 @@ from .tracking import _se3_body  # noqa: E402
 
 
 @numba.njit(cache=True)
+def _support_pair(V, n0, n1, n2):
+    """``s(n)``, its vertex, ``s(-n)`` and its vertex, in one pass over the vertices."""
+    best, arg, low, arg_low = -np.inf, 0, np.inf, 0
+    for k in range(V.shape[0]):
+        s = V[k, 0] * n0 + V[k, 1] * n1 + V[k, 2] * n2
+        if s > best:
+            best, arg = s, k
+        if s < low:
+            low, arg_low = s, k
+    return best, arg, -low, arg_low
+
+
+@numba.njit(cache=True)
 def _support(V, n0, n1, n2):
     """``max_k V[k] . n`` and the index of the vertex attaining it."""
     best, arg = -np.inf, 0
@@ -454,24 +479,54 @@ def _support(V, n0, n1, n2):
 
 
 @numba.njit(cache=True)
-def _pair_radius(v, D, gamma, s_min, s_max, diam):
-    """Centre distance beyond which no pair row can bind for any accelerations in U: with speeds at
-    most vmax, c_ij >= gamma (sqrt(2 A_lo u) - 2 vmax)^3 - 2 vmax sqrt(A_hi / (2 u)) - 2 vmax diam / sqrt(2 A_lo u)
-    at r = D + u, and a row binds only if its share of c_ij is below s_max."""
-    N = v.shape[0]
-    vmax = 0.0
-    for i in range(N):
+def _screen_bounds(v, last, ahold, predicted):
+    """``(w, L, a_H)`` of the pair radius: twice the largest speed in ``v``, the largest last command and the
+    largest acceleration at the lag's end (the last two 0 without the prediction)."""
+    vmax = L = aH = 0.0
+    for i in range(v.shape[0]):
         vmax = max(vmax, math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2))
-    need = s_max * 2.0 * s_max / s_min
-    A_lo, A_hi = 2 * s_min, 2 * s_max
-    u = max(1e-3, (2 * vmax) ** 2 / (2 * A_lo))
-    for _ in range(200):
-        root = math.sqrt(2 * A_lo * u)
-        h = root - 2 * vmax
-        if h > 0 and gamma * h**3 - 2 * vmax * math.sqrt(A_hi / (2 * u)) - 2 * vmax * diam / root >= need:
-            return D + u
+        if predicted:
+            L = max(L, math.sqrt(last[i, 0] ** 2 + last[i, 1] ** 2 + last[i, 2] ** 2))
+            aH = max(aH, math.sqrt(ahold[i, 0] ** 2 + ahold[i, 1] ** 2 + ahold[i, 2] ** 2))
+    return 2 * vmax, L, aH
+
+
+@numba.njit(cache=True)
+def _pair_radius(w, L, aH, prm, predicted):
+    """Centre distance ``D + u`` beyond which every row of a pair closing at most at ``w`` is redundant over U
+    (module docstring, "Rows that cannot bind, and the pair radius"); inf where no u is found."""
+    u = max(1e-4, w * w / (4 * prm[6]))  # sqrt(2 A_lo u) = w: the bound needs more
+    for it in range(200):
+        if _redundant_beyond(u, w, L, aH, prm, predicted):
+            lo = u / 1.5 if it > 0 else 0.0
+            for _ in range(6):  # bisect: the bound is monotone in u
+                mid = 0.5 * (lo + u)
+                if _redundant_beyond(mid, w, L, aH, prm, predicted):
+                    u = mid
+                else:
+                    lo = mid
+            return prm[1] + u
         u *= 1.5
     return np.inf
+
+
+@numba.njit(cache=True)
+def _redundant_beyond(u, w, L, aH, prm, predicted):
+    """Whether every row of a pair at r >= D + u closing at most at w is redundant: sigma C >= |q| (s_max + L)
+    with C bounded below and |q| above (both monotone in u; module docstring)."""
+    D, gamma, dt, s_min, s_max, diam = prm[1], prm[3], prm[4], prm[6], prm[7], prm[8]
+    A_lo, A_hi = 2 * s_min, 2 * s_max
+    rl = math.sqrt(2 * A_lo * u) if u > 0.0 else 0.0
+    if rl <= w:
+        return False
+    kd = diam / (2 * math.sqrt(2 * A_lo * D))  # bounds diam sqrt(u / (2 A)) / r over r >= D + u
+    C = gamma * (rl - w) ** 3 - w * math.sqrt(A_hi / (2 * u)) - w * kd - 2 * aH
+    sigma = s_min / (s_min + s_max)  # the smallest share s_i / A
+    if not predicted:
+        return sigma * C >= s_max
+    Ym, Yvm = max(prm[10], max(prm[11], prm[12])), max(prm[13], max(prm[14], prm[15]))
+    q = (Ym * (math.sqrt(A_hi / (2 * u)) + w / D + kd) + Yvm) / dt
+    return sigma * C >= q * (s_max + L)
 
 @numba.njit(cache=True)
 def _tol(b):
@@ -714,7 +769,9 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     counts[:] = 0
     nrow = np.zeros(p.shape[0], dtype=np.int64)
     bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
-    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts)
+    w_max, L, aH = _screen_bounds(v, last, ahold, predicted)
+    R = _pair_radius(w_max, L, aH, prm, predicted)
+    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, bad, brake, push, counts)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts)
     _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code)
     bits = _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, counts)
@@ -750,13 +807,12 @@ def _add_row(G, b, J, nrow, i, g0, g1, g2, rhs, partner):
 
 
 @numba.njit(cache=True)
-def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts):
-    """Every pair's braking barrier (within the radius where a row can bind) split into its agents' rows;
-    pairs already inside D are marked to brake apart, and pairs with h < 0 counted."""
-    D, gamma, dt, s_min, s_max, diam = prm[1], prm[3], prm[4], prm[6], prm[7], prm[8]
+def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, bad, brake, push, counts):
+    """Every pair's braking barrier (pairs closer than R, the pair radius) split into its agents' rows, those
+    that can bind; pairs already inside D are marked to brake apart, and pairs with h < 0 counted."""
+    D, gamma, dt, s_max = prm[1], prm[3], prm[4], prm[7]
     Y, Yv = prm[10:13], prm[13:16]  # per axis: the shift of p^ and v^ per unit change of the command
     N = p.shape[0]
-    R = _pair_radius(v, D, gamma, s_min, s_max, diam)
     R2 = R * R
     for i in range(N):
         for j in range(i + 1, N):
@@ -773,11 +829,10 @@ def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad,
                         push[i, ax] += (p[i, ax] - p[j, ax]) / r
                         push[j, ax] -= (p[i, ax] - p[j, ax]) / r
                 continue
-            n0, n1, n2 = d0 / r, d1 / r, d2 / r
             w0, w1, w2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
+            n0, n1, n2 = d0 / r, d1 / r, d2 / r
             nv = n0 * w0 + n1 * w1 + n2 * w2
-            si, ki = _support(UV, n0, n1, n2)
-            sj, kj = _support(UV, -n0, -n1, -n2)
+            si, ki, sj, kj = _support_pair(UV, n0, n1, n2)
             A = si + sj
             root = math.sqrt(2 * A * (r - D))
             h = root + nv
@@ -805,13 +860,16 @@ def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad,
                 bi = (si / A * C - (q0 * last[i, 0] + q1 * last[i, 1] + q2 * last[i, 2])) / qn
                 bj = (sj / A * C + (q0 * last[j, 0] + q1 * last[j, 1] + q2 * last[j, 2])) / qn
                 q0, q1, q2 = q0 / qn, q1 / qn, q2 / qn
-            # agent i: -q . a_i <= b_i;  agent j: q . a_j <= b_j (q = n, b = s / A c without the prediction)
-            _add_row(G, b, J, nrow, i, -q0, -q1, -q2, bi, j)
-            if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > bi:
-                bad[i] = True
-            _add_row(G, b, J, nrow, j, q0, q1, q2, bj, i)
-            if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > bj:
-                bad[j] = True
+            # agent i: -q . a_i <= b_i;  agent j: q . a_j <= b_j (q = n, b = s / A c without the prediction);
+            # a row with b >= s_max holds for every a in U (|a| <= s_max) and is left out
+            if bi < s_max:
+                _add_row(G, b, J, nrow, i, -q0, -q1, -q2, bi, j)
+                if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > bi:
+                    bad[i] = True
+            if bj < s_max:
+                _add_row(G, b, J, nrow, j, q0, q1, q2, bj, i)
+                if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > bj:
+                    bad[j] = True
 
 
 @numba.njit(cache=True)
@@ -820,6 +878,7 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad
     D_floor, gamma, dt = prm[2], prm[3], prm[4]
     Y, Yv = prm[10:13], prm[13:16]
     up, _ = _support(UV, 0.0, 0.0, 1.0)
+    down, _ = _support(UV, 0.0, 0.0, -1.0)  # the row -a_z <= rhs holds over U where rhs >= down
     for i in range(p.shape[0]):
         z = p[i, 2] - D_floor
         if z <= 0.0:
@@ -835,9 +894,10 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad
         if predicted:  # as for the pairs: the flow with a_end, a change of the command at once
             qz = (Y[2] * up / root + Yv[2]) / dt
             rhs = (rhs + ahold[i, 2]) / qz - last[i, 2]
-        _add_row(G, b, J, nrow, i, 0.0, 0.0, -1.0, rhs, -1)
-        if -a_nom[i, 2] > rhs:
-            bad[i] = True
+        if rhs < down:
+            _add_row(G, b, J, nrow, i, 0.0, 0.0, -1.0, rhs, -1)
+            if -a_nom[i, 2] > rhs:
+                bad[i] = True
 
 
 @numba.njit(cache=True)

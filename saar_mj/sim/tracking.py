@@ -377,6 +377,7 @@ class QuadrotorTracker(_Tracker):
         self._wrench = np.empty((self.N, 4))
         self._F = np.zeros((self.N, 3))  # desired force of the position loop, before its limits, N
         self._F_rows = np.zeros((self.N, 3))  # work buffer of _override
+        self._no_rows = np.zeros(self.N, dtype=bool)  # the mask apply passes without one
         self._qv, self._R = np.zeros((self.N, 6)), np.tile(np.eye(3), (self.N, 1, 1))
         self._params = np.array([self.mass, self.kx, self.kv, self.weight, self._lift_min, self.thrust_cap,
                                  self._cap2, self._tan2_tilt, self._sec2_tilt, self.ctrl_max, *self.kR, *self.kW,
@@ -467,10 +468,10 @@ class QuadrotorTracker(_Tracker):
         numba is available; :meth:`apply_numpy` is the same law in numpy, the definition the
         compiled one is tested against.
         """
-        self._override(acc, rows)
         if _se3_commands is None:
-            return self.apply_numpy(data, acc, None)
-        cut = _se3_commands(self._F, self._qv, self._R, self._heading, self._params, self.mix, self._mix_t, self.ctrl)
+            return self.apply_numpy(data, acc, rows)
+        cut = _se3_commands(self._F, acc, self._no_rows if rows is None else rows, self._qv, self._R, self._heading,
+                            self._params, self.mix, self._mix_t, self.ctrl)
         self._write(data)
         return bool(cut)
 
@@ -650,12 +651,17 @@ if numba is not None:
         return cut
 
     @numba.njit(cache=True)
-    def _se3_commands(F_in, qv, R, heading, prm, mix, mix_t, u_out):
+    def _se3_commands(F_in, acc, rows, qv, R, heading, prm, mix, mix_t, u_out):
         """QuadrotorTracker.apply_numpy's control law on the desired forces F_in, one follower at a time
-        (:func:`_se3_body`); returns cut."""
+        (:func:`_se3_body`), the followers in the mask ``rows`` first given F_in = m acc + m g e_z; returns cut."""
+        mass, weight = prm[0], prm[3]
         F = np.empty(3)
         cut = False
         for i in range(F_in.shape[0]):
+            if rows[i]:
+                for k in range(3):
+                    F_in[i, k] = acc[i, k] * mass
+                F_in[i, 2] += weight
             F[:] = F_in[i]
             cut |= _se3_body(F, R[i], qv[i, 3:6], heading[i], prm, mix, mix_t, u_out[i])
         return cut

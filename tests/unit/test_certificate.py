@@ -44,13 +44,15 @@ def test_pair_rows_are_the_barrier_condition():
     term the rows carry), and the shares are s_i(n) / A and s_j(-n) / A."""
     rng = np.random.default_rng(3)
     cert = BodyCertificate(BOX, 0.3, 2)
-    checked = 0
-    for _ in range(40):
+    checked = left_out = 0
+    for _ in range(60):  # pairs near D, where rows bind
         p = np.array([[0.0, 0.0, 0.0], rng.normal(size=3)])
-        p[1] *= rng.uniform(0.5, 1.5) / np.linalg.norm(p[1])
-        v = rng.normal(size=(2, 3))
-        cert(p, v, np.full((2, 3), 1e3))  # nominal accelerations far outside U: every row is built
-        assert cert._j[0, 0] == 1 and cert._j[1, 0] == 0  # each agent holds the pair's row
+        p[1] *= (cert.D + rng.uniform(0.01, 0.3)) / np.linalg.norm(p[1])
+        v = 0.5 * rng.normal(size=(2, 3))
+        cert(p, v, np.full((2, 3), 1e3))  # nominal accelerations far outside U: every row that can bind is built
+        if cert._j[0, 0] != 1 or cert._j[1, 0] != 0:  # a row left out holds over all of U (see the last test)
+            left_out += 1
+            continue
         G, b = cert._G[:, 0], cert._b[:, 0]
         n = (p[0] - p[1]) / np.linalg.norm(p[0] - p[1])
         np.testing.assert_allclose(G, [-n, n], atol=1e-12)
@@ -256,3 +258,44 @@ def test_inside_D_or_squeezed_the_agents_brake_inside_U_and_it_is_counted():
     assert out.backup and out.rows.all()
     np.testing.assert_allclose(out.acc[[0, 2], 0], [-5.0, 7.0])  # the outer ones brake their closing speed
     assert BOX.contains(out.acc).all()
+
+
+@pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
+def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
+    """The pair radius is sound for the rows as they are built (with the prediction's command-shift terms
+    for quadrotors): with no screening at all, a pair placed just beyond its own radius (for its closing
+    speed; the swarm's radius is larger) forms no row that can bind (every right-hand side at least
+    max ||V_U||), while a pair just outside D does form rows, so the check can fail."""
+    from saar_mj.sim.certificate import _pair_radius, _pair_rows, _screen_bounds
+
+    tracker = make_tracker(build_model(sc, body))
+    bounds = body_bounds(tracker, sc.physics.control_period)
+    N = sc.N
+    cert = BodyCertificate(bounds, sc.d_s, N)
+    predicted = cert.plant is not None
+    rng = np.random.default_rng(5)
+    radii, formed_near = [], 0
+    for _ in range(60):
+        v = rng.uniform(-4.0, 4.0, size=(N, 3))
+        weights = rng.dirichlet(np.ones(len(bounds.V)), size=N)
+        last = weights @ bounds.V  # commands inside U
+        ahold = rng.uniform(-15.0, 15.0, size=(N, 3))
+        a_nom = weights[::-1] @ bounds.V
+        w, L, aH = _screen_bounds(v, last, ahold, predicted)
+        R = _pair_radius(np.linalg.norm(v[0] - v[1]), L, aH, cert._prm, predicted)  # the pair's own radius
+        assert cert.D < R <= _pair_radius(w, L, aH, cert._prm, predicted) < np.inf
+        radii.append(R)
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        for r, near in ((R * (1 + 1e-6), False), (cert.D + 0.02, True)):
+            p = np.array([[0.0, 0.0, 0.0], r * n] + [[1e4 * (k + 1), 0.0, 0.0] for k in range(N - 2)])
+            nrow = np.zeros(N, dtype=np.int64)
+            flags, push, counts = np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
+            _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, np.inf, cert._G, cert._b, cert._j,
+                       nrow, flags[0], flags[1], push, counts)
+            if near:
+                formed_near += nrow[:2].sum() > 0
+            else:
+                assert nrow.sum() == 0
+    assert formed_near >= 20
+    print(f"{body}: pair radius {min(radii):.2f} to {max(radii):.2f} m")
