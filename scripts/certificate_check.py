@@ -2,7 +2,8 @@
 (reference loop and SAAR in the loop) and on generated scenes, with the filter's share of the
 wall time.  Usage: python scripts/certificate_check.py [CASE ...] where CASE is
 ``paper:SECONDS``, ``closed:SECONDS`` or ``N<k>:SECONDS``, each with ``+hover`` for bodies that start at
-rest (``physics.start = "hover"``; default: the set below)."""
+rest (``physics.start = "hover"``) or ``+safe`` for bodies that start as fast along the reference as the
+certificate's safe set allows (``physics.start = "safe"``; default: the set below)."""
 
 from __future__ import annotations
 
@@ -12,23 +13,28 @@ from dataclasses import replace
 
 from saar_mj.bench import _scene_for
 from saar_mj.runner import resolve_scene, run_scene
+from saar_mj.sim.certificate import body_bounds
+from saar_mj.sim.physics import safe_start_factor
+from saar_mj.sim.scene import build_model
+from saar_mj.sim.tracking import make_tracker
 
-DEFAULT = ["paper:6", "closed:1.2", "N30:2", "N100+hover:2"]
+DEFAULT = ["paper:6", "closed:1.2", "N30:2", "N100+safe:2"]
 KEYS = ["status", "simulated_s", "contacts_pairs", "contacts_floor", "min_pair_distance_body", "body_filter_backup_steps",
         "body_filter_active_s", "body_filter_start_outside", "max_accel_error", "body_filter_prediction_error"]
 
 
 def scene(case: str):
     name, seconds = case.split(":")
-    name, hover = name.removesuffix("+hover"), name.endswith("+hover")
+    start = next((s for s in ("hover", "safe") if name.endswith("+" + s)), None)
+    name = name.removesuffix(f"+{start}")
     if name in ("paper", "closed"):
         sc = resolve_scene(None)
         if name == "closed":
             sc = sc.with_(physics=replace(sc.physics, loop="closed"))
     else:
         sc = _scene_for(name, None)
-    if hover:
-        sc = sc.with_(physics=replace(sc.physics, start="hover"))
+    if start is not None:
+        sc = sc.with_(physics=replace(sc.physics, start=start))
     return sc.with_(duration=float(seconds))
 
 
@@ -43,6 +49,12 @@ def main(cases: list[str]) -> None:
             wall = time.perf_counter() - t0
             s = res.summary
             row[on] = s
+            if on and sc.physics.start == "safe":  # the factor the runs started with
+                bounds = body_bounds(make_tracker(build_model(sc, body)), sc.physics.control_period)
+                ref = res.reference
+                lam = safe_start_factor(bounds, sc.d_s, sc.origin + ref.x[0, :, :3], ref.v[0, :, :3])
+                print(f"{case}: safe start factor {lam:.3f} of the reference's initial velocity "
+                      f"(up to {abs(ref.v[0]).max():.1f} m/s per axis)", flush=True)
             vals = " ".join(f"{k}={s.get(k)!s:.8}" for k in KEYS if k in s)
             print(f"{case} filter {'on ' if on else 'off'}: wall {wall:.2f} s physics {s.get('physics_wall_s', 0):.2f} s "
                   f"filter {s.get('body_filter_wall_s', 0):.2f} s | {vals}", flush=True)

@@ -135,7 +135,9 @@ class SafetySettings:
 CBF_SCHEMES = ("all-pairs", "neighbourhood", "joint", "joint-neighbourhood")
 CONTACT_CHECKS = ("auto", "sensors", "contact-list")
 LOOPS = ("reference", "closed")  # physics.loop: bodies follow the integrated reference, or SAAR runs on them
-STARTS = ("reference", "hover")  # physics.start: bodies start on the reference's motion, or at rest at its start
+# physics.start: bodies start on the reference's motion, at rest at its start, or at its start moving along its
+# velocity as fast as lets every body still brake to rest apart (sim/physics.py, safe_start_factor)
+STARTS = ("reference", "hover", "safe")
 
 
 @dataclass(frozen=True)

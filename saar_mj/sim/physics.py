@@ -278,6 +278,8 @@ class BodyLoop:
         "hover"`` at rest and hovering instead."""
         if self.sc.physics.start == "hover":
             v, a = np.zeros_like(v), None
+        elif self.sc.physics.start == "safe":
+            v, a = safe_start_factor(self.bounds, self.sc.d_s, x, v) * v, None
         data = self.data
         data.qpos[self.pos_idx] = x
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
@@ -430,6 +432,29 @@ class BodyLoop:
             body_filter_prediction_error=prediction_error,
             body_filter_lag_error=bounds.lag_error if self.cert is not None and self.cert.M > 0 else None,
         )
+
+
+def safe_start_factor(bounds, d_s: float, x: np.ndarray, v: np.ndarray) -> float:
+    """``physics.start = "safe"``: the largest factor lam in [0, 1] such that bodies at positions ``x`` [N, 3]
+    moving with ``lam v`` can all come to rest apart: each body coasting for one lag and then braking at
+    ``alpha`` (its smallest braking bound over all directions) stops within half the gap ``min_j ||x_i - x_j||
+    - D`` to its nearest neighbour and above the floor's ``D_floor``.  Then every pair is at least ``D`` apart
+    all the way to rest, an answer for the whole swarm at once.  The same factor with the certificate on
+    or off; 0 where some pair starts closer than D."""
+    x, v = np.asarray(x, dtype=float), np.asarray(v, dtype=float)
+    D, alpha, lag = bounds.distance(d_s), bounds.alpha, bounds.lag
+    room = x[:, 2] - (bounds.floor_z + bounds.floor_distance(d_s))  # m each body may travel before it stops
+    if len(x) > 1:
+        gap = np.sqrt(((x[:, None] - x[None]) ** 2).sum(axis=2))
+        np.fill_diagonal(gap, np.inf)
+        room = np.minimum(room, (gap.min(axis=1) - D) / 2)
+    if (room <= 0).any():
+        return 0.0
+    # the speed s that coasts lag s and brakes s^2 / (2 alpha) within the room: s^2 / (2 alpha) + lag s = room
+    stop_speed = alpha * (np.sqrt(lag**2 + 2 * room / alpha) - lag)
+    speed = np.sqrt((v**2).sum(axis=1))
+    moving = speed > 0
+    return float(min(1.0, (stop_speed[moving] / speed[moving]).min())) if moving.any() else 1.0
 
 
 @dataclass(frozen=True)

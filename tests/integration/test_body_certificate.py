@@ -237,3 +237,23 @@ def test_a_generated_swarm_of_100_quadrotors_started_at_rest_keeps_zero_contacts
     assert off.contacts_pairs > 0
     assert on.contacts_pairs == 0 and on.contacts_floor == 0 and on.min_pair_distance_body >= gen.d_s
     assert on.body_filter_start_outside == 0
+
+
+@pytest.mark.slow
+def test_a_generated_swarm_of_100_quadrotors_started_safe_keeps_zero_contacts():
+    """100 generated followers, quadrotors starting at the reference's positions and along its velocity as
+    fast as lets every body still brake to rest apart (physics.start = "safe"): the factor is below 1 (on
+    the reference's own velocity hundreds of pairs start outside), nothing starts outside, and 1.5 s of
+    the contraction keeps zero contacts with the certificate and not without it."""
+    from saar_mj.sim.certificate import body_bounds
+    from saar_mj.sim.scene import build_model
+    from saar_mj.sim.tracking import make_tracker
+
+    gen, ref = _generated("N100", 1.5, start="safe")
+    bounds = body_bounds(make_tracker(build_model(gen, "quadrotor")), gen.physics.control_period)
+    lam = physics.safe_start_factor(bounds, gen.d_s, gen.origin + ref.x[0], ref.v[0])
+    assert 0.0 < lam < 1.0
+    on, off = _both(gen, ref, "quadrotor")
+    assert on.body_filter_start_outside == 0
+    assert off.contacts_pairs > 0
+    assert on.contacts_pairs == 0 and on.contacts_floor == 0 and on.min_pair_distance_body >= gen.d_s
