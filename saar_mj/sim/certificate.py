@@ -110,7 +110,7 @@ predicted pair distance at or above ``D``.
 *Quadrotors* (:class:`AttitudePlant`): ``(p^, v^)`` is the body run forward from what it is now,
 its measured position and velocity, its attitude, body rates and motor states, under its own
 tracker's law (:func:`saar_mj.sim.tracking._se3_body`) holding the last issued command for one
-lag (:func:`_predict_attitude`, substeps of at most 37.5 ms: the motors exactly, Euler's equations,
+lag (:func:`_predict_attitude`, substeps of at most 25 ms: the motors exactly, Euler's equations,
 the attitude by the exponential map).  That prediction knows where the attitude loop is, so the
 commands already issued cost nothing; what it cannot know is the commands still to come inside
 the window.  Two terms of the rows account for them (:func:`_pair_rows`):
@@ -299,7 +299,8 @@ class AttitudePlant:
     steps: int
     act: np.ndarray  # [N, 4] indices of the motors' states in mjData.act
 
-    SUBSTEP = 0.0375  # s, at most: 4 substeps per lag put the position one lag ahead within 6 mm of MuJoCo's (unit test)
+    SUBSTEP = 0.025  # s, at most: 6 substeps per lag put the position one lag ahead within 4 mm of MuJoCo's (unit test);
+    # 4 substeps (6 mm) cost the generated N = 30 swarm its zero contacts (44 contact steps)
 
     @classmethod
     def of(cls, tracker, lag: float) -> "AttitudePlant":

@@ -299,3 +299,20 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
                 assert nrow.sum() == 0
     assert formed_near >= 20
     print(f"{body}: pair radius {min(radii):.2f} to {max(radii):.2f} m")
+
+
+def test_the_safe_start_lets_every_body_brake_to_rest_apart():
+    """physics.start = "safe": at the factor each body coasts one lag and brakes at alpha within half the gap
+    to its nearest neighbour (exactly, for the body that sets it), bodies closer than D get 0, and a slow
+    swarm keeps its velocity (factor 1)."""
+    from saar_mj.sim.physics import safe_start_factor
+
+    b = _box([-5.0, -5.0, -5.0], [5.0, 5.0, 5.0], lag=0.15)
+    D = b.distance(0.3)
+    x = np.array([[0.0, 0.0, 10.0], [2.0, 0.0, 10.0], [10.0, 0.0, 10.0]])
+    v = np.array([[8.0, 0.0, 0.0], [-8.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    lam = safe_start_factor(b, 0.3, x, v)
+    s = lam * 8.0
+    assert 0 < lam < 1 and s * b.lag + s**2 / (2 * b.alpha) == pytest.approx((2.0 - D) / 2)
+    assert safe_start_factor(b, 0.3, x, 0.01 * v) == 1.0
+    assert safe_start_factor(b, 0.3, x[[0, 0, 2]] + [[0, 0, 0], [0.5 * D, 0, 0], [0, 0, 0]], v) == 0.0

@@ -16,7 +16,7 @@ def test_naming_followers_in_the_wind_keeps_the_scene_name():
 
 
 def test_physics_start_is_read_and_a_bad_one_named():
-    """physics.start: "reference" (the default) or "hover"; anything else is an error naming the field."""
+    """physics.start: "reference" (the default), "hover" or "safe"; anything else is an error naming the field."""
     import pytest
 
     from saar_mj.errors import InputError
@@ -26,6 +26,8 @@ def test_physics_start_is_read_and_a_bad_one_named():
     assert parse_scene(data, PAPER_SCENE).physics.start == "reference"
     data["physics"]["start"] = "hover"
     assert parse_scene(data, PAPER_SCENE).physics.start == "hover"
+    data["physics"]["start"] = "safe"
+    assert parse_scene(data, PAPER_SCENE).physics.start == "safe"
     data["physics"]["start"] = "flying"
     with pytest.raises(InputError, match="physics.start"):
         parse_scene(data, PAPER_SCENE)
