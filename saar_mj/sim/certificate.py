@@ -73,7 +73,7 @@ and the kernel does not form them: with ``w = 2 max ||v^||``, ``L = max ||c_last
 ``sigma C / |q| - L`` with the smallest share ``sigma = s_min / (s_min + s_max)``.  So every row of a pair
 beyond ``D + u`` is redundant once ``sigma C_lo >= |q|_hi (s_max + L)`` (without the prediction: ``sigma C_lo
 >= s_max``, no ``L``, no ``a_H``); the bound is monotone in ``u``, and :func:`_pair_radius` finds the smallest such
-``u`` per call to within 1.5 / 2^12.
+``u`` per call to within a factor 1 + 0.5 / 2^6.
 
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
