@@ -410,12 +410,12 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
           f"unless noted)", flush=True)
     if convergence:
         print_convergence(sc if duration is None else sc.with_(duration=duration))
-    in_process, results = print_cases(cases, duration)
+    _, results = print_cases(cases, duration)
     print_body_certificate(results)
     print_rerun(duration)
     print_loops(duration)
     if whole_process:
-        print_whole_process(in_process, duration, warm_runs, cold_runs)
+        print_whole_process(duration, warm_runs, cold_runs)
     print_filter()
     if schemes:
         print_schemes()
@@ -552,17 +552,36 @@ def print_body_certificate(results: list[dict]) -> None:
                       f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
 
 
-def print_whole_process(in_process: dict[str, float], duration: float | None, warm_runs: int, cold_runs: int) -> None:
-    """The whole-process table: what a user waits for, against the in-process figures above."""
+def repeat_case(case: str, runs: int) -> dict:
+    """The fastest of ``runs`` in-process runs of ``case`` after a warm-up (the scene's duration,
+    outputs written, as in :func:`run_case`): the whole-process table's in-process side, a minimum
+    over as many runs as its warm side."""
+    sc = _scene_for(case, None)
+    body = _body_of(case)
+    walls = []
+    with tempfile.TemporaryDirectory() as tmp:
+        run_scene(sc, body=body, duration=0.05, progress=False, out_dir=Path(tmp) / "warm-up")
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            run_scene(sc, body=body, progress=False, out_dir=Path(tmp) / "run")
+            walls.append(time.perf_counter() - t0)
+    return {"case": case, "run_wall_s": min(walls), "runs": runs}
+
+
+def print_whole_process(duration: float | None, warm_runs: int, cold_runs: int) -> None:
+    """The whole-process table: what a user waits for, against the same cases in-process (the
+    minimum of as many runs in one process after a warm-up as the warm whole processes)."""
+    in_process = {}
     for _, _, case in WHOLE_PROCESS:
-        if case and case not in in_process:  # the comparison needs its in-process figure from this run
-            r = _in_process(case, None)
+        if case:
+            r = _case_process(["--repeat", str(warm_runs), case])
             if not isinstance(r, str):
                 in_process[case] = r["run_wall_s"]
     if duration is not None:
         print(f"\n(the whole-process runs take the scene's own duration, not --duration {duration:g})")
     print(f"\n## Whole process, timed from outside ({warm_runs} runs warm: the install's numba cache; "
-          f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each; paper scene, outputs written)")
+          f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each; paper scene, outputs written; in-process: "
+          f"the minimum of {warm_runs} runs in one process after a warm-up)")
     print(f"{'command':<29} {'warm min s':>10} {'median':>7} {'cold min s':>10} {'median':>7} "
           f"{'in-process s':>12} {'whole/in':>8} {'cold/warm':>9}")
     beyond = {}  # body -> warm whole process minus in-process run
@@ -602,7 +621,11 @@ def print_startup_phases(beyond: dict[str, float]) -> None:
 if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m saar_mj.bench", description="run one benchmark case")
     p.add_argument("--record", action="store_true", help="time and size the rerun recording of the case")
+    p.add_argument("--repeat", type=int, default=0, metavar="K", help="the fastest of K in-process runs only")
     p.add_argument("case")
     p.add_argument("duration", nargs="?", type=float, default=None)
     a = p.parse_args()
-    print(json.dumps((record_case if a.record else run_case)(a.case, a.duration)))
+    if a.repeat:
+        print(json.dumps(repeat_case(a.case, a.repeat)))
+    else:
+        print(json.dumps((record_case if a.record else run_case)(a.case, a.duration)))
