@@ -3,7 +3,8 @@
 # with and without the body certificate.  Outputs: runs/sweep-paper-quadrotor-saar-quadrotor/ and
 # runs/sweep-paper-quadrotor-saar-nobodyfilter-quadrotor/ (runs.csv, sweep.json, sweep.png); the
 # aggregate in sweep.json counts the runs with contacts (runs_with_contacts, runs_with_floor_contacts)
-# and gives the largest max_accel_error (max_accel_error_max).  About 25 minutes per sweep on 2 cores.
+# and gives the largest max_accel_error (max_accel_error_max).  Measured: 753 s with the certificate and
+# 396 s without, --workers 1 each, at a load average of 4 to 5 on a shared 2-core machine.
 # Extra arguments go to both sweeps, e.g. --workers 8, --runs 20 or --ray 127.0.0.1:6379.
 set -euo pipefail
 cd "$(dirname "$0")/.."
