@@ -27,7 +27,8 @@ from .scenario import BODY_TYPES, PAPER_SCENE, Scenario, check_sample_period, lo
 
 # "inaccurate": the run reached its end, but its integrator or the neighbourhood scheme's speed bound
 # says the numbers are not to be trusted (stop_reason says why)
-EXIT_STATUS = {"completed": 0, "inaccurate": 3, "non-finite": 3, "physics-fault": 3, "interrupted": 130}
+EXIT_STATUS = {"completed": 0, "inaccurate": 3, "non-finite": 3, "timed-out": 3, "physics-fault": 3,
+               "interrupted": 130}
 
 
 @dataclass
@@ -206,7 +207,7 @@ def _integrator_summary(sc: Scenario, ref: ReferenceRun) -> dict[str, Any]:
             "step": integ.step, "step_tol": integ.step_tol, "steps": ref.n_steps, "rejected_steps": ref.rejected_steps,
             "steps_at_min": ref.steps_at_min, "rhs_evaluations": ref.n_rhs, "newton_misses": ref.newton_misses,
             "newton_unresolved": ref.newton_unresolved, "qp_switch_steps": ref.qp_switch_steps,
-            "qp_switch_worst": ref.qp_switch_worst, "wall_s": ref.wall_s}
+            "qp_switch_worst": ref.qp_switch_worst, "companion": ref.companion, "wall_s": ref.wall_s}
 
 
 def _body_outputs(sc: Scenario, dz: Design, ref: ReferenceRun, bodies: Any, n_kept: int, decimate: int,

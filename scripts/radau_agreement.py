@@ -3,9 +3,12 @@
 Prints one row per (case, method): status, the tail bound of ||e_c||, the minimum pair distance,
 the largest input norm, the fixed-grid counters and the wall time of the integration (in-process).
 A fixed-grid row that says "completed" should have its tail within 2 % of Radau's and its minimum
-distance within 1 mm ("agrees" column).  Long: several minutes per fixed-grid run on two cores.
+distance within 1 mm ("agrees" column).  With --companion the fixed-grid runs carry their companion
+run (integration.companion): its tail bound and minimum distance are shown, and its time is part of
+the wall time.  Long: several minutes per fixed-grid run on two cores.
 
     python scripts/radau_agreement.py [--cases NAME,...] [--methods bdf2,implicit-euler] [--step-tol 3e-4]
+                                      [--companion]
 """
 
 from __future__ import annotations
@@ -46,9 +49,12 @@ def measure(sc, T, **integration):
     r = integrate(build_reference(sc, dz, ControllerOptions()), T, 1e-3)
     wall = time.perf_counter() - t0
     tail = tail_max(ec_norm(containment_error(r.x, r.leaders, dz.W)), r.t)
+    twin = r.companion or {}
     return dict(status=r.status, tail=tail, dmin=min_pair_distance(r.x), umax=float(np.linalg.norm(r.u, axis=-1).max()),
                 rejected=r.rejected_steps, at_min=r.steps_at_min, qp_switch=r.qp_switch_steps,
-                newton_unresolved=r.newton_unresolved, wall=wall)
+                newton_unresolved=r.newton_unresolved, wall=wall, steps=r.n_steps,
+                companion=(f"{twin['ec_norm_tail_max']:.4f} / {twin['min_pair_distance']:.5f}"
+                           if "ec_norm_tail_max" in twin else twin.get("status", "-")))
 
 
 def main() -> None:
@@ -56,22 +62,23 @@ def main() -> None:
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--methods", default="bdf2,implicit-euler")
     ap.add_argument("--step-tol", type=float, default=3e-4)
+    ap.add_argument("--companion", action="store_true", help="the fixed-grid runs with their companion run")
     args = ap.parse_args()
-    print("| case | method | status | tail | min distance (m) | max input | rejected | at min | QP switch "
-          "| Newton unresolved | agrees | wall (s) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| case | method | status | tail | min distance (m) | max input | steps | rejected | at min | QP switch "
+          "| Newton unresolved | companion tail / distance | agrees | wall (s) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in args.cases.split(","):
         make, T = CASES[name]
         ref = measure(make(), T, method="Radau", rtol=1e-6, atol=1e-8, max_step=0.05)
         rows = [("Radau 1e-6", ref)]
         for method in args.methods.split(","):
             rows.append((f"{method} {args.step_tol:g}", measure(make(), T, method=method, step=1e-3,
-                                                                 step_tol=args.step_tol)))
+                                                                 step_tol=args.step_tol, companion=args.companion)))
         for label, m in rows:
             agrees = (abs(m["tail"] - ref["tail"]) <= 0.02 * ref["tail"] and abs(m["dmin"] - ref["dmin"]) <= 1e-3)
             print(f"| {name} | {label} | {m['status']} | {m['tail']:.4f} | {m['dmin']:.5f} | {m['umax']:.2f} | "
-                  f"{m['rejected']} | {m['at_min']} | {m['qp_switch']} | {m['newton_unresolved']} | "
-                  f"{'yes' if agrees else 'NO'} | {m['wall']:.1f} |", flush=True)
+                  f"{m['steps']} | {m['rejected']} | {m['at_min']} | {m['qp_switch']} | {m['newton_unresolved']} | "
+                  f"{m['companion']} | {'yes' if agrees else 'NO'} | {m['wall']:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -210,7 +210,7 @@ class ReferenceRun:
     gamma_ol: np.ndarray
     cbf_active: np.ndarray
     infeasible: np.ndarray  # [T] number of infeasible QPs at each sample
-    status: str  # completed | inaccurate (reached the end, see stop_reason) | interrupted | non-finite
+    status: str  # completed | inaccurate (reached the end, see stop_reason) | interrupted | non-finite | timed-out
     stopped_at: float | None
     stop_reason: str | None
     n_rhs: int
@@ -223,6 +223,7 @@ class ReferenceRun:
     steps_at_min: int = 0  # fixed grid: steps accepted at the smallest size above the tolerance, not at a QP switch
     qp_switch_steps: int = 0  # fixed grid: steps accepted at the smallest size above the tolerance across a QP switch
     qp_switch_worst: float = 0.0  # the largest error indicator / step_tol of those steps
+    companion: dict | None = None  # fixed grid: the companion run's numbers (integration.companion)
 
     @property
     def dt(self) -> float:
@@ -370,15 +371,59 @@ def _adaptive_segment(system, solver_cls, method, y, t_a, t_b, samples: _Samples
     return solver.y
 
 
+class _CompileClock:
+    """Seconds spent in numba's compiler (its "numba:compile" events, nested ones counted once)
+    since the clock was made; 0 without numba."""
+
+    def __init__(self):
+        self.seconds, self._depth, self._since = 0.0, 0, 0.0
+        try:
+            from numba.core import event
+        except ImportError:
+            return
+        clock = self
+
+        class _Listener(event.Listener):
+            def on_start(self, ev):
+                if clock._depth == 0:
+                    clock._since = time.perf_counter()
+                clock._depth += 1
+
+            def on_end(self, ev):
+                clock._depth -= 1
+                if clock._depth == 0:
+                    clock.seconds += time.perf_counter() - clock._since
+
+        self._event, self._listener = event, _Listener()
+        event.register("numba:compile", self._listener)
+
+    def close(self) -> None:
+        if hasattr(self, "_listener"):
+            self._event.unregister("numba:compile", self._listener)
+            del self._listener
+
+
 class _Deadline:
-    """The wall-time limit of a run."""
+    """The wall-time limit of a run, on the time spent integrating: the kernels' compile time (a
+    first run on an empty cache) does not count."""
 
     def __init__(self, seconds: float):
         self.seconds, self.start = seconds, time.perf_counter()
+        self.compiling = _CompileClock()
+
+    def __enter__(self) -> "_Deadline":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.compiling.close()
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
 
     def check(self, t: float) -> None:
-        if time.perf_counter() - self.start > self.seconds:
-            raise _Stop(t, f"the wall-time limit of {self.seconds:g} s was reached")
+        if self.elapsed() - self.compiling.seconds > self.seconds:
+            raise _Stop(t, f"the wall-time limit of {self.seconds:g} s (integration.wall_timeout, compile time "
+                           f"not counted) was reached", "timed-out")
 
 
 def _fixed_grid_counters(system: ReferenceSystem, fixed, samples: _Samples) -> tuple[dict, dict]:
@@ -430,28 +475,42 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     The solver restarts at every attack switch (the right-hand side jumps there).  The run stops
     early, keeping the samples computed so far, when the state turns non-finite or an adaptive
     exponent reaches the overflow cap (status "non-finite"), when the step size collapses below
-    ``min_step`` or the wall time exceeds ``wall_timeout`` (status "non-finite" with the reason),
-    or on Ctrl-C (status "interrupted").  A run that reaches the end is "inaccurate" rather than
+    ``min_step`` (status "non-finite" with the reason), when the wall time spent integrating
+    exceeds ``wall_timeout`` (status "timed-out"; numba's compile time does not count), or on
+    Ctrl-C (status "interrupted").  A run that reaches the end is "inaccurate" rather than
     "completed" when a fixed-grid integrator kept a step at its smallest size above its tolerance
-    or with a follower Newton solve that missed, or when a follower broke the neighbourhood
-    scheme's speed bound (at a sample, or at a fixed-grid step); ``stop_reason`` says which, how
+    or with a follower Newton solve that missed, when a follower broke the neighbourhood
+    scheme's speed bound (at a sample, or at a fixed-grid step), or when its companion run
+    (integration.companion, fixed-grid methods) disagrees with it; ``stop_reason`` says which, how
     often and when first.
     """
     settings = system.sc.integration
     method = method or settings.method
     step = step or settings.step
-    fixed = solver_cls = None
-    if method in FIXED_STEP_METHODS:
+    with _Deadline(wall_timeout or settings.wall_timeout) as deadline:
+        if method not in FIXED_STEP_METHODS:
+            import scipy.integrate  # here: the fixed-grid methods run without it (and its scipy.optimize)
+
+            adaptive = (getattr(scipy.integrate, method), rtol or settings.rtol, atol or settings.atol,
+                        max_step or settings.max_step, min_step)
+            return _integrate_with(system, method, None, None, adaptive, duration, sample_period, progress, deadline)
         from .stepper import FixedGrid
 
-        fixed = FixedGrid(system, method)
-    else:
-        import scipy.integrate  # here: the fixed-grid methods run without it (and its scipy.optimize)
+        run = _integrate_with(system, method, FixedGrid(system, method), step, None, duration, sample_period,
+                              progress, deadline)
+        if settings.companion and run.status == "completed":
+            _check_companion(system, method, run, duration, sample_period, step, deadline)
+            run.wall_s = deadline.elapsed()
+        return run
 
-        solver_cls = getattr(scipy.integrate, method)
+
+def _integrate_with(system: ReferenceSystem, method: str, fixed, step: float | None, adaptive: tuple | None,
+                    duration: float, sample_period: float, progress: ProgressFn | None,
+                    deadline: "_Deadline") -> ReferenceRun:
+    """One integration of ``system``: with the fixed-grid integrator ``fixed`` on ``step``, or with
+    the scipy solver ``adaptive`` = (class, rtol, atol, max_step, min_step); see :func:`integrate`."""
     samples = _Samples(system, duration, sample_period)
     status, stopped_at, reason = "completed", None, None
-    deadline = _Deadline(wall_timeout or settings.wall_timeout)
     steps = [0]  # the adaptive solver's steps
     system.n_rhs = 0
     system.speed_bound_violations = 0
@@ -464,11 +523,10 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
             if fixed is not None:
                 y = _fixed_grid_segment(fixed, y, t_a, t_b, step, samples, progress, deadline)
             else:
-                y = _adaptive_segment(system, solver_cls, method, y, t_a, t_b, samples, progress, deadline,
-                                      rtol or settings.rtol, atol or settings.atol, max_step or settings.max_step,
-                                      min_step, steps)
+                y = _adaptive_segment(system, adaptive[0], method, y, t_a, t_b, samples, progress, deadline,
+                                      *adaptive[1:], steps)
     except _Stop as stop:
-        status, stopped_at, reason = "non-finite", float(stop.t), stop.reason
+        status, stopped_at, reason = stop.status, float(stop.t), stop.reason
     except KeyboardInterrupt:
         status, stopped_at, reason = "interrupted", float(samples.t[samples.k_next - 1]), "interrupted by the user"
     system.segment = None
@@ -480,9 +538,55 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
             status, reason = "inaccurate", "; ".join(problems)
     return ReferenceRun(**samples.trimmed(), status=status, stopped_at=stopped_at, stop_reason=reason,
                         n_rhs=system.n_rhs, n_steps=n_steps, speed_bound_violations=system.speed_bound_violations,
-                        **counters, wall_s=time.perf_counter() - deadline.start)
+                        **counters, wall_s=deadline.elapsed())
+
+
+COMPANION_TOL = 0.25  # the companion run's step_tol relative to the run's
+COMPANION_TAIL_RTOL = 0.02  # agreement: the tail bounds of ||e_c|| within 2 % of the companion's,
+COMPANION_DISTANCE_ATOL = 1e-3  # m, and the minimum pair distances within 1 mm
+
+
+def _outputs_that_matter(system: ReferenceSystem, run: ReferenceRun) -> tuple[float, float]:
+    """(tail bound of ||e_c||, minimum pair distance) of a run of ``system``."""
+    from ..metrics import containment_error, ec_norm, min_pair_distance, tail_max
+
+    return (tail_max(ec_norm(containment_error(run.x, run.leaders, system.dz.W)), run.t), min_pair_distance(run.x))
+
+
+def _check_companion(system: ReferenceSystem, method: str, run: ReferenceRun, duration: float, sample_period: float,
+                     step: float, deadline: "_Deadline") -> None:
+    """Integrate the run again at step_tol * COMPANION_TOL and compare the outputs that matter: a run
+    whose local errors each stay within the tolerance can still end far from the solution where the
+    compensator's boundary layer amplifies them, and a run within COMPANION_TAIL_RTOL of its
+    companion's tail bound and COMPANION_DISTANCE_ATOL of its minimum distance is converged in them.
+    ``run`` becomes "inaccurate" where they part, or where the companion stops before the end;
+    run.companion holds the companion's numbers."""
+    from .stepper import FixedGrid
+
+    fixed = FixedGrid(system, method)
+    fixed.tol *= COMPANION_TOL
+    twin = _integrate_with(system, method, fixed, step, None, duration, sample_period, None, deadline)
+    tail, dmin = _outputs_that_matter(system, run)
+    run.companion = {"step_tol": fixed.tol, "status": twin.status, "steps": twin.n_steps,
+                     "rejected_steps": twin.rejected_steps, "rhs_evaluations": twin.n_rhs}
+    if twin.status not in ("completed", "inaccurate"):
+        run.status = "interrupted" if twin.status == "interrupted" else "inaccurate"
+        run.stop_reason = (f"its companion run at step_tol = {fixed.tol:g} stopped at t = {twin.stopped_at:.4f} s "
+                           f"({twin.stop_reason}), so the run is unchecked")
+        return
+    twin_tail, twin_dmin = _outputs_that_matter(system, twin)
+    run.companion.update(ec_norm_tail_max=twin_tail, min_pair_distance=twin_dmin)
+    parts = []
+    if not abs(tail - twin_tail) <= COMPANION_TAIL_RTOL * twin_tail:
+        parts.append(f"a tail bound of ||e_c|| of {tail:.4g} against the companion's {twin_tail:.4g}")
+    if not abs(dmin - twin_dmin) <= COMPANION_DISTANCE_ATOL:
+        parts.append(f"a minimum pair distance of {dmin:.5f} m against the companion's {twin_dmin:.5f} m")
+    if parts:
+        run.status = "inaccurate"
+        run.stop_reason = (f"the {method} run is not converged: it ends with {' and '.join(parts)} "
+                           f"(its companion run at step_tol = {fixed.tol:g})")
 
 
 class _Stop(Exception):
-    def __init__(self, t: float, reason: str):
-        self.t, self.reason = t, reason
+    def __init__(self, t: float, reason: str, status: str = "non-finite"):
+        self.t, self.reason, self.status = t, reason, status

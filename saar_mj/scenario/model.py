@@ -94,7 +94,8 @@ class IntegrationSettings:
     step: float = 1e-3  # s, the largest step of the fixed-grid methods (a divisor of the output period)
     step_tol: float = 1e-5  # fixed-grid methods: local error indicator allowed per step (relative to 1 + |y|)
     output_rate: float = 1000.0  # Hz, samples written to trajectory.npz
-    wall_timeout: float = 900.0  # s of wall time before the run is stopped by the guard
+    wall_timeout: float = 900.0  # s of wall time integrating (compile time not counted) before the guard stops it
+    companion: bool = False  # fixed-grid methods: check the run against a companion run at a quarter of step_tol
     qp_solver: str = "exact"  # "exact" (active-set LDP) or "osqp"
     kernel: str = "numba"  # "numba" (compiled right-hand side) or "numpy" (the plain definition)
 

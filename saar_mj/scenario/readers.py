@@ -71,7 +71,7 @@ def _read_integration(integ: TomlTable) -> IntegrationSettings:
     """[integration]: the method and its tolerances (all positive), the output rate, the QP solver and
     kernel; a fixed-grid method needs the compiled kernel's exact QP path."""
     integ.check_keys({"method", "rtol", "atol", "max_step", "step", "step_tol", "output_rate", "wall_timeout",
-                      "qp_solver", "kernel"})
+                      "companion", "qp_solver", "kernel"})
     d = IntegrationSettings()
     return IntegrationSettings(
         method=integ.string("method", d.method, INTEGRATION_METHODS),
@@ -82,6 +82,7 @@ def _read_integration(integ: TomlTable) -> IntegrationSettings:
         step_tol=integ.number("step_tol", d.step_tol, positive=True),
         output_rate=integ.number("output_rate", d.output_rate, positive=True),
         wall_timeout=integ.number("wall_timeout", d.wall_timeout, positive=True),
+        companion=integ.boolean("companion", d.companion),
         qp_solver=integ.string("qp_solver", d.qp_solver, ("exact", "osqp")),
         kernel=integ.string("kernel", d.kernel, ("numba", "numpy")),
     )

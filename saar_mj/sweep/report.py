@@ -90,7 +90,8 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
     agg: dict[str, Any] = {
         "runs": len(rows), "runs_planned": runs_planned,
         "completed": status.count("completed"), "inaccurate": status.count("inaccurate"),
-        "non_finite": status.count("non-finite"), "errors": status.count("error"),
+        "non_finite": status.count("non-finite"), "timed_out": status.count("timed-out"),
+        "errors": status.count("error"),
         "interrupted": status.count("interrupted"), "physics_fault": status.count("physics-fault"),
         "runs_with_contacts": sum(1 for r in rows if (r["contacts_pairs"] or 0) > 0),
         "runs_with_floor_contacts": sum(1 for r in rows if (r["contacts_floor"] or 0) > 0),

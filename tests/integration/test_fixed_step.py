@@ -243,3 +243,59 @@ def test_cli_inaccurate_run_exits_3_with_its_outputs(tmp_path, capsys):
     for key in ("qp_switch_steps", "newton_unresolved", "newton_misses"):
         assert shown["integrator"][key] == summary["integrator"][key] == 0
 
+
+
+@pytest.mark.parametrize("in_compiler, status", [(True, "completed"), (False, "timed-out")])
+def test_wall_timeout_has_its_own_status_and_leaves_compile_time_out(in_compiler, status):
+    """The guard stops a run that spends more than integration.wall_timeout integrating with status
+    "timed-out" (not "non-finite"), keeping its samples; seconds inside numba's compiler (its
+    "numba:compile" events: a first run on an empty cache) do not count.  Here 0.8 s are spent at the
+    first segment's start, once inside such an event and once outside, against a 0.5 s limit (the
+    kernels loaded from the cache beforehand, so that the rest of the run takes a few milliseconds)."""
+    import time
+
+    from numba.core import event
+
+    sc = resolve_scene(None).with_(duration=0.2)
+    sc = sc.with_(integration=replace(sc.integration, method="bdf2", wall_timeout=0.5))
+    system = build_reference(sc, design(sc), ControllerOptions())
+    assert integrate(system, 0.2, 1e-3, wall_timeout=600.0).status == "completed"
+    start_segment = system.start_segment
+
+    def slow_start(t, y):
+        if in_compiler:
+            with event.trigger_event("numba:compile", data={}):
+                time.sleep(0.8)
+        else:
+            time.sleep(0.8)
+        start_segment(t, y)
+
+    system.start_segment = slow_start
+    r = integrate(system, 0.2, 1e-3)
+    assert r.status == status, r.stop_reason
+    if status == "timed-out":
+        assert "wall-time limit of 0.5 s" in r.stop_reason and r.stopped_at < 0.2 and len(r.t) > 1
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_companion_run_checks_the_outputs_that_matter(method, monkeypatch):
+    """integration.companion integrates the run again at a quarter of step_tol and compares the tail
+    bound of ||e_c|| (2 %) and the minimum pair distance (1 mm).  A 1 s paper-scene run at step_tol
+    1e-6 (steps bound by the tolerance where the CBF first acts) agrees with its companion and
+    completes, with the companion's numbers in run.companion; with the agreement bounds at zero the
+    same two runs part in the last digits and the run says "inaccurate", its outputs those of the
+    run without the check."""
+    from saar_mj.saar import reference
+
+    sc = resolve_scene(None)
+    plain, dz = run(sc, 1.0, method=method, step=1e-3, step_tol=1e-6)
+    good, _ = run(sc, 1.0, method=method, step=1e-3, step_tol=1e-6, companion=True)
+    assert plain.companion is None and good.status == plain.status == "completed", good.stop_reason
+    assert good.companion["step_tol"] == pytest.approx(2.5e-7) and good.companion["status"] == "completed"
+    assert good.companion["steps"] > good.n_steps
+    assert abs(good.companion["ec_norm_tail_max"] - ec_tail(good, dz)) <= 0.02 * good.companion["ec_norm_tail_max"]
+    monkeypatch.setattr(reference, "COMPANION_TAIL_RTOL", 0.0)
+    monkeypatch.setattr(reference, "COMPANION_DISTANCE_ATOL", 0.0)
+    bad, _ = run(sc, 1.0, method=method, step=1e-3, step_tol=1e-6, companion=True)
+    assert bad.status == "inaccurate" and "companion run at step_tol = 2.5e-07" in bad.stop_reason
+    assert np.array_equal(bad.x, plain.x) and bad.stopped_at is None

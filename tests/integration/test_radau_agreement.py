@@ -36,8 +36,6 @@ AGREEMENT = {
     "paper c=0.01 20 s": (lambda: _paper_c(0.01), 20.0),
     "paper c=0.03 20 s": (lambda: _paper_c(0.03), 20.0),
 }
-# (case, method) pairs measured so far; the paper scene at 36 s and a generated 4-follower scene
-# at 36 s (boundary-layer gains of about 4e5 at the end) are not yet among them
 CASES = [("paper c=0.01 20 s", "implicit-euler"), ("paper c=0.01 20 s", "bdf2"), ("paper c=0.03 20 s", "bdf2")]
 
 
@@ -54,17 +52,15 @@ def radau_of():
 
 
 @pytest.mark.parametrize("case, method", CASES)
-def test_agrees_with_radau_or_is_not_completed(case, method, radau_of):
-    """At the generated scenes' setting (step 1e-3, step_tol 3e-4) a fixed-grid run that says
-    "completed" agrees with Radau: the tail bound of ||e_c|| within 2 %, the minimum distance
-    within 1 mm.  Where a method cannot get there at that tolerance it says "inaccurate"."""
+def test_agrees_with_radau_and_with_its_companion(case, method, radau_of):
+    """At the generated scenes' setting (step 1e-3, step_tol 3e-4) and checked by its companion run,
+    each fixed-grid run completes and agrees with Radau: the tail bound of ||e_c|| within 2 %, the
+    minimum distance within 1 mm.  (implicit-euler on the paper scene with c_i = 0.03, which its
+    companion flags, is left out: its two runs take tens of minutes; see the README's table.)"""
     radau, dz = radau_of(case)
     make, T = AGREEMENT[case]
-    r, _ = run(make(), T, method=method, step=1e-3, step_tol=3e-4)
+    r, _ = run(make(), T, method=method, step=1e-3, step_tol=3e-4, companion=True)
     assert radau.status == "completed"
-    assert r.status in ("completed", "inaccurate"), r.stop_reason
-    if r.status == "completed":
-        assert abs(ec_tail(r, dz) - ec_tail(radau, dz)) <= 0.02 * ec_tail(radau, dz)
-        assert abs(min_pair_distance(r.x) - min_pair_distance(radau.x)) <= 1e-3
-    else:
-        assert r.steps_at_min + r.newton_unresolved > 0 and r.stop_reason
+    assert r.status == "completed", r.stop_reason  # measured: each case agrees with its companion
+    assert abs(ec_tail(r, dz) - ec_tail(radau, dz)) <= 0.02 * ec_tail(radau, dz)
+    assert abs(min_pair_distance(r.x) - min_pair_distance(radau.x)) <= 1e-3

@@ -113,7 +113,7 @@ def test_failed_and_non_finite_runs_are_rows():
     assert [r["run"] for r in got] == [0, 1]
     assert got[0]["status"] == "error" and "InputError" in got[0]["error"] and "--body" in got[0]["error"]
     assert got[0]["seed"] == bad_body.seed and got[0]["kappa"] == bad_body.values["kappa"]
-    assert got[1]["status"] == "non-finite" and got[1]["error"]
+    assert got[1]["status"] == "timed-out" and "wall-time limit" in got[1]["error"]
 
 
 def test_exit_status_3_when_a_run_fails(tmp_path, monkeypatch):
