@@ -489,9 +489,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     step = step or settings.step
     with _Deadline(wall_timeout or settings.wall_timeout) as deadline:
         if method not in FIXED_STEP_METHODS:
-            import scipy.integrate  # here: the fixed-grid methods run without it (and its scipy.optimize)
-
-            adaptive = (getattr(scipy.integrate, method), rtol or settings.rtol, atol or settings.atol,
+            adaptive = (_scipy_solver(method), rtol or settings.rtol, atol or settings.atol,
                         max_step or settings.max_step, min_step)
             return _integrate_with(system, method, None, None, adaptive, duration, sample_period, progress, deadline)
         from .stepper import FixedGrid
@@ -502,6 +500,17 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
             _check_companion(system, method, run, duration, sample_period, step, deadline)
             run.wall_s = deadline.elapsed()
         return run
+
+
+def _scipy_solver(method: str):
+    """The adaptive solver class named ``method``."""
+    if method == "Radau":
+        from .radau import Radau  # scipy's Radau without importing scipy.integrate
+
+        return Radau
+    import scipy.integrate  # here: the fixed-grid methods and Radau run without it (and its scipy.optimize)
+
+    return getattr(scipy.integrate, method)
 
 
 def _integrate_with(system: ReferenceSystem, method: str, fixed, step: float | None, adaptive: tuple | None,
