@@ -1,7 +1,7 @@
 """The compiled joint CBF QP (beyond the paper): one QP over all followers' inputs, its rows
-touching at most two followers.  Primal active-set iterations from the previous call's active rows
-(or, cold, from the rows Hildreth sweeps find active) answer most calls; Goldfarb and Idnani's dual
-method, which cannot cycle, answers the rest; each ends only at the KKT point of the whole QP."""
+touching at most two followers.  Goldfarb and Idnani's dual method, which cannot cycle, started at
+the projection on the previous call's active rows (or, cold, on the rows Hildreth sweeps find
+active); it ends only at the KKT point of the whole QP."""
 
 from __future__ import annotations
 
@@ -12,8 +12,6 @@ from .jit import AVAILABLE
 from .kernel_qp import _project
 
 HILDRETH_SWEEPS = 10  # joint scheme: dual coordinate sweeps that guess the active set on a cold start
-HINT_ITERATIONS = 10  # joint scheme: primal active-set iterations from the previous call's rows
-ACTIVE_SET_ITERATIONS = 30  # joint scheme: primal active-set iterations from Hildreth's guess
 
 
 if AVAILABLE:
@@ -283,54 +281,69 @@ if AVAILABLE:
         return sweeps
 
     @njit
-    def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
-        """Primal active-set iterations from the rows ``inset``: solve the equality-constrained
-        projection on them (the sparse Cholesky factor of their Gram matrix in a reverse
-        Cuthill-McKee order), drop the rows with negative multipliers, add the rows (of all R) it
-        breaks; returns the number of iterations once neither happens (the KKT conditions of the
-        whole QP hold: the answer is exact), 0 when the iteration limit is reached or a row the
-        answer breaks is (nearly) dependent on the working rows.  Dependent working rows are left
-        out of the factor; the answer must then meet them like any other row."""
+    def _project_working(inset, ubar, viol, ra, rb, ga, gb, u, Wf, sol, dependent, L):
+        """The projection of ubar on the rows ``inset`` held with equality, u = ubar - sum_k sol_k
+        g_{Wf[k]}, sol = (G G^T)^-1 (G ubar - hh) over the factored rows Wf[:q]: the sparse Cholesky
+        factor of their Gram matrix in a reverse Cuthill-McKee order.  Rows (nearly) dependent on
+        the rows factored before them leave ``inset`` and are marked in ``dependent``.  Where L has
+        more than q rows the factor is also written into it as a dense lower triangle (the dual
+        method's form).  Returns q."""
         N, m = ubar.shape
         n_u = N * m
-        W = np.empty(R, dtype=np.int64)
+        W = np.flatnonzero(inset)
+        p = len(W)
         start = np.empty(N + 1, dtype=np.int64)
-        members = np.empty(2 * R, dtype=np.int64)
-        order = np.empty(R, dtype=np.int64)
-        fl = np.empty(R, dtype=np.int64)
+        members = np.empty(2 * p, dtype=np.int64)
+        order = np.empty(p, dtype=np.int64)
+        fl = np.empty(p, dtype=np.int64)
         frow = np.empty(n_u, dtype=np.int64)
         lo = np.empty(n_u, dtype=np.int64)
         off = np.empty(n_u + 1, dtype=np.int64)
         env = np.empty(n_u * (n_u + 1) // 2)
         scratch = np.empty(n_u)
         rhs = np.empty(n_u)
-        sol = np.empty(n_u)
+        _rows_by_agent(W, p, ra, rb, N, start, members)
+        _reverse_cuthill_mckee(W, p, ra, rb, start, members, order)
+        q = _envelope_cholesky(W, p, ra, rb, ga, gb, start, members, order, n_u, fl, frow, lo, off, env, scratch)
+        for t in range(p):
+            if fl[t] < 0:
+                inset[W[t]] = False
+                dependent[W[t]] = True
+        for k in range(q):
+            Wf[k] = W[frow[k]]
+            rhs[k] = viol[Wf[k]]
+        _envelope_solve(q, lo, off, env, rhs, sol)
+        u[:, :] = ubar
+        for k in range(q):
+            _row_add(Wf[k], -sol[k], u, ra, rb, ga, gb)
+        if L.shape[0] > q:
+            for k in range(q):
+                base = off[k] - lo[k]
+                for c in range(k + 1):
+                    L[k, c] = env[base + c] if c >= lo[k] else 0.0
+        return q
+
+    @njit
+    def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
+        """Primal active-set iterations from the rows ``inset``: the projection on them
+        (_project_working), then drop the rows with negative multipliers, add the rows (of all R)
+        it breaks; returns the number of iterations once neither happens (the KKT conditions of the
+        whole QP hold: the answer is exact), 0 when the iteration limit is reached or a row the
+        answer breaks is (nearly) dependent on the working rows.  Dropping and adding every such
+        row at once can cycle on dependent rows, hence the limit; the kernel uses it to polish the
+        dual method's answer."""
+        N, m = ubar.shape
+        Wf = np.empty(N * m, dtype=np.int64)
+        sol = np.empty(N * m)
         dependent = np.zeros(R, dtype=np.bool_)
+        no_dense = np.empty((0, 0))
         for it in range(max_iter):
-            p = 0
-            for r in range(R):
-                dependent[r] = False
-                if inset[r]:
-                    W[p] = r
-                    p += 1
-            _rows_by_agent(W, p, ra, rb, N, start, members)
-            _reverse_cuthill_mckee(W, p, ra, rb, start, members, order)
-            q = _envelope_cholesky(W, p, ra, rb, ga, gb, start, members, order, n_u, fl, frow, lo, off, env,
-                                   scratch)
-            for t in range(p):
-                if fl[t] < 0:
-                    inset[W[t]] = False
-                    dependent[W[t]] = True
-            for k in range(q):
-                rhs[k] = viol[W[frow[k]]]
-            _envelope_solve(q, lo, off, env, rhs, sol)
-            u[:, :] = ubar
-            for k in range(q):
-                _row_add(W[frow[k]], -sol[k], u, ra, rb, ga, gb)
+            dependent[:] = False
+            q = _project_working(inset, ubar, viol, ra, rb, ga, gb, u, Wf, sol, dependent, no_dense)
             dropped = False
             for k in range(q):
                 if sol[k] < 0.0:
-                    inset[W[frow[k]]] = False
+                    inset[Wf[k]] = False
                     dropped = True
             if dropped:
                 continue
@@ -345,9 +358,35 @@ if AVAILABLE:
             if not added:
                 nu[:] = 0.0
                 for k in range(q):
-                    nu[W[frow[k]]] = sol[k]
+                    nu[Wf[k]] = sol[k]
                 return it + 1
         return 0
+
+    @njit
+    def _dual_start(inset, ubar, viol, ra, rb, ga, gb, u, nu, W, L, work):
+        """The dual method's start at the projection on the rows ``inset`` (a warm start from the
+        previous call's active rows, or a guess): rows with a negative multiplier leave and the
+        projection is taken again until none is negative (each round shrinks the set, so this
+        ends); rows dependent on the others leave too.  Then nu >= 0 on the working rows W[:p],
+        which u = ubar - G_W^T nu_W meets with equality, and L is the Cholesky factor of their Gram
+        matrix: a dual feasible point of the whole QP, which is all _joint_dual needs.  Returns p."""
+        sol = np.empty(L.shape[0] - 1)
+        dependent = np.zeros(len(inset), dtype=np.bool_)
+        while True:
+            p = _project_working(inset, ubar, viol, ra, rb, ga, gb, u, W, sol, dependent, L)
+            negative = False
+            for k in range(p):
+                if sol[k] < 0.0:
+                    inset[W[k]] = False
+                    negative = True
+            if not negative:
+                break
+        nu[:] = 0.0
+        work[:] = False
+        for k in range(p):
+            nu[W[k]] = sol[k]
+            work[W[k]] = True
+        return p
 
     @njit
     def _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu):
@@ -442,9 +481,9 @@ if AVAILABLE:
         return ra, rb, ga, gb, hh, hinted, P
 
     @njit
-    def _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum, gnorm):
-        """The candidate row (of ``cl``, not in the working set) that u breaks most per unit row,
-        broken as _row_holds decides; -1 when u meets them all."""
+    def _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum):
+        """The candidate row (of ``cl``, not in the working set) that u breaks most per unit row
+        (excess / ||g_r||), broken as _row_holds decides; -1 when u meets them all."""
         j = -1
         best = 0.0
         umax = _abs_max(u)
@@ -452,37 +491,38 @@ if AVAILABLE:
             s = cl[t]
             if not work[s]:
                 excess = _row_apply(s, u, ra, rb, ga, gb) - hh[s]
-                if excess > 0.0 and excess / (1.0 + abs(hh[s]) + gsum[s] * (1.0 + umax)) > FEAS_TOL \
-                        and excess > best * gnorm[s]:
-                    best = excess / gnorm[s]
-                    j = s
+                if excess > 0.0 and excess / (1.0 + abs(hh[s]) + gsum[s] * (1.0 + umax)) > FEAS_TOL:
+                    gnorm = np.sqrt(_row_dot(s, s, ra, rb, ga, gb))
+                    if excess > best * gnorm:
+                        best = excess / gnorm
+                        j = s
         return j
 
     @njit
-    def _joint_dual(cl, ra, rb, ga, gb, hh, gsum, gnorm, u, nu, W, L, p, work, max_steps):
+    def _joint_dual(cl, ra, rb, ga, gb, hh, gsum, u, nu, W, L, p, work, steps, max_steps):
         """The dual active-set method of Goldfarb and Idnani ("A numerically stable dual method for
         solving strictly convex quadratic programs", 1983) on the candidate rows ``cl``, with the
         joint QP's Hessian I, from the state given (u = ubar - G_W^T nu_W with nu_W >= 0 on the
         working rows W[:p], work[r] for r in W, L the Cholesky factor of their Gram matrix; u = ubar
-        and p = 0 to start): the most violated candidate row j (per unit row, gnorm = ||g_r||)
+        and p = 0 to start): the most violated candidate row j (per unit row)
         enters; a step along the primal direction z = g_j - G_W^T r, r = (G_W G_W^T)^-1 G_W g_j,
         raises nu_j and lowers nu_W by step r, the step the smaller of the full one (row j met with
         equality: j joins W) and the partial one (a working multiplier reaches zero: that row
         leaves).  Each full step raises the dual objective, so the method cannot cycle, and rows can
         join ``cl`` between calls.  L grows by one row per entry and loses one by Givens rotations
         per exit.  Returns the number p of working rows (every candidate row holds), -1 when the
-        candidates are infeasible (a violated row and no step), -2 after ``max_steps`` steps."""
+        candidates are infeasible (a violated row and no step), -2 once steps[0], which counts the
+        steps taken, passes ``max_steps``."""
         n_var = L.shape[0] - 1
         r = np.empty(n_var + 1)
-        steps = 0
         while True:
-            j = _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum, gnorm)
+            j = _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum)
             if j < 0:
                 return p
             gg = _row_dot(j, j, ra, rb, ga, gb)
             while True:
-                steps += 1
-                if steps > max_steps:
+                steps[0] += 1
+                if steps[0] > max_steps:
                     return -2
                 for a in range(p):  # L[p, :p] = L^-1 G_W g_j (the factor's next row), r = L^-T of it
                     acc = _row_dot(W[a], j, ra, rb, ga, gb)
@@ -541,30 +581,32 @@ if AVAILABLE:
         return grew
 
     @njit
-    def _joint_exact(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu):
-        """The joint QP by the dual method over the candidate rows, continued while the rows left
-        out that its answer breaks join them, then polished by active-set iterations from its
-        working rows.  Where the candidates are infeasible (or the method stalls) the dense path on
-        them takes the slack relaxation.  Returns (status, stage): status 1 when the slack was
-        needed, 0 otherwise, -1 on failure; stage 3 (dual) or 4 (dense)."""
+    def _joint_exact(cand, inset, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu):
+        """The joint QP by the dual method over the candidate rows, started at the projection on the
+        rows ``inset`` (_dual_start; none: at ubar), continued while the rows left out that its
+        answer breaks join them, then, where it took steps, polished by active-set iterations from
+        its working rows.  Where the candidates are infeasible (or the method stalls) the dense
+        path on them takes the slack relaxation.  Returns (status, stage): status 1 when the slack
+        was needed, 0 otherwise, -1 on failure; stage 2 (the start was the answer), 3 (the dual
+        method's steps) or 4 (dense)."""
         N, m = ubar.shape
         R = len(hh)
         W = np.empty(N * m, dtype=np.int64)
-        L = np.zeros((N * m + 1, N * m + 1))
+        L = np.empty((N * m + 1, N * m + 1))
         work = np.zeros(R, dtype=np.bool_)
-        gnorm = np.empty(R)
-        for r in range(R):
-            gnorm[r] = np.sqrt(_row_dot(r, r, ra, rb, ga, gb))
         u[:, :] = ubar
         nu[:] = 0.0
-        p = 0
+        p = _dual_start(inset, ubar, viol, ra, rb, ga, gb, u, nu, W, L, work) if inset.any() else 0
+        steps = np.zeros(1, dtype=np.int64)
         while p >= 0:
-            p = _joint_dual(np.flatnonzero(cand), ra, rb, ga, gb, hh, gsum, gnorm, u, nu, W, L, p, work,
+            p = _joint_dual(np.flatnonzero(cand), ra, rb, ga, gb, hh, gsum, u, nu, W, L, p, work, steps,
                             20 * (N * m + 1))
             if p >= 0 and not _screen(cand, P, u, 0.0, ra, rb, ga, gb, hh, gsum):
-                inset = work.copy()  # the projection on the working rows, its KKT conditions checked
+                if steps[0] == 0:
+                    return 0, 2
+                polish = work.copy()  # the projection on the working rows, its KKT conditions checked
                 u_dual, nu_dual = u.copy(), nu.copy()
-                if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, 3) == 0:
+                if _joint_active_set(polish, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, 3) == 0:
                     u[:, :] = u_dual
                     nu[:] = nu_dual
                 return 0, 3
@@ -601,12 +643,13 @@ if AVAILABLE:
 
     @njit
     def _joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, stats):
-        """The joint QP on the rows of _joint_rows into u and the multipliers nu: primal active-set
-        iterations from the hinted rows (in a closed loop they rarely change), else from the rows
-        that Hildreth sweeps find active, else the dual method (_joint_exact), which cannot cycle;
-        each ends only at the KKT point of the whole QP.  Returns 1 when the slack relaxation was needed, 0
-        otherwise, -1 on failure; stats[0] += 1 and stats[stage] += 1 for the stage that answered
-        (1 ubar meets every row, 2 from the hint, 3 from Hildreth's guess, 4 the dual method, 5 dense)."""
+        """The joint QP on the rows of _joint_rows into u and the multipliers nu: the dual method
+        (_joint_exact) warm-started at the projection on the hinted rows (the previous call's
+        active rows: in a closed loop they rarely change), or, cold, on the rows that Hildreth
+        sweeps find active; it ends only at the KKT point of the whole QP.  Returns 1 when the
+        slack relaxation was needed, 0 otherwise, -1 on failure.  stats[0] += 1 and stats[stage]
+        += 1 for the stage that answered (1 ubar meets every row, 2 the projection on the start
+        rows, 3 the dual method's steps from there, 4 dense), and stats[5] += 1 for a cold start."""
         R = len(hh)
         m = ubar.shape[1]
         viol = np.empty(R)
@@ -632,17 +675,11 @@ if AVAILABLE:
             stats[1] += 1
             return 0
         inset = hinted.copy()
-        if inset.any() and _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu,
-                                             HINT_ITERATIONS) > 0:
-            stats[2] += 1
-            return 0
-        u[:, :] = ubar  # a cold start: from the rows that Hildreth sweeps find active
-        inset = _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu)
-        if _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, ACTIVE_SET_ITERATIONS) > 0:
-            stats[3] += 1
-            return 0
-        status, stage = _joint_exact(cand, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu)
-        stats[stage + 1] += 1
+        if not inset.any():  # a cold start: from the rows that Hildreth sweeps find active
+            stats[5] += 1
+            inset = _joint_guess(cand, ra, rb, ga, gb, hh, gsum, u, nu)
+        status, stage = _joint_exact(cand, inset, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu)
+        stats[stage] += 1
         return status
 
     @njit

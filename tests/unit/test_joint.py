@@ -316,7 +316,8 @@ def test_degenerate_rows_that_cycle_a_simultaneous_rule():
     assert oracle is not None
     # the dual method answers it itself (stage 3), not through the dense fallback (stage 4)
     u = ubar.copy()
-    assert kj._joint_exact(viol > 0, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, np.zeros(len(h))) == (0, 3)
+    assert kj._joint_exact(viol > 0, np.zeros(len(h), dtype=bool), P, ubar, viol, ra, rb, ga, gb, hh, gsum, u,
+                           np.zeros(len(h))) == (0, 3)
     np.testing.assert_allclose(u.ravel(), oracle, atol=1e-9)
     uc, _, nc = compiled_safety_filter(x, ubar, A, B, d_s, delta, scheme="joint")
     assert nc == 0
