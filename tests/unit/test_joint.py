@@ -139,8 +139,8 @@ def test_degenerate_cases():
 @pytest.mark.parametrize("N", [10, 30, 60])
 def test_compiled_joint_matches_numpy_on_packed_swarms(N):
     """Packed single-integrator swarms heading for their centre (the bench's states), with and
-    without the bound and with a neighbour radius; the compiled kernel's paths (active set from
-    Hildreth sweeps, Lawson-Hanson, dense) give the numpy answer."""
+    without the bound and with a neighbour radius; the compiled kernel (cold: the dual method from
+    Hildreth's guess) gives the numpy answer."""
     rng = np.random.default_rng(N)
     x = rng.uniform(-1.0, 1.0, (N, 3)) * 0.6 * N ** (1 / 3)
     ubar = -2.0 * x + rng.normal(size=(N, 3))
@@ -331,3 +331,129 @@ def test_degenerate_rows_that_cycle_a_simultaneous_rule():
     assert joint_filter(x, np.zeros((N, 3)), B, ubar, d_s, np.full((N, N), delta), np.triu(np.ones((N, N)), 1), u,
                         active, hint, np.inf) == 0
     np.testing.assert_allclose(u.ravel(), oracle, atol=1e-9)
+
+
+# ---- the warm start: the dual method from the previous call's active rows -----------------------
+
+
+def joint_call(x, ubar, A, B, d_s, delta, hint, bound=np.inf):
+    """One compiled joint QP over all pairs from ``hint`` (pairs, then each agent's bound rows):
+    (u, status, stats of kernel_joint._joint_solve, this call's hint, the rows as a dense G, h and
+    the hinted rows)."""
+    from saar_mj.saar import kernel_joint as kj
+
+    N, m = ubar.shape
+    Ax = np.einsum("nij,nj->ni", A, x)
+    ra, rb, ga, gb, hh, hinted, P = kj._joint_rows(x, Ax, B, d_s, np.full((N, N), float(delta)),
+                                                   np.triu(np.ones((N, N)), 1), hint, bound)
+    u, nu, stats = np.empty_like(ubar), np.zeros(len(hh)), np.zeros(6, dtype=np.int64)
+    status = kj._joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, stats)
+    new_hint = np.zeros_like(hint)
+    kj._joint_report(nu, ra, rb, P, 2 * m if np.isfinite(bound) else 0, np.zeros((N, N)), new_hint)
+    G = np.zeros((len(hh), N * m))
+    for r in range(len(hh)):
+        G[r, ra[r] * m:(ra[r] + 1) * m] = ga[r]
+        if rb[r] >= 0:
+            G[r, rb[r] * m:(rb[r] + 1) * m] = gb[r]
+    return u, status, stats, new_hint, G, hh, hinted
+
+
+def projection_on(ubar, G, h, rows):
+    """ubar projected on the rows ``rows`` held with equality (least squares where they are
+    dependent): what a warm start that trusted its hint would answer."""
+    Gr = G[rows]
+    nu = np.linalg.lstsq(Gr @ Gr.T, Gr @ ubar.ravel() - h[rows], rcond=None)[0]
+    return (ubar.ravel() - Gr.T @ nu).reshape(ubar.shape)
+
+
+@pytest.mark.parametrize("seed", range(24))
+def test_warm_start_gives_the_cold_answer(seed):
+    """Random followers (general A_i, B_i, m = 2 or 3, with and without the bound): the joint QP
+    warm-started from its own active rows, from the active rows of a nearby state and from random
+    rows gives the cold answer and the numpy definition's.  Its own rows are answered by the start
+    projection alone; random rows are not the answer (the projection on them is off), so the
+    dual method's steps are what finds it."""
+    rng = np.random.default_rng(700 + seed)
+    N, m = 8, (2 if seed % 2 else 3)
+    bound = 2.0 if seed % 3 == 0 else np.inf
+    x, ubar, A, B = random_swarm(rng, N, m, spread=0.35)
+    zero = np.zeros((N, N + 2 * m))
+    u0, s0, st0, h0, G, h, _ = joint_call(x, ubar, A, B, 0.5, 3.0, zero, bound)
+    ue, _, ne = safety_filter(x, ubar, A, B, 0.5, 3.0, input_bound=None if np.isinf(bound) else bound, scheme="joint")
+    assert s0 == ne and st0[1] == 0 and st0[5] == 1  # a cold start (ubar breaks some row)
+    np.testing.assert_allclose(u0, ue, rtol=1e-9, atol=1e-9)
+    u1, s1, st1, h1, *_ = joint_call(x, ubar, A, B, 0.5, 3.0, h0, bound)
+    assert s1 == s0 and st1[5] == 0
+    if s0 == 0:
+        assert st1[2] == 1 and np.array_equal(h1, h0)  # the projection on its own rows is the answer
+    np.testing.assert_allclose(u1, u0, rtol=1e-9, atol=1e-9)
+    xn, ubn = x + 0.03 * rng.normal(size=x.shape), ubar + 0.3 * rng.normal(size=ubar.shape)
+    hn = joint_call(xn, ubn, A, B, 0.5, 3.0, zero, bound)[3]
+    un, sn, stn, *_ = joint_call(x, ubar, A, B, 0.5, 3.0, hn, bound)
+    assert sn == s0
+    np.testing.assert_allclose(un, u0, rtol=1e-9, atol=1e-9)
+    off = 0.0
+    for _ in range(6):
+        hr = (rng.random(zero.shape) < 0.3).astype(float)
+        ur, sr, str_, _, G, h, hinted = joint_call(x, ubar, A, B, 0.5, 3.0, hr, bound)
+        assert sr == s0 and str_[5] == 0
+        np.testing.assert_allclose(ur, u0, rtol=1e-9, atol=1e-9)
+        off = max(off, np.abs(projection_on(ubar, G, h, np.flatnonzero(hinted)) - u0).max())
+    if s0 == 0:
+        assert off > 1e-3  # the hints were wrong: trusting them would fail this test
+
+
+def test_warm_start_on_degenerate_rows():
+    """Hints that hold dependent rows: the ten rows of five followers in 3D (rank 9), all 56 rows
+    of the hexagonal patch of 19 followers at d_s (38 inputs), a coincident pair (a zero row, the
+    slack needed) and a pair exactly at d_s: the warm start drops what it cannot factor and gives
+    the cold answer and the numpy definition's."""
+    rng = np.random.default_rng(926)
+    N5 = int(rng.integers(3, 7))
+    x5 = rng.normal(size=(N5, 3)) * 0.45
+    cases = [(x5, -3.0 * x5 + rng.normal(size=(N5, 3)), 0.5)]
+    d_s = 0.5
+    hexa = np.array([[d_s * (a + 0.5 * b), d_s * np.sqrt(3) / 2 * b]
+                     for a in range(-2, 3) for b in range(-2, 3) if abs(a + b) <= 2])
+    cases.append((hexa, -3.0 * hexa, d_s))
+    cases.append((np.array([[0.0, 0, 0], [0.0, 0, 0], [1.0, 0, 0]]), np.ones((3, 3)), 0.5))
+    cases.append((np.array([[0.0, 0, 0], [0.5, 0, 0]]), np.array([[3.0, 0, 0], [-3.0, 0, 0]]), 0.5))
+    for x, ubar, ds in cases:
+        N, n = x.shape
+        A, B = np.zeros((N, n, n)), np.tile(np.eye(n), (N, 1, 1))
+        ue, _, ne = safety_filter(x, ubar, A, B, ds, 3.0, scheme="joint")
+        every = np.zeros((N, N + 2 * n))
+        every[:, :N] = np.triu(np.ones((N, N)), 1)
+        for hint in (np.zeros_like(every), every, joint_call(x, ubar, A, B, ds, 3.0, every)[3]):
+            u, status, stats, *_ = joint_call(x, ubar, A, B, ds, 3.0, hint)
+            assert status == ne and stats[5] == (not hint.any())
+            np.testing.assert_allclose(u, ue, rtol=1e-9, atol=1e-9)
+
+
+def test_warm_start_in_the_sampled_loop():
+    """The unbounded crossing loop with each period's QP started from the previous period's
+    active rows (as the closed loop does): every answer is the numpy definition's, and after the
+    first contact the previous rows answer most periods by the start projection alone."""
+    from scipy.spatial.distance import pdist
+
+    N, T, d_s, delta = 30, 0.033, 0.3, 30.0
+    th = 2 * np.pi * np.arange(N) / N + 0.637
+    x = 1.5 * np.stack([np.cos(th), np.sin(th)], axis=1)
+    goal = -x
+    A, B = np.zeros((N, 2, 2)), np.tile(np.eye(2), (N, 1, 1))
+    hint = np.zeros((N, N + 4))
+    total = np.zeros(6, dtype=np.int64)
+    d_min = pdist(x).min()
+    for _ in range(120):
+        e = goal - x
+        ubar = e * np.minimum(2.0, 3.0 / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9))
+        u, status, stats, hint, *_ = joint_call(x, ubar, A, B, d_s, delta, hint)
+        ue, _, ne = safety_filter(x, ubar, A, B, d_s, delta, scheme="joint")
+        assert status == ne == 0
+        np.testing.assert_allclose(u, ue, atol=1e-8)
+        total += stats
+        x = x + T * u
+        d_min = min(d_min, pdist(x).min())
+    assert d_min >= d_s - 1e-9
+    filtered = total[0] - total[1]
+    assert filtered > 60 and total[5] <= 3 and total[2] > filtered / 2
