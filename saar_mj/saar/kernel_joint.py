@@ -432,11 +432,31 @@ if AVAILABLE:
         return status, slack
 
     @njit
-    def _joint_rows(x, Ax, B, d_s, delta, pairs, hint, bound):
+    def _bound_rows(r, N, n_box, bound, hint, ubar, ra, rb, ga, gb, hh, viol, gsum, hinted):
+        """The input bound's rows [I; -I] u_i <= bound of every agent, from row r on (see _joint_rows)."""
+        m = ga.shape[1]
+        for i in range(N):
+            for q in range(n_box):
+                ra[r] = i
+                rb[r] = -1
+                for c in range(m):
+                    ga[r, c] = 0.0
+                    gb[r, c] = 0.0
+                ga[r, q % m] = 1.0 if q < m else -1.0
+                hh[r] = bound
+                viol[r] = ga[r, q % m] * ubar[i, q % m] - bound
+                gsum[r] = 1.0
+                hinted[r] = hint[i, N + q] > 0.5
+                r += 1
+
+    @njit
+    def _joint_rows(x, Ax, B, ubar, d_s, delta, pairs, hint, bound):
         """The rows g_r . u <= hh_r of the joint QP: one per listed pair i < j (eq: the safety
-        constraints, u_i and u_j both free), then the input bound's [I; -I] u_i <= bound for every
-        agent.  Returns (ra, rb, ga, gb, hh, hinted, P): hinted[r] when the previous call's answer
-        (``hint``) had row r active; P pair rows come first."""
+        constraints, u_i and u_j both free: g_r = (-2 B_i^T d, 2 B_j^T d), d = x_i - x_j), then the
+        input bound's [I; -I] u_i <= bound for every agent, each with what the solver needs of it at
+        ubar: viol_r = g_r . ubar - hh_r (summed as _row_apply does) and the scale of its tolerance,
+        gsum_r = sum |g_r|.  Returns (ra, rb, ga, gb, hh, viol, gsum, hinted, P): hinted[r] when
+        the previous call's answer (``hint``) had row r active; P pair rows come first."""
         N, n = x.shape
         m = B.shape[2]
         n_box = 2 * m if np.isfinite(bound) else 0
@@ -446,39 +466,45 @@ if AVAILABLE:
                 if pairs[i, j] > 0.5:
                     P += 1
         R = P + N * n_box
-        ra = np.empty(R, dtype=np.int64)
-        rb = np.empty(R, dtype=np.int64)
-        ga = np.zeros((R, m))
-        gb = np.zeros((R, m))
-        hh = np.empty(R)
-        hinted = np.zeros(R, dtype=np.bool_)
+        ra, rb = np.empty(R, dtype=np.int64), np.empty(R, dtype=np.int64)
+        ga, gb = np.empty((R, m)), np.empty((R, m))
+        hh, viol, gsum = np.empty(R), np.empty(R), np.empty(R)
+        hinted = np.empty(R, dtype=np.bool_)
         r = 0
         for i in range(N):
             for j in range(i + 1, N):
-                if pairs[i, j] > 0.5:
-                    dd = 0.0
-                    dA = 0.0
+                if pairs[i, j] <= 0.5:
+                    continue
+                dd = 0.0
+                dA = 0.0
+                for a in range(n):
+                    da = x[i, a] - x[j, a]
+                    dd += da * da
+                    dA += da * (Ax[i, a] - Ax[j, a])
+                hh[r] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dA
+                gu = 0.0
+                s = 0.0
+                for c in range(m):
+                    acc_i = 0.0
+                    acc_j = 0.0
                     for a in range(n):
                         da = x[i, a] - x[j, a]
-                        dd += da * da
-                        dA += da * (Ax[i, a] - Ax[j, a])
-                        for c in range(m):
-                            ga[r, c] -= 2.0 * da * B[i, a, c]
-                            gb[r, c] += 2.0 * da * B[j, a, c]
-                    hh[r] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dA
-                    ra[r] = i
-                    rb[r] = j
-                    hinted[r] = hint[i, j] > 0.5
-                    r += 1
-        for i in range(N):
-            for q in range(n_box):
+                        acc_i += da * B[i, a, c]
+                        acc_j += da * B[j, a, c]
+                    ga[r, c] = -2.0 * acc_i
+                    gb[r, c] = 2.0 * acc_j
+                    gu += ga[r, c] * ubar[i, c]
+                    s += abs(ga[r, c]) + abs(gb[r, c])
+                for c in range(m):
+                    gu += gb[r, c] * ubar[j, c]
+                viol[r] = gu - hh[r]
+                gsum[r] = s
                 ra[r] = i
-                rb[r] = -1
-                ga[r, q % m] = 1.0 if q < m else -1.0
-                hh[r] = bound
-                hinted[r] = hint[i, N + q] > 0.5
+                rb[r] = j
+                hinted[r] = hint[i, j] > 0.5
                 r += 1
-        return ra, rb, ga, gb, hh, hinted, P
+        _bound_rows(r, N, n_box, bound, hint, ubar, ra, rb, ga, gb, hh, viol, gsum, hinted)
+        return ra, rb, ga, gb, hh, viol, gsum, hinted, P
 
     @njit
     def _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum):
@@ -642,7 +668,7 @@ if AVAILABLE:
         return nu > 0.0
 
     @njit
-    def _joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, stats):
+    def _joint_solve(ubar, ra, rb, ga, gb, hh, viol, gsum, hinted, P, u, nu, stats):
         """The joint QP on the rows of _joint_rows into u and the multipliers nu: the dual method
         (_joint_exact) warm-started at the projection on the hinted rows (the previous call's
         active rows: in a closed loop they rarely change), or, cold, on the rows that Hildreth
@@ -651,24 +677,16 @@ if AVAILABLE:
         += 1 for the stage that answered (1 ubar meets every row, 2 the projection on the start
         rows, 3 the dual method's steps from there, 4 dense), and stats[5] += 1 for a cold start."""
         R = len(hh)
-        m = ubar.shape[1]
-        viol = np.empty(R)
-        gsum = np.empty(R)
         cand = np.empty(R, dtype=np.bool_)
         for r in range(R):
-            viol[r] = _row_apply(r, ubar, ra, rb, ga, gb) - hh[r]
-            s = 0.0
-            for c in range(m):
-                s += abs(ga[r, c]) + abs(gb[r, c])
-            gsum[r] = s
             cand[r] = viol[r] > 0.0 or hinted[r]
         stats[0] += 1
         u[:, :] = ubar
         nu[:] = 0.0
         umax = _abs_max(ubar)
         clean = True
-        for r in range(R):
-            if cand[r] and not _row_holds(r, ubar, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+        for r in range(R):  # does ubar break row r (as _row_holds decides)?
+            if viol[r] > 0.0 and viol[r] / (1.0 + abs(hh[r]) + gsum[r] * (1.0 + umax)) > FEAS_TOL:
                 clean = False
                 break
         if clean:  # ubar meets every row
@@ -706,9 +724,9 @@ if AVAILABLE:
         the previous call's active pairs hint[i, j] and bound rows hint[i, N + r] for every agent,
         and receives this call's.  Returns 1 when the slack relaxation was needed, 0 otherwise, -1
         on failure."""
-        ra, rb, ga, gb, hh, hinted, P = _joint_rows(x, Ax, B, d_s, delta, pairs, hint, bound)
+        ra, rb, ga, gb, hh, viol, gsum, hinted, P = _joint_rows(x, Ax, B, ubar, d_s, delta, pairs, hint, bound)
         nu = np.zeros(len(hh))
-        status = _joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, np.zeros(6, dtype=np.int64))
+        status = _joint_solve(ubar, ra, rb, ga, gb, hh, viol, gsum, hinted, P, u, nu, np.zeros(6, dtype=np.int64))
         if status >= 0:
             _joint_report(nu, ra, rb, P, 2 * B.shape[2] if np.isfinite(bound) else 0, active, hint)
         return status

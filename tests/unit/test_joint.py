@@ -306,10 +306,11 @@ def test_degenerate_rows_that_cycle_a_simultaneous_rule():
     assert np.min(np.linalg.norm(x[:, None] - x[None], axis=2)[np.triu_indices(N, 1)]) > d_s
     viol = G @ ubar.ravel() - h
     # the simultaneous rule from the violated rows: no answer within 500 iterations (a cycle)
-    ra, rb, ga, gb, hh, _, P = kj._joint_rows(x, np.zeros((N, 3)), B, d_s, np.full((N, N), delta),
-                                               np.triu(np.ones((N, N)), 1), np.zeros((N, N + 6)), np.inf)
+    ra, rb, ga, gb, hh, viol_k, gsum, _, P = kj._joint_rows(x, np.zeros((N, 3)), B, ubar, d_s, np.full((N, N), delta),
+                                                             np.triu(np.ones((N, N)), 1), np.zeros((N, N + 6)), np.inf)
     np.testing.assert_allclose(hh, h, rtol=1e-12)
-    gsum = np.abs(ga).sum(1) + np.abs(gb).sum(1)
+    np.testing.assert_allclose(viol_k, viol, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(gsum, np.abs(ga).sum(1) + np.abs(gb).sum(1), rtol=1e-15)
     assert kj._joint_active_set(viol > 0, len(h), ubar, viol, ra, rb, ga, gb, hh, gsum, ubar.copy(),
                                 np.zeros(len(h)), 500) == 0
     oracle = kkt_enumeration(ubar.ravel(), G, h)
@@ -344,10 +345,10 @@ def joint_call(x, ubar, A, B, d_s, delta, hint, bound=np.inf):
 
     N, m = ubar.shape
     Ax = np.einsum("nij,nj->ni", A, x)
-    ra, rb, ga, gb, hh, hinted, P = kj._joint_rows(x, Ax, B, d_s, np.full((N, N), float(delta)),
-                                                   np.triu(np.ones((N, N)), 1), hint, bound)
+    ra, rb, ga, gb, hh, viol, gsum, hinted, P = kj._joint_rows(x, Ax, B, ubar, d_s, np.full((N, N), float(delta)),
+                                                               np.triu(np.ones((N, N)), 1), hint, bound)
     u, nu, stats = np.empty_like(ubar), np.zeros(len(hh)), np.zeros(6, dtype=np.int64)
-    status = kj._joint_solve(ubar, ra, rb, ga, gb, hh, hinted, P, u, nu, stats)
+    status = kj._joint_solve(ubar, ra, rb, ga, gb, hh, viol, gsum, hinted, P, u, nu, stats)
     new_hint = np.zeros_like(hint)
     kj._joint_report(nu, ra, rb, P, 2 * m if np.isfinite(bound) else 0, np.zeros((N, N)), new_hint)
     G = np.zeros((len(hh), N * m))
