@@ -94,14 +94,31 @@ def run_scheme_case(case: str) -> dict:
     """One case of the scheme table: the reference layer alone, after a warm-up."""
     sc = _scene_for(case, None)
     run_scene(sc, body="none", duration=0.05, progress=False)
+    return _timed_scheme_run(case, sc)
+
+
+def _timed_scheme_run(case: str, sc) -> dict:
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     result = run_scene(sc, body="none", progress=False)
     wall = time.perf_counter() - t0
     s, traj = result.summary, result.trajectory
+    ig = s["integrator"]
     return {"case": case, "N": sc.N, "scheme": sc.safety.scheme, "status": s["status"], "simulated_s": s["simulated_s"],
             "wall_s": wall, "real_time_factor": s["simulated_s"] / wall, "min_d": s["min_pair_distance"],
             "d_s": sc.d_s, "qp_infeasible": s["qp_infeasible"],
-            "infeasible_max": int(np.max(traj["qp_infeasible_samples"])), "ec_tail": s["ec_norm_tail_max"]}
+            "infeasible_max": int(np.max(traj["qp_infeasible_samples"])), "ec_tail": s["ec_norm_tail_max"],
+            "steps": ig.get("steps"), "rejected_steps": ig.get("rejected_steps"),
+            "rhs_evaluations": ig.get("rhs_evaluations"), "load_before": load, "load_after": os.getloadavg()[0]}
+
+
+def run_scheme_alternating(cases: list[str], runs: int = 2) -> list[dict]:
+    """Cases of the scheme table in this one process, each warmed up, then the list run ``runs``
+    times in turn, so that their wall times compare as ratios under the same load."""
+    scenes = {case: _scene_for(case, None) for case in cases}
+    for sc in scenes.values():
+        run_scene(sc, body="none", duration=0.05, progress=False)
+    return [_timed_scheme_run(case, scenes[case]) for _ in range(runs) for case in cases]
 
 
 def _body_of(case: str) -> str:
@@ -132,9 +149,12 @@ def mj_step_us(sc, body: str, steps: int = 500) -> float:
 def run_case(case: str, duration: float | None = None) -> dict:
     """Run one benchmark case in this process and return its figures ("+closed": SAAR in the
     loop, timed only: its accuracy is the closed-loop study's, scripts/closed_loop_study.py;
-    "scheme:CASE": a row of the CBF scheme table)."""
+    "scheme:CASE": a row of the CBF scheme table; "schemes:CASE,CASE,...": such rows alternating in
+    this process, twice)."""
     if case.startswith("scheme:"):
         return run_scheme_case(case[len("scheme:"):])
+    if case.startswith("schemes:"):
+        return {"rows": run_scheme_alternating(case[len("schemes:"):].split(","))}
     sc = _scene_for(case, duration)
     body = _body_of(case)
     body_filter = None if body == "none" else "+off" not in case
