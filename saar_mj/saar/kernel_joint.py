@@ -323,6 +323,16 @@ if AVAILABLE:
                     L[k, c] = env[base + c] if c >= lo[k] else 0.0
         return q
 
+    @njit_inline
+    def _drop_negative(sol, q, W, inset):
+        """The working rows W[:q] whose multiplier sol[k] is negative leave ``inset``; whether any did."""
+        dropped = False
+        for k in range(q):
+            if sol[k] < 0.0:
+                inset[W[k]] = False
+                dropped = True
+        return dropped
+
     @njit
     def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
         """Primal active-set iterations from the rows ``inset``: the projection on them
@@ -340,12 +350,7 @@ if AVAILABLE:
         for it in range(max_iter):
             dependent[:] = False
             q = _project_working(inset, ubar, viol, ra, rb, ga, gb, u, Wf, sol, dependent, no_dense)
-            dropped = False
-            for k in range(q):
-                if sol[k] < 0.0:
-                    inset[Wf[k]] = False
-                    dropped = True
-            if dropped:
+            if _drop_negative(sol, q, Wf, inset):
                 continue
             added = False
             umax = _abs_max(u)
@@ -374,12 +379,7 @@ if AVAILABLE:
         dependent = np.zeros(len(inset), dtype=np.bool_)
         while True:
             p = _project_working(inset, ubar, viol, ra, rb, ga, gb, u, W, sol, dependent, L)
-            negative = False
-            for k in range(p):
-                if sol[k] < 0.0:
-                    inset[W[k]] = False
-                    negative = True
-            if not negative:
+            if not _drop_negative(sol, p, W, inset):
                 break
         nu[:] = 0.0
         work[:] = False
