@@ -1,7 +1,8 @@
 """Whole-run agreement of the fixed-grid integrators with Radau (reference layer, no bodies).
 
 Prints one row per (case, method): status, the tail bound of ||e_c||, the minimum pair distance,
-the largest input norm, the fixed-grid counters and the wall time of the integration (in-process).
+the largest input norm, the fixed-grid counters, the wall time of the integration (in-process) and
+the machine's load average (one minute) when the row was done.
 A fixed-grid row that says "completed" should have its tail within 2 % of Radau's and its minimum
 distance within 1 mm ("agrees" column).  With --companion the fixed-grid runs carry their companion
 run (integration.companion): its tail bound and minimum distance are shown, and its time is part of
@@ -14,6 +15,7 @@ the wall time.  Long: several minutes per fixed-grid run on two cores.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from dataclasses import replace
 
@@ -65,20 +67,23 @@ def main() -> None:
     ap.add_argument("--companion", action="store_true", help="the fixed-grid runs with their companion run")
     args = ap.parse_args()
     print("| case | method | status | tail | min distance (m) | max input | steps | rejected | at min | QP switch "
-          "| Newton unresolved | companion tail / distance | agrees | wall (s) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| Newton unresolved | companion tail / distance | agrees | wall (s) | load |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in args.cases.split(","):
         make, T = CASES[name]
         ref = measure(make(), T, method="Radau", rtol=1e-6, atol=1e-8, max_step=0.05)
-        rows = [("Radau 1e-6", ref)]
+        row(name, "Radau 1e-6", ref, ref)
         for method in args.methods.split(","):
-            rows.append((f"{method} {args.step_tol:g}", measure(make(), T, method=method, step=1e-3,
-                                                                 step_tol=args.step_tol, companion=args.companion)))
-        for label, m in rows:
-            agrees = (abs(m["tail"] - ref["tail"]) <= 0.02 * ref["tail"] and abs(m["dmin"] - ref["dmin"]) <= 1e-3)
-            print(f"| {name} | {label} | {m['status']} | {m['tail']:.4f} | {m['dmin']:.5f} | {m['umax']:.2f} | "
-                  f"{m['steps']} | {m['rejected']} | {m['at_min']} | {m['qp_switch']} | {m['newton_unresolved']} | "
-                  f"{m['companion']} | {'yes' if agrees else 'NO'} | {m['wall']:.1f} |", flush=True)
+            row(name, f"{method} {args.step_tol:g}", measure(make(), T, method=method, step=1e-3,
+                                                              step_tol=args.step_tol, companion=args.companion), ref)
+
+
+def row(name, label, m, ref):
+    """One table row, printed as soon as its run is done, with the load average (1 min) at its end."""
+    agrees = abs(m["tail"] - ref["tail"]) <= 0.02 * ref["tail"] and abs(m["dmin"] - ref["dmin"]) <= 1e-3
+    print(f"| {name} | {label} | {m['status']} | {m['tail']:.4f} | {m['dmin']:.5f} | {m['umax']:.2f} | "
+          f"{m['steps']} | {m['rejected']} | {m['at_min']} | {m['qp_switch']} | {m['newton_unresolved']} | "
+          f"{m['companion']} | {'yes' if agrees else 'NO'} | {m['wall']:.1f} | {os.getloadavg()[0]:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -493,14 +493,21 @@ if AVAILABLE:
     def _error_ratio(y, y_whole, r_w, r_1, r_2, multistep, h, h_prev, tol):
         """max_v e_v / (tol (1 + |y_v|)) over the curvature and the frozen indicators.  Curvature:
         |y_h/2 - y_h| for the extrapolated implicit Euler, |y_new - y~| h / (2 (h + h_prev)) for BDF2,
-        both about h^2 |y''| / 4.  Frozen: the filtered defect |r| for BDF2, |2 (r_1 + r_2) - r_h| for
-        the extrapolated implicit Euler (the residuals combined as the step combines its solves)."""
+        both about h^2 |y''| / 4.  Frozen: the filtered defect |r| for BDF2; for the extrapolated
+        implicit Euler 2 |r_1 + r_2| + |r_h|, a bound on what the frozen parts leave in its answer
+        2 y_h/2 - y_h (see the comment below)."""
         scale = 1.0
         if multistep:
             scale = h / (2.0 * (h + h_prev))
         err = 0.0
         for v in range(len(y)):
-            frozen = abs(r_w[v]) if multistep else abs(2.0 * (r_1[v] + r_2[v]) - r_w[v])
+            # The frozen parts leave about r_1 + r_2 in y_h/2 and r_h in y_h, hence 2 (r_1 + r_2) - r_h
+            # in the kept state.  That combination cancels only while the frozen error is smooth in
+            # the step (each defect ~ h^2: 2 * 2 (h/2)^2 - h^2 = 0); where the boundary layer's gain
+            # turns the frozen input's error into far more than its expansion in h, the two parts
+            # need not cancel, and the combination can be small while each part is large.  The
+            # triangle inequality bounds it without assuming any cancellation.
+            frozen = abs(r_w[v]) if multistep else 2.0 * abs(r_1[v] + r_2[v]) + abs(r_w[v])
             err = max(err, max(scale * abs(y[v] - y_whole[v]), frozen) / (tol * (1.0 + abs(y[v]))))
         return err
 

@@ -55,13 +55,16 @@ Outputs: ``runs.csv`` (one row per run, sorted by run index: ``run``, ``seed``, 
 drawn values, ``x0_shift_max``/``x0_min_separation``/``x0_redraws`` and the per-follower offsets
 ``dx0_<follower>_<axis>``, then the run's summary fields, ``speed_bound_violations``, the
 integrator's counters ``steps``, ``rejected_steps``, ``steps_at_min``, ``qp_switch_steps``,
-``newton_misses`` and ``newton_unresolved``, ``stopped_at``, ``max_theta``, ``max_rhohat``, ``max_input_norm`` and
+``newton_misses`` and ``newton_unresolved``, the companion run's ``companion_status``,
+``companion_ec_norm_tail_max`` and ``companion_min_pair_distance`` (empty where none ran), ``stopped_at``, ``max_theta``, ``max_rhohat``, ``max_input_norm`` and
 ``error``; ``status`` is ``error`` when the run raised); ``sweep.json`` (``spec``, ``backend``,
 ``aggregate``); ``sweep.png``.  Files are written to a temporary name and renamed, and
 ``runs.csv`` is checkpointed every 30 s during a long sweep.  The aggregate counts runs by status
 (``inaccurate`` among them), runs with follower-follower contacts (``runs_with_contacts``) and
 floor contacts, runs below d_s (reference and bodies), runs with a relaxed QP, runs with each
-integrator counter above zero and the rejected steps of all runs.  ``ec_norm_tail_max`` holds the
+integrator counter above zero, the rejected steps of all runs, the runs checked by a companion
+run (``runs_with_companion``) and those it flagged (``runs_flagged_by_companion``: it runs only
+after a run that completed, so a checked run that says ``inaccurate`` parted from it).  ``ec_norm_tail_max`` holds the
 max and percentiles (values of actual runs) of the tail bound over every run, a run that did not
 complete entering as unbounded (+inf, written null: a percentile is null once that share of the
 runs did not complete); ``ec_norm_tail_max_completed`` the same over completed runs alone.  The

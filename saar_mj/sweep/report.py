@@ -104,6 +104,10 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
         "runs_with_newton_misses": runs_with("newton_misses"),
         "runs_with_newton_unresolved": runs_with("newton_unresolved"),
         "runs_with_speed_bound_violations": runs_with("speed_bound_violations"),
+        # a companion runs only after a run that completed, so a checked run that is inaccurate was flagged by it
+        "runs_with_companion": sum(1 for r in rows if r.get("companion_status") is not None),
+        "runs_flagged_by_companion": sum(1 for r in rows if r.get("companion_status") is not None
+                                         and r["status"] == "inaccurate"),
         "rejected_steps_total": sum(int(r.get("rejected_steps") or 0) for r in rows),
         "d_s": d_s,
         "ec_norm_tail_max": {**stats(tail_all), "runs_not_completed": len(rows) - len(completed)},

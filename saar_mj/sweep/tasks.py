@@ -22,8 +22,10 @@ SUMMARY_COLUMNS = ("status", "ec_norm_final", "ec_norm_tail_max", "min_pair_dist
                    "contacts_pairs", "contacts_floor", "max_tracking_error", "qp_infeasible", "wall_s")
 # the integrator's counters (summary.json "integrator") and the neighbourhood scheme's speed-bound checks
 COUNTER_COLUMNS = ("steps", "rejected_steps", "steps_at_min", "qp_switch_steps", "newton_misses", "newton_unresolved")
-EXTRA_COLUMNS = ("speed_bound_violations", *COUNTER_COLUMNS, "stopped_at", "max_theta", "max_rhohat",
-                 "max_input_norm", "body_filter", "body_filter_active_s", "body_filter_backup_steps",
+# the companion run's numbers (summary.json "integrator"."companion"; empty where none ran)
+COMPANION_COLUMNS = ("companion_status", "companion_ec_norm_tail_max", "companion_min_pair_distance")
+EXTRA_COLUMNS = ("speed_bound_violations", *COUNTER_COLUMNS, *COMPANION_COLUMNS, "stopped_at", "max_theta",
+                 "max_rhohat", "max_input_norm", "body_filter", "body_filter_active_s", "body_filter_backup_steps",
                  "max_accel_error", "error")
 
 
@@ -175,6 +177,8 @@ def execute(task: RunTask) -> dict[str, Any]:
     row = _row_base(task)
     row.update({k: summary.get(k) for k in SUMMARY_COLUMNS + EXTRA_COLUMNS if k != "error"})
     row.update({k: summary["integrator"].get(k) for k in COUNTER_COLUMNS})
+    companion = summary["integrator"].get("companion") or {}
+    row.update({k: companion.get(k.removeprefix("companion_")) for k in COMPANION_COLUMNS})
     finite = all(v is None or math.isfinite(v) for k, v in row.items() if isinstance(v, float))
     if row["status"] == "completed" and not finite:
         row["status"] = "non-finite"

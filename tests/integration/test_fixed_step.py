@@ -153,6 +153,21 @@ def test_signals_recorded_by_the_stepper_match_a_recomputation(method):
     assert np.array_equal(r.infeasible, fresh["infeasible"])
 
 
+def test_implicit_euler_frozen_defects_do_not_cancel():
+    """The extrapolated implicit Euler's frozen indicator adds the defects of the whole step (r_h)
+    and of the two halves (r_1 + r_2) instead of combining them as the step combines its solves:
+    defects with 2 (r_1 + r_2) = r_h, which that combination cancels exactly, still reject the
+    step (ratio 2 (|r_1 + r_2|) + |r_h| over the tolerance), ten times smaller ones do not; BDF2's
+    single defect enters as it is."""
+    y, tol = np.zeros(6), 1e-4
+    r_h, r_half = np.full(6, 1e-4), np.full(6, 0.25e-4)
+    assert 2.0 * (2 * r_half) - r_h == pytest.approx(np.zeros(6))  # what the combination would see
+    ratio = stepper._error_ratio(y, y.copy(), r_h, r_half, r_half, False, 1e-3, 1e-3, tol)
+    assert ratio == pytest.approx(2.0)
+    assert stepper._error_ratio(y, y.copy(), r_h / 10, r_half / 10, r_half / 10, False, 1e-3, 1e-3, tol) < 1.0
+    assert stepper._error_ratio(y, y.copy(), r_h, r_half, r_half, True, 1e-3, 1e-3, tol) == pytest.approx(1.0)
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_a_step_kept_above_tolerance_is_not_completed(method):
     """With the CBF off there is no QP to switch, and at step_tol 1e-15 no step meets the

@@ -74,10 +74,12 @@ def test_small_sweep_rows_and_safety(small_saar):
     assert agg["runs"] == spec.runs and agg["completed"] == spec.runs
     assert agg["runs_with_contacts"] == 0 and agg["non_finite"] == 0 and agg["errors"] == 0
     assert agg["inaccurate"] == 0 and agg["runs_with_steps_at_min"] == agg["runs_with_newton_unresolved"] == 0
+    assert agg["runs_with_companion"] == 0
     assert agg["ec_norm_tail_max"] == {**agg["ec_norm_tail_max_completed"], "runs_not_completed": 0}
     for r in table:  # the integrator's counters are columns (the paper family integrates with Radau)
         assert int(r["steps"]) > 0 and int(r["steps_at_min"]) == int(r["newton_unresolved"]) == 0
         assert r["speed_bound_violations"] == "0"
+        assert r["companion_status"] == r["companion_ec_norm_tail_max"] == ""  # no companion ran
     assert agg["min_pair_distance_min"] >= D_S
     assert meta["spec"]["runs"] == spec.runs and meta["backend"]["kind"] == "process-pool"
     assert meta["provenance"]["saar_mj_version"] and meta["provenance"]["started"]
@@ -366,10 +368,15 @@ def test_aggregate_counts_every_run():
                     speed_bound_violations=0)
         return {**base, **counters}
 
-    rows_ = [row(0, "completed", 0.1), row(1, "completed", 0.2), row(2, "completed", 0.3, rejected_steps=4),
-             row(3, "inaccurate", 0.9, steps_at_min=2, newton_misses=3, newton_unresolved=1, rejected_steps=30)]
-    agg = aggregate(rows_, 0.3, 4, ec_tail_bound=0.25)
+    rows_ = [row(0, "completed", 0.1), row(1, "completed", 0.2, companion_status="completed"),
+             row(2, "completed", 0.3, rejected_steps=4),
+             row(3, "inaccurate", 0.9, steps_at_min=2, newton_misses=3, newton_unresolved=1, rejected_steps=30),
+             row(4, "inaccurate", 0.4, companion_status="completed")]
+    agg = aggregate(rows_[:4], 0.3, 4, ec_tail_bound=0.25)
     assert agg["completed"] == 3 and agg["inaccurate"] == 1
+    assert agg["runs_with_companion"] == 1 and agg["runs_flagged_by_companion"] == 0
+    flagged = aggregate(rows_, 0.3, 5)  # run 4 completed, and its companion run parted from it
+    assert flagged["runs_with_companion"] == 2 and flagged["runs_flagged_by_companion"] == 1
     assert agg["runs_with_steps_at_min"] == agg["runs_with_newton_unresolved"] == agg["runs_with_newton_misses"] == 1
     assert agg["rejected_steps_total"] == 34 and agg["runs_with_speed_bound_violations"] == 0
     every, completed = agg["ec_norm_tail_max"], agg["ec_norm_tail_max_completed"]
