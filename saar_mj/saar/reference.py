@@ -481,7 +481,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     "completed" when a fixed-grid integrator kept a step at its smallest size above its tolerance
     or with a follower Newton solve that missed, when a follower broke the neighbourhood
     scheme's speed bound (at a sample, or at a fixed-grid step), or when its companion run
-    (integration.companion, fixed-grid methods) disagrees with it; ``stop_reason`` says which, how
+    (integration.companion; by default for implicit-euler alone) disagrees with it; ``stop_reason`` says which, how
     often and when first.
     """
     settings = system.sc.integration
@@ -496,7 +496,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
 
         run = _integrate_with(system, method, FixedGrid(system, method), step, None, duration, sample_period,
                               progress, deadline)
-        if settings.companion and run.status == "completed":
+        if settings.companion_on(method) and run.status == "completed":
             _check_companion(system, method, run, duration, sample_period, step, deadline)
             run.wall_s = deadline.elapsed()
         return run

@@ -17,6 +17,9 @@ from saar_mj.scenario import parse_scene
 
 
 def run(sc, duration, options=ControllerOptions(), **integration):
+    """The reference layer alone; without a companion run unless ``companion`` is given (the tests
+    below check one mechanism each, the companion's own have their own)."""
+    integration.setdefault("companion", False)
     sc = sc.with_(duration=duration, integration=replace(sc.integration, **integration))
     dz = design(sc)
     return integrate(build_reference(sc, dz, options), duration, 1e-3), dz
@@ -98,10 +101,9 @@ def test_packed_swarm_where_radau_stalls(method, packed_n10):
     assert abs(ec_tail(a, dz) - ec_tail(b, dz)) < 0.02 * ec_tail(b, dz)
 
 
-@pytest.mark.xfail(strict=True, reason="measured: at step 1e-4 both methods keep 1-2 steps above the tolerance "
-                   "next to the onset's QP switch (t = 3.0001 s) whose QPs keep their active rows at both ends, "
-                   "so the switch rule does not cover them")
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", [pytest.param("implicit-euler", marks=pytest.mark.xfail(
+    strict=True, reason="measured: at step 1e-4 it keeps steps at the smallest size above the tolerance next to "
+    "the onset's QP switch (t = 3.0001 s) whose QPs keep their active rows at both ends")), "bdf2"])
 def test_packed_swarm_tightened_completes(method, packed_n10):
     b, _ = run(packed_n10, 6.0, method=method, step=1e-4, step_tol=1e-4)
     assert b.status == "completed", b.stop_reason
@@ -290,6 +292,20 @@ def test_wall_timeout_has_its_own_status_and_leaves_compile_time_out(in_compiler
     assert r.status == status, r.stop_reason
     if status == "timed-out":
         assert "wall-time limit of 0.5 s" in r.stop_reason and r.stopped_at < 0.2 and len(r.t) > 1
+
+
+def test_companion_is_on_by_default_for_implicit_euler_alone():
+    """Unset, integration.companion checks implicit-euler runs and leaves bdf2 (and Radau) runs
+    alone; set, it is what it says."""
+    sc = resolve_scene(None)
+    ie, _ = run(sc, 0.05, method="implicit-euler", step=1e-3, step_tol=1e-6, companion=None)
+    bdf2, _ = run(sc, 0.05, method="bdf2", step=1e-3, step_tol=1e-6, companion=None)
+    assert ie.status == bdf2.status == "completed"
+    assert ie.companion is not None and ie.companion["status"] == "completed" and bdf2.companion is None
+    off, _ = run(sc, 0.05, method="implicit-euler", step=1e-3, step_tol=1e-6, companion=False)
+    assert off.companion is None
+    assert replace(sc.integration, method="bdf2", companion=True).companion_on()
+    assert not replace(sc.integration, method="Radau", companion=True).companion_on()
 
 
 @pytest.mark.parametrize("method", METHODS)
