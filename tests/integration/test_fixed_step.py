@@ -102,8 +102,9 @@ def test_packed_swarm_where_radau_stalls(method, packed_n10):
 
 
 @pytest.mark.parametrize("method", [pytest.param("implicit-euler", marks=pytest.mark.xfail(
-    strict=True, reason="measured: at step 1e-4 it keeps steps at the smallest size above the tolerance next to "
-    "the onset's QP switch (t = 3.0001 s) whose QPs keep their active rows at both ends")), "bdf2"])
+    strict=True, reason="measured: at step 1e-4 the QP switch at t = 3.0000943 s starts a transient that decays "
+    "about threefold per smallest step (step / 1024 = 9.8e-8 s); the three steps after the switch keep their "
+    "active rows at both ends and stay above the tolerance (17.9, 5.9, 1.8 times it)")), "bdf2"])
 def test_packed_swarm_tightened_completes(method, packed_n10):
     b, _ = run(packed_n10, 6.0, method=method, step=1e-4, step_tol=1e-4)
     assert b.status == "completed", b.stop_reason
