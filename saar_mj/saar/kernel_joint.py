@@ -20,6 +20,9 @@ if AVAILABLE:
     # ---- the joint scheme (beyond the paper): one QP over the stacked inputs ------------------
     # A row r of the joint QP is g_r . u <= hh_r with g_r nonzero in at most two agents' inputs:
     # ga[r] on agent ra[r] and gb[r] on agent rb[r] (rb = -1 for a row of the input bound).
+    # A counter handed to a compiled callee starts as np.int64, not as a literal 0 or -1: numba
+    # types the call while the counter's type is still Literal[int] and would compile the callee
+    # once more for it.
 
     @njit_inline
     def _abs_max(v):
@@ -173,6 +176,20 @@ if AVAILABLE:
             for c in range(lo[k], k):
                 out[c] -= env[base + c] * out[k]
 
+    @njit_inline
+    def _factor_solve(L, lo, p, b, out):
+        """out = (L L^T)^-1 b for the dense factor of the working rows (p rows, row k zero left of
+        column lo[k])."""
+        for k in range(p):
+            acc = b[k]
+            for c in range(lo[k], k):
+                acc -= L[k, c] * out[c]
+            out[k] = acc / L[k, k]
+        for k in range(p - 1, -1, -1):  # by rows of L
+            out[k] /= L[k, k]
+            for c in range(lo[k], k):
+                out[c] -= L[k, c] * out[k]
+
     # (Index loops, not row views: a view costs reference counting per call, and these helpers run
     # once per row and sweep.)
     @njit_inline
@@ -227,18 +244,22 @@ if AVAILABLE:
         return excess <= 0.0 or excess / (1.0 + abs(hh[r]) + gsum[r] * (1.0 + umax)) <= FEAS_TOL
 
     @njit
-    def _cholesky_delete(L, p, a):
+    def _cholesky_delete(L, lo, p, a):
         """Remove row and column ``a`` from the matrix L L^T (L p x p lower triangular) in place:
         the rows below move up, and Givens rotations of neighbouring columns (c, c + 1), c >= a,
         make L triangular again (its last row and column become zero).  Row by row: rotation c is
-        found on row c, after the rotations before it, and applied to the rows below."""
+        found on row c, after the rotations before it, and applied to the rows below.  Row k of L
+        is zero left of column lo[k]; a row that moves up keeps its lo, or lo - 1 where that is
+        beyond a (the rotations shift its entries one column left), and rotations of two zeros are
+        skipped."""
         for b in range(a, p - 1):
             for c in range(b + 2):
                 L[b, c] = L[b + 1, c]
+            lo[b] = lo[b + 1] if lo[b + 1] <= a else lo[b + 1] - 1
         cs = np.ones(p)
         sn = np.zeros(p)
         for b in range(a, p - 1):
-            for c in range(a, b):
+            for c in range(max(a, lo[b]), b):
                 x, y = L[b, c], L[b, c + 1]
                 L[b, c] = cs[c] * x + sn[c] * y
                 L[b, c + 1] = -sn[c] * x + cs[c] * y
@@ -257,7 +278,7 @@ if AVAILABLE:
         """Dual coordinate ascent (Hildreth's method) on the candidate rows: nu_r <- max(0, nu_r +
         (g_r . u - hh_r) / ||g_r||^2), u <- u - (change of nu_r) g_r, from the nu and
         u = ubar - sum nu_r g_r given.  Cheap sweeps that find the active set; the answer itself is
-        then computed and checked exactly (_joint_active_set)."""
+        then computed and checked exactly (_joint_exact)."""
         k = len(cl)
         gg = np.empty(k)
         for t in range(k):
@@ -281,13 +302,12 @@ if AVAILABLE:
         return sweeps
 
     @njit
-    def _project_working(inset, ubar, viol, ra, rb, ga, gb, u, Wf, sol, dependent, L):
+    def _project_working(inset, ubar, viol, ra, rb, ga, gb, u, Wf, sol, L, lo):
         """The projection of ubar on the rows ``inset`` held with equality, u = ubar - sum_k sol_k
         g_{Wf[k]}, sol = (G G^T)^-1 (G ubar - hh) over the factored rows Wf[:q]: the sparse Cholesky
         factor of their Gram matrix in a reverse Cuthill-McKee order.  Rows (nearly) dependent on
-        the rows factored before them leave ``inset`` and are marked in ``dependent``.  Where L has
-        more than q rows the factor is also written into it as a dense lower triangle (the dual
-        method's form).  Returns q."""
+        the rows factored before them leave ``inset``.  The factor is also written into L as a dense
+        lower triangle (the dual method's form), row k zero left of column lo[k].  Returns q."""
         N, m = ubar.shape
         n_u = N * m
         W = np.flatnonzero(inset)
@@ -297,7 +317,6 @@ if AVAILABLE:
         order = np.empty(p, dtype=np.int64)
         fl = np.empty(p, dtype=np.int64)
         frow = np.empty(n_u, dtype=np.int64)
-        lo = np.empty(n_u, dtype=np.int64)
         off = np.empty(n_u + 1, dtype=np.int64)
         env = np.empty(n_u * (n_u + 1) // 2)
         scratch = np.empty(n_u)
@@ -308,7 +327,6 @@ if AVAILABLE:
         for t in range(p):
             if fl[t] < 0:
                 inset[W[t]] = False
-                dependent[W[t]] = True
         for k in range(q):
             Wf[k] = W[frow[k]]
             rhs[k] = viol[Wf[k]]
@@ -316,11 +334,10 @@ if AVAILABLE:
         u[:, :] = ubar
         for k in range(q):
             _row_add(Wf[k], -sol[k], u, ra, rb, ga, gb)
-        if L.shape[0] > q:
-            for k in range(q):
-                base = off[k] - lo[k]
-                for c in range(k + 1):
-                    L[k, c] = env[base + c] if c >= lo[k] else 0.0
+        for k in range(q):
+            base = off[k] - lo[k]
+            for c in range(k + 1):
+                L[k, c] = env[base + c] if c >= lo[k] else 0.0
         return q
 
     @njit_inline
@@ -334,53 +351,30 @@ if AVAILABLE:
         return dropped
 
     @njit
-    def _joint_active_set(inset, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, max_iter):
-        """Primal active-set iterations from the rows ``inset``: the projection on them
-        (_project_working), then drop the rows with negative multipliers, add the rows (of all R)
-        it breaks; returns the number of iterations once neither happens (the KKT conditions of the
-        whole QP hold: the answer is exact), 0 when the iteration limit is reached or a row the
-        answer breaks is (nearly) dependent on the working rows.  Dropping and adding every such
-        row at once can cycle on dependent rows, hence the limit; the kernel uses it to polish the
-        dual method's answer."""
-        N, m = ubar.shape
-        Wf = np.empty(N * m, dtype=np.int64)
-        sol = np.empty(N * m)
-        dependent = np.zeros(R, dtype=np.bool_)
-        no_dense = np.empty((0, 0))
-        for it in range(max_iter):
-            dependent[:] = False
-            q = _project_working(inset, ubar, viol, ra, rb, ga, gb, u, Wf, sol, dependent, no_dense)
-            if _drop_negative(sol, q, Wf, inset):
-                continue
-            added = False
-            umax = _abs_max(u)
-            for r in range(R):
-                if not inset[r] and not _row_holds(r, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
-                    if dependent[r]:
-                        return 0
-                    inset[r] = True
-                    added = True
-            if not added:
-                nu[:] = 0.0
-                for k in range(q):
-                    nu[Wf[k]] = sol[k]
-                return it + 1
-        return 0
-
-    @njit
-    def _dual_start(inset, ubar, viol, ra, rb, ga, gb, u, nu, W, L, work):
+    def _dual_start(inset, ubar, viol, ra, rb, ga, gb, u, nu, W, L, lo, work):
         """The dual method's start at the projection on the rows ``inset`` (a warm start from the
-        previous call's active rows, or a guess): rows with a negative multiplier leave and the
-        projection is taken again until none is negative (each round shrinks the set, so this
-        ends); rows dependent on the others leave too.  Then nu >= 0 on the working rows W[:p],
-        which u = ubar - G_W^T nu_W meets with equality, and L is the Cholesky factor of their Gram
-        matrix: a dual feasible point of the whole QP, which is all _joint_dual needs.  Returns p."""
+        previous call's active rows, or a guess): rows with a negative multiplier leave (their rows
+        and columns of the factor by Givens rotations) and the projection is solved again until
+        none is negative (each round shrinks the set, so this ends); rows dependent on the others
+        leave too.  Then nu >= 0 on the working rows W[:p], which u = ubar - G_W^T nu_W meets with
+        equality, and L is the Cholesky factor of their Gram matrix (row k zero left of column
+        lo[k]): a dual feasible point of the whole QP, which is all _joint_dual needs.  Returns p."""
         sol = np.empty(L.shape[0] - 1)
-        dependent = np.zeros(len(inset), dtype=np.bool_)
-        while True:
-            p = _project_working(inset, ubar, viol, ra, rb, ga, gb, u, W, sol, dependent, L)
-            if not _drop_negative(sol, p, W, inset):
-                break
+        rhs = np.empty(L.shape[0] - 1)
+        p = _project_working(inset, ubar, viol, ra, rb, ga, gb, u, W, sol, L, lo)
+        while _drop_negative(sol, p, W, inset):
+            for k in range(p - 1, -1, -1):  # the rows leave the factor by Givens rotations
+                if sol[k] < 0.0:
+                    _cholesky_delete(L, lo, p, k)
+                    for c in range(k, p - 1):
+                        W[c] = W[c + 1]
+                    p -= 1
+            for k in range(p):
+                rhs[k] = viol[W[k]]
+            _factor_solve(L, lo, p, rhs, sol)
+            u[:, :] = ubar
+            for k in range(p):
+                _row_add(W[k], -sol[k], u, ra, rb, ga, gb)
         nu[:] = 0.0
         work[:] = False
         for k in range(p):
@@ -449,6 +443,74 @@ if AVAILABLE:
                 hinted[r] = hint[i, N + q] > 0.5
                 r += 1
 
+    @njit_inline
+    def _pair_row(r, i, j, x, Ax, B, ubar, d_s, delta, ga, gb, hh, viol, gsum):
+        """Row r of the joint QP for the pair i < j (see _joint_rows): ga[r], gb[r], hh[r], viol[r],
+        gsum[r]."""
+        n, m = x.shape[1], B.shape[2]
+        dd = 0.0
+        dA = 0.0
+        for a in range(n):
+            da = x[i, a] - x[j, a]
+            dd += da * da
+            dA += da * (Ax[i, a] - Ax[j, a])
+        hh[r] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dA
+        gu = 0.0
+        s = 0.0
+        for c in range(m):
+            acc_i = 0.0
+            acc_j = 0.0
+            for a in range(n):
+                da = x[i, a] - x[j, a]
+                acc_i += da * B[i, a, c]
+                acc_j += da * B[j, a, c]
+            ga[r, c] = -2.0 * acc_i
+            gb[r, c] = 2.0 * acc_j
+            gu += ga[r, c] * ubar[i, c]
+            s += abs(ga[r, c]) + abs(gb[r, c])
+        for c in range(m):
+            gu += gb[r, c] * ubar[j, c]
+        viol[r] = gu - hh[r]
+        gsum[r] = s
+
+    @njit
+    def _ubar_meets_every_row(x, Ax, B, ubar, d_s, delta, pairs, bound):
+        """Whether ubar meets every row of the joint QP (as _joint_solve decides), without building
+        them: a pair row's violation at ubar is delta_ij (d_s^2 - ||d||^2) - 2 d^T (v_i - v_j) with
+        the nominal velocities v = A x + B ubar, and only a pair where that is positive has its row
+        built (_pair_row) and tested with its tolerance."""
+        N, n = x.shape
+        m = B.shape[2]
+        umax = _abs_max(ubar)
+        if np.isfinite(bound):
+            for i in range(N):
+                for c in range(m):
+                    excess = abs(ubar[i, c]) - bound
+                    if excess > 0.0 and excess / (2.0 + abs(bound) + umax) > FEAS_TOL:
+                        return False
+        v = Ax.copy()
+        for i in range(N):
+            for a in range(n):
+                for c in range(m):
+                    v[i, a] += B[i, a, c] * ubar[i, c]
+        ga, gb = np.empty((1, m)), np.empty((1, m))
+        hh, viol, gsum = np.empty(1), np.empty(1), np.empty(1)
+        for i in range(N):
+            for j in range(i + 1, N):
+                if pairs[i, j] <= 0.5:
+                    continue
+                dd = 0.0
+                dv = 0.0
+                for a in range(n):
+                    da = x[i, a] - x[j, a]
+                    dd += da * da
+                    dv += da * (v[i, a] - v[j, a])
+                if delta[i, j] * (d_s * d_s - dd) - 2.0 * dv > 0.0:
+                    _pair_row(np.int64(0), i, j, x, Ax, B, ubar, d_s, delta, ga, gb, hh, viol, gsum)
+                    if viol[0] > 0.0 and viol[0] / (1.0 + abs(hh[0]) + gsum[0] * (1.0 + umax)) > FEAS_TOL:
+                        return False
+        return True
+
     @njit
     def _joint_rows(x, Ax, B, ubar, d_s, delta, pairs, hint, bound):
         """The rows g_r . u <= hh_r of the joint QP: one per listed pair i < j (eq: the safety
@@ -470,35 +532,12 @@ if AVAILABLE:
         ga, gb = np.empty((R, m)), np.empty((R, m))
         hh, viol, gsum = np.empty(R), np.empty(R), np.empty(R)
         hinted = np.empty(R, dtype=np.bool_)
-        r = 0
+        r = np.int64(0)
         for i in range(N):
             for j in range(i + 1, N):
                 if pairs[i, j] <= 0.5:
                     continue
-                dd = 0.0
-                dA = 0.0
-                for a in range(n):
-                    da = x[i, a] - x[j, a]
-                    dd += da * da
-                    dA += da * (Ax[i, a] - Ax[j, a])
-                hh[r] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dA
-                gu = 0.0
-                s = 0.0
-                for c in range(m):
-                    acc_i = 0.0
-                    acc_j = 0.0
-                    for a in range(n):
-                        da = x[i, a] - x[j, a]
-                        acc_i += da * B[i, a, c]
-                        acc_j += da * B[j, a, c]
-                    ga[r, c] = -2.0 * acc_i
-                    gb[r, c] = 2.0 * acc_j
-                    gu += ga[r, c] * ubar[i, c]
-                    s += abs(ga[r, c]) + abs(gb[r, c])
-                for c in range(m):
-                    gu += gb[r, c] * ubar[j, c]
-                viol[r] = gu - hh[r]
-                gsum[r] = s
+                _pair_row(r, i, j, x, Ax, B, ubar, d_s, delta, ga, gb, hh, viol, gsum)
                 ra[r] = i
                 rb[r] = j
                 hinted[r] = hint[i, j] > 0.5
@@ -507,68 +546,95 @@ if AVAILABLE:
         return ra, rb, ga, gb, hh, viol, gsum, hinted, P
 
     @njit
-    def _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum):
-        """The candidate row (of ``cl``, not in the working set) that u breaks most per unit row
-        (excess / ||g_r||), broken as _row_holds decides; -1 when u meets them all."""
-        j = -1
-        best = 0.0
+    def _violated_rows(cl, work, u, ra, rb, ga, gb, hh, gsum, queue, score):
+        """The candidate rows (of ``cl``, not in the working set) that u breaks, broken as _row_holds
+        decides, into queue[:k], the most broken per unit row (excess / ||g_r||) first.  Returns k
+        and the umax of the tolerance."""
+        k = 0
         umax = _abs_max(u)
         for t in range(len(cl)):
             s = cl[t]
             if not work[s]:
                 excess = _row_apply(s, u, ra, rb, ga, gb) - hh[s]
                 if excess > 0.0 and excess / (1.0 + abs(hh[s]) + gsum[s] * (1.0 + umax)) > FEAS_TOL:
-                    gnorm = np.sqrt(_row_dot(s, s, ra, rb, ga, gb))
-                    if excess > best * gnorm:
-                        best = excess / gnorm
-                        j = s
-        return j
+                    queue[k] = s
+                    score[k] = -excess / np.sqrt(_row_dot(s, s, ra, rb, ga, gb))
+                    k += 1
+        queue[:k] = queue[:k][np.argsort(score[:k])]
+        return k, umax
+
+    @njit_inline
+    def _factor_row(j, gg, W, p, L, lo, r, ra, rb, ga, gb):
+        """For row j entering the working rows W[:p]: the factor's next row L[p, :p] = L^-1 G_W g_j
+        (lo[p] its first nonzero column), r = L^-T L[p, :p] = (G_W G_W^T)^-1 G_W g_j, and
+        ||z||^2 = gg - ||L[p, :p]||^2 (returned) for the part z of g_j orthogonal to the working
+        rows.  The loops leave out the zeros left of each row's lo and before the first nonzero
+        entry, so the sums are those of the dense products."""
+        first = p
+        for a in range(p):
+            acc = _row_dot(W[a], j, ra, rb, ga, gb)
+            for c in range(max(lo[a], first), a):
+                acc -= L[p, c] * L[a, c]
+            if first == p and acc == 0.0:
+                L[p, a] = 0.0
+                continue
+            first = min(first, a)
+            L[p, a] = acc / L[a, a]
+        lo[p] = first
+        zz = gg
+        for c in range(first, p):
+            zz -= L[p, c] * L[p, c]
+        for a in range(p):
+            r[a] = L[p, a]
+        for a in range(p - 1, -1, -1):  # by rows of L (its columns are strided)
+            if r[a] != 0.0:
+                r[a] /= L[a, a]
+                for c in range(lo[a], a):
+                    r[c] -= L[a, c] * r[a]
+        return zz
 
     @njit
-    def _joint_dual(cl, ra, rb, ga, gb, hh, gsum, u, nu, W, L, p, work, steps, max_steps):
+    def _joint_dual(cl, ra, rb, ga, gb, hh, gsum, u, nu, W, L, lo, p, work, steps, max_steps):
         """The dual active-set method of Goldfarb and Idnani ("A numerically stable dual method for
         solving strictly convex quadratic programs", 1983) on the candidate rows ``cl``, with the
         joint QP's Hessian I, from the state given (u = ubar - G_W^T nu_W with nu_W >= 0 on the
-        working rows W[:p], work[r] for r in W, L the Cholesky factor of their Gram matrix; u = ubar
-        and p = 0 to start): the most violated candidate row j (per unit row)
+        working rows W[:p], work[r] for r in W, L the Cholesky factor of their Gram matrix, row k
+        zero left of column lo[k]; u = ubar and p = 0 to start): a candidate row j that u breaks
         enters; a step along the primal direction z = g_j - G_W^T r, r = (G_W G_W^T)^-1 G_W g_j,
         raises nu_j and lowers nu_W by step r, the step the smaller of the full one (row j met with
         equality: j joins W) and the partial one (a working multiplier reaches zero: that row
         leaves).  Each full step raises the dual objective, so the method cannot cycle, and rows can
-        join ``cl`` between calls.  L grows by one row per entry and loses one by Givens rotations
-        per exit.  Returns the number p of working rows (every candidate row holds), -1 when the
-        candidates are infeasible (a violated row and no step), -2 once steps[0], which counts the
-        steps taken, passes ``max_steps``."""
+        join ``cl`` between calls.  The rows that one scan of the candidates finds broken enter in
+        turn, the most broken per unit row first, each while u still breaks it; the next scan comes
+        when they are used up, and a scan that finds none ends the method.  L grows by one row per
+        entry and loses one by Givens rotations per exit.  Returns the number p of working rows
+        (every candidate row holds), -1 when the candidates are infeasible (a violated row and no
+        step), -2 once steps[0], which counts the steps taken, passes ``max_steps``."""
         n_var = L.shape[0] - 1
         r = np.empty(n_var + 1)
+        queue, score = np.empty(len(cl), dtype=np.int64), np.empty(len(cl))
+        nq, head, umax = 0, 0, 0.0
         while True:
-            j = _most_violated(cl, work, u, ra, rb, ga, gb, hh, gsum)
-            if j < 0:
-                return p
+            if head == nq:
+                nq, umax = _violated_rows(cl, work, u, ra, rb, ga, gb, hh, gsum, queue, score)
+                head = 0
+                if nq == 0:
+                    return p
+            j = queue[head]
+            head += 1
+            if work[j] or _row_holds(j, u, 0.0, ra, rb, ga, gb, hh, gsum, umax):
+                continue  # met since the scan
             gg = _row_dot(j, j, ra, rb, ga, gb)
             while True:
                 steps[0] += 1
                 if steps[0] > max_steps:
                     return -2
-                for a in range(p):  # L[p, :p] = L^-1 G_W g_j (the factor's next row), r = L^-T of it
-                    acc = _row_dot(W[a], j, ra, rb, ga, gb)
-                    for c in range(a):
-                        acc -= L[p, c] * L[a, c]
-                    L[p, a] = acc / L[a, a]
-                zz = gg  # g_j . z = ||z||^2: the part of g_j orthogonal to the working rows
-                for c in range(p):
-                    zz -= L[p, c] * L[p, c]
-                for a in range(p):
-                    r[a] = L[p, a]
-                for a in range(p - 1, -1, -1):  # by rows of L (its columns are strided)
-                    r[a] /= L[a, a]
-                    for c in range(a):
-                        r[c] -= L[a, c] * r[a]
+                zz = _factor_row(j, gg, W, p, L, lo, r, ra, rb, ga, gb)  # g_j . z = ||z||^2
                 full = np.inf
                 if zz > 1e-13 * gg and p < n_var:
                     full = (_row_apply(j, u, ra, rb, ga, gb) - hh[j]) / zz
                 part = np.inf
-                leave = -1
+                leave = np.int64(-1)
                 for a in range(p):
                     if r[a] > 0.0 and nu[W[a]] / r[a] < part:
                         part = nu[W[a]] / r[a]
@@ -578,8 +644,9 @@ if AVAILABLE:
                 step = min(full, part)
                 _row_add(j, -step, u, ra, rb, ga, gb)  # u -= step z, nu_W -= step r, nu_j += step
                 for a in range(p):
-                    _row_add(W[a], step * r[a], u, ra, rb, ga, gb)
-                    nu[W[a]] = max(0.0, nu[W[a]] - step * r[a])
+                    if r[a] != 0.0:
+                        _row_add(W[a], step * r[a], u, ra, rb, ga, gb)
+                        nu[W[a]] = max(0.0, nu[W[a]] - step * r[a])
                 nu[j] += step
                 if full <= part:  # j joins the working rows
                     L[p, p] = np.sqrt(zz)
@@ -589,7 +656,7 @@ if AVAILABLE:
                     break
                 nu[W[leave]] = 0.0  # the blocking row leaves
                 work[W[leave]] = False
-                _cholesky_delete(L, p, leave)
+                _cholesky_delete(L, lo, p, leave)
                 for c in range(leave, p - 1):
                     W[c] = W[c + 1]
                 p -= 1
@@ -610,8 +677,7 @@ if AVAILABLE:
     def _joint_exact(cand, inset, P, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu):
         """The joint QP by the dual method over the candidate rows, started at the projection on the
         rows ``inset`` (_dual_start; none: at ubar), continued while the rows left out that its
-        answer breaks join them, then, where it took steps, polished by active-set iterations from
-        its working rows.  Where the candidates are infeasible (or the method stalls) the dense
+        answer breaks join them.  Where the candidates are infeasible (or the method stalls) the dense
         path on them takes the slack relaxation.  Returns (status, stage): status 1 when the slack
         was needed, 0 otherwise, -1 on failure; stage 2 (the start was the answer), 3 (the dual
         method's steps) or 4 (dense)."""
@@ -619,29 +685,20 @@ if AVAILABLE:
         R = len(hh)
         W = np.empty(N * m, dtype=np.int64)
         L = np.empty((N * m + 1, N * m + 1))
+        lo = np.empty(N * m + 1, dtype=np.int64)
         work = np.zeros(R, dtype=np.bool_)
         u[:, :] = ubar
         nu[:] = 0.0
-        p = _dual_start(inset, ubar, viol, ra, rb, ga, gb, u, nu, W, L, work) if inset.any() else 0
+        p = _dual_start(inset, ubar, viol, ra, rb, ga, gb, u, nu, W, L, lo, work) if inset.any() else 0
         steps = np.zeros(1, dtype=np.int64)
         while p >= 0:
-            p = _joint_dual(np.flatnonzero(cand), ra, rb, ga, gb, hh, gsum, u, nu, W, L, p, work, steps,
+            p = _joint_dual(np.flatnonzero(cand), ra, rb, ga, gb, hh, gsum, u, nu, W, L, lo, p, work, steps,
                             20 * (N * m + 1))
             if p >= 0 and not _screen(cand, P, u, 0.0, ra, rb, ga, gb, hh, gsum):
-                if steps[0] == 0:
-                    return 0, 2
-                polish = work.copy()  # the projection on the working rows, its KKT conditions checked
-                u_dual, nu_dual = u.copy(), nu.copy()
-                if _joint_active_set(polish, R, ubar, viol, ra, rb, ga, gb, hh, gsum, u, nu, 3) == 0:
-                    u[:, :] = u_dual
-                    nu[:] = nu_dual
-                return 0, 3
+                return 0, (3 if steps[0] > 0 else 2)
         while True:
             cl = np.flatnonzero(cand)
-            n_soft = 0
-            for t in range(len(cl)):
-                if cl[t] < P:
-                    n_soft += 1
+            n_soft = np.searchsorted(cl, P)  # the pair rows (first in cl) are the soft ones
             status, slack = _joint_dense(cl, n_soft, ubar, ra, rb, ga, gb, hh, u, nu)
             if status < 0 or not _screen(cand, P, u, slack, ra, rb, ga, gb, hh, gsum):
                 return status, 4
@@ -724,6 +781,11 @@ if AVAILABLE:
         the previous call's active pairs hint[i, j] and bound rows hint[i, N + r] for every agent,
         and receives this call's.  Returns 1 when the slack relaxation was needed, 0 otherwise, -1
         on failure."""
+        if _ubar_meets_every_row(x, Ax, B, ubar, d_s, delta, pairs, bound):  # (stage 1 of _joint_solve)
+            u[:, :] = ubar
+            active[:, :] = 0.0
+            hint[:, :] = 0.0
+            return 0
         ra, rb, ga, gb, hh, viol, gsum, hinted, P = _joint_rows(x, Ax, B, ubar, d_s, delta, pairs, hint, bound)
         nu = np.zeros(len(hh))
         status = _joint_solve(ubar, ra, rb, ga, gb, hh, viol, gsum, hinted, P, u, nu, np.zeros(6, dtype=np.int64))

@@ -188,6 +188,50 @@ def test_joint_feasible_from_every_safe_state(single):
     assert seq_bad > 0
 
 
+@pytest.mark.parametrize("bounded", [False, True])
+def test_ubar_that_meets_every_row(bounded):
+    """The compiled filter's test of ubar against every row without building them
+    (_ubar_meets_every_row, from the nominal velocities) decides as the built rows and their
+    tolerance do, on safe swarms whose nominal inputs meet every row or break a few (some only
+    just); where it says so the filter returns ubar, no active pair and an empty hint."""
+    from saar_mj.saar import kernel_joint as kj
+    from saar_mj.saar.barrier import FEAS_TOL
+
+    rng = np.random.default_rng(41 + bounded)
+    N, d_s, delta = 10, 0.5, 3.0
+    bound = 2.0 if bounded else np.inf
+    decided = {True: 0, False: 0}
+    for trial in range(120):
+        x = safe_states(rng, N, d_s) * rng.uniform(1.0, 1.6)
+        A = rng.normal(size=(N, 3, 3)) * 0.2 * (trial % 2)
+        B = rng.normal(size=(N, 3, 3)) * 0.3 + np.eye(3)
+        ubar = rng.normal(size=(N, 3)) * rng.choice([0.05, 0.5, 1.5])
+        Ax = np.einsum("nij,nj->ni", A, x)
+        dl, pairs = np.full((N, N), delta), np.triu(np.ones((N, N)), 1)
+        hint = np.zeros((N, N + 6))
+        ra, rb, ga, gb, hh, viol, gsum, _, _ = kj._joint_rows(x, Ax, B, ubar, d_s, dl, pairs, hint, bound)
+        scale = 1.0 + np.abs(hh) + gsum * (1.0 + np.abs(ubar).max())
+        if trial % 3 == 0 and np.any(viol > 0):  # the worst row only just broken, or only just met
+            r = int(np.argmax(viol / scale))
+            g = np.zeros((N, 3))
+            g[ra[r]] += ga[r]
+            if rb[r] >= 0:
+                g[rb[r]] += gb[r]
+            ubar = ubar - (viol[r] - (2.0 if trial % 2 else 0.5) * FEAS_TOL * scale[r]) * g / np.sum(g * g)
+            ra, rb, ga, gb, hh, viol, gsum, _, _ = kj._joint_rows(x, Ax, B, ubar, d_s, dl, pairs, hint, bound)
+            scale = 1.0 + np.abs(hh) + gsum * (1.0 + np.abs(ubar).max())
+        built = not np.any((viol > 0) & (viol / scale > FEAS_TOL))
+        assert kj._ubar_meets_every_row(x, Ax, B, ubar, d_s, dl, pairs, bound) == built
+        decided[built] += 1
+        u, active, hint = np.empty_like(ubar), np.ones((N, N)), np.ones((N, N + 6))
+        kj.joint_filter(x, Ax, B, ubar, d_s, dl, pairs, u, active, hint, bound)
+        if built:
+            assert np.array_equal(u, ubar) and not active.any() and not hint.any()
+        else:
+            assert not np.array_equal(u, ubar)
+    assert min(decided.values()) >= 20
+
+
 def test_input_bound_and_the_stop_input():
     """Single integrators stop (u = 0) within any bound, so the bounded joint QP stays feasible at
     safe states; a follower whose stop input -B_i^-1 A_i x_i exceeds the bound can make it
@@ -285,13 +329,40 @@ def test_compiled_joint_answers_the_unbounded_crossing():
     assert d_min >= d_s - 1e-9
 
 
+def simultaneous_active_set(G, h, ubar, rows, iterations):
+    """The primal active-set rule that drops every negative multiplier and adds every broken row at
+    once, from the working rows ``rows`` ((nearly) dependent rows left out of each projection, in
+    index order): ("kkt", u) at the KKT point, ("cycle", period) when a working set comes back,
+    ("limit", None) after ``iterations``."""
+    work, seen = sorted(int(r) for r in rows), []
+    for _ in range(iterations):
+        if work in seen:
+            return "cycle", len(seen) - seen.index(work)
+        seen.append(work)
+        kept = []
+        for r in work:
+            Gk = G[kept + [r]]
+            if np.linalg.matrix_rank(Gk, tol=1e-9 * np.abs(Gk).max()) == len(kept) + 1:
+                kept.append(r)
+        Gw = G[kept]
+        nu = np.linalg.solve(Gw @ Gw.T, Gw @ ubar - h[kept]) if kept else np.zeros(0)
+        u = ubar - Gw.T @ nu
+        if np.any(nu < 0):
+            work = [r for r, v in zip(kept, nu) if v >= 0]
+            continue
+        broken = [r for r in np.flatnonzero(G @ u - h > 1e-9 * (1 + np.abs(h))) if r not in kept]
+        if not broken:
+            return "kkt", u
+        work = sorted(kept + [int(r) for r in broken])
+    return "limit", None
+
+
 def test_degenerate_rows_that_cycle_a_simultaneous_rule():
     """Five single integrators, every pair beyond d_s: the ten pair rows are the rigidity matrix of
     K5 in 3D, of rank 9 (one self-stress), a degenerate QP.  The primal iteration that drops every
-    negative multiplier and adds every broken row at once (the kernel's first try from the
-    previous call's rows, which it bounds) cycles on it between two working sets, from the rows
-    violated at ubar; the compiled filter, whose dual method cannot cycle, still gives the
-    enumerated KKT point (by the dual method itself, not its dense fallback), from no hint and
+    negative multiplier and adds every broken row at once cycles on it, from the rows violated at
+    ubar, while the enumerated KKT point exists; the compiled filter, whose dual method cannot
+    cycle, gives that point (by the dual method itself, not its dense fallback), from no hint and
     from that cycling start alike."""
     from saar_mj.saar import kernel_joint as kj
 
@@ -305,14 +376,19 @@ def test_degenerate_rows_that_cycle_a_simultaneous_rule():
     assert N == 5 and np.linalg.matrix_rank(G) == len(h) - 1
     assert np.min(np.linalg.norm(x[:, None] - x[None], axis=2)[np.triu_indices(N, 1)]) > d_s
     viol = G @ ubar.ravel() - h
-    # the simultaneous rule from the violated rows: no answer within 500 iterations (a cycle)
+    # the simultaneous rule from the violated rows: a cycle, no answer; on four of the followers
+    # (six independent rows) the same rule reaches the enumerated KKT point
+    assert simultaneous_active_set(G, h, ubar.ravel(), np.flatnonzero(viol > 0), 500)[0] == "cycle"
+    G4, h4, _ = dense_joint_qp(x[:4], A[:4], B[:4], d_s, delta)
+    assert np.linalg.matrix_rank(G4) == len(h4)
+    how, u4 = simultaneous_active_set(G4, h4, ubar[:4].ravel(), np.flatnonzero(G4 @ ubar[:4].ravel() > h4), 500)
+    assert how == "kkt" and np.abs(u4 - ubar[:4].ravel()).max() > 0.1
+    np.testing.assert_allclose(u4, kkt_enumeration(ubar[:4].ravel(), G4, h4), atol=1e-9)
     ra, rb, ga, gb, hh, viol_k, gsum, _, P = kj._joint_rows(x, np.zeros((N, 3)), B, ubar, d_s, np.full((N, N), delta),
                                                              np.triu(np.ones((N, N)), 1), np.zeros((N, N + 6)), np.inf)
     np.testing.assert_allclose(hh, h, rtol=1e-12)
     np.testing.assert_allclose(viol_k, viol, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(gsum, np.abs(ga).sum(1) + np.abs(gb).sum(1), rtol=1e-15)
-    assert kj._joint_active_set(viol > 0, len(h), ubar, viol, ra, rb, ga, gb, hh, gsum, ubar.copy(),
-                                np.zeros(len(h)), 500) == 0
     oracle = kkt_enumeration(ubar.ravel(), G, h)
     assert oracle is not None
     # the dual method answers it itself (stage 3), not through the dense fallback (stage 4)
