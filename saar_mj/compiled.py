@@ -24,6 +24,7 @@ kernel loaded from the cache does not use; it needs numba's runtime, which is st
 from __future__ import annotations
 
 import os
+import re
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -56,16 +57,26 @@ def user_cache_dir() -> Path:
     return Path(base) / "saar-mj"
 
 
-def kernel_digest() -> str:
-    """A digest of every source file of the package that holds compiled code (files that use
-    ``njit``), their relative paths included."""
+# A line of code that compiles: a decorator naming njit (``@njit``, ``@njit_inline``,
+# ``@numba.njit(...)``) or an assignment of one (``njit = numba.njit(...)``).  The word alone, in a
+# docstring or a comment, does not make a file a kernel source.
+_COMPILES = re.compile(rb"^[ \t]*(?:@[\w.]*\bnjit\w*\b|\w+[ \t]*=[ \t]*[\w.]*\bnjit\w*\()", re.MULTILINE)
+
+
+def kernel_sources(root: Path) -> list[Path]:
+    """The source files under ``root`` that hold compiled code (:data:`_COMPILES`), sorted."""
+    return [path for path in sorted(root.rglob("*.py")) if _COMPILES.search(path.read_bytes())]
+
+
+def kernel_digest(root: Path | None = None) -> str:
+    """A digest of every source file of the package that holds compiled code
+    (:func:`kernel_sources`), their relative paths included."""
     import hashlib
 
+    root = PACKAGE_DIR if root is None else root
     digest = hashlib.sha1()
-    for path in sorted(PACKAGE_DIR.rglob("*.py")):
-        text = path.read_bytes()
-        if b"njit" in text:
-            digest.update(path.relative_to(PACKAGE_DIR).as_posix().encode() + b"\0" + text)
+    for path in kernel_sources(root):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:16]
 
 

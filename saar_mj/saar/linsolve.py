@@ -11,13 +11,20 @@ import numpy as np
 from .jit import AVAILABLE
 
 if AVAILABLE:
-    from .jit import njit
+    from .jit import njit, njit_inline
 
-    @njit
+    @njit_inline
     def solve_pivoted(M, rhs, n, out, work):
         """out[:n] = M[:n, :n]^-1 rhs[:n] by Gaussian elimination with partial pivoting; ``work`` is
         scratch of at least n x n (M and rhs are left as they are).  Returns the smallest |pivot|
-        met (inf when n = 0): 0, and non-finite entries in out, when the leading block is singular."""
+        met (inf when n = 0): 0, and non-finite entries in out, when the leading block is singular.
+
+        The size is passed on as an int64: a caller whose count starts at a literal (``m = 0``) would
+        otherwise have the solve compiled a second time, for the literal's type."""
+        return _solve_pivoted(M, rhs, np.int64(n), out, work)
+
+    @njit
+    def _solve_pivoted(M, rhs, n, out, work):
         for r in range(n):
             out[r] = rhs[r]
             for c in range(n):

@@ -43,3 +43,34 @@ def test_a_singular_block_reports_a_zero_pivot():
     out, smallest = _solve(M, np.array([1.0, 1.0]), 2)
     assert smallest == 0.0
     assert not np.isfinite(out).all()
+
+
+def test_a_literal_size_compiles_no_second_solve():
+    """numba compiles a callee once per argument type, and a count that starts at a literal
+    (``m = 0``) is typed Literal[int] before it is typed int64: a plain compiled callee gets a
+    variant for each.  solve_pivoted passes the size on as an int64, so its solve has one."""
+    import numba
+    from numba import types
+
+    from saar_mj.saar import linsolve
+
+    @numba.njit
+    def probe(n):
+        return n + 1
+
+    @numba.njit
+    def counted(M, rhs, out, work):
+        m = 0
+        probe(m)
+        smallest = linsolve.solve_pivoted(M, rhs, m, out, work)
+        for _ in range(2):
+            m += 1
+            probe(m)
+            smallest = min(smallest, linsolve.solve_pivoted(M, rhs, m, out, work))
+        return smallest
+
+    M = np.array([[2.0, 1.0], [1.0, 3.0]])
+    assert counted(M, np.ones(2), np.empty(2), np.empty((2, 2))) > 0
+    assert any(isinstance(sig[0], types.Literal) for sig in probe.signatures)  # the premise
+    sizes = {sig[2] for sig in linsolve._solve_pivoted.signatures}
+    assert sizes == {types.int64}

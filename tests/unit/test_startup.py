@@ -148,6 +148,35 @@ def test_any_kernel_source_edit_moves_the_cache(tmp_path, monkeypatch):
     assert c.kernel_digest() != before
 
 
+def test_only_code_that_compiles_makes_a_kernel_source(tmp_path):
+    """A file is a kernel source when a line of its code compiles (a decorator naming njit, or an
+    assignment of one); the word in a docstring or a comment does not count, so editing the
+    documentation of compiled.py keeps the cache, while any edit of a file that compiles moves it."""
+    import saar_mj.compiled as c
+
+    names = {p.relative_to(c.PACKAGE_DIR).as_posix() for p in c.kernel_sources(c.PACKAGE_DIR)}
+    assert {"saar/jit.py", "saar/linsolve.py", "saar/stepper.py", "sim/certificate.py", "metrics.py"} <= names
+    assert "compiled.py" not in names and "bench.py" not in names
+    root = tmp_path / "pkg"
+    root.mkdir()
+    kernels = {"a.py": "@njit\ndef f(x):\n    return x\n",
+               "b.py": "    @numba.njit(cache=True)\n    def g(x):\n        return x\n",
+               "c.py": "import numba\njit_fast = numba.njit(fastmath=True)\n",
+               "d.py": "from .jit import njit_inline\n\n@njit_inline\ndef h(x):\n    return x\n"}
+    prose = {"e.py": '"""Loads what ``njit(cache=True)`` cached."""\n# njit is numba\'s\nX = "njit"\n'}
+    for name, text in {**kernels, **prose}.items():
+        (root / name).write_text(text)
+    assert [p.name for p in c.kernel_sources(root)] == sorted(kernels)
+    before = c.kernel_digest(root)
+    (root / "e.py").write_text(prose["e.py"] + '"""more about @njit kernels"""\n')
+    assert c.kernel_digest(root) == before
+    for name, text in kernels.items():
+        (root / name).write_text(text + "# edited\n")
+        assert c.kernel_digest(root) != before
+        (root / name).write_text(text)
+        assert c.kernel_digest(root) == before
+
+
 def test_compile_prunes_the_caches_of_other_sources(tmp_path, monkeypatch):
     import saar_mj.compiled as c
 
