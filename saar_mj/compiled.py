@@ -209,16 +209,53 @@ def _cached_signatures(dispatcher) -> list:
     return [key[0] for key in cache._cache_file._load_index() if key[1] == magic and key[2] == code]
 
 
+def _scipy_blas_present() -> bool:
+    """Whether SciPy's BLAS bindings (``scipy.linalg.cython_blas``, numba's BLAS) are installed,
+    found without importing scipy.linalg."""
+    import importlib.machinery
+    import importlib.util
+
+    spec = importlib.util.find_spec("scipy")
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    folder = Path(spec.submodule_search_locations[0]) / "linalg"
+    return any((folder / f"cython_blas{suffix}").is_file() for suffix in importlib.machinery.EXTENSION_SUFFIXES)
+
+
+@contextmanager
+def _blas_check_deferred():
+    """A cached kernel's environment imports ``numba.np.arraymath``, whose import checks that
+    numba's BLAS can be had by importing ``scipy.linalg.cython_blas``, which imports the
+    scipy.linalg package.  Where that file is installed the check's answer (yes) is given without
+    the import; the bindings are imported, as before, when a function that calls BLAS is compiled."""
+    if "numba.np.arraymath" in sys.modules or not _scipy_blas_present():
+        yield
+        return
+    from numba.np import linalg
+
+    ensure_blas = linalg.ensure_blas
+    linalg.ensure_blas = lambda: None
+    try:
+        yield
+    finally:
+        linalg.ensure_blas = ensure_blas
+        arraymath = sys.modules.get("numba.np.arraymath")
+        if arraymath is not None and getattr(arraymath, "ensure_blas", None) is not ensure_blas:
+            arraymath.ensure_blas = ensure_blas
+
+
 @contextmanager
 def _runtime_only(targetctx):
-    """numba's cache loads with its runtime started and the compiler's registry refresh skipped
-    (the refresh runs as usual before anything is compiled)."""
+    """numba's cache loads with its runtime started, the compiler's registry refresh skipped (the
+    refresh runs as usual before anything is compiled) and its BLAS check deferred
+    (:func:`_blas_check_deferred`)."""
     from numba.core.runtime import nrt
 
     nrt.rtsys.initialize(targetctx)
     targetctx.refresh = lambda: None  # shadows the method on this instance only
     try:
-        yield
+        with _blas_check_deferred():
+            yield
     finally:
         del targetctx.refresh
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from .graph import containment_weights
+from .riccati import care_solution
 from .scenario import Scenario, regulator_residual
 
 
@@ -38,7 +38,7 @@ def design(sc: Scenario) -> Design:
     Pi, P, K, H, care, reg = [], [], [], [], [], []
     for A, B, Q, U in zip(sc.A, sc.B, sc.Q, sc.U):
         Pi_i, r = regulator_residual(A, B, sc.S)
-        P_i = scipy.linalg.solve_continuous_are(A, B, Q, U)
+        P_i = care_solution(A, B, Q, U)
         P_i = 0.5 * (P_i + P_i.T)
         K_i = -np.linalg.solve(U, B.T @ P_i)
         Pi.append(Pi_i)

@@ -50,7 +50,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from scipy.linalg import lu_factor, lu_solve
+from .lapack import lu_factor, lu_solve
 
 EPS = np.finfo(float).eps
 S6 = 6 ** 0.5

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-import scipy.linalg
 
 from ..design import Design
 from ..errors import InputError
@@ -72,6 +71,8 @@ class LeaderGenerator:
         if self._eig is not None:
             lam, V, c = self._eig
             return (V @ (np.exp(lam * t)[:, None] * c)).real.T
+        import scipy.linalg  # here: only an S without a well-conditioned eigenbasis needs it
+
         return (scipy.linalg.expm(self.S * t) @ self.x0.T).T
 
 

@@ -62,6 +62,30 @@ assert main(["run", "--body", "none", "--duration", "0.05", "--quiet", "--out", 
     assert not {"scipy.integrate", "scipy.optimize", "scipy.special", "saar_mj.sweep", "saar_mj.generate"} & loaded
 
 
+def test_a_run_of_a_scene_solved_before_imports_no_scipy_linalg(tmp_path):
+    """The first run of a scene solves its CARE with scipy.linalg and keeps the solution; the next
+    (a fresh process) reads it back, factorises Radau's matrices with the same LAPACK loaded on its
+    own and loads its kernels with numba's BLAS check deferred: scipy.linalg is never imported, and
+    the trajectory is the first run's, bit for bit."""
+    code = f"""
+import json, sys, hashlib
+from pathlib import Path
+from saar_mj import riccati
+riccati.store_folder = lambda: Path({str(tmp_path)!r})
+from saar_mj.runner import run_scene
+r = run_scene(None, body="none", duration=0.3, progress=False)
+digest = hashlib.sha256(r.trajectory["x"].tobytes() + r.trajectory["u"].tobytes()).hexdigest()
+print(json.dumps(["scipy.linalg" in sys.modules, digest]))"""
+    runs = []
+    for _ in range(2):
+        proc = _python(code)
+        assert proc.returncode == 0, proc.stderr
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    (first_linalg, first), (second_linalg, second) = runs
+    assert first_linalg is True and second_linalg is False
+    assert first == second
+
+
 def test_a_run_without_video_loads_no_opengl(tmp_path):
     """`saar-mj run` renders nothing without --video, so MuJoCo is imported without a GL back end."""
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
@@ -327,13 +351,20 @@ from saar_mj.runner import run_scene
 r = run_scene(None, body="none", duration=0.3, progress=False)
 loaded_without = len(calls)
 np.save({str(out)!r}, r.trajectory["x"])
+import sys
 import numba
 @numba.njit
 def twice(v):
     return 2.0 * v
 value = twice(1.5)
-print(loaded_without, len(calls) > 0, value)""")
+blas_before = "scipy.linalg" in sys.modules
+@numba.njit
+def dot(a, b):
+    return np.dot(a, b)  # BLAS: its bindings are imported for this compile
+value += dot(np.ones(3), np.ones(3))
+print(loaded_without, len(calls) > 0, value, blas_before, "scipy.linalg" in sys.modules)""")
     assert proc.returncode == 0, proc.stderr
-    loaded_without, compiled_after, value = proc.stdout.strip().splitlines()[-1].split()
-    assert loaded_without == "0" and compiled_after == "True" and float(value) == 3.0
+    loaded_without, compiled_after, value, blas_before, blas_after = proc.stdout.strip().splitlines()[-1].split()
+    assert loaded_without == "0" and compiled_after == "True" and float(value) == 6.0
+    assert (blas_before, blas_after) == ("False", "True")
     np.testing.assert_array_equal(np.load(out), here.trajectory["x"])
