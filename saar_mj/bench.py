@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import compiled
 from .design import design
 from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .runner import resolve_scene, run_scene
@@ -363,6 +364,24 @@ def startup_table(body: str, runs: int = 3) -> tuple[dict[str, float], float]:
     return best, outside
 
 
+def floor_time(body: str, runs: int) -> float:
+    """The least wall time of ``runs`` floor processes (:func:`saar_mj.bench_startup.floor`) for a
+    paper-scene run with bodies ``body``: interpreter, numpy, numba, MuJoCo with bodies, the run's
+    kernels loaded from the cache."""
+    sc = resolve_scene(None)
+    kernels = compiled.run_kernels(build_reference(sc, design(sc), ControllerOptions()), sc, body)
+    cmd = [sys.executable, "-m", "saar_mj.bench_startup", "--floor"] + (["--mujoco"] if body != "none" else []) \
+        + [f"{fn.__module__}:{fn.__name__}" for fn in kernels]
+    best = float("inf")
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        best = min(best, time.perf_counter() - t0)
+        if proc.returncode != 0:
+            raise RuntimeError(f"the floor process failed: {proc.stderr.strip()[-500:]}")
+    return best
+
+
 def help_modules() -> list[str]:
     """The heavy modules among those `saar-mj --help` loads."""
     code = ("import sys\nfrom saar_mj.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
@@ -386,10 +405,12 @@ def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_r
             cold = time_process(args, cold_runs, cache_dir=tmp / name.replace(" ", "_"), out=tmp / "run") \
                 if case is not None and cold_runs > 0 else []
             inner = in_process.get(case) if case else None
+            least = floor_time(_body_of(case), warm_runs) if inner else None
             yield dict(command=name, case=case, warm_min=min(warm), warm_median=statistics.median(warm),
                        cold_min=min(cold) if cold else None, cold_median=statistics.median(cold) if cold else None,
                        in_process=inner, whole_over_in=min(warm) / inner if inner else None,
-                       cold_over_warm=min(cold) / min(warm) if cold else None)
+                       cold_over_warm=min(cold) / min(warm) if cold else None, floor=least,
+                       floor_over_in=(inner + least) / inner if inner else None)
 
 
 def loop_table(bodies=("pointmass", "quadrotor"), duration: float | None = None) -> list[dict]:
@@ -601,14 +622,17 @@ def print_whole_process(duration: float | None, warm_runs: int, cold_runs: int) 
         print(f"\n(the whole-process runs take the scene's own duration, not --duration {duration:g})")
     print(f"\n## Whole process, timed from outside ({warm_runs} runs warm: the install's numba cache; "
           f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each; paper scene, outputs written; in-process: "
-          f"the minimum of {warm_runs} runs in one process after a warm-up)")
+          f"the minimum of {warm_runs} runs in one process after a warm-up; floor: the least of {warm_runs} processes "
+          f"that only import numpy, numba and MuJoCo with bodies and load the run's kernels from the cache, and "
+          f"floor/in = (in-process + floor) / in-process, the whole/in no run process can beat)")
     print(f"{'command':<29} {'warm min s':>10} {'median':>7} {'cold min s':>10} {'median':>7} "
-          f"{'in-process s':>12} {'whole/in':>8} {'cold/warm':>9}")
+          f"{'in-process s':>12} {'whole/in':>8} {'cold/warm':>9} {'floor s':>7} {'floor/in':>8}")
     beyond = {}  # body -> warm whole process minus in-process run
     for r in whole_process_table(in_process, warm_runs, cold_runs):
         print(f"{r['command']:<29} {r['warm_min']:10.2f} {r['warm_median']:7.2f} {_fmt(r['cold_min'], '10.2f'):>10} "
               f"{_fmt(r['cold_median'], '7.2f'):>7} {_fmt(r['in_process'], '12.2f'):>12} "
-              f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9}", flush=True)
+              f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9} "
+              f"{_fmt(r['floor'], '7.2f'):>7} {_fmt(r['floor_over_in'], '8.2f'):>8}", flush=True)
         if r["in_process"]:
             beyond[_body_of(r["case"])] = r["warm_min"] - r["in_process"]
     print_startup_phases(beyond)

@@ -1,8 +1,14 @@
-"""Start-up phases of a ``saar-mj run`` process, timed from inside a fresh interpreter.
+"""Start-up phases of a ``saar-mj run`` process, timed from inside a fresh interpreter, and the
+floor of such a process.
 
-``python -m saar_mj.bench_startup BODY`` prints them as JSON; ``saar-mj bench`` runs it in fresh
-processes and prints where a whole process spends its time before the run begins.  This module
-imports nothing heavy itself, so each phase is charged what it imports first.
+``python -m saar_mj.bench_startup BODY`` prints the phases as JSON; ``saar-mj bench`` runs it in
+fresh processes and prints where a whole process spends its time before the run begins.  This
+module imports nothing heavy itself, so each phase is charged what it imports first.
+
+``python -m saar_mj.bench_startup --floor [--mujoco] MODULE:NAME ...`` is the least a run process
+can do: start the interpreter, import numpy, numba (and MuJoCo), the modules that define the
+run's kernels, load those kernels from numba's cache, and end.  ``saar-mj bench`` times it from
+outside: no run can start and end in less.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ def startup_phases(body: str) -> dict:
         phases[name] = time.perf_counter() - t0
         return value
 
-    for module in ("numpy", "scipy.linalg", "numba"):
+    for module in ("numpy", "numba"):
         timed(f"import {module}", lambda: importlib.import_module(module))
     if body != "none":
         timed("import mujoco", lambda: importlib.import_module("mujoco"))
@@ -55,8 +61,33 @@ def startup_phases(body: str) -> dict:
     return {"phases": phases, "variants": loaded, "setup_s": setup_s}
 
 
+def floor(kernels: list[str], mujoco: bool) -> int:
+    """Import numpy, numba (and mujoco), then load each of ``kernels`` (``module:name`` of a
+    compiled function) from numba's cache; returns how many variants it loaded."""
+    import importlib
+
+    import numba  # noqa: F401
+    import numpy  # noqa: F401
+
+    from . import compiled
+
+    if mujoco:
+        import mujoco  # noqa: F401
+    dispatchers = []
+    for entry in kernels:
+        module, name = entry.split(":")
+        dispatchers.append(getattr(importlib.import_module(module), name))
+    if not all(compiled.is_cached(d) for d in dispatchers):
+        raise SystemExit(f"not all of {kernels} are in numba's cache: run saar-mj compile first")
+    return compiled.load_cached(dispatchers)
+
+
 if __name__ == "__main__":
-    print(json.dumps(startup_phases(sys.argv[1] if len(sys.argv) > 1 else "pointmass")), flush=True)
+    if sys.argv[1:2] == ["--floor"]:
+        args = sys.argv[2:]
+        print(json.dumps({"variants": floor([a for a in args if a != "--mujoco"], "--mujoco" in args)}), flush=True)
+    else:
+        print(json.dumps(startup_phases(sys.argv[1] if len(sys.argv) > 1 else "pointmass")), flush=True)
     import gc
 
     gc.freeze()  # as saar-mj's main does before the interpreter ends

@@ -263,6 +263,24 @@ def test_bench_times_whole_processes_and_sees_help_imports():
         time_process(("run", "no-such-scene.toml"), 1)
 
 
+def test_bench_floor_process_loads_the_run_kernels_only(monkeypatch):
+    """The floor process imports numpy and numba (MuJoCo with bodies) and loads the named kernels
+    from the cache, nothing of the run; it refuses kernels that are not cached."""
+    from saar_mj.bench import floor_time
+    from saar_mj.bench_startup import floor
+
+    assert floor_time("none", 1) > 0
+    loaded = _loaded_after("from saar_mj.bench_startup import floor\n"
+                           "assert floor(['saar_mj.saar.kernel:closed_loop_batch', 'saar_mj.metrics:_min_distance2'], False) >= 2")
+    assert {"numba", "saar_mj.saar.kernel"} <= loaded
+    assert not {"mujoco", "scipy.linalg", "saar_mj.runner", "saar_mj.design"} & loaded
+    import saar_mj.compiled as c
+
+    monkeypatch.setattr(c, "is_cached", lambda dispatcher: False)
+    with pytest.raises(SystemExit, match="saar-mj compile"):
+        floor(["saar_mj.saar.kernel:closed_loop_batch"], False)
+
+
 def test_compile_command_leaves_every_kernel_cached(capsys):
     """After `saar-mj compile` a fresh process finds in numba's cache every kernel that a run of
     each configuration it warms calls from Python (compiled.run_kernels)."""
