@@ -37,6 +37,9 @@ def startup_phases(body: str) -> dict:
     for module in ("numpy", "numba"):
         timed(f"import {module}", lambda: importlib.import_module(module))
     if body != "none":
+        import os
+
+        os.environ.setdefault("MUJOCO_GL", "disable")  # as saar-mj run without rendering
         timed("import mujoco", lambda: importlib.import_module("mujoco"))
 
     def modules():
@@ -72,6 +75,9 @@ def floor(kernels: list[str], mujoco: bool) -> int:
     from . import compiled
 
     if mujoco:
+        import os
+
+        os.environ.setdefault("MUJOCO_GL", "disable")  # as saar-mj run without rendering
         import mujoco  # noqa: F401
     dispatchers = []
     for entry in kernels:

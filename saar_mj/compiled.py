@@ -60,12 +60,23 @@ def user_cache_dir() -> Path:
 # A line of code that compiles: a decorator naming njit (``@njit``, ``@njit_inline``,
 # ``@numba.njit(...)``) or an assignment of one (``njit = numba.njit(...)``).  The word alone, in a
 # docstring or a comment, does not make a file a kernel source.
-_COMPILES = re.compile(rb"^[ \t]*(?:@[\w.]*\bnjit\w*\b|\w+[ \t]*=[ \t]*[\w.]*\bnjit\w*\()", re.MULTILINE)
+_COMPILES = re.compile(rb"[ \t]*(?:@[\w.]*\bnjit\w*\b|\w+[ \t]*=[ \t]*[\w.]*\bnjit\w*\()")  # from a line's start
 
 
 def kernel_sources(root: Path) -> list[Path]:
     """The source files under ``root`` that hold compiled code (:data:`_COMPILES`), sorted."""
-    return [path for path in sorted(root.rglob("*.py")) if _COMPILES.search(path.read_bytes())]
+    return [path for path in sorted(root.rglob("*.py")) if _compiles(path.read_bytes())]
+
+
+def _compiles(text: bytes) -> bool:
+    """Whether a line of ``text`` that names njit compiles (each such line tested from its start:
+    a few times faster than a search of every line)."""
+    at = text.find(b"njit")
+    while at >= 0:
+        if _COMPILES.match(text, text.rfind(b"\n", 0, at) + 1):
+            return True
+        at = text.find(b"njit", at + 4)
+    return False
 
 
 def kernel_digest(root: Path | None = None) -> str:
