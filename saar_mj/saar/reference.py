@@ -430,12 +430,11 @@ class _Deadline:
 def _fixed_grid_counters(system: ReferenceSystem, fixed, samples: _Samples) -> tuple[dict, dict]:
     """The fixed-grid integrator's counters for the ReferenceRun, and its events (count, first
     time) by kind; the steps faster than the speed bound join the samples' count."""
-    from .stepper import ABOVE_TOL, EVENT_COUNTS, NEWTON_UNRESOLVED, QP_SWITCH, REJECTED, SPEED_BOUND
-
     counters = dict(newton_misses=0, newton_unresolved=0, rejected_steps=0, steps_at_min=0, qp_switch_steps=0,
                     qp_switch_worst=0.0)
     if fixed is None:
         return counters, {}
+    from .stepper import ABOVE_TOL, EVENT_COUNTS, NEWTON_UNRESOLVED, QP_SWITCH, REJECTED, SPEED_BOUND  # fixed grid only
     counters = dict(newton_misses=int(fixed.stats[:, 1].sum()), newton_unresolved=int(fixed.counts[NEWTON_UNRESOLVED]),
                     rejected_steps=int(fixed.counts[REJECTED]), steps_at_min=int(fixed.counts[ABOVE_TOL]),
                     qp_switch_steps=int(fixed.counts[QP_SWITCH]), qp_switch_worst=float(fixed.switch_worst[0]))
@@ -448,18 +447,19 @@ def _fixed_grid_counters(system: ReferenceSystem, fixed, samples: _Samples) -> t
 
 def _inaccuracies(system: ReferenceSystem, method: str, events: dict, speed_first: float) -> list[str]:
     """What keeps a run that reached its end from being accurate (empty: nothing)."""
-    from .stepper import ABOVE_TOL, MAX_HALVINGS, NEWTON_UNRESOLVED
-
     problems = []
-    if ABOVE_TOL in events:
-        n, t = events[ABOVE_TOL]
-        problems.append(f"the {method} integrator kept {n} step(s) at its smallest size "
-                        f"(step / 2^{MAX_HALVINGS}) with an error indicator above step_tol = "
-                        f"{system.sc.integration.step_tol:g} (first at t = {t:.4f} s)")
-    if NEWTON_UNRESOLVED in events:
-        n, t = events[NEWTON_UNRESOLVED]
-        problems.append(f"{n} step(s) at the smallest size kept a follower Newton solve that missed its "
-                        f"tolerance (first at t = {t:.4f} s)")
+    if events:  # the fixed-grid integrator's events (an adaptive run has none)
+        from .stepper import ABOVE_TOL, MAX_HALVINGS, NEWTON_UNRESOLVED
+
+        if ABOVE_TOL in events:
+            n, t = events[ABOVE_TOL]
+            problems.append(f"the {method} integrator kept {n} step(s) at its smallest size "
+                            f"(step / 2^{MAX_HALVINGS}) with an error indicator above step_tol = "
+                            f"{system.sc.integration.step_tol:g} (first at t = {t:.4f} s)")
+        if NEWTON_UNRESOLVED in events:
+            n, t = events[NEWTON_UNRESOLVED]
+            problems.append(f"{n} step(s) at the smallest size kept a follower Newton solve that missed its "
+                            f"tolerance (first at t = {t:.4f} s)")
     if system.speed_bound_violations:
         problems.append(f"a follower moved faster than the neighbourhood scheme's speed_bound = "
                         f"{system.sc.safety.speed_bound:g} m/s at {system.speed_bound_violations} check(s) "

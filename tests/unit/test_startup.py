@@ -60,6 +60,7 @@ from saar_mj.cli import main
 assert main(["run", "--body", "none", "--duration", "0.05", "--quiet", "--out", {str(tmp_path / "out")!r}]) == 0""")
     assert "saar_mj.saar.radau" in loaded and "saar_mj.runner" in loaded
     assert not {"scipy.integrate", "scipy.optimize", "scipy.special", "saar_mj.sweep", "saar_mj.generate"} & loaded
+    assert "saar_mj.saar.stepper" not in loaded  # the fixed-grid integrators: an adaptive run does without them
 
 
 def test_a_run_of_a_scene_solved_before_imports_no_scipy_linalg(tmp_path):
