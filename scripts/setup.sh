@@ -24,6 +24,10 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q -e ".[test]"
+# Byte-compile the package as pip does for a regular install: an editable one is compiled at its
+# first import, and never kept where PYTHONDONTWRITEBYTECODE is set, so every run would compile
+# saar_mj's sources again (0.1 s of a run's start-up at a load near 5).
+.venv/bin/python -m compileall -q saar_mj >/dev/null
 # Compile the numba kernels now, where waiting is expected, rather than in the first run (a minute
 # or two; a no-op when they are cached already).
 echo "setup: compiling the kernels (once per install)" >&2
