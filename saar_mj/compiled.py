@@ -24,6 +24,7 @@ kernel loaded from the cache does not use; it needs numba's runtime, which is st
 from __future__ import annotations
 
 import os
+import re
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -56,16 +57,37 @@ def user_cache_dir() -> Path:
     return Path(base) / "saar-mj"
 
 
-def kernel_digest() -> str:
-    """A digest of every source file of the package that holds compiled code (files that use
-    ``njit``), their relative paths included."""
+# A line of code that compiles: a decorator naming njit (``@njit``, ``@njit_inline``,
+# ``@numba.njit(...)``) or an assignment of one (``njit = numba.njit(...)``).  The word alone, in a
+# docstring or a comment, does not make a file a kernel source.
+_COMPILES = re.compile(rb"[ \t]*(?:@[\w.]*\bnjit\w*\b|\w+[ \t]*=[ \t]*[\w.]*\bnjit\w*\()")  # from a line's start
+
+
+def kernel_sources(root: Path) -> list[Path]:
+    """The source files under ``root`` that hold compiled code (:data:`_COMPILES`), sorted."""
+    return [path for path in sorted(root.rglob("*.py")) if _compiles(path.read_bytes())]
+
+
+def _compiles(text: bytes) -> bool:
+    """Whether a line of ``text`` that names njit compiles (each such line tested from its start:
+    a few times faster than a search of every line)."""
+    at = text.find(b"njit")
+    while at >= 0:
+        if _COMPILES.match(text, text.rfind(b"\n", 0, at) + 1):
+            return True
+        at = text.find(b"njit", at + 4)
+    return False
+
+
+def kernel_digest(root: Path | None = None) -> str:
+    """A digest of every source file of the package that holds compiled code
+    (:func:`kernel_sources`), their relative paths included."""
     import hashlib
 
+    root = PACKAGE_DIR if root is None else root
     digest = hashlib.sha1()
-    for path in sorted(PACKAGE_DIR.rglob("*.py")):
-        text = path.read_bytes()
-        if b"njit" in text:
-            digest.update(path.relative_to(PACKAGE_DIR).as_posix().encode() + b"\0" + text)
+    for path in kernel_sources(root):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:16]
 
 
@@ -198,16 +220,53 @@ def _cached_signatures(dispatcher) -> list:
     return [key[0] for key in cache._cache_file._load_index() if key[1] == magic and key[2] == code]
 
 
+def _scipy_blas_present() -> bool:
+    """Whether SciPy's BLAS bindings (``scipy.linalg.cython_blas``, numba's BLAS) are installed,
+    found without importing scipy.linalg."""
+    import importlib.machinery
+    import importlib.util
+
+    spec = importlib.util.find_spec("scipy")
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    folder = Path(spec.submodule_search_locations[0]) / "linalg"
+    return any((folder / f"cython_blas{suffix}").is_file() for suffix in importlib.machinery.EXTENSION_SUFFIXES)
+
+
+@contextmanager
+def _blas_check_deferred():
+    """A cached kernel's environment imports ``numba.np.arraymath``, whose import checks that
+    numba's BLAS can be had by importing ``scipy.linalg.cython_blas``, which imports the
+    scipy.linalg package.  Where that file is installed the check's answer (yes) is given without
+    the import; the bindings are imported, as before, when a function that calls BLAS is compiled."""
+    if "numba.np.arraymath" in sys.modules or not _scipy_blas_present():
+        yield
+        return
+    from numba.np import linalg
+
+    ensure_blas = linalg.ensure_blas
+    linalg.ensure_blas = lambda: None
+    try:
+        yield
+    finally:
+        linalg.ensure_blas = ensure_blas
+        arraymath = sys.modules.get("numba.np.arraymath")
+        if arraymath is not None and getattr(arraymath, "ensure_blas", None) is not ensure_blas:
+            arraymath.ensure_blas = ensure_blas
+
+
 @contextmanager
 def _runtime_only(targetctx):
-    """numba's cache loads with its runtime started and the compiler's registry refresh skipped
-    (the refresh runs as usual before anything is compiled)."""
+    """numba's cache loads with its runtime started, the compiler's registry refresh skipped (the
+    refresh runs as usual before anything is compiled) and its BLAS check deferred
+    (:func:`_blas_check_deferred`)."""
     from numba.core.runtime import nrt
 
     nrt.rtsys.initialize(targetctx)
     targetctx.refresh = lambda: None  # shadows the method on this instance only
     try:
-        yield
+        with _blas_check_deferred():
+            yield
     finally:
         del targetctx.refresh
 
