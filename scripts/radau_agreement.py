@@ -55,7 +55,7 @@ def measure(sc, T, **integration):
     return dict(status=r.status, tail=tail, dmin=min_pair_distance(r.x), umax=float(np.linalg.norm(r.u, axis=-1).max()),
                 rejected=r.rejected_steps, at_min=r.steps_at_min, qp_switch=r.qp_switch_steps,
                 newton_unresolved=r.newton_unresolved, wall=wall, steps=r.n_steps,
-                companion=(f"{twin['ec_norm_tail_max']:.4f} / {twin['min_pair_distance']:.5f}"
+                companion=(f"{twin['ec_norm_tail_max']:.4f} / {twin['min_pair_distance']:.5f} / {twin['steps']}"
                            if "ec_norm_tail_max" in twin else twin.get("status", "-")))
 
 
@@ -67,7 +67,7 @@ def main() -> None:
     ap.add_argument("--companion", action="store_true", help="the fixed-grid runs with their companion run")
     args = ap.parse_args()
     print("| case | method | status | tail | min distance (m) | max input | steps | rejected | at min | QP switch "
-          "| Newton unresolved | companion tail / distance | agrees | wall (s) | load |")
+          "| Newton unresolved | companion tail / distance / steps | agrees | wall (s) | load |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in args.cases.split(","):
         make, T = CASES[name]
