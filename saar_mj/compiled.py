@@ -167,15 +167,10 @@ def run_kernels(system, sc, body: str) -> list:
             from .saar.stepper import fixed_grid_steps
 
             entries.append(fixed_grid_steps)
-    if body != "none":
-        from .sim import tracking
+    if body != "none":  # one compiled control period per body type, with the certificate or without it
+        from .sim import control_step
 
-        entries += [tracking._point_mass_accel] if body == "pointmass" else [tracking._se3_force,
-                                                                            tracking._se3_commands]
-        if sc.physics.body_filter:
-            from .sim.certificate import _certify_packed
-
-            entries.append(_certify_packed)
+        entries.append(control_step._pointmass_period if body == "pointmass" else control_step._quadrotor_period)
     return entries
 
 

@@ -362,8 +362,6 @@ class BodyCertificate:
         if self.plant is not None:  # the prediction from the attitude loop's state (else: the delay model)
             plant[:] = self.plant.vector(self.M * bounds.dt)
             act_i[:] = self.plant.act
-        # what a call passes for a body without attitude state (point masses; the delay model)
-        self._no_attitude = (np.zeros((N, 3, 3)), np.zeros((N, 6)), np.zeros(1))
         self._w[:self.M] = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
         self._prm[:] = [self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M), self.Ub.min(),
                         float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew, 0, 0, 0, 0, 0, 0]
@@ -396,16 +394,25 @@ class BodyCertificate:
         certificate's buffers until the next call.  ``attitude`` = (R [N, 3, 3], qv [N, 6], mjData.act) is
         the quadrotors' attitude, body rates (qv[:, 3:6]) and motor states, which the prediction starts
         from; without it a quadrotor is taken as trimmed for its last command (:meth:`trimmed`)."""
-        out = self._out
         if self.plant is None:
-            attitude = self._no_attitude
-        elif attitude is None:
+            return self.took(_certify_packed(p, v, a_nom, self._F, self._I, self._B))
+        if attitude is None:
             attitude = self.trimmed()
-        self.flags = _certify_packed(p, v, a_nom, *attitude, self._F, self._I, self._B)
-        out.backup = bool(self.flags & BACKUP)
+        return self.took(_certify_attitude(p, v, a_nom, *attitude, self._F, self._I, self._B))
+
+    @property
+    def buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The float, integer and boolean buffers a compiled caller passes to :func:`_certify_packed` or
+        :func:`_certify_attitude` (then :meth:`took` with their answer)."""
+        return self._F, self._I, self._B
+
+    def took(self, flags: int) -> Certified:
+        """The answer of the call that returned ``flags`` (the bits CHANGED | BARRIER | BACKUP)."""
+        self.flags = flags
+        self._out.backup = bool(flags & BACKUP)
         if self.start_outside is None:
             self.start_outside = int(self._counts[0])
-        return out
+        return self._out
 
     def _jump_gains(self, step: float = 0.1) -> np.ndarray:
         """Per axis, how far p^ and v^ move per unit change of the held command (s^2, s): the prediction
@@ -536,13 +543,13 @@ def _tol(b):
 
 
 @numba.njit(cache=True)
-def _project(a0, G, b, K, out):
+def _project(a0, G, b, K, x):
     """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3 (unit row normals); False when the set
-    is empty.  The dual active-set method of Goldfarb and Idnani (Math. Programming 27, 1983) with the
-    identity Hessian: start at a0, add the most violated row, take primal and dual steps (dropping rows
-    whose multiplier reaches zero) until it holds; at most three rows are active in R^3."""
-    x = out
-    x[:] = a0
+    is empty; the answer in x.  The dual active-set method of Goldfarb and Idnani (Math. Programming 27,
+    1983) with the identity Hessian: start at a0, add the most violated row, take primal and dual steps
+    (dropping rows whose multiplier reaches zero) until it holds; at most three rows are active in R^3."""
+    for k in range(3):  # loops, not slice copies: each of those compiles a formatted shape-mismatch message
+        x[k] = a0[k]
     act = np.empty(3, dtype=np.int64)
     u = np.zeros(3)
     m = 0
@@ -677,18 +684,26 @@ def _views(F, I, B):
 
 
 @numba.njit(cache=True)
-def _certify_packed(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
-    """:func:`_certify` on the arrays of the three buffers (one call from Python, nine arguments): the
-    measured positions, velocities and commanded accelerations [N, 3], and for a quadrotor its
-    attitudes R [N, 3, 3], velocities qv [N, 6] (body rates in 3:6) and mjData.act."""
+def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
+    """:func:`_certify` on the arrays of the three buffers, for bodies without an attitude state (point
+    masses; the delay model): the measured positions, velocities and commanded accelerations [N, 3]."""
     pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows, \
         flags = _views(F, I, B)
-    M = int(prm[5])
-    if M > 0 and plant[5] > 0:  # the state one lag ahead from the attitude loop's own state
-        newest = (head[0] + M - 1) % M
-        _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1], ahold)
     return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
-                    override, push, flags, counts, plant[5] > 0, ahold)
+                    override, push, flags, counts, False, ahold)
+
+
+@numba.njit(cache=True)
+def _certify_attitude(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
+    """:func:`_certify_packed` for quadrotors, the barriers posed on the state one lag ahead predicted from
+    each body's attitude R [N, 3, 3], velocities qv [N, 6] (body rates in 3:6) and motor states (mjData.act).
+    A separate entry, so that a point-mass run compiles none of the prediction."""
+    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows, \
+        flags = _views(F, I, B)
+    newest = (head[0] + int(prm[5]) - 1) % int(prm[5])
+    _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1], ahold)
+    return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
+                    override, push, flags, counts, True, ahold)
 
 
 @numba.njit(cache=True)
@@ -708,8 +723,10 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
     Rs, Rn = np.empty((3, 3)), np.empty((3, 3))
     W, hd, F, u, a4, am, wr = np.empty(3), np.empty(3), np.empty(3), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
     for i in range(p_meas.shape[0]):
-        Rs[:] = R[i]
-        W[:] = qv[i, 3:6]
+        for k in range(3):  # copied by loops (see _project)
+            W[k] = qv[i, 3 + k]
+            for q in range(3):
+                Rs[k, q] = R[i, k, q]
         for m in range(4):
             a4[m] = act[act_i[i, m]]
         for k in range(3):
@@ -748,7 +765,9 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
                 p_out[i, k] += h * v_out[i, k] + 0.5 * h * h * a
                 v_out[i, k] += h * a
                 a_out[i, k] = a
-            Rs[:] = Rn
+            for r in range(3):
+                for q in range(3):
+                    Rs[r, q] = Rn[r, q]
 
 
 @numba.njit(cache=True)
@@ -777,7 +796,9 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code)
     bits = _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, counts)
     if M > 0:
-        pending[h0, :, :] = acc
+        for i in range(acc.shape[0]):
+            for ax in range(3):
+                pending[h0, i, ax] = acc[i, ax]
         head[0] = (h0 + 1) % M
     return bits
 
@@ -909,7 +930,8 @@ def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, c
     M, slew = int(prm[5]), prm[9]
     KU = Ub.shape[0]
     for i in range(a_nom.shape[0]):
-        acc[i] = a_nom[i]
+        for ax in range(3):
+            acc[i, ax] = a_nom[i, ax]
         code[i] = 0
         if brake[i]:
             continue
@@ -974,7 +996,8 @@ def _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, count
                 want[ax] = -(v[i, ax] - vu * u_ax) / t_brake + 4 * s_max * u_ax
             if not _project(want, UG, Ub, KU, acc[i]):
                 _into(want, UG, Ub)
-                acc[i] = want
+                for ax in range(3):
+                    acc[i, ax] = want[ax]
         rows[i] = code[i] > 0
         if code[i] >= 2:
             bits |= BARRIER

@@ -65,6 +65,7 @@ from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
 from .certificate import BACKUP, BARRIER, CHANGED, BodyCertificate, body_bounds
+from .control_step import control_period
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
 
@@ -111,7 +112,7 @@ class BodyRun:
     body_filter_lag: float | None = None  # s, the lag the certificate predicts over
     max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
     max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
-    body_filter_wall_s: float = 0.0  # s of wall time inside the certificate's calls
+    body_filter_wall_s: float = 0.0  # s of wall time in the compiled control periods with the certificate (law and commands included)
     body_filter_projected_s: float = 0.0  # s of control periods in which it only brought commands into U
     body_filter_start_outside: int | None = None  # pairs and floors outside the safe set at the first period
     body_filter_prediction_error: float | None = None  # m, largest ||p(t + lag) - p^|| (None: no lag or off)
@@ -262,7 +263,7 @@ class BodyLoop:
         self.projected = 0  # control periods in which the certificate only brought commands into U
         self.changed = np.zeros(N, dtype=bool)  # followers whose command the certificate changed in the last act
         self.predicted = np.full((T, N, 3), np.nan) if self.cert is not None and self.cert.M > 0 else None
-        self.cert_wall = 0.0  # s inside the certificate's calls
+        self.cert_wall = 0.0  # s in the compiled control periods that ran the certificate
         self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
         self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
         self.a_last = np.zeros((N, 3))  # the realised acceleration of the last period
@@ -324,18 +325,13 @@ class BodyLoop:
         the tracking law's commanded accelerations, filtered by the body certificate when it is on,
         become actuator commands."""
         wall0 = time.perf_counter()
-        model, data, tracker, k = self.model, self.data, self.tracker, self.k
-        acc = tracker.command(data, x, v, a)
-        if self.cert is None:
-            self.saturated += tracker.apply(data, acc)
-            self.a_cmd[k] = acc
-        else:
-            c0 = time.perf_counter()
-            safe = self.cert(tracker.pos, tracker.vel, acc, tracker.attitude(data))
-            self.cert_wall += time.perf_counter() - c0
-            self.saturated += tracker.apply(data, safe.acc, safe.rows)
-            self.a_cmd[k] = safe.acc
-            flags = self.cert.flags
+        model, data, k = self.model, self.data, self.k
+        cut, applied = control_period(self.tracker, self.cert, data, x, v, a)
+        self.saturated += cut
+        self.a_cmd[k] = applied
+        if self.cert is not None:
+            self.cert_wall += time.perf_counter() - wall0
+            safe, flags = self.cert._out, self.cert.flags
             if flags:
                 self.override[k] = safe.override
                 self.active += bool(flags & BARRIER)

@@ -190,6 +190,7 @@ class _Tracker:
         self.pos = np.zeros((self.N, 3))  # measured positions of the last command, world, m
         self.vel = np.zeros((self.N, 3))  # measured linear velocities, world, m/s
         self.acc = np.zeros((self.N, 3))  # the last commanded accelerations, m/s^2 (gravity not included)
+        self._zero_noise = np.zeros((self.N, 3))  # the measurement error without noise
 
     def _noise(self) -> tuple[np.ndarray, np.ndarray]:
         """This update's measurement error (dp, dv) [N, 3]: the draw :meth:`measure` took, else a new one."""
@@ -241,13 +242,15 @@ class PointMassTracker(_Tracker):
         super().__init__(scene, noise, motors)
         gear = scene.model.actuator_gear[scene.actuators[0], np.arange(3)]  # force_k on world axis k
         self._m_per_ctrl = self.mass / (self.motors.gain * gear)  # [3] kg per unit of control
-        self._zero = np.zeros((self.N, 3))  # the measurement error without noise
         m = self.motors
         force = np.abs(m.gain * gear) * m.ctrl_max
         if not (np.all(np.isfinite(m.ctrl_max)) and np.array_equal(m.ctrl_min, -m.ctrl_max) and np.ptp(force) == 0):
             raise InputError("the pointmass model (pointmass.xml in assets/): field ctrlrange: the force motors need "
                              f"one symmetric, finite force limit on every axis, got {np.c_[m.ctrl_min, m.ctrl_max].tolist()}")
         self.f_max = float(force[0])  # N per axis
+        # the law as the compiled control period reads it: w^2, 2 zeta w, g, kg per unit of control, control range
+        self._law = np.concatenate([[self.omega**2, 2 * self.zeta * self.omega, self.gravity], self._m_per_ctrl,
+                                    m.ctrl_min, m.ctrl_max])
 
     def command(self, data: mujoco.MjData, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Commanded accelerations [N, 3] for references ``x, v, a`` [N, 3] (also kept in ``self.acc``).
@@ -258,7 +261,7 @@ class PointMassTracker(_Tracker):
         """
         if _point_mass_accel is None:
             return self.command_numpy(data, x, v, a)
-        dp, dv = self._noise() if self.noise is not None else (self._zero, self._zero)
+        dp, dv = self._noise() if self.noise is not None else (self._zero_noise, self._zero_noise)
         _point_mass_accel(data.xpos.reshape(-1), data.qvel, self._xpos, self._vel, dp, dv, x, v, a,
                           self.omega**2, 2 * self.zeta * self.omega, self.pos, self.vel, self.acc)
         return self.acc
@@ -379,6 +382,7 @@ class QuadrotorTracker(_Tracker):
         self._F_rows = np.zeros((self.N, 3))  # work buffer of _override
         self._no_rows = np.zeros(self.N, dtype=bool)  # the mask apply passes without one
         self._qv, self._R = np.zeros((self.N, 6)), np.tile(np.eye(3), (self.N, 1, 1))
+        self._qv_buf, self._R_buf = self._qv, self._R  # what the compiled control period measures into
         self._params = np.array([self.mass, self.kx, self.kv, self.weight, self._lift_min, self.thrust_cap,
                                  self._cap2, self._tan2_tilt, self._sec2_tilt, self.ctrl_max, *self.kR, *self.kW,
                                  *self._gyro, self.thrust_floor])
@@ -662,7 +666,8 @@ if numba is not None:
                 for k in range(3):
                     F_in[i, k] = acc[i, k] * mass
                 F_in[i, 2] += weight
-            F[:] = F_in[i]
+            for k in range(3):  # a loop, not a slice copy (which compiles a formatted shape-mismatch message)
+                F[k] = F_in[i, k]
             cut |= _se3_body(F, R[i], qv[i, 3:6], heading[i], prm, mix, mix_t, u_out[i])
         return cut
 

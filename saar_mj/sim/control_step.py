@@ -1,0 +1,114 @@
+"""One control period of the bodies as one compiled call: measurement, tracking law, body certificate
+and actuator commands.
+
+Written out in Python the period is three compiled calls and a dozen small array operations
+(``tracker.command``, ``BodyCertificate.__call__``, ``tracker.apply``), each paying numba's dispatch;
+here :func:`control_period` makes one call per period, with the certificate or without it.  The
+numbers are those of the three calls bit for bit: the same compiled laws
+(:func:`~saar_mj.sim.tracking._point_mass_accel`, :func:`~saar_mj.sim.tracking._se3_force`,
+:func:`~saar_mj.sim.tracking._se3_commands`, :func:`~saar_mj.sim.certificate._certify_packed`,
+:func:`~saar_mj.sim.certificate._certify_attitude`) on the same inputs, and the point mass's
+controls written as the loop of :meth:`PointMassTracker.apply <saar_mj.sim.tracking.PointMassTracker.apply>`.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numba
+import numpy as np
+
+from .certificate import BodyCertificate, _certify_attitude, _certify_packed, _views
+from .tracking import PointMassTracker, QuadrotorTracker, _point_mass_accel, _se3_commands, _se3_force
+
+_NO_CERT = (np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_))  # the buffers passed without it
+CUT = 8  # the bit of control_period's answer set when a tracker's request was cut (above the certificate's)
+
+
+def control_period(tracker, cert: BodyCertificate | None, data: mujoco.MjData, x: np.ndarray, v: np.ndarray,
+                   a: np.ndarray) -> tuple[bool, np.ndarray]:
+    """Track references ``x, v, a`` [N, 3] (world) for one control period: measure (noise included, kept in
+    ``tracker.pos`` and ``tracker.vel``), form the commanded accelerations (``tracker.acc``), filter them
+    through ``cert`` when given (its answer then read with ``cert.took``) and write the actuator commands
+    to ``data.ctrl``.  Returns whether a request was cut and the accelerations the actuators were given."""
+    if tracker.noise is not None:
+        dp, dv = tracker._noise()
+    else:
+        dp = dv = tracker._zero_noise
+    on = cert is not None
+    F, I, B = cert.buffers if on else _NO_CERT
+    if isinstance(tracker, PointMassTracker):
+        bits = _pointmass_period(data.xpos.reshape(-1), data.qvel, data.ctrl, tracker._xpos, tracker._vel,
+                                 tracker._ctrl, dp, dv, x, v, a, tracker._law, tracker.pos, tracker.vel,
+                                 tracker.acc, tracker.ctrl, F, I, B, on)
+    else:
+        assert isinstance(tracker, QuadrotorTracker)
+        tracker._R = tracker._R_buf
+        tracker._qv = tracker._qv_buf
+        bits = _quadrotor_period(data.xpos.reshape(-1), data.qvel, data.xmat.reshape(-1), data.act, data.ctrl,
+                                 tracker._xpos, tracker._qvel, tracker._xmat, tracker._ctrl, dp, dv, x, v, a,
+                                 tracker._params, tracker.gravity, tracker.mix, tracker._mix_t, tracker._heading, tracker._F,
+                                 tracker.pos, tracker.vel, tracker.acc, tracker._qv, tracker._R, tracker.ctrl,
+                                 F, I, B, on)
+    if on:
+        safe = cert.took(bits & ~CUT)
+        return bool(bits & CUT), safe.acc
+    return bool(bits & CUT), tracker.acc
+
+
+@numba.njit(cache=True)
+def _pointmass_period(xpos, qvel, ctrl_out, ix, iv, ic, dp, dv, x, v, a, law, pos, vel, acc, ctrl, F, I, B, on):
+    """The point masses' period: law = (w^2, 2 zeta w, g, kg per unit of control [3], control range low [3],
+    high [3]); returns the certificate's bits, with CUT where a control was cut to its range."""
+    _point_mass_accel(xpos, qvel, ix, iv, dp, dv, x, v, a, law[0], law[1], pos, vel, acc)
+    bits = 0
+    safe = acc
+    if on:
+        bits = _certify_packed(pos, vel, acc, F, I, B)
+        safe = _views(F, I, B)[9]  # the certificate's answer
+    for i in range(acc.shape[0]):
+        for k in range(3):
+            u = safe[i, k] + law[2] if k == 2 else safe[i, k]
+            u *= law[3 + k]
+            lo, hi = law[6 + k], law[9 + k]
+            if u < lo or u > hi:
+                bits |= CUT
+            u = min(max(u, lo), hi)
+            ctrl[i, k] = u
+            ctrl_out[ic[i, k]] = u
+    return bits
+
+
+@numba.njit(cache=True)
+def _quadrotor_period(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp, dv, x, v, a, prm, g, mix, mix_t,
+                      heading, F_des, pos, vel, acc, qv, R, ctrl, F, I, B, on):
+    """The quadrotors' period (the measurement of QuadrotorTracker._measure, then command, the certificate
+    and apply; g the gravity); returns the certificate's bits, with CUT where the mixer cut a request."""
+    mass = prm[0]
+    for i in range(pos.shape[0]):
+        for k in range(3):
+            pos[i, k] = xpos[ixpos[i, k]] + dp[i, k]
+            for q in range(3):
+                R[i, k, q] = xmat[ixmat[i, 3 * k + q]]
+        for k in range(6):
+            qv[i, k] = qvel[iqv[i, k]] + dv[i, k] if k < 3 else qvel[iqv[i, k]]
+        for k in range(3):
+            vel[i, k] = qv[i, k]
+    _se3_force(pos, qv, x, v, a, prm, F_des)
+    for i in range(pos.shape[0]):
+        for k in range(3):
+            acc[i, k] = F_des[i, k] / mass
+        acc[i, 2] -= g
+    bits = 0
+    safe, rows = acc, np.zeros(pos.shape[0], dtype=np.bool_)
+    if on:
+        bits = _certify_attitude(pos, vel, acc, R, qv, act, F, I, B)
+        views = _views(F, I, B)
+        safe, rows = views[9], views[19]  # the certificate's answer and the rows it changed
+    if _se3_commands(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl):
+        bits |= CUT
+    for i in range(ctrl.shape[0]):
+        for m in range(ctrl.shape[1]):
+            ctrl_out[ic[i, m]] = ctrl[i, m]
+    return bits
+
+
