@@ -41,9 +41,10 @@ Faults of the physics layer (beyond the paper), from ``sc.physics``:
 The body certificate (:mod:`saar_mj.sim.certificate`, ``[physics] body_filter``, on by default):
 each control period the tracker forms its commanded accelerations from the measured states
 (``tracker.command``), the certificate brings them into the body's realisable set and replaces
-those of the agents whose braking barriers bind (``BodyCertificate.__call__``, invoked in one
-place, :meth:`BodyLoop.act`, so the closed loop of :mod:`saar_mj.sim.closed_loop` gets it too),
-and the tracker turns them into actuator commands (``tracker.apply``).  Off, the loop calls
+those of the agents whose braking barriers bind (``BodyCertificate.__call__``), and the tracker
+turns them into actuator commands (``tracker.apply``): one compiled call,
+:func:`~saar_mj.sim.control_step.control_period`, made in one place, :meth:`BodyLoop.act`, so the
+closed loop of :mod:`saar_mj.sim.closed_loop` gets it too.  Off, the same call runs
 ``apply(command(...))``, the tracking law exactly as without a certificate.  Either way the
 realised acceleration of every control period, ``(v(t + dt) - v(t)) / dt`` of the true body
 velocities, is compared with the commanded one (``max_accel_error``); with the certificate on,
