@@ -13,7 +13,6 @@ from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, ReferenceRun, integrate
 from saar_mj.scenario import PAPER_SCENE, MeasurementNoise, WeakMotor, Wind, load_scene
 from saar_mj.sim import physics
-from saar_mj.sim.certificate import Certified
 from saar_mj.sim.physics import simulate_bodies
 
 PAPER_SECONDS = 6.0  # past the attack onset (3 s) and the quadrotors' contacts without the filter (5.3 s)
@@ -75,19 +74,20 @@ def test_paper_scene_point_masses_keep_zero_contacts_and_the_certificate_barely_
 
 
 def test_off_is_the_tracking_law_alone(sc, references, monkeypatch):
-    """Off, the loop is the run in which the certificate is consulted and its answer ignored, so
+    """Off, the loop (one compiled call per period) is the run in which the tracker's command and apply
+    are called from Python and the certificate is consulted between them with its answer ignored, so
     no number depends on it (the tracker's split into command and apply is exact: apply of the
     unchanged command is the tracking law)."""
     ref = references("no-cbf", "quadrotor", 1.0)
     off = simulate_bodies(sc, ref, "quadrotor", body_filter=False)
     calls = []
 
-    def ignored(self, p, v, a_nom, attitude=None):
-        calls.append(1)
-        return Certified(a_nom, np.zeros(len(a_nom), dtype=bool), np.zeros(len(a_nom)), False,
-                         np.zeros(len(a_nom), dtype=np.int64))
+    def ignored(tracker, cert, data, x, v, a):
+        acc = tracker.command(data, x, v, a)
+        calls.append(cert(tracker.pos, tracker.vel, acc, tracker.attitude(data)))
+        return tracker.apply(data, acc), acc
 
-    monkeypatch.setattr(physics.BodyCertificate, "__call__", ignored)
+    monkeypatch.setattr(physics, "control_period", ignored)
     consulted = simulate_bodies(sc, ref, "quadrotor", body_filter=True)
     assert len(calls) == len(ref.t) - 1
     np.testing.assert_array_equal(off.body_pos, consulted.body_pos)
