@@ -60,6 +60,31 @@ from saar_mj.cli import main
 assert main(["run", "--body", "none", "--duration", "0.05", "--quiet", "--out", {str(tmp_path / "out")!r}]) == 0""")
     assert "saar_mj.saar.radau" in loaded and "saar_mj.runner" in loaded
     assert not {"scipy.integrate", "scipy.optimize", "scipy.special", "saar_mj.sweep", "saar_mj.generate"} & loaded
+    assert "saar_mj.saar.stepper" not in loaded  # the fixed-grid integrators: an adaptive run does without them
+
+
+def test_a_run_of_a_scene_solved_before_imports_no_scipy_linalg(tmp_path):
+    """The first run of a scene solves its CARE with scipy.linalg and keeps the solution; the next
+    (a fresh process) reads it back, factorises Radau's matrices with the same LAPACK loaded on its
+    own and loads its kernels with numba's BLAS check deferred: scipy.linalg is never imported, and
+    the trajectory is the first run's, bit for bit."""
+    code = f"""
+import json, sys, hashlib
+from pathlib import Path
+from saar_mj import riccati
+riccati.store_folder = lambda: Path({str(tmp_path)!r})
+from saar_mj.runner import run_scene
+r = run_scene(None, body="none", duration=0.3, progress=False)
+digest = hashlib.sha256(r.trajectory["x"].tobytes() + r.trajectory["u"].tobytes()).hexdigest()
+print(json.dumps(["scipy.linalg" in sys.modules, digest]))"""
+    runs = []
+    for _ in range(2):
+        proc = _python(code)
+        assert proc.returncode == 0, proc.stderr
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    (first_linalg, first), (second_linalg, second) = runs
+    assert first_linalg is True and second_linalg is False
+    assert first == second
 
 
 def test_a_run_without_video_loads_no_opengl(tmp_path):
@@ -148,6 +173,35 @@ def test_any_kernel_source_edit_moves_the_cache(tmp_path, monkeypatch):
     assert c.kernel_digest() != before
 
 
+def test_only_code_that_compiles_makes_a_kernel_source(tmp_path):
+    """A file is a kernel source when a line of its code compiles (a decorator naming njit, or an
+    assignment of one); the word in a docstring or a comment does not count, so editing the
+    documentation of compiled.py keeps the cache, while any edit of a file that compiles moves it."""
+    import saar_mj.compiled as c
+
+    names = {p.relative_to(c.PACKAGE_DIR).as_posix() for p in c.kernel_sources(c.PACKAGE_DIR)}
+    assert {"saar/jit.py", "saar/linsolve.py", "saar/stepper.py", "sim/certificate.py", "metrics.py"} <= names
+    assert "compiled.py" not in names and "bench.py" not in names
+    root = tmp_path / "pkg"
+    root.mkdir()
+    kernels = {"a.py": "@njit\ndef f(x):\n    return x\n",
+               "b.py": "    @numba.njit(cache=True)\n    def g(x):\n        return x\n",
+               "c.py": "import numba\njit_fast = numba.njit(fastmath=True)\n",
+               "d.py": "from .jit import njit_inline\n\n@njit_inline\ndef h(x):\n    return x\n"}
+    prose = {"e.py": '"""Loads what ``njit(cache=True)`` cached."""\n# njit is numba\'s\nX = "njit"\n'}
+    for name, text in {**kernels, **prose}.items():
+        (root / name).write_text(text)
+    assert [p.name for p in c.kernel_sources(root)] == sorted(kernels)
+    before = c.kernel_digest(root)
+    (root / "e.py").write_text(prose["e.py"] + '"""more about @njit kernels"""\n')
+    assert c.kernel_digest(root) == before
+    for name, text in kernels.items():
+        (root / name).write_text(text + "# edited\n")
+        assert c.kernel_digest(root) != before
+        (root / name).write_text(text)
+        assert c.kernel_digest(root) == before
+
+
 def test_compile_prunes_the_caches_of_other_sources(tmp_path, monkeypatch):
     import saar_mj.compiled as c
 
@@ -208,6 +262,24 @@ def test_bench_times_whole_processes_and_sees_help_imports():
     assert help_modules() == []
     with pytest.raises(RuntimeError, match="failed"):  # a failing command is reported, not timed
         time_process(("run", "no-such-scene.toml"), 1)
+
+
+def test_bench_floor_process_loads_the_run_kernels_only(monkeypatch):
+    """The floor process imports numpy and numba (MuJoCo with bodies) and loads the named kernels
+    from the cache, nothing of the run; it refuses kernels that are not cached."""
+    from saar_mj.bench import floor_time
+    from saar_mj.bench_startup import floor
+
+    assert floor_time("none", 1) > 0
+    loaded = _loaded_after("from saar_mj.bench_startup import floor\n"
+                           "assert floor(['saar_mj.saar.kernel:closed_loop_batch', 'saar_mj.metrics:_min_distance2'], False) >= 2")
+    assert {"numba", "saar_mj.saar.kernel"} <= loaded
+    assert not {"mujoco", "scipy.linalg", "saar_mj.runner", "saar_mj.design"} & loaded
+    import saar_mj.compiled as c
+
+    monkeypatch.setattr(c, "is_cached", lambda dispatcher: False)
+    with pytest.raises(SystemExit, match="saar-mj compile"):
+        floor(["saar_mj.saar.kernel:closed_loop_batch"], False)
 
 
 def test_compile_command_leaves_every_kernel_cached(capsys):
@@ -298,13 +370,20 @@ from saar_mj.runner import run_scene
 r = run_scene(None, body="none", duration=0.3, progress=False)
 loaded_without = len(calls)
 np.save({str(out)!r}, r.trajectory["x"])
+import sys
 import numba
 @numba.njit
 def twice(v):
     return 2.0 * v
 value = twice(1.5)
-print(loaded_without, len(calls) > 0, value)""")
+blas_before = "scipy.linalg" in sys.modules
+@numba.njit
+def dot(a, b):
+    return np.dot(a, b)  # BLAS: its bindings are imported for this compile
+value += dot(np.ones(3), np.ones(3))
+print(loaded_without, len(calls) > 0, value, blas_before, "scipy.linalg" in sys.modules)""")
     assert proc.returncode == 0, proc.stderr
-    loaded_without, compiled_after, value = proc.stdout.strip().splitlines()[-1].split()
-    assert loaded_without == "0" and compiled_after == "True" and float(value) == 3.0
+    loaded_without, compiled_after, value, blas_before, blas_after = proc.stdout.strip().splitlines()[-1].split()
+    assert loaded_without == "0" and compiled_after == "True" and float(value) == 6.0
+    assert (blas_before, blas_after) == ("False", "True")
     np.testing.assert_array_equal(np.load(out), here.trajectory["x"])
