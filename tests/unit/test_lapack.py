@@ -8,11 +8,11 @@ import subprocess
 import sys
 import warnings
 
+from saar_mj.saar import lapack  # first: importing saar_mj sets one BLAS thread before scipy loads OpenBLAS
+
 import numpy as np
 import pytest
 import scipy.linalg
-
-from saar_mj.saar import lapack
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.complex128])

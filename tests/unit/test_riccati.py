@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+from saar_mj import riccati  # first: importing saar_mj sets one BLAS thread before scipy loads OpenBLAS
+
 import numpy as np
 import pytest
 import scipy.linalg
-
-from saar_mj import riccati
 from saar_mj.scenario import PAPER_SCENE, load_scene
 
 
