@@ -267,9 +267,18 @@ def cmd_compile(args) -> int:
     from .compiled import cache_location, prune_stale
     from .runner import compile_runs, run_scene
 
+    from .compiled import say_no_more
+
+    runs = compile_runs()
+    print(f"saar-mj compile: the kernels of {len(runs)} kinds of run (several minutes on a small machine the "
+          f"first time, a moment once cached in {cache_location()})", file=sys.stderr, flush=True)
+    say_no_more()  # the line above stands for each run's own
     t0 = time.perf_counter()
-    for sc, body in compile_runs():
+    for k, (sc, body) in enumerate(runs, 1):
+        t1 = time.perf_counter()
         run_scene(sc, body=body, duration=0.01, progress=False)
+        print(f"  [{k}/{len(runs)}] {sc.integration.method}, {sc.safety.scheme} scheme, {sc.physics.loop} loop, "
+              f"body {body}: {time.perf_counter() - t1:.1f} s", file=sys.stderr, flush=True)
     stale = prune_stale()
     print(f"saar-mj compile: kernels ready after {time.perf_counter() - t0:.1f} s (cached in {cache_location()}"
           + (f"; {len(stale)} stale cache entries of other sources removed)" if stale else ")"))

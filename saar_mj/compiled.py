@@ -158,6 +158,12 @@ def is_cached(dispatcher) -> bool:
 _announced = False
 
 
+def say_no_more() -> None:
+    """No :func:`announce_compile` line in this process: its caller has said what compiles."""
+    global _announced
+    _announced = True
+
+
 def announce_compile(dispatchers, what: str = "the kernels of this run") -> bool:
     """Print one line to stderr when some of ``dispatchers`` are about to be compiled; returns
     whether any is.  Printed once per process."""
