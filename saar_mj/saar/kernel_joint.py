@@ -444,16 +444,22 @@ if AVAILABLE:
                 r += 1
 
     @njit_inline
+    def _gap_and_rate(x, w, i, j):
+        """||d||^2 and d^T (w_i - w_j) for the pair's gap d = x_i - x_j."""
+        dd = 0.0
+        dw = 0.0
+        for a in range(x.shape[1]):
+            da = x[i, a] - x[j, a]
+            dd += da * da
+            dw += da * (w[i, a] - w[j, a])
+        return dd, dw
+
+    @njit_inline
     def _pair_row(r, i, j, x, Ax, B, ubar, d_s, delta, ga, gb, hh, viol, gsum):
         """Row r of the joint QP for the pair i < j (see _joint_rows): ga[r], gb[r], hh[r], viol[r],
         gsum[r]."""
         n, m = x.shape[1], B.shape[2]
-        dd = 0.0
-        dA = 0.0
-        for a in range(n):
-            da = x[i, a] - x[j, a]
-            dd += da * da
-            dA += da * (Ax[i, a] - Ax[j, a])
+        dd, dA = _gap_and_rate(x, Ax, i, j)
         hh[r] = -delta[i, j] * (d_s * d_s - dd) + 2.0 * dA
         gu = 0.0
         s = 0.0
@@ -499,12 +505,7 @@ if AVAILABLE:
             for j in range(i + 1, N):
                 if pairs[i, j] <= 0.5:
                     continue
-                dd = 0.0
-                dv = 0.0
-                for a in range(n):
-                    da = x[i, a] - x[j, a]
-                    dd += da * da
-                    dv += da * (v[i, a] - v[j, a])
+                dd, dv = _gap_and_rate(x, v, i, j)
                 if delta[i, j] * (d_s * d_s - dd) - 2.0 * dv > 0.0:
                     _pair_row(np.int64(0), i, j, x, Ax, B, ubar, d_s, delta, ga, gb, hh, viol, gsum)
                     if viol[0] > 0.0 and viol[0] / (1.0 + abs(hh[0]) + gsum[0] * (1.0 + umax)) > FEAS_TOL:
