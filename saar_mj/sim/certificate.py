@@ -73,7 +73,11 @@ and the kernel does not form them: with ``w = 2 max ||v^||``, ``L = max ||c_last
 ``sigma C / |q| - L`` with the smallest share ``sigma = s_min / (s_min + s_max)``.  So every row of a pair
 beyond ``D + u`` is redundant once ``sigma C_lo >= |q|_hi (s_max + L)`` (without the prediction: ``sigma C_lo
 >= s_max``, no ``L``, no ``a_H``); the bound is monotone in ``u``, and :func:`_pair_radius` finds the smallest such
-``u`` per call to within a factor 1 + 0.5 / 2^6.
+``u`` per call to within a factor 1 + 0.5 / 2^6, unless it fails at ``u = e - D`` (``e`` the diagonal of the
+swarm's bounding box, which no pair exceeds): then no pair lies beyond the radius, and it is not searched.
+The rows are formed for blocks of pairs, step by step (the pairs' directions, supports, right-hand sides),
+each step one loop over the block's arrays without branches that the compiler runs on several pairs at
+once, and then appended pair by pair: the same operations on the same numbers as pair by pair.
 
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
@@ -463,19 +467,6 @@ from .tracking import _se3_body  # noqa: E402
 
 
 @numba.njit(cache=True)
-def _support_pair(V, n0, n1, n2):
-    """``s(n)``, its vertex, ``s(-n)`` and its vertex, in one pass over the vertices."""
-    best, arg, low, arg_low = -np.inf, 0, np.inf, 0
-    for k in range(V.shape[0]):
-        s = V[k, 0] * n0 + V[k, 1] * n1 + V[k, 2] * n2
-        if s > best:
-            best, arg = s, k
-        if s < low:
-            low, arg_low = s, k
-    return best, arg, -low, arg_low
-
-
-@numba.njit(cache=True)
 def _support(V, n0, n1, n2):
     """``max_k V[k] . n`` and the index of the vertex attaining it."""
     best, arg = -np.inf, 0
@@ -500,9 +491,25 @@ def _screen_bounds(v, last, ahold, predicted):
 
 
 @numba.njit(cache=True)
-def _pair_radius(w, L, aH, prm, predicted):
+def _extent(p):
+    """The diagonal of the bounding box of the positions p [N, 3]: no pair is farther apart."""
+    e2 = 0.0
+    for ax in range(3):
+        lo = hi = p[0, ax]
+        for i in range(1, p.shape[0]):
+            lo, hi = min(lo, p[i, ax]), max(hi, p[i, ax])
+        e2 += (hi - lo) ** 2
+    return math.sqrt(e2)
+
+
+@numba.njit(cache=True)
+def _pair_radius(w, L, aH, prm, predicted, extent):
     """Centre distance ``D + u`` beyond which every row of a pair closing at most at ``w`` is redundant over U
-    (module docstring, "Rows that cannot bind, and the pair radius"); inf where no u is found."""
+    (module docstring, "Rows that cannot bind, and the pair radius"); inf where no u is found, and where no
+    pair is farther apart than ``extent`` is beyond it (the bound is monotone in u: if it fails at
+    u = extent - D the radius lies beyond every pair and screens none out, so it is not searched)."""
+    if extent <= prm[1] or not _redundant_beyond(extent - prm[1], w, L, aH, prm, predicted):
+        return np.inf
     u = max(1e-4, w * w / (4 * prm[6]))  # sqrt(2 A_lo u) = w: the bound needs more
     for it in range(200):
         if _redundant_beyond(u, w, L, aH, prm, predicted):
@@ -790,7 +797,7 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     nrow = np.zeros(p.shape[0], dtype=np.int64)
     bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
     w_max, L, aH = _screen_bounds(v, last, ahold, predicted)
-    R = _pair_radius(w_max, L, aH, prm, predicted)
+    R = _pair_radius(w_max, L, aH, prm, predicted, _extent(p))
     _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, bad, brake, push, counts)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts)
     _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code)
@@ -828,70 +835,218 @@ def _add_row(G, b, J, nrow, i, g0, g1, g2, rhs, partner):
     nrow[i] = k + 1
 
 
-@numba.njit(cache=True)
+# the pairs of one block, one per column of the scratch array S: what _gather_pairs writes ...
+_D0, _W0, _AH0, _LI0, _LJ0 = 0, 3, 6, 9, 12  # d = p_i - p_j, dv = v_i - v_j, a_end,i - a_end,j, c_last,i, c_last,j
+_R2, _R, _N0, _NV = 15, 16, 17, 20  # ||d||^2, r, n (3 rows), n . dv
+_SI, _SJ, _E0, _H, _C, _ROOT, _BI, _BJ, _Q0, _QN = 21, 22, 23, 26, 27, 28, 29, 30, 31, 34  # ... and what the rows need
+_FIELDS = 35
+_BLOCK = 128  # pairs per block: S stays in the first-level cache
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, bad, brake, push, counts):
     """Every pair's braking barrier (pairs closer than R, the pair radius) split into its agents' rows, those
-    that can bind; pairs already inside D are marked to brake apart, and pairs with h < 0 counted."""
-    D, gamma, dt, s_max = prm[1], prm[3], prm[4], prm[7]
-    Y, Yv = prm[10:13], prm[13:16]  # per axis: the shift of p^ and v^ per unit change of the command
+    that can bind; pairs already inside D are marked to brake apart, and pairs with h < 0 counted.  The
+    pairs go in blocks in the order (i, j > i); each step is one pass over a block's arrays (a loop
+    without branches, which the compiler runs several pairs at a time), then the rows are appended pair by
+    pair in that order."""
     N = p.shape[0]
-    R2 = R * R
-    for i in range(N):
-        for j in range(i + 1, N):
-            d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
-            r2 = d0 * d0 + d1 * d1 + d2 * d2
-            if r2 >= R2:
-                continue
-            r = math.sqrt(r2)
-            if r <= D:  # already inside the certified distance: no barrier value, both brake apart
-                counts[0] += 1
-                brake[i] = brake[j] = True
-                if r > 0:
-                    for ax in range(3):
-                        push[i, ax] += (p[i, ax] - p[j, ax]) / r
-                        push[j, ax] -= (p[i, ax] - p[j, ax]) / r
-                continue
-            w0, w1, w2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
-            n0, n1, n2 = d0 / r, d1 / r, d2 / r
-            nv = n0 * w0 + n1 * w1 + n2 * w2
-            si, ki, sj, kj = _support_pair(UV, n0, n1, n2)
-            A = si + sj
-            root = math.sqrt(2 * A * (r - D))
-            h = root + nv
-            if h < 0:
-                counts[0] += 1
-            # A' = (w_i(n) - w_j(-n)) . n' with n' = (dv - (n . dv) n) / r
-            t0, t1, t2 = (w0 - nv * n0) / r, (w1 - nv * n1) / r, (w2 - nv * n2) / r
-            e0, e1, e2 = UV[ki, 0] - UV[kj, 0], UV[ki, 1] - UV[kj, 1], UV[ki, 2] - UV[kj, 2]
-            c = (gamma * h**3 + (w0 * w0 + w1 * w1 + w2 * w2 - nv * nv) / r + A * nv / root
-                 + (e0 * t0 + e1 * t1 + e2 * t2) * root / (2 * A))
-            q0, q1, q2 = n0, n1, n2
-            bi, bj = si / A * c, sj / A * c
-            if predicted:
-                # (p^, v^) flows with the acceleration at the lag's end, and a change of the command shifts
-                # it at once (Y, Yv): h' = grad h . (v^, a_end) + (Y g_p + Yv n) . (change) / dt, with g_p
-                # the gradient of h in dp (the root's, n.dv's and A's terms)
-                en = e0 * n0 + e1 * n1 + e2 * n2
-                f = root / (2 * A * r)
-                g0 = A / root * n0 + t0 + f * (e0 - en * n0)
-                g1 = A / root * n1 + t1 + f * (e1 - en * n1)
-                g2 = A / root * n2 + t2 + f * (e2 - en * n2)
-                q0, q1, q2 = (Y[0] * g0 + Yv[0] * n0) / dt, (Y[1] * g1 + Yv[1] * n1) / dt, (Y[2] * g2 + Yv[2] * n2) / dt
-                qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-                C = c + n0 * (ahold[i, 0] - ahold[j, 0]) + n1 * (ahold[i, 1] - ahold[j, 1]) + n2 * (ahold[i, 2] - ahold[j, 2])
-                bi = (si / A * C - (q0 * last[i, 0] + q1 * last[i, 1] + q2 * last[i, 2])) / qn
-                bj = (sj / A * C + (q0 * last[j, 0] + q1 * last[j, 1] + q2 * last[j, 2])) / qn
-                q0, q1, q2 = q0 / qn, q1 / qn, q2 / qn
-            # agent i: -q . a_i <= b_i;  agent j: q . a_j <= b_j (q = n, b = s / A c without the prediction);
-            # a row with b >= s_max holds for every a in U (|a| <= s_max) and is left out
-            if bi < s_max:
-                _add_row(G, b, J, nrow, i, -q0, -q1, -q2, bi, j)
-                if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > bi:
-                    bad[i] = True
-            if bj < s_max:
-                _add_row(G, b, J, nrow, j, q0, q1, q2, bj, i)
-                if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > bj:
-                    bad[j] = True
+    size = max(1, min(_BLOCK, N * (N - 1) // 2))
+    S = np.empty((_FIELDS, size))
+    K = np.empty((4, size), dtype=np.int64)  # i, j, the vertices of s_i(n) and s_j(-n)
+    i, j = 0, 1
+    while i < N - 1:
+        m, i, j = _gather_pairs(p, v, last, ahold, R * R, i, j, S, K)
+        _directions(S, m)
+        _supports(UV, S, K, m)
+        _barriers(prm, predicted, S, m)
+        _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _gather_pairs(p, v, last, ahold, R2, i, j, S, K):
+    """From pair (i, j) on, the next pairs closer than the pair radius (squared: R2) as the columns of S (d,
+    dv, the difference of the accelerations at the lag's end and the agents' last commands) and K; returns
+    their count and the pair to start the next block from."""
+    N, m = p.shape[0], 0
+    while i < N - 1 and m < S.shape[1]:
+        d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
+        r2 = d0 * d0 + d1 * d1 + d2 * d2
+        if r2 < R2:
+            S[_R2, m], S[_D0, m], S[_D0 + 1, m], S[_D0 + 2, m] = r2, d0, d1, d2
+            for ax in range(3):
+                S[_W0 + ax, m] = v[i, ax] - v[j, ax]
+                S[_AH0 + ax, m] = ahold[i, ax] - ahold[j, ax]
+                S[_LI0 + ax, m] = last[i, ax]
+                S[_LJ0 + ax, m] = last[j, ax]
+            K[0, m], K[1, m] = i, j
+            m += 1
+        j += 1
+        if j == N:
+            i += 1
+            j = i + 1
+    return m, i, j
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _directions(S, m):
+    """r, the unit normal n = d / r and the normal speed n . dv of a block's m pairs (not finite where
+    r = 0: a pair inside D, which _append_rows handles without them)."""
+    r2, d0, d1, d2, w0, w1, w2 = S[_R2], S[_D0], S[_D0 + 1], S[_D0 + 2], S[_W0], S[_W0 + 1], S[_W0 + 2]
+    rr, n0, n1, n2, nv = S[_R], S[_N0], S[_N0 + 1], S[_N0 + 2], S[_NV]
+    for t in range(m):
+        r = math.sqrt(r2[t])
+        rr[t] = r
+        a0, a1, a2 = d0[t] / r, d1[t] / r, d2[t] / r
+        n0[t], n1[t], n2[t] = a0, a1, a2
+        nv[t] = a0 * w0[t] + a1 * w1[t] + a2 * w2[t]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _supports(V, S, K, m):
+    """s_i(n) = max_k V_k . n and s_j(-n) = max_k -V_k . n of a block's m pairs, the first vertex k attaining
+    each (K[2], K[3]), and the vertices' difference w_i(n) - w_j(-n); the vertices in order in the outer
+    loop, four at a time."""
+    n0, n1, n2, si, sj = S[_N0], S[_N0 + 1], S[_N0 + 2], S[_SI], S[_SJ]
+    ki, kj = K[2], K[3]
+    for t in range(m):
+        si[t] = sj[t] = -np.inf
+        ki[t] = kj[t] = 0
+    k = 0
+    while k < V.shape[0]:
+        step = min(4, V.shape[0] - k)
+        if step == 4:
+            _supports_4(V, k, n0, n1, n2, si, sj, ki, kj, m)
+        else:
+            _supports_1(V, k, n0, n1, n2, si, sj, ki, kj, m)
+            step = 1
+        k += step
+    for t in range(m):
+        for ax in range(3):
+            S[_E0 + ax, t] = V[ki[t], ax] - V[kj[t], ax]
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _better(s, k, best, arg):
+    """The running maximum and its first index after value s of index k (a later equal value does not
+    replace it)."""
+    up = s > best
+    return (s if up else best), (k if up else arg)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _supports_1(V, k, n0, n1, n2, si, sj, ki, kj, m):
+    """Vertex k against every pair's running maxima of V . n and of -V . n."""
+    V0, V1, V2 = V[k, 0], V[k, 1], V[k, 2]
+    for t in range(m):
+        s = V0 * n0[t] + V1 * n1[t] + V2 * n2[t]
+        si[t], ki[t] = _better(s, k, si[t], ki[t])
+        sj[t], kj[t] = _better(-s, k, sj[t], kj[t])
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _supports_4(V, k, n0, n1, n2, si, sj, ki, kj, m):
+    """Vertices k to k + 3, in order, against every pair's running maxima (one load and store of them)."""
+    a0, a1, a2, b0, b1, b2 = V[k, 0], V[k, 1], V[k, 2], V[k + 1, 0], V[k + 1, 1], V[k + 1, 2]
+    c0, c1, c2, e0, e1, e2 = V[k + 2, 0], V[k + 2, 1], V[k + 2, 2], V[k + 3, 0], V[k + 3, 1], V[k + 3, 2]
+    for t in range(m):
+        x, y, z = n0[t], n1[t], n2[t]
+        sa, sb = a0 * x + a1 * y + a2 * z, b0 * x + b1 * y + b2 * z
+        sc, se = c0 * x + c1 * y + c2 * z, e0 * x + e1 * y + e2 * z
+        hi, khi = _better(sa, k, si[t], ki[t])
+        hi, khi = _better(sb, k + 1, hi, khi)
+        hi, khi = _better(sc, k + 2, hi, khi)
+        si[t], ki[t] = _better(se, k + 3, hi, khi)
+        lo, klo = _better(-sa, k, sj[t], kj[t])
+        lo, klo = _better(-sb, k + 1, lo, klo)
+        lo, klo = _better(-sc, k + 2, lo, klo)
+        sj[t], kj[t] = _better(-se, k + 3, lo, klo)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _barriers(prm, predicted, S, m):
+    """The right-hand sides b_i, b_j of a block's m pairs' rows and, with the prediction, their normal q (not
+    yet normalised) and |q| (module docstring; without it the normal is n); h, for the count."""
+    D, gamma = prm[1], prm[3]
+    for t in range(m):
+        r, n0, n1, n2, nv = S[_R, t], S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t], S[_NV, t]
+        w0, w1, w2 = S[_W0, t], S[_W0 + 1, t], S[_W0 + 2, t]
+        e0, e1, e2 = S[_E0, t], S[_E0 + 1, t], S[_E0 + 2, t]
+        si, sj = S[_SI, t], S[_SJ, t]
+        A = si + sj
+        root = math.sqrt(2 * A * (r - D))
+        h = root + nv
+        # A' = (w_i(n) - w_j(-n)) . n' with n' = (dv - (n . dv) n) / r
+        t0, t1, t2 = (w0 - nv * n0) / r, (w1 - nv * n1) / r, (w2 - nv * n2) / r
+        c = (gamma * h**3 + (w0 * w0 + w1 * w1 + w2 * w2 - nv * nv) / r + A * nv / root
+             + (e0 * t0 + e1 * t1 + e2 * t2) * root / (2 * A))
+        S[_H, t], S[_C, t], S[_ROOT, t] = h, c, root
+        S[_BI, t], S[_BJ, t] = si / A * c, sj / A * c
+        S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t] = t0, t1, t2
+    if predicted:
+        _predicted_rows(prm, S, m)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _predicted_rows(prm, S, m):
+    """With the prediction: (p^, v^) flows with the acceleration at the lag's end, and a change of the
+    command shifts it at once (Y, Yv): h' = grad h . (v^, a_end) + (Y g_p + Yv n) . (change) / dt, with g_p
+    the gradient of h in dp (the root's, n.dv's and A's terms); the rows' normal q and right-hand sides."""
+    dt = prm[4]
+    Y0, Y1, Y2, Yv0, Yv1, Yv2 = prm[10], prm[11], prm[12], prm[13], prm[14], prm[15]
+    for t in range(m):
+        r, n0, n1, n2 = S[_R, t], S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t]
+        e0, e1, e2 = S[_E0, t], S[_E0 + 1, t], S[_E0 + 2, t]
+        t0, t1, t2 = S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t]  # n' of _barriers
+        si, sj, root, c = S[_SI, t], S[_SJ, t], S[_ROOT, t], S[_C, t]
+        A = si + sj
+        en = e0 * n0 + e1 * n1 + e2 * n2
+        f = root / (2 * A * r)
+        g0 = A / root * n0 + t0 + f * (e0 - en * n0)
+        g1 = A / root * n1 + t1 + f * (e1 - en * n1)
+        g2 = A / root * n2 + t2 + f * (e2 - en * n2)
+        q0, q1, q2 = (Y0 * g0 + Yv0 * n0) / dt, (Y1 * g1 + Yv1 * n1) / dt, (Y2 * g2 + Yv2 * n2) / dt
+        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        C = c + n0 * S[_AH0, t] + n1 * S[_AH0 + 1, t] + n2 * S[_AH0 + 2, t]
+        S[_BI, t] = (si / A * C - (q0 * S[_LI0, t] + q1 * S[_LI0 + 1, t] + q2 * S[_LI0 + 2, t])) / qn
+        S[_BJ, t] = (sj / A * C + (q0 * S[_LJ0, t] + q1 * S[_LJ0 + 1, t] + q2 * S[_LJ0 + 2, t])) / qn
+        S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t], S[_QN, t] = q0, q1, q2, qn
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts):
+    """A block's m pairs' rows, pair by pair: a pair inside D brakes both apart; a row with b >= s_max holds
+    for every a in U (|a| <= s_max) and is left out; agent i: -q . a_i <= b_i, agent j: q . a_j <= b_j (q the
+    unit normal)."""
+    D, s_max = prm[1], prm[7]
+    for t in range(m):
+        i, j, r = K[0, t], K[1, t], S[_R, t]
+        if r <= D:  # already inside the certified distance: no barrier value, both brake apart
+            counts[0] += 1
+            brake[i] = brake[j] = True
+            if r > 0:
+                for ax in range(3):
+                    push[i, ax] += S[_D0 + ax, t] / r
+                    push[j, ax] -= S[_D0 + ax, t] / r
+            continue
+        if S[_H, t] < 0:
+            counts[0] += 1
+        bi, bj = S[_BI, t], S[_BJ, t]
+        if not (bi < s_max or bj < s_max):
+            continue
+        if predicted:
+            qn = S[_QN, t]
+            q0, q1, q2 = S[_Q0, t] / qn, S[_Q0 + 1, t] / qn, S[_Q0 + 2, t] / qn
+        else:
+            q0, q1, q2 = S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t]
+        if bi < s_max:
+            _add_row(G, b, J, nrow, i, -q0, -q1, -q2, bi, j)
+            if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > bi:
+                bad[i] = True
+        if bj < s_max:
+            _add_row(G, b, J, nrow, j, q0, q1, q2, bj, i)
+            if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > bj:
+                bad[j] = True
 
 
 @numba.njit(cache=True)

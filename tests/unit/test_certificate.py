@@ -282,8 +282,12 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
         ahold = rng.uniform(-15.0, 15.0, size=(N, 3))
         a_nom = weights[::-1] @ bounds.V
         w, L, aH = _screen_bounds(v, last, ahold, predicted)
-        R = _pair_radius(np.linalg.norm(v[0] - v[1]), L, aH, cert._prm, predicted)  # the pair's own radius
-        assert cert.D < R <= _pair_radius(w, L, aH, cert._prm, predicted) < np.inf
+        R = _pair_radius(np.linalg.norm(v[0] - v[1]), L, aH, cert._prm, predicted, np.inf)  # the pair's own radius
+        R_all = _pair_radius(w, L, aH, cert._prm, predicted, np.inf)
+        assert cert.D < R <= R_all < np.inf
+        # not searched where no pair can be beyond it (the bound fails at the swarm's extent), searched otherwise
+        assert _pair_radius(w, L, aH, cert._prm, predicted, cert.D + (R_all - cert.D) / 1.5) == np.inf
+        assert _pair_radius(w, L, aH, cert._prm, predicted, 2 * R_all) == R_all
         radii.append(R)
         n = rng.normal(size=3)
         n /= np.linalg.norm(n)
@@ -299,6 +303,108 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
                 assert nrow.sum() == 0
     assert formed_near >= 20
     print(f"{body}: pair radius {min(radii):.2f} to {max(radii):.2f} m")
+
+
+def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, K):
+    """The rows of every pair as the formulas of the module docstring, one pair after another in plain Python
+    (the kernel's own operations in its order, so its numbers are these bit for bit); returns (G, b, J, nrow,
+    bad, brake, push, counts)."""
+    N = len(p)
+    G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
+    nrow, bad, brake = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)
+    push, counts = np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
+    D, gamma, dt, s_max, Y, Yv = prm[1], prm[3], prm[4], prm[7], prm[10:13], prm[13:16]
+
+    def add(i, g, rhs, j):
+        G[i, nrow[i]], b[i, nrow[i]], J[i, nrow[i]] = g, rhs, j
+        nrow[i] += 1
+
+    for i in range(N):
+        for j in range(i + 1, N):
+            d = [p[i, ax] - p[j, ax] for ax in range(3)]
+            r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            if r2 >= R * R:
+                continue
+            r = math.sqrt(r2)
+            if r <= D:
+                counts[0] += 1
+                brake[i] = brake[j] = True
+                if r > 0:
+                    push[i] += [x / r for x in d]
+                    push[j] -= [x / r for x in d]
+                continue
+            w = [v[i, ax] - v[j, ax] for ax in range(3)]
+            n = [x / r for x in d]
+            nv = n[0] * w[0] + n[1] * w[1] + n[2] * w[2]
+            s = [UV[k, 0] * n[0] + UV[k, 1] * n[1] + UV[k, 2] * n[2] for k in range(len(UV))]
+            ki, kj = int(np.argmax(s)), int(np.argmin(s))  # the first vertex of the largest, of the smallest
+            si, sj = s[ki], -s[kj]
+            A = si + sj
+            root = math.sqrt(2 * A * (r - D))
+            h = root + nv
+            counts[0] += h < 0
+            t = [(w[ax] - nv * n[ax]) / r for ax in range(3)]
+            e = [UV[ki, ax] - UV[kj, ax] for ax in range(3)]
+            c = (gamma * (h * (h * h)) + (w[0] * w[0] + w[1] * w[1] + w[2] * w[2] - nv * nv) / r + A * nv / root
+                 + (e[0] * t[0] + e[1] * t[1] + e[2] * t[2]) * root / (2 * A))
+            q, bi, bj = n, si / A * c, sj / A * c
+            if predicted:
+                en = e[0] * n[0] + e[1] * n[1] + e[2] * n[2]
+                f = root / (2 * A * r)
+                g = [A / root * n[ax] + t[ax] + f * (e[ax] - en * n[ax]) for ax in range(3)]
+                q = [(Y[ax] * g[ax] + Yv[ax] * n[ax]) / dt for ax in range(3)]
+                qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+                C = c + n[0] * (ahold[i, 0] - ahold[j, 0]) + n[1] * (ahold[i, 1] - ahold[j, 1]) + n[2] * (
+                    ahold[i, 2] - ahold[j, 2])
+                bi = (si / A * C - (q[0] * last[i, 0] + q[1] * last[i, 1] + q[2] * last[i, 2])) / qn
+                bj = (sj / A * C + (q[0] * last[j, 0] + q[1] * last[j, 1] + q[2] * last[j, 2])) / qn
+                q = [x / qn for x in q]
+            qa = [q[0] * a_nom[k, 0] + q[1] * a_nom[k, 1] + q[2] * a_nom[k, 2] for k in (i, j)]
+            if bi < s_max:
+                add(i, [-x for x in q], bi, j)
+                bad[i] |= -qa[0] > bi
+            if bj < s_max:
+                add(j, q, bj, i)
+                bad[j] |= qa[1] > bj
+    return G, b, J, nrow, bad, brake, push, counts
+
+
+@pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
+def test_the_rows_formed_in_blocks_are_those_of_each_pair_bit_for_bit(sc, body):
+    """The kernel forms the pairs' rows in blocks of pairs, step by step over arrays; its rows, flags, pushes
+    and counts equal those of the formulas applied pair by pair, bit for bit, for swarms of more than one
+    block, with pairs near D, inside D, on top of each other and beyond the pair radius."""
+    from saar_mj.sim.certificate import _BLOCK, _pair_rows
+
+    tracker = make_tracker(build_model(sc, body))
+    bounds = body_bounds(tracker, sc.physics.control_period)
+    N = 24  # 276 pairs: three blocks
+    assert N * (N - 1) // 2 > 2 * _BLOCK
+    cert = BodyCertificate(bounds, sc.d_s, sc.N)  # its U, D and the prediction's gains
+    K = N + 7 + len(bounds.b)
+    predicted = cert.plant is not None
+    rng = np.random.default_rng(11)
+    kept = inside = 0
+    for scale, R in ((0.6, np.inf), (1.5, np.inf), (3.0, 2.0)):
+        p = rng.uniform(-scale, scale, size=(N, 3))
+        p[1] = p[0]  # a pair on top of each other
+        v = rng.uniform(-3.0, 3.0, size=(N, 3))
+        weights = rng.dirichlet(np.ones(len(bounds.V)), size=N)
+        last, a_nom = weights @ bounds.V, weights[::-1] @ bounds.V
+        ahold = rng.uniform(-15.0, 15.0, size=(N, 3))
+        want = _pair_rows_per_pair(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, K)
+        G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
+        nrow, flags = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool)
+        push, counts = np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
+        _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, G, b, J, nrow, flags[0], flags[1],
+                   push, counts)
+        for name, x, y in zip(("G", "b", "J", "nrow", "bad", "brake", "push", "counts"), want,
+                              (G, b, J, nrow, flags[0], flags[1], push, counts)):
+            assert np.array_equal(x, y), name
+        kept += int(nrow.sum())
+        inside += int(flags[1].sum())
+    print(f"{body}: {kept} rows kept, {inside} agents inside D")
+    assert kept >= 5 and inside >= 2  # rows were formed and pairs inside D met
 
 
 def test_the_safe_start_lets_every_body_brake_to_rest_apart():
