@@ -375,6 +375,9 @@ class BodyCertificate:
         self.start_outside: int | None = None  # pairs and floors with h < 0 at the first call
         self.flags = 0  # the last call's CHANGED | BARRIER | BACKUP bits
         self._out = Certified(self._acc, self._rows, self._override, False, self._code)
+        # where a compiled caller finds the answer without forming every view (see _answer)
+        self.answer_at = (self._acc.ctypes.data - self._F.ctypes.data) // self._F.itemsize
+        assert self._rows.ctypes.data == self._B.ctypes.data
 
     def reset(self, a: np.ndarray | None = None) -> None:
         """Fill the buffer of issued commands with ``a`` [N, 3] (the bodies are trimmed for it; None: hover)."""
@@ -691,6 +694,13 @@ def _views(F, I, B):
 
 
 @numba.njit(cache=True)
+def _answer(F, B, at, N):
+    """The last call's safe accelerations [N, 3] and changed rows [N] as views of the buffers, the
+    accelerations from float ``at`` on (``BodyCertificate.answer_at``; two views instead of all of _views)."""
+    return F[at:at + N * 3].reshape((N, 3)), B[:N]
+
+
+@numba.njit(cache=True)
 def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
     """:func:`_certify` on the arrays of the three buffers, for bodies without an attitude state (point
     masses; the delay model): the measured positions, velocities and commanded accelerations [N, 3]."""
@@ -841,6 +851,7 @@ _R2, _R, _N0, _NV = 15, 16, 17, 20  # ||d||^2, r, n (3 rows), n . dv
 _SI, _SJ, _E0, _H, _C, _ROOT, _BI, _BJ, _Q0, _QN = 21, 22, 23, 26, 27, 28, 29, 30, 31, 34  # ... and what the rows need
 _FIELDS = 35
 _BLOCK = 128  # pairs per block: S stays in the first-level cache
+_FEW = 16  # pairs below which each pair scans the vertices itself
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -905,14 +916,21 @@ def _directions(S, m):
 @numba.njit(cache=True, error_model="numpy")
 def _supports(V, S, K, m):
     """s_i(n) = max_k V_k . n and s_j(-n) = max_k -V_k . n of a block's m pairs, the first vertex k attaining
-    each (K[2], K[3]), and the vertices' difference w_i(n) - w_j(-n); the vertices in order in the outer
-    loop, four at a time."""
+    each (K[2], K[3]), and the vertices' difference w_i(n) - w_j(-n); the vertices in order, in the outer
+    loop four at a time (for a few pairs each pair's own scan: the vector loops would not pay)."""
     n0, n1, n2, si, sj = S[_N0], S[_N0 + 1], S[_N0 + 2], S[_SI], S[_SJ]
     ki, kj = K[2], K[3]
     for t in range(m):
         si[t] = sj[t] = -np.inf
         ki[t] = kj[t] = 0
-    k = 0
+    k = 0 if m >= _FEW else V.shape[0]
+    for t in range(m if m < _FEW else 0):
+        hi, khi, lo, klo = -np.inf, 0, -np.inf, 0
+        for q in range(V.shape[0]):
+            s = V[q, 0] * n0[t] + V[q, 1] * n1[t] + V[q, 2] * n2[t]
+            hi, khi = _better(s, q, hi, khi)
+            lo, klo = _better(-s, q, lo, klo)
+        si[t], ki[t], sj[t], kj[t] = hi, khi, lo, klo
     while k < V.shape[0]:
         step = min(4, V.shape[0] - k)
         if step == 4:
