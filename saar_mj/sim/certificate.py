@@ -862,16 +862,30 @@ def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, b
     without branches, which the compiler runs several pairs at a time), then the rows are appended pair by
     pair in that order."""
     N = p.shape[0]
-    size = max(1, min(_BLOCK, N * (N - 1) // 2))
+    i, j = _first_within(p, R * R)
+    if i == N - 1:  # no pair is closer than R
+        return
+    size = min(_BLOCK, N * (N - 1) // 2)
     S = np.empty((_FIELDS, size))
     K = np.empty((4, size), dtype=np.int64)  # i, j, the vertices of s_i(n) and s_j(-n)
-    i, j = 0, 1
     while i < N - 1:
         m, i, j = _gather_pairs(p, v, last, ahold, R * R, i, j, S, K)
         _directions(S, m)
         _supports(UV, S, K, m)
         _barriers(prm, predicted, S, m)
         _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts)
+
+
+@numba.njit(cache=True)
+def _first_within(p, R2):
+    """The first pair (i, j > i) closer than the pair radius (squared: R2); (N - 1, N) where none is."""
+    N = p.shape[0]
+    for i in range(N - 1):
+        for j in range(i + 1, N):
+            d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 < R2:
+                return i, j
+    return N - 1, N
 
 
 @numba.njit(cache=True, error_model="numpy")
