@@ -20,8 +20,10 @@ import time
 
 def startup_phases(body: str) -> dict:
     """What a fresh ``saar-mj run --body BODY`` process spends before its run starts, phase by
-    phase in the order the run meets them (seconds), how many compiled variants it loaded, and
-    the time it spent on the run's own set-up (scene, design), which is no start-up cost."""
+    phase in the order the run meets them (seconds; loading the kernels split into numba's
+    runtime start, the numba.np modules their environments need and each kernel's load), how many
+    compiled variants it loaded, and the time it spent on the run's own set-up (scene, design),
+    which is no start-up cost."""
     import importlib
 
     from . import compiled
@@ -58,8 +60,10 @@ def startup_phases(body: str) -> dict:
     system = build_reference(sc, design(sc), ControllerOptions())
     setup_s = time.perf_counter() - t0
     kernels = compiled.run_kernels(system, sc, body)
-    loaded = timed(f"numba runtime, the run's kernels from the cache ({len(kernels)} functions)",
-                   lambda: compiled.load_cached(kernels))
+    timed(f"index checks: are the run's {len(kernels)} kernels cached", lambda: all(map(compiled.is_cached, kernels)))
+    steps: dict[str, float] = {}
+    loaded = compiled.load_cached(kernels, steps)  # the runtime's start, then each kernel's load
+    phases.update(steps)
     timed("import the Radau solver (saar_mj.saar.radau)", lambda: importlib.import_module("saar_mj.saar.radau"))
     return {"phases": phases, "variants": loaded, "setup_s": setup_s}
 

@@ -13,6 +13,7 @@ import json
 import os
 import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import InputError, SaarError
@@ -43,6 +44,16 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
     return value
 
 
@@ -117,10 +128,14 @@ def _add_bench_parser(sub) -> None:
 
 def _add_compile_parser(sub) -> None:
     """``saar-mj compile``: every kernel a run can use, compiled up front."""
-    sub.add_parser("compile", help="compile the numba kernels now (once per install; scripts/setup.sh runs it)",
-                   description="Compile, or load from numba's cache, every kernel a run can use: the reference "
-                               "layer (Radau with each CBF scheme and the fixed-grid integrators), both body "
-                               "types' tracking laws and SAAR in the loop.")
+    p = sub.add_parser("compile", help="compile the numba kernels now (once per install; scripts/setup.sh runs it)",
+                       description="Compile, or load from numba's cache, every kernel a run can use: the reference "
+                                   "layer (Radau with each CBF scheme and the fixed-grid integrators), both body "
+                                   "types' tracking laws and SAAR in the loop; each kind of run in a worker "
+                                   "process, as many at once as there are cores.")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="K",
+                   help="worker processes at once (default: the cores this process may use; 1 compiles in "
+                        "this process)")
 
 
 def _add_margin_parser(sub) -> None:
@@ -172,7 +187,10 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def cmd_run(args) -> int:
-    from .runner import run_scene, resolve_scene
+    with _collector_paused():
+        from .runner import run_scene, resolve_scene
+        if args.body != "none":
+            from .sim import physics  # noqa: F401 - the run imports it after its reference layer
 
     options = _options(args)
     sc = resolve_scene(args.scene)
@@ -225,15 +243,7 @@ def cmd_run(args) -> int:
         if not args.quiet:
             print(f"wrote {args.video} ({info['frames']} frames, {info['seconds']:.1f} s)")
     if not args.quiet:
-        keys = ("status", "controller", "body", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance",
-                "min_pair_distance_body", "contacts_pairs", "contacts_floor", "max_tracking_error",
-                "body_filter", "body_filter_active_s", "body_filter_backup_steps", "qp_infeasible",
-                "speed_bound_violations", "wall_s", "real_time_factor")
-        counters = ("method", "steps", "rejected_steps", "steps_at_min", "qp_switch_steps", "newton_misses",
-                    "newton_unresolved", "rhs_evaluations")
-        shown = {k: s[k] for k in keys if k in s}
-        shown["integrator"] = {k: s["integrator"][k] for k in counters if k in s["integrator"]}
-        print(json.dumps(shown, indent=1))
+        _show_summary(s)
         print(f"wrote {result.out_dir}/summary.json and trajectory.npz")
     if s["stopped_at"] is None and s["status"] != "completed":
         print(f"saar-mj: run {s['status']} (it reached t = {s['simulated_s']:.3f} s): {s['stop_reason']}",
@@ -241,6 +251,19 @@ def cmd_run(args) -> int:
     elif s["status"] != "completed":
         print(f"saar-mj: run stopped at t = {s['stopped_at']:.3f} s: {s['stop_reason']}", file=sys.stderr)
     return result.exit_status
+
+
+def _show_summary(s: dict) -> None:
+    """The summary's main values, as `saar-mj run` prints them."""
+    keys = ("status", "controller", "body", "ec_norm_final", "ec_norm_tail_max", "min_pair_distance",
+            "min_pair_distance_body", "contacts_pairs", "contacts_floor", "max_tracking_error",
+            "body_filter", "body_filter_active_s", "body_filter_backup_steps", "qp_infeasible",
+            "speed_bound_violations", "wall_s", "real_time_factor")
+    counters = ("method", "steps", "rejected_steps", "steps_at_min", "qp_switch_steps", "newton_misses",
+                "newton_unresolved", "rhs_evaluations")
+    shown = {k: s[k] for k in keys if k in s}
+    shown["integrator"] = {k: s["integrator"][k] for k in counters if k in s["integrator"]}
+    print(json.dumps(shown, indent=1))
 
 
 def cmd_figures(args) -> int:
@@ -264,23 +287,25 @@ def cmd_bench(args) -> int:
 def cmd_compile(args) -> int:
     import time
 
-    from .compiled import cache_location, prune_stale
-    from .runner import compile_runs, run_scene
-
-    from .compiled import say_no_more
+    from .compiled import cache_location, prune_stale, usable_cores
+    from .precompile import compile_all, compile_groups
+    from .runner import compile_runs
 
     runs = compile_runs()
-    print(f"saar-mj compile: the kernels of {len(runs)} kinds of run (several minutes on a small machine the "
-          f"first time, a moment once cached in {cache_location()})", file=sys.stderr, flush=True)
-    say_no_more()  # the line above stands for each run's own
+    workers = min(len(compile_groups(runs)), usable_cores() if args.workers is None else args.workers)
+    print(f"saar-mj compile: the kernels of {len(runs)} kinds of run, "
+          + (f"in {workers} worker processes at once" if workers > 1 else "one after the other")
+          + f" (minutes on a small machine the first time, a moment once cached in {cache_location()})",
+          file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    for k, (sc, body) in enumerate(runs, 1):
-        t1 = time.perf_counter()
-        run_scene(sc, body=body, duration=0.01, progress=False)
-        print(f"  [{k}/{len(runs)}] {sc.integration.method}, {sc.safety.scheme} scheme, {sc.physics.loop} loop, "
-              f"body {body}: {time.perf_counter() - t1:.1f} s", file=sys.stderr, flush=True)
+    try:
+        again = compile_all(workers)
+    except RuntimeError as err:
+        print(f"saar-mj compile: {err}", file=sys.stderr)
+        return 1
     stale = prune_stale()
     print(f"saar-mj compile: kernels ready after {time.perf_counter() - t0:.1f} s (cached in {cache_location()}"
+          + (f"; {len(again)} kinds compiled again after their worker" if again else "")
           + (f"; {len(stale)} stale cache entries of other sources removed)" if stale else ")"))
     return 0
 
@@ -335,6 +360,26 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         _quick_exit()
+
+
+@contextmanager
+def _collector_paused():
+    """Imports without cycle collections, their objects then frozen.
+
+    Importing numba, MuJoCo and the kernel modules creates objects that live as long as the
+    process; the collections the interpreter ran among them found nothing to free and took 40 to
+    60 ms of a run's start-up (127 collections, load near 4).  Frozen, they are also left out of
+    the run's own collections."""
+    import gc
+
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if enabled:
+            gc.enable()
 
 
 def _quick_exit() -> None:

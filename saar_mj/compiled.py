@@ -11,9 +11,11 @@ empty folder, and a folder is never read by other sources than its own.  The fol
 temporary folder.  A ``NUMBA_CACHE_DIR`` set by the user is left alone.  ``saar-mj compile``
 removes the folders of other digests (:func:`prune_stale`).
 
-A compile takes one to two minutes of CPU; :func:`announce_compile` prints one line before it
+A run's compile takes half a minute or more of CPU; :func:`announce_compile` prints one line before it
 so that the first run after an install is not silent.  ``saar-mj compile`` (run by
-``scripts/setup.sh``) does it once, up front.
+``scripts/setup.sh``) does it once, up front (:mod:`saar_mj.precompile`).  A first run with bodies on an
+empty cache compiles its bodies' control period in a second process (:func:`start_body_compile`)
+while it compiles its reference layer itself.
 
 When every kernel of a run is cached, :func:`prepare_run` loads them without numba's compiler
 set-up (:func:`load_cached`): before a cache load numba installs the implementations of every
@@ -202,14 +204,45 @@ def run_kernels(system, sc, body: str) -> list:
     return entries
 
 
-def prepare_run(system, sc, body: str) -> bool:
+def prepare_run(system, sc, body: str, helper: bool = False):
     """Before a run: load its kernels (:func:`run_kernels`) when numba's cache holds them all, else
-    print the compile notice (:func:`announce_compile`); returns whether a compile follows."""
+    print the compile notice (:func:`announce_compile`).  With ``helper``, where the compile to come
+    includes the bodies' control period of a reference-loop run, the helper that compiles it
+    meanwhile is started (:func:`start_body_compile`) and returned: the caller waits for it before
+    the bodies' first period.  Returns None otherwise."""
     kernels = run_kernels(system, sc, body)
-    if announce_compile(kernels):
-        return True
-    load_cached(kernels)
-    return False
+    if not announce_compile(kernels):
+        load_cached(kernels)
+        return None
+    period = kernels[-1]  # run_kernels lists the bodies' control period last
+    if helper and body != "none" and sc.physics.loop == "reference" and not is_cached(period):
+        return start_body_compile(sc, body)
+    return None
+
+
+def usable_cores() -> int:
+    """How many cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - no affinity outside Linux
+        return os.cpu_count() or 1
+
+
+def start_body_compile(sc, body: str):
+    """A process that compiles the control period of ``body`` bodies (``python -m saar_mj.precompile
+    bodies``) while this one compiles a run's reference layer, where there are two cores or more;
+    else None (also where no process can be started: the run then compiles it itself).  It shares
+    this process's cache folder (NUMBA_CACHE_DIR is set by then) and prints nothing."""
+    import subprocess
+
+    if usable_cores() < 2:
+        return None
+    scene = [str(sc.path)] if sc.path else []
+    try:
+        return subprocess.Popen([sys.executable, "-m", "saar_mj.precompile", "bodies", body, *scene],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    except OSError:
+        return None
 
 
 def _cached_signatures(dispatcher) -> list:
@@ -257,36 +290,50 @@ def _blas_check_deferred():
 
 
 @contextmanager
-def _runtime_only(targetctx):
+def _runtime_only(targetctx, seconds: dict | None = None):
     """numba's cache loads with its runtime started, the compiler's registry refresh skipped (the
     refresh runs as usual before anything is compiled) and its BLAS check deferred
-    (:func:`_blas_check_deferred`)."""
+    (:func:`_blas_check_deferred`); with ``seconds``, the time of the runtime's start and of the
+    check's import of numba.np are added to it."""
+    import time
+
+    t0 = time.perf_counter()
     from numba.core.runtime import nrt
 
-    nrt.rtsys.initialize(targetctx)
+    nrt.rtsys.initialize(targetctx)  # compiles the runtime's own functions, in every process
+    t1 = time.perf_counter()
     targetctx.refresh = lambda: None  # shadows the method on this instance only
     try:
         with _blas_check_deferred():
+            if seconds is not None:
+                seconds["numba runtime start"] = t1 - t0
+                seconds["numba.np implementation modules"] = time.perf_counter() - t1
             yield
     finally:
         del targetctx.refresh
 
 
-def load_cached(dispatchers) -> int:
+def load_cached(dispatchers, seconds: dict | None = None) -> int:
     """Load every variant numba's cache holds of each of ``dispatchers`` not loaded yet, without
-    calling them; returns how many variants it loaded.  Should numba's internals have moved (or a
-    cache file be unreadable), it loads nothing and each kernel is loaded, or compiled, by numba's
-    own path on its first call."""
+    calling them; returns how many variants it loaded.  With ``seconds``, the time of each step is
+    added to it (the runtime's start, then each kernel by name: its index read and its libraries
+    loaded).  Should numba's internals have moved (or a cache file be unreadable), it loads nothing
+    and each kernel is loaded, or compiled, by numba's own path on its first call."""
+    import time
+
     todo = [d for d in dispatchers if not d.overloads]
     if not todo:
         return 0
     loaded = 0
     try:
-        with _runtime_only(todo[0].targetctx):
+        with _runtime_only(todo[0].targetctx, seconds):
             for dispatcher in todo:
+                t0 = time.perf_counter()
                 for sig in _cached_signatures(dispatcher):
                     dispatcher.compile(sig)
                     loaded += 1
+                if seconds is not None:
+                    seconds[f"load {dispatcher.__name__}"] = time.perf_counter() - t0
     except Exception:  # pragma: no cover - a numba whose cache or context changed
         pass
     return loaded

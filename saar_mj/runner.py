@@ -113,7 +113,7 @@ def simulate(sc: Scenario, options: ControllerOptions, body: str, progress: bool
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
     system = build_reference(sc, dz, options, d_s_reference)
-    prepare_run(system, sc, body)
+    helper = prepare_run(system, sc, body, helper=True)  # compiling the bodies' period meanwhile, or None
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
@@ -132,6 +132,9 @@ def simulate(sc: Scenario, options: ControllerOptions, body: str, progress: bool
         bar.close()
     if body != "none" and bodies is None:
         from .sim.physics import simulate_bodies
+
+        if helper is not None:
+            helper.wait()  # its period is cached now, unless it failed: then the first period compiles it
 
         bar = Progress(body, float(ref.t[-1]), enabled=progress)
         bodies = simulate_bodies(sc, ref, body, progress=bar)

@@ -28,8 +28,8 @@ fi
 # first import, and never kept where PYTHONDONTWRITEBYTECODE is set, so every run would compile
 # saar_mj's sources again (0.1 s of a run's start-up at a load near 5).
 .venv/bin/python -m compileall -q saar_mj >/dev/null
-# Compile the numba kernels now, where waiting is expected, rather than in the first run (a minute
-# or two; a no-op when they are cached already).
+# Compile the numba kernels now, where waiting is expected, rather than in the first run (minutes,
+# in as many worker processes as there are cores; a moment when they are cached already).
 echo "setup: compiling the kernels (once per install)" >&2
 .venv/bin/saar-mj compile >&2
 echo "setup: ready (.venv)" >&2

@@ -340,6 +340,23 @@ def test_cli_freezes_the_collector_before_exit():
         gc.unfreeze()
 
 
+def test_a_run_imports_its_modules_without_collections(tmp_path):
+    """`saar-mj run` imports numba, MuJoCo and the kernel modules with the cycle collector paused:
+    no collection runs between numba's import and the bodies' modules' (there were over a hundred),
+    and the collector runs again during the run."""
+    proc = _python(f"""
+import gc, sys
+from saar_mj import cli
+seen = []
+gc.callbacks.append(lambda phase, info: phase == "start" and seen.append(
+    ("numba" in sys.modules, "saar_mj.sim.physics" in sys.modules)))
+assert cli.main(["run", "--body", "pointmass", "--duration", "0.2", "--quiet", "--out", {str(tmp_path / "run")!r}]) == 0
+print(sum(numba and not physics for numba, physics in seen), sum(physics for _, physics in seen))""")
+    assert proc.returncode == 0, proc.stderr
+    during_imports, after = map(int, proc.stdout.split())
+    assert during_imports == 0 and after > 0
+
+
 def test_bench_startup_phases_add_up():
     """The bench's start-up table: every phase of a fresh run process is timed, the run's kernels
     are loaded from the cache, and what is left (interpreter start, exit) is small and positive."""
@@ -348,7 +365,8 @@ def test_bench_startup_phases_add_up():
     phases, outside = startup_table("none", runs=1)
     assert {"import numpy", "import numba", "import the Radau solver (saar_mj.saar.radau)"} <= set(phases)
     assert all(v > 0 for v in phases.values())
-    assert any(name.startswith("numba runtime, the run's kernels") for name in phases)
+    assert {"numba runtime start", "load closed_loop_batch", "load _min_distance2"} <= set(phases)
+    assert any(name.startswith("index checks") for name in phases)
     assert 0 < outside < sum(phases.values())
 
 
