@@ -7,7 +7,8 @@ module imports nothing heavy itself, so each phase is charged what it imports fi
 
 ``python -m saar_mj.bench_startup --floor [--mujoco] MODULE:NAME ...`` is the least a run process
 can do: start the interpreter, import numpy, numba (and MuJoCo), the modules that define the
-run's kernels, load those kernels from numba's cache, and end.  ``saar-mj bench`` times it from
+run's kernels (these three, like the start-up phases, with the cycle collector paused as a run
+pauses it), load those kernels from numba's cache, and end.  ``saar-mj bench`` times it from
 outside: no run can start and end in less.
 """
 
@@ -36,20 +37,22 @@ def startup_phases(body: str) -> dict:
         phases[name] = time.perf_counter() - t0
         return value
 
-    for module in ("numpy", "numba"):
-        timed(f"import {module}", lambda: importlib.import_module(module))
-    if body != "none":
-        import os
-
-        os.environ.setdefault("MUJOCO_GL", "disable")  # as saar-mj run without rendering
-        timed("import mujoco", lambda: importlib.import_module("mujoco"))
+    timed("import numpy", lambda: importlib.import_module("numpy"))
+    from .cli import _collector_paused  # numpy is all it imports: a run process has it already
 
     def modules():
         from .runner import run_scene  # noqa: F401
         if body != "none":
             from .sim import certificate, physics, tracking  # noqa: F401
 
-    timed("import saar_mj's run modules", modules)
+    with _collector_paused():  # as `saar-mj run` imports them
+        timed("import numba", lambda: importlib.import_module("numba"))
+        if body != "none":
+            import os
+
+            os.environ.setdefault("MUJOCO_GL", "disable")  # as saar-mj run without rendering
+            timed("import mujoco", lambda: importlib.import_module("mujoco"))
+        timed("import saar_mj's run modules", modules)
     from .design import design
     from .runner import resolve_scene
     from .saar.compiled_reference import build_reference
@@ -73,20 +76,23 @@ def floor(kernels: list[str], mujoco: bool) -> int:
     compiled function) from numba's cache; returns how many variants it loaded."""
     import importlib
 
-    import numba  # noqa: F401
     import numpy  # noqa: F401
 
     from . import compiled
+    from .cli import _collector_paused
 
-    if mujoco:
-        import os
+    with _collector_paused():  # as `saar-mj run` imports them
+        import numba  # noqa: F401
 
-        os.environ.setdefault("MUJOCO_GL", "disable")  # as saar-mj run without rendering
-        import mujoco  # noqa: F401
-    dispatchers = []
-    for entry in kernels:
-        module, name = entry.split(":")
-        dispatchers.append(getattr(importlib.import_module(module), name))
+        if mujoco:
+            import os
+
+            os.environ.setdefault("MUJOCO_GL", "disable")  # as saar-mj run without rendering
+            import mujoco  # noqa: F401
+        dispatchers = []
+        for entry in kernels:
+            module, name = entry.split(":")
+            dispatchers.append(getattr(importlib.import_module(module), name))
     if not all(compiled.is_cached(d) for d in dispatchers):
         raise SystemExit(f"not all of {kernels} are in numba's cache: run saar-mj compile first")
     return compiled.load_cached(dispatchers)
