@@ -240,7 +240,8 @@ def _body_outputs(sc: Scenario, dz: Design, ref: ReferenceRun, bodies: Any, n_ke
         body_filter_projected_s=float(bodies.body_filter_projected_s),
         body_filter_start_outside=bodies.body_filter_start_outside,
         body_filter_prediction_error=bodies.body_filter_prediction_error,
-        body_filter_lag_error=bodies.body_filter_lag_error)
+        body_filter_lag_error=bodies.body_filter_lag_error,
+        body_filter_condition_held=bodies.body_filter_condition_held)
 
 
 def _closed_loop_outputs(summary: dict, traj: dict, x_cmd: np.ndarray, decimate: int) -> None:

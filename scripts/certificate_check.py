@@ -20,7 +20,8 @@ from saar_mj.sim.tracking import make_tracker
 
 DEFAULT = ["paper:6", "closed:1.2", "N30:2", "N100+safe:2"]
 KEYS = ["status", "simulated_s", "contacts_pairs", "contacts_floor", "min_pair_distance_body", "body_filter_backup_steps",
-        "body_filter_active_s", "body_filter_start_outside", "max_accel_error", "body_filter_prediction_error"]
+        "body_filter_active_s", "body_filter_start_outside", "max_accel_error", "body_filter_prediction_error",
+        "body_filter_lag_error", "body_filter_condition_held"]
 
 
 def scene(case: str):

@@ -79,7 +79,8 @@ def main(case: str, every: int) -> None:
     p_true = run.body_pos[ks + M]
     parts = {"model": p_hold - p_hat, "window": p_true - p_hold, "total": p_true - p_hat}
     print(f"{case}: {len(ks)} periods (every {every}), lag {M} periods; e_lag = {cert.bounds.lag_error:.4f} m; "
-          f"body_filter_prediction_error of the run {run.body_filter_prediction_error:.4f} m")
+          f"body_filter_prediction_error of the run {run.body_filter_prediction_error:.4f} m, condition held: "
+          f"{run.body_filter_condition_held}")
     for name, d in parts.items():
         n = np.linalg.norm(d, axis=2)
         t, i = np.unravel_index(int(n.argmax()), n.shape)

@@ -49,7 +49,9 @@ closed loop of :mod:`saar_mj.sim.closed_loop` gets it too.  Off, the same call r
 realised acceleration of every control period, ``(v(t + dt) - v(t)) / dt`` of the true body
 velocities, is compared with the commanded one (``max_accel_error``); with the certificate on,
 its prediction of every body's position one lag ahead is compared with where the body was then
-(``body_filter_prediction_error``).
+(``body_filter_prediction_error``), and with the error per body its ``D`` allows
+(``body_filter_lag_error``): ``body_filter_condition_held`` says whether the quadrotor guarantee's
+condition held over the run.
 """
 
 from __future__ import annotations
@@ -118,6 +120,7 @@ class BodyRun:
     body_filter_start_outside: int | None = None  # pairs and floors outside the safe set at the first period
     body_filter_prediction_error: float | None = None  # m, largest ||p(t + lag) - p^|| (None: no lag or off)
     body_filter_lag_error: float | None = None  # m, the prediction error per body that D allows
+    body_filter_condition_held: bool | None = None  # prediction error <= lag error: the quadrotor guarantee's condition
     stop_reason: str | None = None  # why the run stopped early (None when completed)
 
 
@@ -405,8 +408,9 @@ class BodyLoop:
         accel_err = self.a_real[:periods] - self.a_cmd[:periods]
         max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
         override, bounds, dt = self.override[:kept], self.bounds, self.sc.physics.control_period
-        prediction_error = None
+        prediction_error = lag_error = None
         if self.predicted is not None:
+            lag_error = bounds.lag_error
             M = self.cert.M
             miss = body_pos[M:] - self.predicted[:max(kept - M, 0)]  # p(t_k + lag) - p^ of period k
             prediction_error = float(np.sqrt(np.einsum("tni,tni->tn", miss, miss)).max()) if miss.size else 0.0
@@ -426,8 +430,8 @@ class BodyLoop:
             max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
             body_filter_wall_s=self.cert_wall, body_filter_projected_s=self.projected * dt,
             body_filter_start_outside=None if self.cert is None else self.cert.start_outside,
-            body_filter_prediction_error=prediction_error,
-            body_filter_lag_error=bounds.lag_error if self.cert is not None and self.cert.M > 0 else None,
+            body_filter_prediction_error=prediction_error, body_filter_lag_error=lag_error,
+            body_filter_condition_held=None if lag_error is None else bool(prediction_error <= lag_error),
         )
 
 

@@ -117,6 +117,9 @@ def aggregate(rows: list[dict], d_s: float, runs_planned: int, ec_tail_bound: fl
         "max_tracking_error_max": stat(_finite(r["max_tracking_error"] for r in rows), np.max),
         "runs_with_body_filter_backup": sum(1 for r in rows if (r.get("body_filter_backup_steps") or 0) > 0),
         "max_accel_error_max": stat(_finite(r.get("max_accel_error") for r in rows), np.max),
+        # the quadrotor guarantee's condition (the prediction error within the lag error D allows); None without a lag
+        "runs_with_condition_failed": sum(1 for r in rows if r.get("body_filter_condition_held") is False),
+        "body_filter_prediction_error_max": stat(_finite(r.get("body_filter_prediction_error") for r in rows), np.max),
         "kappa_range": [stat(kappa, np.min), stat(kappa, np.max)],
     }
     if ec_tail_bound is not None:

@@ -26,7 +26,7 @@ COUNTER_COLUMNS = ("steps", "rejected_steps", "steps_at_min", "qp_switch_steps",
 COMPANION_COLUMNS = ("companion_status", "companion_ec_norm_tail_max", "companion_min_pair_distance")
 EXTRA_COLUMNS = ("speed_bound_violations", *COUNTER_COLUMNS, *COMPANION_COLUMNS, "stopped_at", "max_theta",
                  "max_rhohat", "max_input_norm", "body_filter", "body_filter_active_s", "body_filter_backup_steps",
-                 "max_accel_error", "error")
+                 "max_accel_error", "body_filter_prediction_error", "body_filter_condition_held", "error")
 
 
 def run_seeds(seed: int, runs: int) -> list[int]:
