@@ -542,8 +542,8 @@ if AVAILABLE:
         return 0
 
     @njit
-    def _count_events(t1, err, newton_miss, fast, switched, speed2, switch_events, history, counts, events,
-                      switch_worst):
+    def _count_events(t1, err, newton_miss, fast, switched, speed2, switch_events, aftermath_decay, history, counts,
+                      events, switch_worst):
         """Count the kept step's events (EVENT_COUNTS; events[k]: the first one's end time t1).
 
         QP switches: where a CBF QP's active rows (or its number of infeasible QPs) differ between a
@@ -553,14 +553,25 @@ if AVAILABLE:
         stays above the tolerance at the smallest size.  The halving is then a bisection that
         locates the switch to within the smallest step; with ``switch_events`` such a step is counted
         apart (QP_SWITCH, its indicator in switch_worst[0]) instead of as a step above the
-        tolerance, and the BDF2 history restarts after it, as at a segment boundary.  A step above
-        the tolerance at the smallest size whose QPs keep their active rows is counted as such."""
+        tolerance, and the BDF2 history restarts after it, as at a segment boundary.
+
+        Its aftermath: the jump can start a transient in a mode faster than the smallest step
+        resolves, h |lambda| ~ 1, which leaves the next steps above the tolerance although their QPs
+        keep their rows.  Such a mode is damped by every step after it (L-stability), so what it
+        leaves in the state dies out with it, as the switch step's own defect does: a step kept at
+        the smallest size right after a switch step or one of these, whose indicator is at most
+        ``aftermath_decay`` times the last one's, is counted with the switch (switch_worst[1] holds the
+        last indicator of the chain, 0 outside one).  A step above the tolerance at the smallest size
+        that neither crosses a switch nor decays so is counted as such (ABOVE_TOL)."""
         above = not err <= 1.0
         at_switch = above and switch_events and (switched[0] or switched[1])
-        if at_switch:
+        aftermath = above and switch_events and not at_switch and err <= aftermath_decay * switch_worst[1]
+        if at_switch or aftermath:
             switch_worst[0] = max(switch_worst[0], err)
             history[1] = 0.0
-        flags = (above and not at_switch, newton_miss, max(fast[0], fast[1]) > speed2, at_switch)
+        switch_worst[1] = err if at_switch or aftermath else 0.0
+        flags = (above and not (at_switch or aftermath), newton_miss, max(fast[0], fast[1]) > speed2,
+                 at_switch or aftermath)
         for e in range(4):  # events[e] and counts[EVENT_COUNTS[e]]
             if flags[e]:
                 if counts[EVENT_COUNTS[e]] == 0:
@@ -589,7 +600,7 @@ if AVAILABLE:
     @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
     def fixed_grid_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
                          in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history, speed2, events,
-                         switch_worst, newton_iterations, switch_events):
+                         switch_worst, newton_iterations, switch_events, aftermath_decay):
         """Advance y (in place) over the intervals [ts[s-1], ts[s]], storing y into the next row of
         Y_out at every ts[s] with keep[s].  Returns the number of intervals done and a status: 0, or a
         negative code (NON_FINITE, EXP_CAPPED or one of the kernel's QP_FAILURES) for the failing one.
@@ -645,8 +656,8 @@ if AVAILABLE:
                 bad = _accept(y, y_whole, y_start, y_prev, history, multistep, h, dims, counts)
                 if bad < 0:
                     return s - 1, bad
-                _count_events(t0 + h, err, newton_miss, fast, switched, speed2, switch_events, history, counts, events,
-                              switch_worst)
+                _count_events(t0 + h, err, newton_miss, fast, switched, speed2, switch_events, aftermath_decay, history,
+                              counts, events, switch_worst)
                 pos += size
                 if err < 0.25 and level > 0 and pos % (2 * size) == 0:
                     level -= 1
@@ -703,6 +714,9 @@ class FixedGrid:
 
     newton_iterations = 50  # the follower Newton solves' iteration limit
     switch_events = True  # a step kept above the tolerance across a QP switch is an event (QP_SWITCH)
+    # and so is each step after it kept above the tolerance with at most this fraction of the last one's
+    # indicator (its decaying aftermath, _count_events; measured: threefold per step on the packed swarm)
+    aftermath_decay = 0.5
 
     def __init__(self, system, method: str):
         if not AVAILABLE or not hasattr(system, "fp"):
@@ -714,7 +728,8 @@ class FixedGrid:
         self.stats = np.zeros((2, 2), dtype=np.int64)  # Newton residual evaluations, Newton misses
         self.counts = np.zeros(8, dtype=np.int64)  # see ACCEPTED ... QP_SWITCH
         self.events = np.full(len(EVENT_COUNTS), np.nan)  # first times of the counts EVENT_COUNTS
-        self.switch_worst = np.zeros(1)  # the largest error indicator / tolerance of a QP_SWITCH step
+        # the largest error indicator / tolerance of a QP_SWITCH step, and the last one of a switch's chain
+        self.switch_worst = np.zeros(2)
         safety = system.sc.safety
         self.speed2 = safety.speed_bound ** 2 if system.neighbourhood else np.inf
         self.tol = float(system.sc.integration.step_tol)
@@ -752,7 +767,7 @@ class FixedGrid:
                                         self._order[1], keep, Y, self.out, self.hint, self.stats, self.tol,
                                         self.counts, in_segment, rec_out, rec_status, self.hint_rec, self.bdf2,
                                         self.y_prev, self.history, self.speed2, self.events, self.switch_worst,
-                                        self.newton_iterations, self.switch_events)
+                                        self.newton_iterations, self.switch_events, self.aftermath_decay)
         # closed-loop evaluations: one per implicit solve and one per frozen check
         sysm.n_rhs += int(self.counts[SOLVES] + self.counts[CHECKS]) - before
         kept = int(keep[1:done + 1].sum())

@@ -95,20 +95,17 @@ class IntegrationSettings:
     step_tol: float = 1e-5  # fixed-grid methods: local error indicator allowed per step (relative to 1 + |y|)
     output_rate: float = 1000.0  # Hz, samples written to trajectory.npz
     wall_timeout: float = 900.0  # s of wall time integrating (compile time not counted) before the guard stops it
-    # fixed-grid methods: check the run against a companion run at a quarter of step_tol; None (unset):
-    # on for implicit-euler, off for bdf2 (see companion_on)
-    companion: bool | None = None
+    # fixed-grid methods: check the run against a companion run at a quarter of step_tol (see companion_on)
+    companion: bool = True
     qp_solver: str = "exact"  # "exact" (active-set LDP) or "osqp"
     kernel: str = "numba"  # "numba" (compiled right-hand side) or "numpy" (the plain definition)
 
     def companion_on(self, method: str | None = None) -> bool:
-        """Whether a run with ``method`` (default: this method) is checked by a companion run: as set,
-        else only for implicit-euler, whose runs at the generated scenes' step_tol can agree with
-        their own error control and still part from Radau (README "The fixed-grid integrators")."""
-        method = method or self.method
-        if method not in FIXED_STEP_METHODS:
-            return False
-        return self.companion if self.companion is not None else method == IMPLICIT_EULER_METHOD
+        """Whether a run with ``method`` (default: this method) is checked by a companion run: a
+        fixed-grid run with ``companion`` set.  Each of their steps can stay within step_tol and the
+        run still part from Radau where the compensator's boundary layer turns state errors far below
+        the tolerance into other inputs (README "The fixed-grid integrators")."""
+        return self.companion and (method or self.method) in FIXED_STEP_METHODS
 
 
 @dataclass(frozen=True)

@@ -82,7 +82,7 @@ def _read_integration(integ: TomlTable) -> IntegrationSettings:
         step_tol=integ.number("step_tol", d.step_tol, positive=True),
         output_rate=integ.number("output_rate", d.output_rate, positive=True),
         wall_timeout=integ.number("wall_timeout", d.wall_timeout, positive=True),
-        companion=integ.boolean("companion") if integ.has("companion") else None,
+        companion=integ.boolean("companion", d.companion),
         qp_solver=integ.string("qp_solver", d.qp_solver, ("exact", "osqp")),
         kernel=integ.string("kernel", d.kernel, ("numba", "numpy")),
     )

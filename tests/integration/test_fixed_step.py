@@ -13,7 +13,7 @@ from saar_mj.runner import resolve_scene
 from saar_mj.saar import stepper
 from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, integrate
-from saar_mj.scenario import parse_scene
+from saar_mj.scenario import IntegrationSettings, parse_scene
 
 
 def run(sc, duration, options=ControllerOptions(), **integration):
@@ -101,13 +101,20 @@ def test_packed_swarm_where_radau_stalls(method, packed_n10):
     assert abs(ec_tail(a, dz) - ec_tail(b, dz)) < 0.02 * ec_tail(b, dz)
 
 
-@pytest.mark.parametrize("method", [pytest.param("implicit-euler", marks=pytest.mark.xfail(
-    strict=True, reason="measured: at step 1e-4 the QP switch at t = 3.0000943 s starts a transient that decays "
-    "about threefold per smallest step (step / 1024 = 9.8e-8 s); the three steps after the switch keep their "
-    "active rows at both ends and stay above the tolerance (17.9, 5.9, 1.8 times it)")), "bdf2"])
-def test_packed_swarm_tightened_completes(method, packed_n10):
+@pytest.mark.parametrize("method", METHODS)
+def test_packed_swarm_tightened_completes(method, packed_n10, monkeypatch):
+    """At step 1e-4 the QP switch at t = 3.0000943 s starts a transient in one follower that decays
+    about threefold per smallest step (step / 1024 = 9.8e-8 s), and implicit-euler keeps the steps
+    after the switch above the tolerance although their QPs keep their active rows.  Counted with
+    the switch as its decaying aftermath, both methods complete; counted as steps above the
+    tolerance (aftermath_decay 0), implicit-euler's run says "inaccurate" there."""
     b, _ = run(packed_n10, 6.0, method=method, step=1e-4, step_tol=1e-4)
     assert b.status == "completed", b.stop_reason
+    if method == "implicit-euler":
+        monkeypatch.setattr(stepper.FixedGrid, "aftermath_decay", 0.0)
+        bad, _ = run(packed_n10, 3.01, method=method, step=1e-4, step_tol=1e-4)
+        assert bad.status == "inaccurate" and bad.steps_at_min > 0, bad.stop_reason
+        assert "first at t = 3.0001" in bad.stop_reason
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -295,17 +302,19 @@ def test_wall_timeout_has_its_own_status_and_leaves_compile_time_out(in_compiler
         assert "wall-time limit of 0.5 s" in r.stop_reason and r.stopped_at < 0.2 and len(r.t) > 1
 
 
-def test_companion_is_on_by_default_for_implicit_euler_alone():
-    """Unset, integration.companion checks implicit-euler runs and leaves bdf2 (and Radau) runs
-    alone; set, it is what it says."""
-    sc = resolve_scene(None)
-    ie, _ = run(sc, 0.05, method="implicit-euler", step=1e-3, step_tol=1e-6, companion=None)
-    bdf2, _ = run(sc, 0.05, method="bdf2", step=1e-3, step_tol=1e-6, companion=None)
-    assert ie.status == bdf2.status == "completed"
-    assert ie.companion is not None and ie.companion["status"] == "completed" and bdf2.companion is None
-    off, _ = run(sc, 0.05, method="implicit-euler", step=1e-3, step_tol=1e-6, companion=False)
-    assert off.companion is None
-    assert replace(sc.integration, method="bdf2", companion=True).companion_on()
+def test_companion_is_on_by_default_for_both_fixed_grid_methods():
+    """A scene that leaves integration.companion out checks every fixed-grid run with a companion
+    run (bdf2's too: on the paper scene over 36 s its run kept every step within step_tol and ended
+    24 % above Radau's tail bound); ``companion = false`` turns it off, and Radau never has one."""
+    sc = resolve_scene(None)  # scenes/paper.toml leaves companion out
+    assert IntegrationSettings().companion and sc.integration.companion
+    for method in METHODS:
+        unset = sc.with_(duration=0.05, integration=replace(sc.integration, method=method, step=1e-3,
+                                                               step_tol=1e-6))
+        r = integrate(build_reference(unset, design(unset), ControllerOptions()), 0.05, 1e-3)
+        assert r.status == "completed" and r.companion is not None and r.companion["status"] == "completed"
+        off, _ = run(sc, 0.05, method=method, step=1e-3, step_tol=1e-6, companion=False)
+        assert off.status == "completed" and off.companion is None
     assert not replace(sc.integration, method="Radau", companion=True).companion_on()
 
 
