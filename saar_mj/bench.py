@@ -78,6 +78,8 @@ def _scene_for(case: str, duration: float | None):
             sc = sc.with_(safety=replace(sc.safety, scheme="joint-neighbourhood" if "+nb" in case else "joint"))
         if duration is None:
             duration = SCALED_DURATION.get(N, 5.0)
+        # one integration timed: the companion run that checks it is left out (README "Numerics")
+        sc = sc.with_(integration=replace(sc.integration, companion=False))
     else:
         sc = resolve_scene(None)
     return sc if duration is None else sc.with_(duration=duration)

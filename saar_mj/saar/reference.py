@@ -482,7 +482,7 @@ def integrate(system: ReferenceSystem, duration: float, sample_period: float,
     "completed" when a fixed-grid integrator kept a step at its smallest size above its tolerance
     or with a follower Newton solve that missed, when a follower broke the neighbourhood
     scheme's speed bound (at a sample, or at a fixed-grid step), or when its companion run
-    (integration.companion; by default for implicit-euler alone) disagrees with it; ``stop_reason`` says which, how
+    (integration.companion, on by default) disagrees with it; ``stop_reason`` says which, how
     often and when first.
     """
     settings = system.sc.integration

@@ -282,7 +282,7 @@ def test_wall_timeout_has_its_own_status_and_leaves_compile_time_out(in_compiler
     from numba.core import event
 
     sc = resolve_scene(None).with_(duration=0.2)
-    sc = sc.with_(integration=replace(sc.integration, method="bdf2", wall_timeout=0.5))
+    sc = sc.with_(integration=replace(sc.integration, method="bdf2", wall_timeout=0.5, companion=False))
     system = build_reference(sc, design(sc), ControllerOptions())
     assert integrate(system, 0.2, 1e-3, wall_timeout=600.0).status == "completed"
     start_segment = system.start_segment

@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 from saar_mj.design import design
+from saar_mj.generate import generate_scene
 from saar_mj.metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from saar_mj.runner import resolve_scene
 from saar_mj.saar.compiled_reference import build_reference
 from saar_mj.saar.reference import ControllerOptions, integrate
+from saar_mj.scenario import parse_scene
 
 
 def run(sc, duration, **integration):
@@ -35,8 +37,10 @@ def _paper_c(c):
 AGREEMENT = {
     "paper c=0.01 20 s": (lambda: _paper_c(0.01), 20.0),
     "paper c=0.03 20 s": (lambda: _paper_c(0.03), 20.0),
+    "generated N=4 M=4 seed 0 36 s": (lambda: parse_scene(generate_scene(4, 4, seed=0)), 36.0),
 }
-CASES = [("paper c=0.01 20 s", "implicit-euler"), ("paper c=0.01 20 s", "bdf2"), ("paper c=0.03 20 s", "bdf2")]
+CASES = [("paper c=0.01 20 s", "implicit-euler"), ("paper c=0.01 20 s", "bdf2"), ("paper c=0.03 20 s", "bdf2"),
+         pytest.param("generated N=4 M=4 seed 0 36 s", "bdf2", marks=pytest.mark.slow)]
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +59,10 @@ def radau_of():
 def test_agrees_with_radau_and_with_its_companion(case, method, radau_of):
     """At the generated scenes' setting (step 1e-3, step_tol 3e-4) and checked by its companion run,
     each fixed-grid run completes and agrees with Radau: the tail bound of ||e_c|| within 2 %, the
-    minimum distance within 1 mm.  (implicit-euler on the paper scene with c_i = 0.03, which its
-    companion flags, is left out: its two runs take tens of minutes; see the README's table.)"""
+    minimum distance within 1 mm.  (Left out, their two runs taking minutes to tens of minutes: the
+    runs that their companions flag, implicit-euler on the paper scene with c_i = 0.03 and both
+    methods on it at 36 s, and implicit-euler on the generated scene, which agrees; see the README's
+    table.)"""
     radau, dz = radau_of(case)
     make, T = AGREEMENT[case]
     r, _ = run(make(), T, method=method, step=1e-3, step_tol=3e-4, companion=True)
