@@ -113,7 +113,7 @@ def simulate(sc: Scenario, options: ControllerOptions, body: str, progress: bool
     dz = design(sc)
     d_s_reference = sc.d_s + sc.margin_for(body)
     system = build_reference(sc, dz, options, d_s_reference)
-    prepare_run(system, sc, body)
+    helper = prepare_run(system, sc, body, helper=True)  # compiling the bodies' period meanwhile, or None
     output_period = 1.0 / sc.integration.output_rate
     sample_period = output_period if body == "none" else sc.physics.control_period
     decimate = int(round(output_period / sample_period))
@@ -132,6 +132,9 @@ def simulate(sc: Scenario, options: ControllerOptions, body: str, progress: bool
         bar.close()
     if body != "none" and bodies is None:
         from .sim.physics import simulate_bodies
+
+        if helper is not None:
+            helper.wait()  # its period is cached now, unless it failed: then the first period compiles it
 
         bar = Progress(body, float(ref.t[-1]), enabled=progress)
         bodies = simulate_bodies(sc, ref, body, progress=bar)
@@ -240,7 +243,8 @@ def _body_outputs(sc: Scenario, dz: Design, ref: ReferenceRun, bodies: Any, n_ke
         body_filter_projected_s=float(bodies.body_filter_projected_s),
         body_filter_start_outside=bodies.body_filter_start_outside,
         body_filter_prediction_error=bodies.body_filter_prediction_error,
-        body_filter_lag_error=bodies.body_filter_lag_error)
+        body_filter_lag_error=bodies.body_filter_lag_error,
+        body_filter_condition_held=bodies.body_filter_condition_held)
 
 
 def _closed_loop_outputs(summary: dict, traj: dict, x_cmd: np.ndarray, decimate: int) -> None:
