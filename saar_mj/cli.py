@@ -287,12 +287,12 @@ def cmd_bench(args) -> int:
 def cmd_compile(args) -> int:
     import time
 
-    from .compiled import cache_location, prune_stale, usable_cores
-    from .precompile import compile_all, compile_groups
+    from .compiled import cache_location, prune_stale
+    from .precompile import compile_all, worker_count
     from .runner import compile_runs
 
     runs = compile_runs()
-    workers = min(len(compile_groups(runs)), usable_cores() if args.workers is None else args.workers)
+    workers = worker_count(runs, args.workers)
     print(f"saar-mj compile: the kernels of {len(runs)} kinds of run, "
           + (f"in {workers} worker processes at once" if workers > 1 else "one after the other")
           + f" (minutes on a small machine the first time, a moment once cached in {cache_location()})",

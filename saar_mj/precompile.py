@@ -42,21 +42,27 @@ def compile_groups(runs: list) -> list[list[int]]:
     return list(groups.values())
 
 
+def worker_count(runs: list, workers: int | None = None) -> int:
+    """How many worker processes compile ``runs`` at once: ``workers`` (default: the cores this
+    process may use, :func:`saar_mj.compiled.usable_cores`), at most one per group of kinds."""
+    from .compiled import usable_cores
+
+    return min(len(compile_groups(runs)), usable_cores() if workers is None else workers)
+
+
 def compile_all(workers: int | None = None) -> list[str]:
     """Compile the kernels of every kind of run of :func:`saar_mj.runner.compile_runs`, a group of
     kinds per worker process, ``workers`` at a time (default: :func:`saar_mj.compiled.usable_cores`),
     one line on stderr as each kind ends; returns the kinds compiled again in this process because
     their worker left them uncached.  RuntimeError where a worker fails."""
-    from .compiled import usable_cores
     from .runner import compile_runs
 
     runs = compile_runs()
-    groups = compile_groups(runs)
-    workers = min(len(groups), usable_cores() if workers is None else workers)
+    workers = worker_count(runs, workers)
     if workers <= 1:
         compile_kinds(list(range(len(runs))))
         return []
-    _pool(groups, workers)
+    _pool(compile_groups(runs), workers)
     again = [k for k, (sc, body) in enumerate(runs) if not _kind_cached(sc, body)]
     compile_kinds(again, " (again, in this process: its worker left it uncached)")
     return [_describe(*runs[k]) for k in again]
