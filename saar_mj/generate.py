@@ -80,7 +80,12 @@ adaptive Radau solver stalls on packed swarms, where many CBF constraints switch
 input of the paper scene) bounds every CBF QP: without it, a packed swarm's infeasible QPs at the
 attack onset pass ever larger velocities down the backward scheme.  ``[physics.margin]`` is
 copied from ``scenes/paper.toml`` (measured on the paper scene; measure a generated scene with
-``saar-mj margin`` before relying on it); ``[physics]`` timestep and control period are 1 ms.
+``saar-mj margin`` before relying on it); ``[physics]`` timestep and control period are 1 ms, and
+``start = "safe"``: the followers start on the reference's initial positions, moving along its initial
+velocity only as fast as every body can still brake to rest apart (the largest such factor,
+:func:`saar_mj.sim.physics.safe_start_factor`), so that the bodies start inside the body certificate's
+safe set.  On the reference's own velocity (up to 15 m/s on the outer shell) bodies on opposite sides
+close faster than any pair can brake over the distance between them (``start = "reference"`` to run it so).
 """
 
 from __future__ import annotations
@@ -220,7 +225,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     followers = _followers(R, x0, opt, rng_dyn, rng_att)
 
     margin = _paper_margin()
-    physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001}
+    physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001, "start": "safe"}  # inside the safe set
     if margin:
         physics["margin"] = margin
     target_sep = min_target_distance_arrays(adjacency, pinning, X0)

@@ -57,6 +57,7 @@ condition held over the run.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -280,11 +281,14 @@ class BodyLoop:
     def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
         """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
         trim the trackers for the acceleration ``a`` (see the trackers' ``reset``); with ``physics.start =
-        "hover"`` at rest and hovering instead."""
+        "hover"`` at rest and hovering instead, with ``"safe"`` at the velocity of :func:`safe_start_factor`
+        (trimmed for hover, except a body without a lag whose velocity is not scaled down)."""
         if self.sc.physics.start == "hover":
             v, a = np.zeros_like(v), None
         elif self.sc.physics.start == "safe":
-            v, a = safe_start_factor(self.bounds, self.sc.d_s, x, v) * v, None
+            lam = safe_start_factor(self.bounds, self.sc.d_s, x, v)
+            # unscaled, a body without a lag (point mass) keeps the reference's trim: its brake acts at once
+            v, a = lam * v, (a if lam == 1.0 and self.bounds.lag == 0.0 else None)
         data = self.data
         data.qpos[self.pos_idx] = x
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)
@@ -335,6 +339,8 @@ class BodyLoop:
         self.a_cmd[k] = applied
         if self.cert is not None:
             self.cert_wall += time.perf_counter() - wall0
+            if k == 0 and self.cert.start_outside:
+                warn_start_outside(self.cert.start_outside)
             safe, flags = self.cert._out, self.cert.flags
             if flags:
                 self.override[k] = safe.override
@@ -433,6 +439,14 @@ class BodyLoop:
             body_filter_prediction_error=prediction_error, body_filter_lag_error=lag_error,
             body_filter_condition_held=None if lag_error is None else bool(prediction_error <= lag_error),
         )
+
+
+def warn_start_outside(count: int) -> None:
+    """The one line a run prints at its first control period when ``count`` pairs and bodies above the floor
+    start outside the body certificate's safe set (the run's ``body_filter_start_outside``)."""
+    print(f"saar-mj: warning: at t = 0 {count} pair(s) or floor barrier(s) start outside the body certificate's "
+          f"safe set (h < 0); its guarantee does not cover this run (physics.start = \"safe\" or \"hover\" "
+          f"starts inside it)", file=sys.stderr, flush=True)
 
 
 def safe_start_factor(bounds, d_s: float, x: np.ndarray, v: np.ndarray) -> float:
