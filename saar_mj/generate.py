@@ -81,11 +81,11 @@ input of the paper scene) bounds every CBF QP: without it, a packed swarm's infe
 attack onset pass ever larger velocities down the backward scheme.  ``[physics.margin]`` is
 copied from ``scenes/paper.toml`` (measured on the paper scene; measure a generated scene with
 ``saar-mj margin`` before relying on it); ``[physics]`` timestep and control period are 1 ms, and
-``start = "safe"``: the followers start on the reference's initial positions, moving along its initial
-velocity only as fast as every body can still brake to rest apart (the largest such factor,
-:func:`saar_mj.sim.physics.safe_start_factor`), so that the bodies start inside the body certificate's
-safe set.  On the reference's own velocity (up to 15 m/s on the outer shell) bodies on opposite sides
-close faster than any pair can brake over the distance between them (``start = "reference"`` to run it so).
+``start = "hover"``: the bodies start at the reference's initial positions at rest, which lies inside the
+body certificate's safe set (at rest a pair's barrier is ``sqrt(2 A (r - D)) >= 0`` wherever ``r >= D``, and
+the shell's starts are farther apart than D and higher than D_floor; the run counts any that are not).  On
+the reference's own velocity (up to 15 m/s on the outer shell) bodies on opposite sides of the shell close
+faster than a quadrotor pair can brake over the distance between them (``start = "reference"`` runs it so).
 """
 
 from __future__ import annotations
@@ -225,7 +225,7 @@ def generate_scene(N: int, M: int, seed: int, **options: Any) -> dict:
     followers = _followers(R, x0, opt, rng_dyn, rng_att)
 
     margin = _paper_margin()
-    physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001, "start": "safe"}  # inside the safe set
+    physics: dict[str, Any] = {"timestep": 0.001, "control_period": 0.001, "start": "hover"}  # inside the safe set
     if margin:
         physics["margin"] = margin
     target_sep = min_target_distance_arrays(adjacency, pinning, X0)

@@ -281,14 +281,11 @@ class BodyLoop:
     def place(self, x: np.ndarray, v: np.ndarray, a: np.ndarray | None) -> None:
         """Put the followers at positions ``x`` [N, 3] (world) with velocities ``v``, upright, and
         trim the trackers for the acceleration ``a`` (see the trackers' ``reset``); with ``physics.start =
-        "hover"`` at rest and hovering instead, with ``"safe"`` at the velocity of :func:`safe_start_factor`
-        (trimmed for hover, except a body without a lag whose velocity is not scaled down)."""
+        "hover"`` at rest and hovering instead."""
         if self.sc.physics.start == "hover":
             v, a = np.zeros_like(v), None
         elif self.sc.physics.start == "safe":
-            lam = safe_start_factor(self.bounds, self.sc.d_s, x, v)
-            # unscaled, a body without a lag (point mass) keeps the reference's trim: its brake acts at once
-            v, a = lam * v, (a if lam == 1.0 and self.bounds.lag == 0.0 else None)
+            v, a = safe_start_factor(self.bounds, self.sc.d_s, x, v) * v, None
         data = self.data
         data.qpos[self.pos_idx] = x
         data.qpos[self.quat_idx] = (1.0, 0.0, 0.0, 0.0)

@@ -221,10 +221,10 @@ def _generated(case: str, seconds: float, **physics_fields):
 @pytest.mark.slow
 def test_a_generated_swarm_of_30_quadrotors_keeps_zero_contacts():
     """A generated scene of 30 followers (targets 2.2 d_s apart) with quadrotors, 2 s: the bodies start as
-    the generated scene says (physics.start = "safe", inside the safe set), converging from a shell; they
-    touch without the certificate and not with it."""
+    the generated scene says (physics.start = "hover": at rest, inside the safe set) and converge from a
+    shell; they touch without the certificate and not with it."""
     gen, ref = _generated("N30", 2.0)
-    assert gen.physics.start == "safe"
+    assert gen.physics.start == "hover"
     on, off = _both(gen, ref, "quadrotor")
     assert off.contacts_pairs > 0
     assert on.contacts_pairs == 0 and on.contacts_floor == 0 and on.min_pair_distance_body >= gen.d_s
@@ -234,8 +234,8 @@ def test_a_generated_swarm_of_30_quadrotors_keeps_zero_contacts():
 def test_a_start_outside_the_safe_set_is_counted_and_said_at_the_first_period(capsys):
     """Generated followers on the reference's own velocity (physics.start = "reference": bodies on opposite
     sides of the shell close faster than they can brake) start outside the safe set: the run counts the
-    pairs and prints one warning line at once; the generated scene's own start ("safe") has neither."""
-    for start, outside in (("reference", True), ("safe", False)):
+    pairs and prints one warning line at once; the generated scene's own start (at rest) has neither."""
+    for start, outside in (("reference", True), ("hover", False)):
         gen, ref = _generated("N30", 0.01, start=start)
         run = simulate_bodies(gen, ref, "quadrotor", body_filter=True)
         err = capsys.readouterr().err
