@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .saar.jit import AVAILABLE, njit_with
+
 TAIL_FRACTION = 0.25
 
 
@@ -50,10 +52,9 @@ def _min_distance2_numpy(x: np.ndarray) -> float:
     return best
 
 
-try:  # a compiled loop: the numpy form streams [T, N - i, n] temporaries through memory
-    import numba
+if AVAILABLE:  # a compiled loop: the numpy form streams [T, N - i, n] temporaries through memory
 
-    @numba.njit(cache=True)
+    @njit_with(cache=True)
     def _min_distance2(x):
         T, N, n = x.shape
         best = np.inf
@@ -66,7 +67,7 @@ try:  # a compiled loop: the numpy form streams [T, N - i, n] temporaries throug
                         acc += d * d
                     best = min(best, acc)
         return best
-except ImportError:  # pragma: no cover - numba is a dependency
+else:  # pragma: no cover - numba is a dependency
     _min_distance2 = _min_distance2_numpy
 
 

@@ -1,5 +1,9 @@
-"""numba when it is installed, and the two ways every kernel is compiled: ``njit`` (cached beside the
-sources, no fast-math, numpy's error model) and ``njit_inline`` (the same, inlined into its callers)."""
+"""The decorators of every compiled kernel, and numba when it is installed.
+
+``njit`` compiles with the cache, no fast-math and numpy's error model; ``njit_inline`` the same,
+inlined into its callers; ``njit_with(**options)`` with the options given (numba's own defaults
+for the rest); ``prange`` is numba's parallel range.  Kernel modules take these from here and
+never import numba themselves."""
 
 try:
     import numba
@@ -8,6 +12,13 @@ except ImportError:  # pragma: no cover - numba is a dependency, but keep the pl
 
 AVAILABLE = numba is not None
 
+
+def njit_with(**options):
+    """numba's ``njit`` with exactly ``options``."""
+    return numba.njit(**options)
+
+
 if AVAILABLE:
-    njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
-    njit_inline = numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+    njit = njit_with(cache=True, fastmath=False, error_model="numpy")
+    njit_inline = njit_with(cache=True, fastmath=False, error_model="numpy", inline="always")
+    prange = numba.prange

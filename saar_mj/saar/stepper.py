@@ -53,13 +53,10 @@ EVENT_COUNTS = (ABOVE_TOL, NEWTON_UNRESOLVED, SPEED_BOUND, QP_SWITCH)  # the cou
 
 
 if AVAILABLE:
-    import numba
-
+    from .jit import njit, njit_with, prange
     from .kernel import _param, closed_loop, exogenous, filtered, inputs, observer, out_views, state_views
     from .layout import P_A, P_ALPHA, P_B, P_BTP, P_C, P_K, P_SCALARS
     from .linsolve import solve_pivoted
-
-    njit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 
     @njit
     def _compensation(e, D, BtP_i, g_rho, layer, w, gh):
@@ -597,7 +594,7 @@ if AVAILABLE:
                                                  rec_out[pending[0]], hint_rec)
             pending[0] = -1
 
-    @numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)
+    @njit_with(cache=True, fastmath=False, error_model="numpy", parallel=True)
     def fixed_grid_steps(ts, y, fp, off, dims, seg, order, keep, Y_out, out, hint, stats, tol, counts,
                          in_segment, rec_out, rec_status, hint_rec, bdf2, y_prev, history, speed2, events,
                          switch_worst, newton_iterations, switch_events, aftermath_decay):
@@ -628,7 +625,7 @@ if AVAILABLE:
                 multistep = bdf2 and 0.0 < omega <= 2.0 + 1e-9
                 den = _frozen_point(y, y_prev, omega, multistep, c_hist, y_whole)
                 gh = h * (1.0 + omega) / den  # BDF2's gamma h
-                for b in numba.prange(2):
+                for b in prange(2):
                     if b == 0 and multistep:  # y = c + gamma h f(y), frozen at y~
                         res = _checked_solve(t0 + h, gh, y, c_hist, c_hist, fp, off, dims, seg, order, out[0], hint[0],
                                              hint_fz[0], stats[0], newton, Jf[0], fqp[0], r_w)

@@ -464,12 +464,12 @@ class BodyCertificate:
 # ------------------------------------------------------------------------------------------------
 # compiled kernels (numba is a dependency; the definitions are plain loops)
 
-import numba  # noqa: E402
+from ..saar.jit import njit_with  # noqa: E402
 
 from .tracking import _se3_body  # noqa: E402
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _support(V, n0, n1, n2):
     """``max_k V[k] . n`` and the index of the vertex attaining it."""
     best, arg = -np.inf, 0
@@ -480,7 +480,7 @@ def _support(V, n0, n1, n2):
     return best, arg
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _screen_bounds(v, last, ahold, predicted):
     """``(w, L, a_H)`` of the pair radius: twice the largest speed in ``v``, the largest last command and the
     largest acceleration at the lag's end (the last two 0 without the prediction)."""
@@ -493,7 +493,7 @@ def _screen_bounds(v, last, ahold, predicted):
     return 2 * vmax, L, aH
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _extent(p):
     """The diagonal of the bounding box of the positions p [N, 3]: no pair is farther apart."""
     e2 = 0.0
@@ -505,7 +505,7 @@ def _extent(p):
     return math.sqrt(e2)
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _pair_radius(w, L, aH, prm, predicted, extent):
     """Centre distance ``D + u`` beyond which every row of a pair closing at most at ``w`` is redundant over U
     (module docstring, "Rows that cannot bind, and the pair radius"); inf where no u is found, and where no
@@ -528,7 +528,7 @@ def _pair_radius(w, L, aH, prm, predicted, extent):
     return np.inf
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _redundant_beyond(u, w, L, aH, prm, predicted):
     """Whether every row of a pair at r >= D + u closing at most at w is redundant: sigma C >= |q| (s_max + L)
     with C bounded below and |q| above (both monotone in u; module docstring)."""
@@ -546,13 +546,13 @@ def _redundant_beyond(u, w, L, aH, prm, predicted):
     q = (Ym * (math.sqrt(A_hi / (2 * u)) + w / D + kd) + Yvm) / dt
     return sigma * C >= q * (s_max + L)
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _tol(b):
     """Feasibility tolerance of a row with right-hand side b (m/s^2; the rows' normals are unit vectors)."""
     return 1e-9 * (1.0 + abs(b))
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _project(a0, G, b, K, x):
     """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3 (unit row normals); False when the set
     is empty; the answer in x.  The dual active-set method of Goldfarb and Idnani (Math. Programming 27,
@@ -627,7 +627,7 @@ def _project(a0, G, b, K, x):
 
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _into(a, UG, Ub):
     """Scale ``a`` towards 0 (which lies inside U) onto U's boundary if it lies outside: its direction is kept."""
     t = 1.0
@@ -650,7 +650,7 @@ def _sizes(dims):
     return nF, 5 + 1 + N * K + N + 2 + N * 4, N + 2 * N
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _views(F, I, B):
     """The kernel's arrays as views of the three buffers (the layout of :func:`_sizes`)."""
     N, M, K, KU, nv = I[0], I[1], I[2], I[3], I[4]
@@ -693,14 +693,14 @@ def _views(F, I, B):
     return pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows, flags
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _answer(F, B, at, N):
     """The last call's safe accelerations [N, 3] and changed rows [N] as views of the buffers, the
     accelerations from float ``at`` on (``BodyCertificate.answer_at``; two views instead of all of _views)."""
     return F[at:at + N * 3].reshape((N, 3)), B[:N]
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
     """:func:`_certify` on the arrays of the three buffers, for bodies without an attitude state (point
     masses; the delay model): the measured positions, velocities and commanded accelerations [N, 3]."""
@@ -710,7 +710,7 @@ def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
                     override, push, flags, counts, False, ahold)
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _certify_attitude(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
     """:func:`_certify_packed` for quadrotors, the barriers posed on the state one lag ahead predicted from
     each body's attitude R [N, 3, 3], velocities qv [N, 6] (body rates in 3:6) and motor states (mjData.act).
@@ -723,7 +723,7 @@ def _certify_attitude(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
                     override, push, flags, counts, True, ahold)
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_out):
     """Each quadrotor's position and velocity one lag ahead (into p_out, v_out [N, 3]), simulated from its
     measured state: position and velocity, attitude R, body rates qv[:, 3:6], motor states act[act_i]
@@ -787,7 +787,7 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
                     Rs[r, q] = Rn[r, q]
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
              push, flags, counts, predicted, ahold):
     """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
@@ -820,7 +820,7 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     return bits
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _predict_delay(p_meas, v_meas, pending, h0, w, lag, dt, M, p, v):
     """The delay model's state one lag ahead: the pending commands realised over the lag window."""
     for i in range(p.shape[0]):
@@ -835,7 +835,7 @@ def _predict_delay(p_meas, v_meas, pending, h0, w, lag, dt, M, p, v):
                 v[i, ax] += dt * pending[q, i, ax]
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _add_row(G, b, J, nrow, i, g0, g1, g2, rhs, partner):
     """Append the row ``g . a_i <= rhs`` (of the pair with ``partner``; -1 the floor) to agent i's QP."""
     k = nrow[i]
@@ -854,7 +854,7 @@ _BLOCK = 128  # pairs per block: S stays in the first-level cache
 _FEW = 16  # pairs below which each pair scans the vertices itself
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, bad, brake, push, counts):
     """Every pair's braking barrier (pairs closer than R, the pair radius) split into its agents' rows, those
     that can bind; pairs already inside D are marked to brake apart, and pairs with h < 0 counted.  The
@@ -876,7 +876,7 @@ def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, b
         _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts)
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _first_within(p, R2):
     """The first pair (i, j > i) closer than the pair radius (squared: R2); (N - 1, N) where none is."""
     N = p.shape[0]
@@ -888,7 +888,7 @@ def _first_within(p, R2):
     return N - 1, N
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _gather_pairs(p, v, last, ahold, R2, i, j, S, K):
     """From pair (i, j) on, the next pairs closer than the pair radius (squared: R2) as the columns of S (d,
     dv, the difference of the accelerations at the lag's end and the agents' last commands) and K; returns
@@ -913,7 +913,7 @@ def _gather_pairs(p, v, last, ahold, R2, i, j, S, K):
     return m, i, j
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _directions(S, m):
     """r, the unit normal n = d / r and the normal speed n . dv of a block's m pairs (not finite where
     r = 0: a pair inside D, which _append_rows handles without them)."""
@@ -927,7 +927,7 @@ def _directions(S, m):
         nv[t] = a0 * w0[t] + a1 * w1[t] + a2 * w2[t]
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _supports(V, S, K, m):
     """s_i(n) = max_k V_k . n and s_j(-n) = max_k -V_k . n of a block's m pairs, the first vertex k attaining
     each (K[2], K[3]), and the vertices' difference w_i(n) - w_j(-n); the vertices in order, in the outer
@@ -958,7 +958,7 @@ def _supports(V, S, K, m):
             S[_E0 + ax, t] = V[ki[t], ax] - V[kj[t], ax]
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
+@njit_with(cache=True, error_model="numpy", inline="always")
 def _better(s, k, best, arg):
     """The running maximum and its first index after value s of index k (a later equal value does not
     replace it)."""
@@ -966,7 +966,7 @@ def _better(s, k, best, arg):
     return (s if up else best), (k if up else arg)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _supports_1(V, k, n0, n1, n2, si, sj, ki, kj, m):
     """Vertex k against every pair's running maxima of V . n and of -V . n."""
     V0, V1, V2 = V[k, 0], V[k, 1], V[k, 2]
@@ -976,7 +976,7 @@ def _supports_1(V, k, n0, n1, n2, si, sj, ki, kj, m):
         sj[t], kj[t] = _better(-s, k, sj[t], kj[t])
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _supports_4(V, k, n0, n1, n2, si, sj, ki, kj, m):
     """Vertices k to k + 3, in order, against every pair's running maxima (one load and store of them)."""
     a0, a1, a2, b0, b1, b2 = V[k, 0], V[k, 1], V[k, 2], V[k + 1, 0], V[k + 1, 1], V[k + 1, 2]
@@ -995,7 +995,7 @@ def _supports_4(V, k, n0, n1, n2, si, sj, ki, kj, m):
         sj[t], kj[t] = _better(-se, k + 3, lo, klo)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _barriers(prm, predicted, S, m):
     """The right-hand sides b_i, b_j of a block's m pairs' rows and, with the prediction, their normal q (not
     yet normalised) and |q| (module docstring; without it the normal is n); h, for the count."""
@@ -1019,7 +1019,7 @@ def _barriers(prm, predicted, S, m):
         _predicted_rows(prm, S, m)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _predicted_rows(prm, S, m):
     """With the prediction: (p^, v^) flows with the acceleration at the lag's end, and a change of the
     command shifts it at once (Y, Yv): h' = grad h . (v^, a_end) + (Y g_p + Yv n) . (change) / dt, with g_p
@@ -1045,7 +1045,7 @@ def _predicted_rows(prm, S, m):
         S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t], S[_QN, t] = q0, q1, q2, qn
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit_with(cache=True, error_model="numpy")
 def _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts):
     """A block's m pairs' rows, pair by pair: a pair inside D brakes both apart; a row with b >= s_max holds
     for every a in U (|a| <= s_max) and is left out; agent i: -q . a_i <= b_i, agent j: q . a_j <= b_j (q the
@@ -1081,7 +1081,7 @@ def _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push
                 bad[j] = True
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts):
     """The floor's barrier for every body (upward support s(e_z)); bodies already below D_floor brake up."""
     D_floor, gamma, dt = prm[2], prm[3], prm[4]
@@ -1109,7 +1109,7 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad
                 bad[i] = True
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code):
     """Each agent's QP: an a_nom inside U (and the slew box) whose rows hold is kept; else the projection
     onto its rows, U's facets and, where no barrier is violated, the slew box.  An agent whose QP has no
@@ -1163,7 +1163,7 @@ def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, c
                         push[j, ax] += g[ax]
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, counts):
     """The braking agents' commands (part as hard as U allows along the sum u of their failing pairs'
     normals, stop the motion across u within t_brake = max(dt, lag), projected onto U); then each agent's

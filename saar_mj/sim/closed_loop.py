@@ -57,11 +57,10 @@ NEWTON_TOL = 1e-10  # the follower Newton solves' residual, relative to max(1, |
 NEWTON_ITERATIONS = 50
 
 if AVAILABLE:
-    import numba
-
+    from ..saar.jit import njit_with
     from ..saar.stepper import _implicit_step
 
-    @numba.njit(cache=True, fastmath=False, error_model="numpy")
+    @njit_with(cache=True, fastmath=False, error_model="numpy")
     def _control_period(t, T, x, y, fp, off, dims, seg, order, out, hint, stats, BtP, alpha, B_pinv, A, comp, v, u):
         """One controller period from the measured states x [N, n]: y = [x, zeta, theta, rhohat]
         advanced over [t, t + T] (steps 2 and 3 of the module docstring), the commanded velocity

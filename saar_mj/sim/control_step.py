@@ -14,9 +14,9 @@ controls written as the loop of :meth:`PointMassTracker.apply <saar_mj.sim.track
 from __future__ import annotations
 
 import mujoco
-import numba
 import numpy as np
 
+from ..saar.jit import njit_with
 from .certificate import BodyCertificate, _answer, _certify_attitude, _certify_packed
 from .tracking import PointMassTracker, QuadrotorTracker, _point_mass_accel, _se3_commands, _se3_force
 
@@ -56,7 +56,7 @@ def control_period(tracker, cert: BodyCertificate | None, data: mujoco.MjData, x
     return bool(bits & CUT), tracker.acc
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _pointmass_period(xpos, qvel, ctrl_out, ix, iv, ic, dp, dv, x, v, a, law, pos, vel, acc, ctrl, F, I, B, at, on):
     """The point masses' period: law = (w^2, 2 zeta w, g, kg per unit of control [3], control range low [3],
     high [3]); returns the certificate's bits, with CUT where a control was cut to its range."""
@@ -79,7 +79,7 @@ def _pointmass_period(xpos, qvel, ctrl_out, ix, iv, ic, dp, dv, x, v, a, law, po
     return bits
 
 
-@numba.njit(cache=True)
+@njit_with(cache=True)
 def _quadrotor_period(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp, dv, x, v, a, prm, g, mix, mix_t,
                       heading, F_des, pos, vel, acc, qv, R, ctrl, F, I, B, at, on):
     """The quadrotors' period (the measurement of QuadrotorTracker._measure, then command, the certificate

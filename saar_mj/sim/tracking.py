@@ -44,6 +44,7 @@ import mujoco
 import numpy as np
 
 from ..errors import InputError
+from ..saar.jit import AVAILABLE, njit_with
 from .scene import SceneModel
 
 _LAGS = (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))  # first-order lags, tau = dynprm[0]
@@ -560,15 +561,10 @@ def _fit(base: np.ndarray, delta: np.ndarray, u_max: float) -> np.ndarray:
     return np.clip(room.min(axis=1), 0.0, 1.0)
 
 
-try:
-    import numba
-except ImportError:  # pragma: no cover
-    numba = None
-
 _point_mass_accel = _se3_force = _se3_commands = None
-if numba is not None:
+if AVAILABLE:
 
-    @numba.njit(cache=True)
+    @njit_with(cache=True)
     def _point_mass_accel(xpos, qvel, ix, iv, dp, dv, x, v, a, w2, c, pos, vel, acc):
         """PointMassTracker.command_numpy's law: acc = a + w2 (x - pos) + c (v - vel) with the measured
         pos = xpos[ix] + dp and vel = qvel[iv] + dv (written to pos and vel)."""
@@ -578,7 +574,7 @@ if numba is not None:
                 vel[i, k] = qvel[iv[i, k]] + dv[i, k]
                 acc[i, k] = a[i, k] + w2 * (x[i, k] - pos[i, k]) + c * (v[i, k] - vel[i, k])
 
-    @numba.njit(cache=True)
+    @njit_with(cache=True)
     def _se3_force(pos, qv, x, v, a, prm, F):
         """The position loop's desired force F = kx (x - pos) + kv (v - vel) + m a + m g e_z, before its limits."""
         mass, kx, kv, weight = prm[0], prm[1], prm[2], prm[3]
@@ -587,7 +583,7 @@ if numba is not None:
                 F[i, k] = kx * (x[i, k] - pos[i, k]) + kv * (v[i, k] - qv[i, k]) + mass * a[i, k]
             F[i, 2] += weight
 
-    @numba.njit(cache=True)
+    @njit_with(cache=True)
     def _se3_body(F, R, W, heading, prm, mix, mix_t, u):
         """QuadrotorTracker.apply_numpy's control law for one follower: desired force F [3] (limited in
         place), attitude R [3, 3], body rates W [3], heading [3]; motor controls into u [4].  Returns
@@ -654,7 +650,7 @@ if numba is not None:
                 u[m] = min(max(base, 0.0), u_max)
         return cut
 
-    @numba.njit(cache=True)
+    @njit_with(cache=True)
     def _se3_commands(F_in, acc, rows, qv, R, heading, prm, mix, mix_t, u_out):
         """QuadrotorTracker.apply_numpy's control law on the desired forces F_in, one follower at a time
         (:func:`_se3_body`), the followers in the mask ``rows`` first given F_in = m acc + m g e_z; returns cut."""
