@@ -26,11 +26,10 @@ the set its tracker realises uncut (:func:`realisable_set`):
   command in U reaches the mixer uncut (no weight-first cut of the horizontal brake).
 
 Every command the certificate returns lies in U, every period, whether or not a barrier binds.
-Where the body has a lag (the quadrotor), a command whose barriers all hold also moves by at most
-``slew = diam(U) dt / lag`` per axis from the last one (it crosses U in no less than one lag): a
+Where the body has a lag (the quadrotor) it also lies in the slew box around the last one (below): a
 thrust direction that jumps across U from one period to the next is not what an attitude loop
 realises (it can turn the body past 90 degrees, where the collective thrust along the body axis
-vanishes and the body falls).  Barrier rows that are violated, and the backup, are not slowed.
+vanishes and the body falls), and the box is what bounds the prediction's error.
 
 **Direction-dependent braking.**  Along a unit direction ``n`` a body can accelerate at most
 at the support ``s(n) = max_{a in U} n . a`` (attained at a vertex ``w(n)`` of U).  For a pair let
@@ -58,10 +57,35 @@ rows up to the rotation terms; where a QP has no answer the backup below acts.  
 more barrier per body with the upward support ``s(e_z)``: ``h_i = sqrt(2 s(e_z) (z - D_floor)) + v_z``,
 row ``-a_z <= gamma h_i^3 + s(e_z) v_z / sqrt(2 s(e_z) (z - D_floor))``.
 
-Each agent solves its own small QP, ``min ||a - a_nom,i||^2`` over its barrier rows and the facets
-of U; an agent whose rows all hold at an ``a_nom`` inside U keeps ``a_nom`` untouched.  The QP is
+Each agent solves its own small QP, ``min ||a - a_nom,i||^2`` over its barrier rows, the facets
+of U and (with a lag) the slew box; an agent whose rows all hold at an ``a_nom`` inside U and the box
+keeps ``a_nom`` untouched.  The QP is
 solved exactly (:func:`_project`, the dual active-set method of Goldfarb and Idnani: the projection
 onto a polytope in R^3 has at most three active rows).
+
+**The slew box and the slewed barrier.**  Where the body has a lag (the quadrotor), every QP and the backup
+keep the command in the *slew box* around the last one, ``|b_k . (a - c_last)| <= sigma_k`` along the axes
+``b_k`` of the body's measured attitude (``b_3`` its thrust axis), ``sigma_k = (max_U a_k - min_U a_k) dt / lag``
+(U's extent along world axis k crossed in one lag).  The change of the command inside one lag window is then
+bounded, and that bound is what the prediction term of ``D`` rests on (below).  A command that may move only by
+``sigma`` per period reaches the brake late, so the braking barrier is posed for such a command.  Agent i's
+command can slew in a straight line from ``c_last,i`` to any vertex ``w`` of U inside the box in at most
+``T_i(w) = dt (1 + max_k |b_k . (w - c_last,i)| / sigma_k)``; along a pair's normal its share of the separating
+acceleration then grows from ``n . c_last,i`` to ``s_i(n)`` over ``T_i(w_i(n))``, concave in time, so the pair's
+``n . (a_i - a_j)`` is at least the chord from ``a0 = n . (c_last,i - c_last,j)`` to ``A(n)`` over
+``T = max(T_i, T_j)``, and ``A`` after it.  With gap ``x = r - D`` and normal speed ``nv`` the largest closing
+distance under that chord, ``X*`` (at the time ``t*`` the normal speed turns positive for good; closed form in
+:func:`_ramp_stop`), gives the *slewed barrier*
+
+    h_s = x - X*(nv, a0, A, T) >= 0,          dh_s/dnv = t*,   dh_s/da0 = h_a >= 0.
+
+Each period the pair asks ``h_s(next) - h_s >= -dt h_s / lag``, to first order
+``dt (d/dt h_s) + q . (Delta_i - Delta_j) >= -dt h_s / lag``: ``d/dt h_s`` the flow of the predicted state with the
+commands held (``nv + t* (n . (a_end,i - a_end,j) + |dv_perp|^2 / r) + h_a n' . c``), ``q`` the gradient of h_s
+in the commands' change (the change moves ``a0`` and shifts ``(p^, v^)`` by ``(Y, Yv)``).  At ``h_s = 0`` the
+commands ramping to their vertices at the box's rate keep ``h_s`` from falling (the chord from the next period on
+lies above this one's), so the condition can be met inside the box, up to the rotation of n and of the bodies'
+axes over the ramp (not bounded here).  The floor's barrier is the same with ``A = s(e_z)``, ``a0 = c_last,z``.
 
 **Rows that cannot bind, and the pair radius.**  A row ``g . a <= beta`` (unit ``g``) with ``beta >= s_max =
 max ||V_U||`` holds for every ``a`` in U, so it is left out of the QP (the floor's row ``-a_z <= beta`` where
@@ -78,12 +102,14 @@ swarm's bounding box, which no pair exceeds): then no pair lies beyond the radiu
 The rows are formed for blocks of pairs, step by step (the pairs' directions, supports, right-hand sides),
 each step one loop over the block's arrays without branches that the compiler runs on several pairs at
 once, and then appended pair by pair: the same operations on the same numbers as pair by pair.
+The pair radius bounds the rows of the plain barrier; with the slewed one (quadrotors) every pair is
+formed, and only the rows that cannot bind are left out.
 
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
 separating normals of its failing pairs (already inside ``D``, or a row its QP cannot meet;
 ``e_z`` for the floor), and stops its motion across ``u`` within ``t_brake = max(dt, lag)``: it
-commands ``4 s_max u - (v^ - (v^ . u) u) / t_brake`` projected onto U (``s_max = max ||V_U||``, so
+commands ``4 s_max u - (v^ - (v^ . u) u) / t_brake`` projected onto U and the slew box (``s_max = max ||V_U||``, so
 the parting saturates at U's boundary and the stop takes what room is left; the projection onto a
 convex set is continuous in the state, and unlike a scaling along the command's direction it
 does not let U's smallest facet, 6.9 m/s^2 down, shrink the horizontal parting).  The control
@@ -117,19 +143,12 @@ tracker's law (:func:`saar_mj.sim.tracking._se3_body`) holding the last issued c
 lag (:func:`_predict_attitude`, substeps of at most 25 ms: the motors exactly, Euler's equations,
 the attitude by the exponential map).  That prediction knows where the attitude loop is, so the
 commands already issued cost nothing; what it cannot know is the commands still to come inside
-the window.  Two terms of the rows account for them (:func:`_pair_rows`):
-
-* the predicted state flows with the acceleration at the window's end, ``a_end``, not with the
-  command: ``n . (a_end,i - a_end,j)`` enters ``c_ij``;
-* a change ``Delta`` of the command moves ``(p^, v^)`` at once by ``(Y Delta, Yv Delta)``, the
-  prediction's own step response over the lag per axis (from hover, :meth:`BodyCertificate._jump_gains`:
-  1.6e-3 s^2 and 0.040 s horizontally, 8.7e-3 s^2 and 0.130 s vertically), so
-  ``h_ij`` changes by ``(Y g_p + Yv n) . (Delta_i - Delta_j)`` per period, ``g_p`` the gradient of
-  ``h_ij`` in ``dp``.  The pair's condition reads ``q . (Delta_i - Delta_j) >= -C`` with ``q`` that
-  vector over ``dt`` and ``C = c_ij + n . (a_end,i - a_end,j)``; agent i takes
-  ``-q . a_i <= s_i / A C - q . c_last,i``, agent j ``q . a_j <= s_j / A C + q . c_last,j``
-  (normalised).  So a command moves towards a closing pair only as fast as the barrier allows, and
-  away from it freely.  The floor's row is built the same way.
+the window.  The slewed barrier's rows (:func:`_predicted_rows`) account for them: the predicted
+state flows with the acceleration at the window's end, ``a_end``, and a change ``Delta`` of the command
+moves ``(p^, v^)`` at once by ``(Y Delta, Yv Delta)``, the prediction's own step response over the lag per
+axis (from hover, :meth:`BodyCertificate._jump_gains`: 1.6e-3 s^2 and 0.040 s horizontally, 8.7e-3 s^2 and
+0.130 s vertically), besides moving the ramp's start ``a0``.  So a command moves towards a closing pair
+only as fast as the barrier allows, and away from it freely.
 
 The body still differs from the prediction by what the commands issued inside the window do
 before its end: its position at ``t + lag`` misses ``p^`` by the *prediction error*, which every
@@ -151,20 +170,32 @@ The distance ``D``, and what is guaranteed
   ``D - (A + a_max,i + a_max,j) dt^2 / 2`` over all ``r >= D``.  So ``D`` carries
   ``(A_max + 2 a_max) dt^2 / 2 <= 4 a_max dt^2 / 2`` (``A_max <= 2 a_max``): 0.013 m for point masses,
   4e-5 m for quadrotors.
-* Prediction.  ``D`` carries ``2 e_lag`` (pairs) and ``D_floor`` ``e_lag``, ``e_lag`` the position
-  prediction error per body the certificate allows: ``e_lag = alpha lag^2 / 2``, the error of a
-  realised acceleration that misses the prediction by at most ``alpha`` throughout the window
-  (0.077 m for the Crazyflie-scale quadrotor, D = 0.455 m; 0 for point masses).  The worst case
-  of commands that jump across U inside the window is larger (``Y`` times U's width: 0.067 m per
-  horizontal axis, 0.18 m vertically, the motors' 20 ms lag letting a vertical change act almost
-  at once): a D covering it would keep the generated swarms from their lattice targets
-  (2.2 d_s = 0.66 m apart), so the term is the stated condition instead.
+* Prediction.  ``D`` carries ``2 e_lag`` (pairs) and ``D_floor`` ``e_lag``, ``e_lag = e_model + e_win``
+  the position prediction error per body the certificate allows (0 for point masses):
+
+  - the window term ``e_win``.  The prediction ``p^`` of period k holds the last command ``c_{k-1}``;
+    the body receives ``c_k .. c_{k+M-1}`` before ``t_k + lag``.  With ``Y(tau)`` the prediction's own
+    step response per axis from hover (:meth:`AttitudePlant.step_response`), to first order
+    ``p(t_k + lag) - p^ = sum_{m=0}^{M-1} Y((M - m) dt) (c_{k+m} - c_{k+m-1})``, each change taken along
+    the body axes it was bounded along (the tracking law is geometric, the same in every attitude: a
+    change along ``b_3`` acts through the motors, one across it through the attitude loop).  The slew
+    box bounds each change by ``sigma_k`` along ``b_k`` in every QP and in the backup, so the miss per
+    channel is at most ``sigma_k S_k``, ``S_k = sum_{m=1}^{M} |Y_k(m dt)|``, and ``e_win = ||sigma o S||``;
+  - the model term ``e_model = MODEL_ERROR``, an allowance for what the prediction itself misses with
+    the held command (its substeps, the attitude loop away from hover, the mixer's saturation), measured
+    by ``scripts/prediction_error.py`` with MuJoCo run forward under the held command, not derived.
+
+  For the Crazyflie-scale quadrotor ``sigma`` = (0.28, 0.28, 0.14) m/s^2 per period and ``S`` = (0.050,
+  0.050, 0.399) s^2: ``e_win`` = 0.059 m, ``e_lag`` = 0.084 m, D = 0.469 m.
 
 So for point masses the guarantee is exact up to the stated discretisation term: the command is
 what acts (it lies in the force box), so the body centres stay at least ``d_s`` apart and
 ``d_s / 2`` above the floor whenever the QPs have answers and the bodies start inside the safe
-set.  For quadrotors it is conditional on the prediction error staying within ``e_lag``
-(``body_filter_prediction_error <= body_filter_lag_error``), which every run measures and reports.
+set.  For quadrotors it holds in addition while the prediction error stays within ``e_lag``: the box
+bounds the window term in every period, the slewed barrier is posed for a command held to it, and what
+is left unproven is the linearisation about hover, the rotation of the pair normals and body axes over
+a ramp and the model term's allowance.  Every run measures the error and says whether the condition
+held (``body_filter_prediction_error <= body_filter_lag_error``, ``body_filter_condition_held``).
 
 Interface: ``cert = BodyCertificate(bounds, d_s, N)``, then every control period
 ``safe = cert(p, v, a_nom, attitude)`` (arrays [N, 3], world frame; ``attitude`` the quadrotors'
@@ -187,6 +218,8 @@ from ..saar.linsolve import solve_pivoted
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
 CHANGED, BARRIER, BACKUP = 1, 2, 4  # the bits of BodyCertificate.flags: any command changed, a barrier or backup acted, a backup
 SIDES = 12  # facets of the pyramids that approximate the quadrotor's tilt cone and thrust cap from inside
+MODEL_ERROR = 0.025  # m, e_model: the allowance for what the prediction misses with the held command (measured at
+# most 0.021 m by scripts/prediction_error.py on the generated N = 100 swarm started at rest)
 
 
 @dataclass(frozen=True)
@@ -198,7 +231,8 @@ class BodyBounds:
     V: np.ndarray  # [nv, 3] vertices of U
     lag: float  # s, delay from command to realised acceleration, a whole number of control periods
     dt: float  # s, control period
-    lag_error: float = 0.0  # m, the position prediction error per body that D allows
+    lag_error: float = 0.0  # m, e_lag = e_model + e_win: the position prediction error per body that D allows
+    slew: np.ndarray | None = None  # [3] sigma, m/s^2 per control period along each body axis: the slew box (None: no lag)
     floor_z: float = 0.0  # m, world height of the floor
     plant: "AttitudePlant | None" = None  # the quadrotor's attitude loop, for the prediction (None: delay model)
 
@@ -279,9 +313,19 @@ def body_bounds(tracker, control_period: float) -> BodyBounds:
         return BodyBounds(G=G, b=b, V=V, lag=0.0, dt=control_period, floor_z=floor_z)
     M = int(round(max(2 * tracker.zeta_att / tracker.omega_att, tracker.motors.tau) / control_period))
     lag = M * control_period
-    alpha = float(b.min())  # the smallest braking bound: the mismatch the prediction term of D covers
-    return BodyBounds(G=G, b=b, V=V, lag=lag, dt=control_period, lag_error=alpha * lag**2 / 2, floor_z=floor_z,
-                      plant=AttitudePlant.of(tracker, lag))
+    plant = AttitudePlant.of(tracker, lag)
+    sigma = (V.max(axis=0) - V.min(axis=0)) / M  # the slew box: U's extent per axis crossed in one lag
+    return BodyBounds(G=G, b=b, V=V, lag=lag, dt=control_period, floor_z=floor_z, plant=plant, slew=sigma,
+                      lag_error=MODEL_ERROR + window_error(plant, sigma, M, control_period))
+
+
+def window_error(plant: "AttitudePlant", sigma: np.ndarray, M: int, dt: float) -> float:
+    """``e_win = ||sigma o S||``, ``S_k = sum_{m=1}^{M} |Y_k(m dt)|``: the largest distance the commands of one lag
+    window, each within ``sigma`` [3] of the one before, move the body from its prediction (module docstring)."""
+    S = np.zeros(3)
+    for m in range(1, M + 1):
+        S += np.abs(plant.step_response(m * dt))
+    return float(np.linalg.norm(sigma * S))
 
 
 @dataclass(frozen=True)
@@ -314,6 +358,26 @@ class AttitudePlant:
                    mass=tracker.mass, gravity=tracker.gravity, tau=tracker.motors.tau,
                    steps=max(1, int(math.ceil(lag / cls.SUBSTEP - 1e-9))),
                    act=model.actuator_actadr[tracker.scene.actuators].astype(np.int64))
+
+    def step_response(self, tau: float, step: float = 0.1) -> np.ndarray:
+        """``Y(tau)`` per axis (s^2): how far the prediction over ``tau`` moves the position of a body hovering
+        trimmed per unit step of the held command (a small ``step`` along each axis, less the prediction
+        holding hover), in substeps of at most SUBSTEP."""
+        steps = max(1, int(math.ceil(tau / self.SUBSTEP - 1e-9)))
+        plant = AttitudePlant(self.prm, self.mix, self.mix_t, self.alloc, self.J, self.mass, self.gravity, self.tau,
+                              steps, self.act)
+        prm = plant.vector(tau)
+        R, act = np.eye(3)[None], np.zeros(int(self.act[0].max()) + 1)
+        act[self.act[0]] = self.mass * self.gravity * self.mix[:, 0]
+        out = np.zeros((4, 3))
+        for ax in range(4):
+            c = np.zeros((1, 3))
+            if ax < 3:
+                c[0, ax] = step
+            p, v, a = np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3))
+            _predict_attitude(np.zeros((1, 3)), np.zeros((1, 3)), R, np.zeros((1, 6)), act, self.act[:1], c, prm, p, v, a)
+            out[ax] = p[0]
+        return np.diag(out[:3] - out[3]) / step
 
     def vector(self, lag: float) -> np.ndarray:
         """The flat parameters of :func:`_predict_attitude`: mass, g, substep, motor decay over it, its mean
@@ -350,8 +414,8 @@ class BodyCertificate:
         self.U_diam = float(np.sqrt(((self.UV[:, None] - self.UV[None]) ** 2).sum(axis=2)).max())
         K = N + 7 + len(self.Ub)  # rows per agent at most: N - 1 pairs, the floor, the facets of U, the slew box
         m = np.arange(1, self.M + 1)
-        # the slew bound: a command moves by at most U's diameter per lag (per axis, per period); none without a lag
-        self.slew = self.U_diam / self.M if self.M > 0 else np.inf
+        # the slew box sigma per body axis and period (module docstring); none without a lag
+        self.slew = bounds.slew if self.M > 0 and bounds.slew is not None else np.full(3, np.inf)
         # Every array the kernel reads or writes lives in three flat buffers (one float, one integer, one
         # boolean), so that a call passes six arrays: numba's dispatch costs about a microsecond per argument.
         dims = np.array([N, self.M, K, len(self.Ub), len(self.UV)], dtype=np.int64)
@@ -368,7 +432,8 @@ class BodyCertificate:
             act_i[:] = self.plant.act
         self._w[:self.M] = bounds.dt * (self.M * bounds.dt - (m - 0.5) * bounds.dt)  # weight of c_m in p^
         self._prm[:] = [self.M * bounds.dt, self.D, self.D_floor, gamma, bounds.dt, float(self.M), self.Ub.min(),
-                        float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, self.slew, 0, 0, 0, 0, 0, 0]
+                        float(np.sqrt((self.UV**2).sum(axis=1)).max()), self.U_diam, 0, 0, 0, 0, 0, 0, 0,
+                        *self.slew, bounds.lag_error, float(self.plant is not None)]
         if self.plant is not None:
             self._prm[10:16] = self._jump_gains()
         self._p, self._v = self._pv[0], self._pv[1]
@@ -640,13 +705,14 @@ def _into(a, UG, Ub):
 
 
 PLANT = 77  # length of AttitudePlant.vector
+PRM = 21  # length of the kernel's parameters (see _certify)
 
 
 def _sizes(dims):
     """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv)."""
     N, M, K, KU, nv = dims
     Mb = max(M, 1)
-    nF = Mb * N * 3 + Mb + 16 + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3 + PLANT + N * 3
+    nF = Mb * N * 3 + Mb + PRM + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3 + PLANT + N * 3
     return nF, 5 + 1 + N * K + N + 2 + N * 4, N + 2 * N
 
 
@@ -660,8 +726,8 @@ def _views(F, I, B):
     o += Mb * N * 3
     w = F[o:o + Mb]
     o += Mb
-    prm = F[o:o + 16]
-    o += 16
+    prm = F[o:o + PRM]
+    o += PRM
     UG = F[o:o + KU * 3].reshape((KU, 3))
     o += KU * 3
     Ub = F[o:o + KU]
@@ -706,8 +772,12 @@ def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
     masses; the delay model): the measured positions, velocities and commanded accelerations [N, 3]."""
     pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows, \
         flags = _views(F, I, B)
+    frame = np.zeros((p_meas.shape[0], 3, 3))  # the slew box along the world axes
+    for i in range(p_meas.shape[0]):
+        for ax in range(3):
+            frame[i, ax, ax] = 1.0
     return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
-                    override, push, flags, counts, False, ahold)
+                    override, push, flags, counts, False, ahold, frame)
 
 
 @njit_with(cache=True)
@@ -720,7 +790,7 @@ def _certify_attitude(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
     newest = (head[0] + int(prm[5]) - 1) % int(prm[5])
     _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1], ahold)
     return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
-                    override, push, flags, counts, True, ahold)
+                    override, push, flags, counts, True, ahold, R)
 
 
 @njit_with(cache=True)
@@ -789,12 +859,13 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
 
 @njit_with(cache=True)
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
-             push, flags, counts, predicted, ahold):
+             push, flags, counts, predicted, ahold, frame):
     """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
-    ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U, slew, Y [3], Yv [3]); the barriers
-    are posed on the state one lag ahead in ``pv`` (positions, velocities: the attitude prediction's when
-    ``predicted``, else the delay model's, written here); the answer is appended to ``pending`` (ring
-    buffer, oldest at ``head[0]``)."""
+    ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U, -, Y [3], Yv [3], sigma [3], e_lag, slewed
+    barrier); the barriers are posed on the state one lag ahead in ``pv`` (positions, velocities: the attitude
+    prediction's when ``predicted``, else the delay model's, written here); the slew box lies along the axes
+    of ``frame`` [N, 3, 3] (columns: the bodies' attitudes, or the world axes); the answer is appended to
+    ``pending`` (ring buffer, oldest at ``head[0]``)."""
     M = int(prm[5])
     h0 = head[0]
     last = pending[(h0 + M - 1) % M] if M > 0 else a_nom  # the last command issued
@@ -806,18 +877,67 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     counts[:] = 0
     nrow = np.zeros(p.shape[0], dtype=np.int64)
     bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
-    w_max, L, aH = _screen_bounds(v, last, ahold, predicted)
-    R = _pair_radius(w_max, L, aH, prm, predicted, _extent(p))
-    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, bad, brake, push, counts)
-    _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts)
-    _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code)
-    bits = _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, counts)
+    Tv = np.ones((p.shape[0], UV.shape[0]))
+    if prm[20] > 0:  # the slewed barrier: its ramp times, and every pair formed (the pair radius bounds the plain one)
+        _ramp_times(UV, prm, last, frame, Tv)
+        R = np.inf
+    else:
+        w_max, L, aH = _screen_bounds(v, last, ahold, predicted)
+        R = _pair_radius(w_max, L, aH, prm, predicted, _extent(p))
+    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, G, b, J, nrow, bad, brake, push, counts)
+    _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts)
+    _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code)
+    bits = _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, override, counts)
     if M > 0:
         for i in range(acc.shape[0]):
             for ax in range(3):
                 pending[h0, i, ax] = acc[i, ax]
         head[0] = (h0 + 1) % M
     return bits
+
+
+@njit_with(cache=True)
+def _ramp_times(UV, prm, last, frame, Tv):
+    """Tv[i, q]: an upper bound of the time agent i's command needs to slew in a straight line from its last
+    command to vertex q of U inside the slew box, ``dt (1 + max_k |b_k . (V_q - c_last,i)| / sigma_k)`` (one period
+    more: the box of this period's own change)."""
+    dt = prm[4]
+    for i in range(Tv.shape[0]):
+        for q in range(UV.shape[0]):
+            worst = 0.0
+            for k in range(3):
+                e = (frame[i, 0, k] * (UV[q, 0] - last[i, 0]) + frame[i, 1, k] * (UV[q, 1] - last[i, 1])
+                     + frame[i, 2, k] * (UV[q, 2] - last[i, 2]))
+                worst = max(worst, abs(e) / prm[16 + k])
+            Tv[i, q] = dt * (1.0 + worst)
+
+
+@njit_with(cache=True, error_model="numpy")
+def _ramp_stop(x, nv, a0, A, T):
+    """The slewed braking barrier of a pair (or a body and the floor) along its normal (module docstring): gap
+    x = r - D, normal speed nv (> 0 parting), separating acceleration a0 now, ramping linearly to A over T and
+    held there.  Returns h_s = x - X* (X* the largest closing distance from now on, at least 0), the time t* at
+    which it is reached and -dX*/da0 (T held); dX*/dnv = -t*."""
+    kap = (A - a0) / T if A > a0 else 0.0
+    nvT = nv + a0 * T + 0.5 * kap * T * T
+    if nvT < 0:  # still closing at the ramp's end: then braking at A
+        X = -(nv * T + 0.5 * a0 * T * T + kap * (T * T * T) / 6) + nvT * nvT / (2 * A)
+        ts, ha = T - nvT / A, T * T / 3 - nvT * T / (2 * A)
+    else:  # stops within the ramp, at the last root of nv + a0 t + kap t^2 / 2 (or never closes)
+        tp = -1.0
+        if kap > 1e-12:
+            disc = a0 * a0 - 2 * kap * nv
+            if disc >= 0:
+                tp = (-a0 + math.sqrt(disc)) / kap
+        elif a0 > 0:
+            tp = -nv / a0
+        if tp <= 0:
+            return x, 0.0, 0.0
+        X = -(nv * tp + 0.5 * a0 * tp * tp + kap * (tp * tp * tp) / 6)
+        ts, ha = tp, 0.5 * tp * tp - (tp * tp * tp) / (6 * T)
+    if X <= 0:
+        return x, 0.0, 0.0
+    return x - X, ts, ha
 
 
 @njit_with(cache=True)
@@ -849,13 +969,14 @@ def _add_row(G, b, J, nrow, i, g0, g1, g2, rhs, partner):
 _D0, _W0, _AH0, _LI0, _LJ0 = 0, 3, 6, 9, 12  # d = p_i - p_j, dv = v_i - v_j, a_end,i - a_end,j, c_last,i, c_last,j
 _R2, _R, _N0, _NV = 15, 16, 17, 20  # ||d||^2, r, n (3 rows), n . dv
 _SI, _SJ, _E0, _H, _C, _ROOT, _BI, _BJ, _Q0, _QN = 21, 22, 23, 26, 27, 28, 29, 30, 31, 34  # ... and what the rows need
-_FIELDS = 35
+_T = 35  # the pair's ramp time (the slewed barrier)
+_FIELDS = 36
 _BLOCK = 128  # pairs per block: S stays in the first-level cache
 _FEW = 16  # pairs below which each pair scans the vertices itself
 
 
 @njit_with(cache=True, error_model="numpy")
-def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, bad, brake, push, counts):
+def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, G, b, J, nrow, bad, brake, push, counts):
     """Every pair's braking barrier (pairs closer than R, the pair radius) split into its agents' rows, those
     that can bind; pairs already inside D are marked to brake apart, and pairs with h < 0 counted.  The
     pairs go in blocks in the order (i, j > i); each step is one pass over a block's arrays (a loop
@@ -872,6 +993,8 @@ def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, G, b, J, nrow, b
         m, i, j = _gather_pairs(p, v, last, ahold, R * R, i, j, S, K)
         _directions(S, m)
         _supports(UV, S, K, m)
+        for t in range(m):  # the pair's ramp time: the longer of its agents' to their braking vertices
+            S[_T, t] = max(Tv[K[0, t], K[2, t]], Tv[K[1, t], K[3, t]])
         _barriers(prm, predicted, S, m)
         _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts)
 
@@ -1021,28 +1144,35 @@ def _barriers(prm, predicted, S, m):
 
 @njit_with(cache=True, error_model="numpy")
 def _predicted_rows(prm, S, m):
-    """With the prediction: (p^, v^) flows with the acceleration at the lag's end, and a change of the
-    command shifts it at once (Y, Yv): h' = grad h . (v^, a_end) + (Y g_p + Yv n) . (change) / dt, with g_p
-    the gradient of h in dp (the root's, n.dv's and A's terms); the rows' normal q and right-hand sides."""
-    dt = prm[4]
+    """With the prediction and the slew box, the slewed barrier h_s = r - D - X* of each pair (:func:`_ramp_stop`)
+    on the predicted state, its commands ramping from the last ones, c = c_last,i - c_last,j, to the braking
+    vertices over the pair's ramp time.  Its change over a period is dt (flow + h_s / lag) + q . (Delta_i - Delta_j)
+    with the flow d/dt h_s = nv + t* (n . (a_end,i - a_end,j) + |dv_perp|^2 / r) + h_a n' . c and q = h_a n
+    + Y o (n + (t* dv_perp + h_a c_perp) / r) + t* Yv o n (a change of the command moves a0, and p^ and v^ by
+    Y and Yv); the pair's condition q . (Delta_i - Delta_j) >= -B, B = dt (flow + h_s / lag), split by the
+    braking shares: -q . a_i <= s_i / A B - q . c_last,i, q . a_j <= s_j / A B + q . c_last,j (normalised)."""
+    D, dt, lag = prm[1], prm[4], prm[0]
     Y0, Y1, Y2, Yv0, Yv1, Yv2 = prm[10], prm[11], prm[12], prm[13], prm[14], prm[15]
     for t in range(m):
-        r, n0, n1, n2 = S[_R, t], S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t]
-        e0, e1, e2 = S[_E0, t], S[_E0 + 1, t], S[_E0 + 2, t]
-        t0, t1, t2 = S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t]  # n' of _barriers
-        si, sj, root, c = S[_SI, t], S[_SJ, t], S[_ROOT, t], S[_C, t]
+        r, n0, n1, n2, nv = S[_R, t], S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t], S[_NV, t]
+        w0, w1, w2 = S[_W0, t], S[_W0 + 1, t], S[_W0 + 2, t]
+        si, sj = S[_SI, t], S[_SJ, t]
         A = si + sj
-        en = e0 * n0 + e1 * n1 + e2 * n2
-        f = root / (2 * A * r)
-        g0 = A / root * n0 + t0 + f * (e0 - en * n0)
-        g1 = A / root * n1 + t1 + f * (e1 - en * n1)
-        g2 = A / root * n2 + t2 + f * (e2 - en * n2)
-        q0, q1, q2 = (Y0 * g0 + Yv0 * n0) / dt, (Y1 * g1 + Yv1 * n1) / dt, (Y2 * g2 + Yv2 * n2) / dt
+        c0, c1, c2 = S[_LI0, t] - S[_LJ0, t], S[_LI0 + 1, t] - S[_LJ0 + 1, t], S[_LI0 + 2, t] - S[_LJ0 + 2, t]
+        a0 = n0 * c0 + n1 * c1 + n2 * c2
+        hs, ts, ha = _ramp_stop(r - D, nv, a0, A, S[_T, t])
+        en = n0 * S[_AH0, t] + n1 * S[_AH0 + 1, t] + n2 * S[_AH0 + 2, t]
+        p0, p1, p2 = w0 - nv * n0, w1 - nv * n1, w2 - nv * n2  # dv across n
+        k0, k1, k2 = c0 - a0 * n0, c1 - a0 * n1, c2 - a0 * n2  # c across n
+        flow = nv + ts * (en + (p0 * w0 + p1 * w1 + p2 * w2) / r) + ha * (p0 * c0 + p1 * c1 + p2 * c2) / r
+        B = dt * (flow + hs / lag)
+        q0 = ha * n0 + Y0 * (n0 + (ts * p0 + ha * k0) / r) + ts * Yv0 * n0
+        q1 = ha * n1 + Y1 * (n1 + (ts * p1 + ha * k1) / r) + ts * Yv1 * n1
+        q2 = ha * n2 + Y2 * (n2 + (ts * p2 + ha * k2) / r) + ts * Yv2 * n2
         qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        C = c + n0 * S[_AH0, t] + n1 * S[_AH0 + 1, t] + n2 * S[_AH0 + 2, t]
-        S[_BI, t] = (si / A * C - (q0 * S[_LI0, t] + q1 * S[_LI0 + 1, t] + q2 * S[_LI0 + 2, t])) / qn
-        S[_BJ, t] = (sj / A * C + (q0 * S[_LJ0, t] + q1 * S[_LJ0 + 1, t] + q2 * S[_LJ0 + 2, t])) / qn
-        S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t], S[_QN, t] = q0, q1, q2, qn
+        S[_BI, t] = (si / A * B - (q0 * S[_LI0, t] + q1 * S[_LI0 + 1, t] + q2 * S[_LI0 + 2, t])) / qn
+        S[_BJ, t] = (sj / A * B + (q0 * S[_LJ0, t] + q1 * S[_LJ0 + 1, t] + q2 * S[_LJ0 + 2, t])) / qn
+        S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t], S[_QN, t], S[_H, t] = q0, q1, q2, qn, hs
 
 
 @njit_with(cache=True, error_model="numpy")
@@ -1082,11 +1212,12 @@ def _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push
 
 
 @njit_with(cache=True)
-def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad, brake, push, counts):
-    """The floor's barrier for every body (upward support s(e_z)); bodies already below D_floor brake up."""
+def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts):
+    """The floor's barrier for every body (upward support s(e_z); with the prediction the slewed one, as for the
+    pairs, its command's vertical part ramping to the vertex of s(e_z)); bodies already below D_floor brake up."""
     D_floor, gamma, dt = prm[2], prm[3], prm[4]
     Y, Yv = prm[10:13], prm[13:16]
-    up, _ = _support(UV, 0.0, 0.0, 1.0)
+    up, k_up = _support(UV, 0.0, 0.0, 1.0)
     down, _ = _support(UV, 0.0, 0.0, -1.0)  # the row -a_z <= rhs holds over U where rhs >= down
     for i in range(p.shape[0]):
         z = p[i, 2] - D_floor
@@ -1095,14 +1226,16 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad
             brake[i] = True
             push[i, 2] += 1.0
             continue
-        root = math.sqrt(2 * up * z)
-        h = root + v[i, 2]
+        if predicted:  # as for the pairs: g (a_z - c_z) >= -B, B = dt (flow + h_s / lag)
+            h, ts, ha = _ramp_stop(z, v[i, 2], last[i, 2], up, Tv[i, k_up])
+            g = ha + Y[2] + ts * Yv[2]
+            rhs = dt * (v[i, 2] + ts * ahold[i, 2] + h / prm[0]) / g - last[i, 2]
+        else:
+            root = math.sqrt(2 * up * z)
+            h = root + v[i, 2]
+            rhs = gamma * h**3 + up * v[i, 2] / root
         if h < 0:
             counts[0] += 1
-        rhs = gamma * h**3 + up * v[i, 2] / root
-        if predicted:  # as for the pairs: the flow with a_end, a change of the command at once
-            qz = (Y[2] * up / root + Yv[2]) / dt
-            rhs = (rhs + ahold[i, 2]) / qz - last[i, 2]
         if rhs < down:
             _add_row(G, b, J, nrow, i, 0.0, 0.0, -1.0, rhs, -1)
             if -a_nom[i, 2] > rhs:
@@ -1110,43 +1243,26 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, G, b, J, nrow, bad
 
 
 @njit_with(cache=True)
-def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, code):
-    """Each agent's QP: an a_nom inside U (and the slew box) whose rows hold is kept; else the projection
-    onto its rows, U's facets and, where no barrier is violated, the slew box.  An agent whose QP has no
-    answer brakes, with the partners of its failing rows (violated at a_nom, or asking to part)."""
-    M, slew = int(prm[5]), prm[9]
-    KU = Ub.shape[0]
+def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code):
+    """Each agent's QP: an a_nom inside U and the slew box whose rows hold is kept; else the projection onto
+    its rows, U's facets and the slew box.  An agent whose QP has no answer brakes, with the partners of its
+    failing rows (violated at a_nom, or asking to part)."""
     for i in range(a_nom.shape[0]):
         for ax in range(3):
             acc[i, ax] = a_nom[i, ax]
         code[i] = 0
         if brake[i]:
             continue
-        inside = True
-        for q in range(KU):
-            if UG[q, 0] * a_nom[i, 0] + UG[q, 1] * a_nom[i, 1] + UG[q, 2] * a_nom[i, 2] > Ub[q] + _tol(Ub[q]):
-                inside = False
-                break
-        if M > 0 and inside and not bad[i]:
-            for ax in range(3):
-                if abs(a_nom[i, ax] - last[i, ax]) > slew:
+        k = _slewed_set(UG, Ub, prm, last[i], frame[i], G[i], b[i], J[i], nrow[i])
+        if not bad[i]:
+            inside = True
+            for q in range(nrow[i], k):
+                g = G[i, q]
+                if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] + _tol(b[i, q]):
                     inside = False
-        if inside and not bad[i]:
-            continue
-        k = nrow[i]
-        for q in range(KU):  # the facets of U
-            G[i, k, 0], G[i, k, 1], G[i, k, 2] = UG[q, 0], UG[q, 1], UG[q, 2]
-            b[i, k] = Ub[q]
-            J[i, k] = -2
-            k += 1
-        if M > 0 and not bad[i]:  # no barrier is violated: the slew box around the last command
-            for ax in range(3):
-                for sgn in (1.0, -1.0):
-                    G[i, k, 0], G[i, k, 1], G[i, k, 2] = 0.0, 0.0, 0.0
-                    G[i, k, ax] = sgn
-                    b[i, k] = sgn * last[i, ax] + slew
-                    J[i, k] = -3
-                    k += 1
+                    break
+            if inside:
+                continue
         if _project(a_nom[i], G[i], b[i], k, acc[i]):
             code[i] = 2 if bad[i] else 1
             continue
@@ -1164,14 +1280,34 @@ def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, c
 
 
 @njit_with(cache=True)
-def _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, counts):
+def _slewed_set(UG, Ub, prm, last, E, G, b, J, k):
+    """Append U's facets and, with a lag, the slew box ``|e_k . (a - last)| <= sigma_k`` along the columns e_k of
+    the frame E [3, 3] to the rows ``G[:k], b[:k]`` (partners -2 and -3 in ``J``); returns the number of rows."""
+    for q in range(Ub.shape[0]):
+        G[k, 0], G[k, 1], G[k, 2] = UG[q, 0], UG[q, 1], UG[q, 2]
+        b[k] = Ub[q]
+        J[k] = -2
+        k += 1
+    if int(prm[5]) > 0:
+        for ax in range(3):
+            for sgn in (1.0, -1.0):
+                G[k, 0], G[k, 1], G[k, 2] = sgn * E[0, ax], sgn * E[1, ax], sgn * E[2, ax]
+                b[k] = sgn * (E[0, ax] * last[0] + E[1, ax] * last[1] + E[2, ax] * last[2]) + prm[16 + ax]
+                J[k] = -3
+                k += 1
+    return k
+
+
+@njit_with(cache=True)
+def _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, override, counts):
     """The braking agents' commands (part as hard as U allows along the sum u of their failing pairs'
-    normals, stop the motion across u within t_brake = max(dt, lag), projected onto U); then each agent's
-    report (rows changed, override) and the period's bits."""
+    normals, stop the motion across u within t_brake = max(dt, lag), projected onto U and the slew box);
+    then each agent's report (rows changed, override) and the period's bits."""
     t_brake, s_max = max(prm[4], prm[0]), prm[7]
     KU = Ub.shape[0]
     bits = 0
     want = np.empty(3)
+    GU, bU, JU = np.empty((KU + 6, 3)), np.empty(KU + 6), np.empty(KU + 6, dtype=np.int64)
     for i in range(v.shape[0]):
         if brake[i]:
             counts[1] += 1
@@ -1181,7 +1317,8 @@ def _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, count
             for ax in range(3):
                 u_ax = push[i, ax] / un if un > 0 else 0.0
                 want[ax] = -(v[i, ax] - vu * u_ax) / t_brake + 4 * s_max * u_ax
-            if not _project(want, UG, Ub, KU, acc[i]):
+            k = _slewed_set(UG, Ub, prm, last[i], frame[i], GU, bU, JU, 0)
+            if not _project(want, GU, bU, k, acc[i]):
                 _into(want, UG, Ub)
                 for ax in range(3):
                     acc[i, ax] = want[ax]
