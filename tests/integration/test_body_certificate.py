@@ -63,9 +63,9 @@ def test_paper_scene_quadrotors_keep_zero_contacts_with_the_certificate_only(sc,
     assert on.max_accel_error > 0 and on.max_accel_change_lag > 0  # measured and reported
     assert on.body_filter_start_outside == 0 and on.body_filter_prediction_error > 0
     assert off.body_filter_start_outside is None and off.body_filter_prediction_error is None
-    # the guarantee's condition, checked by the run (not met here: see the README)
+    # the guarantee's condition, checked by the run: met with the slew box and the slewed barrier
     assert on.body_filter_condition_held == (on.body_filter_prediction_error <= on.body_filter_lag_error)
-    assert on.body_filter_condition_held is False and off.body_filter_condition_held is None
+    assert on.body_filter_condition_held is True and off.body_filter_condition_held is None
 
 
 def test_paper_scene_point_masses_keep_zero_contacts_and_the_certificate_barely_acts(sc, references):

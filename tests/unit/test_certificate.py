@@ -260,12 +260,12 @@ def test_inside_D_or_squeezed_the_agents_brake_inside_U_and_it_is_counted():
     assert BOX.contains(out.acc).all()
 
 
-@pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
+@pytest.mark.parametrize("body", ["pointmass"])
 def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
-    """The pair radius is sound for the rows as they are built (with the prediction's command-shift terms
-    for quadrotors): with no screening at all, a pair placed just beyond its own radius (for its closing
-    speed; the swarm's radius is larger) forms no row that can bind (every right-hand side at least
-    max ||V_U||), while a pair just outside D does form rows, so the check can fail."""
+    """The pair radius is sound for the plain barrier's rows as they are built (point masses; the slewed
+    barrier of quadrotors forms every pair): with no screening at all, a pair placed just beyond its own
+    radius (for its closing speed; the swarm's radius is larger) forms no row that can bind (every
+    right-hand side at least max ||V_U||), while a pair just outside D does form rows, so the check can fail."""
     from saar_mj.sim.certificate import _pair_radius, _pair_rows, _screen_bounds
 
     tracker = make_tracker(build_model(sc, body))
@@ -295,8 +295,8 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
             p = np.array([[0.0, 0.0, 0.0], r * n] + [[1e4 * (k + 1), 0.0, 0.0] for k in range(N - 2)])
             nrow = np.zeros(N, dtype=np.int64)
             flags, push, counts = np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
-            _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, np.inf, cert._G, cert._b, cert._j,
-                       nrow, flags[0], flags[1], push, counts)
+            _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, np.inf, np.ones((N, len(bounds.V))),
+                       cert._G, cert._b, cert._j, nrow, flags[0], flags[1], push, counts)
             if near:
                 formed_near += nrow[:2].sum() > 0
             else:
@@ -305,10 +305,13 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
     print(f"{body}: pair radius {min(radii):.2f} to {max(radii):.2f} m")
 
 
-def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, K):
+def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, K):
     """The rows of every pair as the formulas of the module docstring, one pair after another in plain Python
-    (the kernel's own operations in its order, so its numbers are these bit for bit); returns (G, b, J, nrow,
-    bad, brake, push, counts)."""
+    (the kernel's own operations in its order, so its numbers are these bit for bit; the slewed barrier's
+    closing distance from ``_ramp_stop``'s Python form, tested on its own); returns (G, b, J, nrow, bad,
+    brake, push, counts)."""
+    from saar_mj.sim.certificate import _ramp_stop
+
     N = len(p)
     G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
     nrow, bad, brake = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)
@@ -342,23 +345,30 @@ def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, K):
             A = si + sj
             root = math.sqrt(2 * A * (r - D))
             h = root + nv
-            counts[0] += h < 0
             t = [(w[ax] - nv * n[ax]) / r for ax in range(3)]
             e = [UV[ki, ax] - UV[kj, ax] for ax in range(3)]
             c = (gamma * (h * (h * h)) + (w[0] * w[0] + w[1] * w[1] + w[2] * w[2] - nv * nv) / r + A * nv / root
                  + (e[0] * t[0] + e[1] * t[1] + e[2] * t[2]) * root / (2 * A))
             q, bi, bj = n, si / A * c, sj / A * c
-            if predicted:
-                en = e[0] * n[0] + e[1] * n[1] + e[2] * n[2]
-                f = root / (2 * A * r)
-                g = [A / root * n[ax] + t[ax] + f * (e[ax] - en * n[ax]) for ax in range(3)]
-                q = [(Y[ax] * g[ax] + Yv[ax] * n[ax]) / dt for ax in range(3)]
-                qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
-                C = c + n[0] * (ahold[i, 0] - ahold[j, 0]) + n[1] * (ahold[i, 1] - ahold[j, 1]) + n[2] * (
+            if predicted:  # the slewed barrier
+                cr = [last[i, ax] - last[j, ax] for ax in range(3)]
+                a0 = n[0] * cr[0] + n[1] * cr[1] + n[2] * cr[2]
+                hs, ts, ha = _ramp_stop.py_func(r - D, nv, a0, A, max(Tv[i, ki], Tv[j, kj]))
+                h = hs  # the barrier that is counted
+                en = n[0] * (ahold[i, 0] - ahold[j, 0]) + n[1] * (ahold[i, 1] - ahold[j, 1]) + n[2] * (
                     ahold[i, 2] - ahold[j, 2])
-                bi = (si / A * C - (q[0] * last[i, 0] + q[1] * last[i, 1] + q[2] * last[i, 2])) / qn
-                bj = (sj / A * C + (q[0] * last[j, 0] + q[1] * last[j, 1] + q[2] * last[j, 2])) / qn
+                pp = [w[ax] - nv * n[ax] for ax in range(3)]
+                kk = [cr[ax] - a0 * n[ax] for ax in range(3)]
+                flow = (nv + ts * (en + (pp[0] * w[0] + pp[1] * w[1] + pp[2] * w[2]) / r)
+                        + ha * (pp[0] * cr[0] + pp[1] * cr[1] + pp[2] * cr[2]) / r)
+                B = dt * (flow + hs / prm[0])
+                q = [ha * n[ax] + Y[ax] * (n[ax] + (ts * pp[ax] + ha * kk[ax]) / r) + ts * Yv[ax] * n[ax]
+                     for ax in range(3)]
+                qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+                bi = (si / A * B - (q[0] * last[i, 0] + q[1] * last[i, 1] + q[2] * last[i, 2])) / qn
+                bj = (sj / A * B + (q[0] * last[j, 0] + q[1] * last[j, 1] + q[2] * last[j, 2])) / qn
                 q = [x / qn for x in q]
+            counts[0] += h < 0
             qa = [q[0] * a_nom[k, 0] + q[1] * a_nom[k, 1] + q[2] * a_nom[k, 2] for k in (i, j)]
             if bi < s_max:
                 add(i, [-x for x in q], bi, j)
@@ -392,12 +402,13 @@ def test_the_rows_formed_in_blocks_are_those_of_each_pair_bit_for_bit(sc, body):
         weights = rng.dirichlet(np.ones(len(bounds.V)), size=N)
         last, a_nom = weights @ bounds.V, weights[::-1] @ bounds.V
         ahold = rng.uniform(-15.0, 15.0, size=(N, 3))
-        want = _pair_rows_per_pair(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, K)
+        Tv = rng.uniform(2e-3, 0.3, size=(N, len(bounds.V)))  # ramp times per agent and vertex
+        want = _pair_rows_per_pair(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, K)
         G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
         nrow, flags = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool)
         push, counts = np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
-        _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, G, b, J, nrow, flags[0], flags[1],
-                   push, counts)
+        _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, G, b, J, nrow, flags[0],
+                   flags[1], push, counts)
         for name, x, y in zip(("G", "b", "J", "nrow", "bad", "brake", "push", "counts"), want,
                               (G, b, J, nrow, flags[0], flags[1], push, counts)):
             assert np.array_equal(x, y), name
@@ -422,3 +433,68 @@ def test_the_safe_start_lets_every_body_brake_to_rest_apart():
     assert 0 < lam < 1 and s * b.lag + s**2 / (2 * b.alpha) == pytest.approx((2.0 - D) / 2)
     assert safe_start_factor(b, 0.3, x, 0.01 * v) == 1.0
     assert safe_start_factor(b, 0.3, x[[0, 0, 2]] + [[0, 0, 0], [0.5 * D, 0, 0], [0, 0, 0]], v) == 0.0
+
+
+def test_the_slewed_barrier_is_the_closing_distance_of_the_ramp():
+    """_ramp_stop: h_s = x - X* with X* the largest closing distance of a pair whose separating acceleration
+    ramps linearly from a0 to A over T and is held there (checked against a fine simulation of that motion,
+    both where it stops inside the ramp and after it), and its derivatives are t* (in the normal speed) and
+    h_a (in a0), checked by differences; a pair at rest with a0 >= 0 keeps its whole gap."""
+    from saar_mj.sim.certificate import _ramp_stop
+
+    def simulated(x, nv, a0, A, T, dt=2e-5):
+        r = t = closest = 0.0
+        v = nv
+        while t < 10.0:
+            a = a0 + (A - a0) * min(t / T, 1.0)
+            r, v, t = r + v * dt + 0.5 * a * dt * dt, v + a * dt, t + dt
+            closest = max(closest, -r)
+            if v > 0 and t > T:
+                break
+        return x - closest
+
+    rng = np.random.default_rng(3)
+    inside = after = 0
+    for _ in range(200):
+        A = rng.uniform(10.0, 42.0)
+        nv, a0, T = rng.uniform(-15.0, 4.0), rng.uniform(-A, A), rng.uniform(0.01, 0.3)
+        h, ts, ha = _ramp_stop(1.0, nv, a0, A, T)
+        assert h == pytest.approx(simulated(1.0, nv, a0, A, T), abs=1e-3)
+        e = 1e-6
+        dn = (_ramp_stop(1.0, nv + e, a0, A, T)[0] - _ramp_stop(1.0, nv - e, a0, A, T)[0]) / (2 * e)
+        da = (_ramp_stop(1.0, nv, a0 + e, A, T)[0] - _ramp_stop(1.0, nv, a0 - e, A, T)[0]) / (2 * e)
+        assert dn == pytest.approx(ts, abs=1e-5) and da == pytest.approx(ha, abs=1e-5) and ha >= 0
+        inside += 0 < ts <= T
+        after += ts > T
+    assert inside >= 20 and after >= 20
+    assert _ramp_stop(0.5, 0.0, 0.0, 20.0, 0.1) == (0.5, 0.0, 0.0)
+    # the ramp costs distance: the same closing pair with the brake at once (T -> 0) keeps more of its gap
+    assert _ramp_stop(1.0, -5.0, 0.0, 20.0, 0.15)[0] < _ramp_stop(1.0, -5.0, 0.0, 20.0, 1e-6)[0] - 0.3
+
+
+def test_every_answer_keeps_the_slew_box_in_the_qps_and_the_backup(sc):
+    """Quadrotors: every command the certificate returns lies within sigma_k of the last one along each axis
+    b_k of the body's attitude, in the barrier QPs, the projections into U and the backup alike, while the
+    nominal commands jump by far more (so the check can fail); the box's sigma is U's extent per lag."""
+    tracker = make_tracker(build_model(sc, "quadrotor"))
+    bounds = body_bounds(tracker, sc.physics.control_period)
+    np.testing.assert_allclose(bounds.slew * bounds.steps, bounds.V.max(axis=0) - bounds.V.min(axis=0))
+    N = sc.N  # the scene's bodies (the prediction reads their motors)
+    cert = BodyCertificate(bounds, sc.d_s, N)
+    rng = np.random.default_rng(8)
+    p = np.array([[0.0, 0.0, 3.0], [0.5, 0.0, 3.0], [0.25, 0.4, 3.0], [6.0, 6.0, 0.4]])  # a squeeze, a low body
+    v = np.array([[2.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, -2.0]])
+    last, codes, jumps = np.zeros((N, 3)), set(), 0.0
+    for k in range(300):
+        R = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(N)]) if k % 50 == 0 else R
+        R *= np.sign(np.linalg.det(R))[:, None, None]  # proper rotations
+        a_nom = rng.uniform(-30.0, 30.0, size=(N, 3))
+        out = cert(p, v, a_nom, (R, np.zeros((N, 6)), np.zeros(int(cert.plant.act.max()) + 1)))
+        change = np.einsum("nij,ni->nj", R, out.acc - last)  # along the body axes (R's columns)
+        assert (np.abs(change) <= bounds.slew + 1e-9).all()
+        jumps = max(jumps, float(np.abs(np.einsum("nij,ni->nj", R, a_nom - last)).max()))
+        codes |= set(out.code.tolist())
+        last = out.acc.copy()
+        p, v = p + 1e-3 * v, v + 1e-3 * out.acc
+    assert {1, 2, 3} <= codes  # projected, barrier QPs and backups all met
+    assert jumps > 100 * bounds.slew.max()
