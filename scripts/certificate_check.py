@@ -2,8 +2,9 @@
 (reference loop and SAAR in the loop) and on generated scenes, with the filter's share of the
 wall time.  Usage: python scripts/certificate_check.py [CASE ...] where CASE is
 ``paper:SECONDS``, ``closed:SECONDS`` or ``N<k>:SECONDS``, each with ``+hover`` for bodies that start at
-rest (``physics.start = "hover"``) or ``+safe`` for bodies that start as fast along the reference as the
-certificate's safe set allows (``physics.start = "safe"``; default: the set below)."""
+rest (``physics.start = "hover"``, the generated scenes' own start), ``+safe`` for bodies that start as fast
+along the reference as the certificate's safe set allows (``physics.start = "safe"``) or ``+reference`` for
+bodies on the reference's own velocity (default: the set below)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ KEYS = ["status", "simulated_s", "contacts_pairs", "contacts_floor", "min_pair_d
 
 def scene(case: str):
     name, seconds = case.split(":")
-    start = next((s for s in ("hover", "safe") if name.endswith("+" + s)), None)
+    start = next((s for s in ("hover", "safe", "reference") if name.endswith("+" + s)), None)
     name = name.removesuffix(f"+{start}")
     if name in ("paper", "closed"):
         sc = resolve_scene(None)

@@ -90,20 +90,18 @@ axes over the ramp (not bounded here).  The floor's barrier is the same with ``A
 **Rows that cannot bind, and the pair radius.**  A row ``g . a <= beta`` (unit ``g``) with ``beta >= s_max =
 max ||V_U||`` holds for every ``a`` in U, so it is left out of the QP (the floor's row ``-a_z <= beta`` where
 ``beta >= s(-e_z)``); an answer is the same with or without it.  Pairs far enough apart have only such rows,
-and the kernel does not form them: with ``w = 2 max ||v^||``, ``L = max ||c_last||``, ``a_H = max ||a_end||`` and
-``r = D + u``, the terms of ``C`` are bounded below by ``gamma (sqrt(2 A_lo u) - w)^3 - w sqrt(A_hi / (2 u)) - w k -
-2 a_H`` (``A_lo = 2 s_min``, ``A_hi = 2 s_max``, ``k = diam(U) / (2 sqrt(2 A_lo D))`` bounding the rotation term) and
-``|q|`` above by ``(Y_max (sqrt(A_hi / (2 u)) + w / D + k) + Yv_max) / dt``; each row's right-hand side is at least
-``sigma C / |q| - L`` with the smallest share ``sigma = s_min / (s_min + s_max)``.  So every row of a pair
-beyond ``D + u`` is redundant once ``sigma C_lo >= |q|_hi (s_max + L)`` (without the prediction: ``sigma C_lo
->= s_max``, no ``L``, no ``a_H``); the bound is monotone in ``u``, and :func:`_pair_radius` finds the smallest such
+and the kernel does not form them: with ``w = 2 max ||v^||`` and ``r = D + u``, the terms of ``c_ij`` are bounded
+below by ``C_lo = gamma (sqrt(2 A_lo u) - w)^3 - w sqrt(A_hi / (2 u)) - w k`` (``A_lo = 2 s_min``, ``A_hi = 2 s_max``,
+``k = diam(U) / (2 sqrt(2 A_lo D))`` bounding the rotation term); each row's right-hand side is at least
+``sigma c_ij`` with the smallest share ``sigma = s_min / (s_min + s_max)``.  So every row of a pair beyond
+``D + u`` is redundant once ``sigma C_lo >= s_max``; the bound is monotone in ``u``, and :func:`_pair_radius` finds the smallest such
 ``u`` per call to within a factor 1 + 0.5 / 2^6, unless it fails at ``u = e - D`` (``e`` the diagonal of the
 swarm's bounding box, which no pair exceeds): then no pair lies beyond the radius, and it is not searched.
 The rows are formed for blocks of pairs, step by step (the pairs' directions, supports, right-hand sides),
 each step one loop over the block's arrays without branches that the compiler runs on several pairs at
 once, and then appended pair by pair: the same operations on the same numbers as pair by pair.
-The pair radius bounds the rows of the plain barrier; with the slewed one (quadrotors) every pair is
-formed, and only the rows that cannot bind are left out.
+The pair radius bounds the rows of the plain barrier (point masses, the delay model); with the slewed one
+(quadrotors) every pair is formed, and only the rows that cannot bind are left out.
 
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
@@ -546,16 +544,12 @@ def _support(V, n0, n1, n2):
 
 
 @njit_with(cache=True)
-def _screen_bounds(v, last, ahold, predicted):
-    """``(w, L, a_H)`` of the pair radius: twice the largest speed in ``v``, the largest last command and the
-    largest acceleration at the lag's end (the last two 0 without the prediction)."""
-    vmax = L = aH = 0.0
+def _screen_bounds(v):
+    """``w`` of the pair radius: twice the largest speed in ``v``."""
+    vmax = 0.0
     for i in range(v.shape[0]):
         vmax = max(vmax, math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2))
-        if predicted:
-            L = max(L, math.sqrt(last[i, 0] ** 2 + last[i, 1] ** 2 + last[i, 2] ** 2))
-            aH = max(aH, math.sqrt(ahold[i, 0] ** 2 + ahold[i, 1] ** 2 + ahold[i, 2] ** 2))
-    return 2 * vmax, L, aH
+    return 2 * vmax
 
 
 @njit_with(cache=True)
@@ -571,20 +565,20 @@ def _extent(p):
 
 
 @njit_with(cache=True)
-def _pair_radius(w, L, aH, prm, predicted, extent):
+def _pair_radius(w, prm, extent):
     """Centre distance ``D + u`` beyond which every row of a pair closing at most at ``w`` is redundant over U
     (module docstring, "Rows that cannot bind, and the pair radius"); inf where no u is found, and where no
     pair is farther apart than ``extent`` is beyond it (the bound is monotone in u: if it fails at
     u = extent - D the radius lies beyond every pair and screens none out, so it is not searched)."""
-    if extent <= prm[1] or not _redundant_beyond(extent - prm[1], w, L, aH, prm, predicted):
+    if extent <= prm[1] or not _redundant_beyond(extent - prm[1], w, prm):
         return np.inf
     u = max(1e-4, w * w / (4 * prm[6]))  # sqrt(2 A_lo u) = w: the bound needs more
     for it in range(200):
-        if _redundant_beyond(u, w, L, aH, prm, predicted):
+        if _redundant_beyond(u, w, prm):
             lo = u / 1.5 if it > 0 else 0.0
             for _ in range(6):  # bisect: the bound is monotone in u
                 mid = 0.5 * (lo + u)
-                if _redundant_beyond(mid, w, L, aH, prm, predicted):
+                if _redundant_beyond(mid, w, prm):
                     u = mid
                 else:
                     lo = mid
@@ -594,22 +588,18 @@ def _pair_radius(w, L, aH, prm, predicted, extent):
 
 
 @njit_with(cache=True)
-def _redundant_beyond(u, w, L, aH, prm, predicted):
-    """Whether every row of a pair at r >= D + u closing at most at w is redundant: sigma C >= |q| (s_max + L)
-    with C bounded below and |q| above (both monotone in u; module docstring)."""
-    D, gamma, dt, s_min, s_max, diam = prm[1], prm[3], prm[4], prm[6], prm[7], prm[8]
+def _redundant_beyond(u, w, prm):
+    """Whether every row of the plain barrier of a pair at r >= D + u closing at most at w is redundant:
+    sigma C_lo >= s_max (monotone in u; module docstring)."""
+    D, gamma, s_min, s_max, diam = prm[1], prm[3], prm[6], prm[7], prm[8]
     A_lo, A_hi = 2 * s_min, 2 * s_max
     rl = math.sqrt(2 * A_lo * u) if u > 0.0 else 0.0
     if rl <= w:
         return False
     kd = diam / (2 * math.sqrt(2 * A_lo * D))  # bounds diam sqrt(u / (2 A)) / r over r >= D + u
-    C = gamma * (rl - w) ** 3 - w * math.sqrt(A_hi / (2 * u)) - w * kd - 2 * aH
+    C = gamma * (rl - w) ** 3 - w * math.sqrt(A_hi / (2 * u)) - w * kd
     sigma = s_min / (s_min + s_max)  # the smallest share s_i / A
-    if not predicted:
-        return sigma * C >= s_max
-    Ym, Yvm = max(prm[10], max(prm[11], prm[12])), max(prm[13], max(prm[14], prm[15]))
-    q = (Ym * (math.sqrt(A_hi / (2 * u)) + w / D + kd) + Yvm) / dt
-    return sigma * C >= q * (s_max + L)
+    return sigma * C >= s_max
 
 @njit_with(cache=True)
 def _tol(b):
@@ -882,8 +872,7 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
         _ramp_times(UV, prm, last, frame, Tv)
         R = np.inf
     else:
-        w_max, L, aH = _screen_bounds(v, last, ahold, predicted)
-        R = _pair_radius(w_max, L, aH, prm, predicted, _extent(p))
+        R = _pair_radius(_screen_bounds(v), prm, _extent(p))
     _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, G, b, J, nrow, bad, brake, push, counts)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts)
     _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code)

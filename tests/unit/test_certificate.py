@@ -281,13 +281,13 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
         last = weights @ bounds.V  # commands inside U
         ahold = rng.uniform(-15.0, 15.0, size=(N, 3))
         a_nom = weights[::-1] @ bounds.V
-        w, L, aH = _screen_bounds(v, last, ahold, predicted)
-        R = _pair_radius(np.linalg.norm(v[0] - v[1]), L, aH, cert._prm, predicted, np.inf)  # the pair's own radius
-        R_all = _pair_radius(w, L, aH, cert._prm, predicted, np.inf)
+        w = _screen_bounds(v)
+        R = _pair_radius(np.linalg.norm(v[0] - v[1]), cert._prm, np.inf)  # the pair's own radius
+        R_all = _pair_radius(w, cert._prm, np.inf)
         assert cert.D < R <= R_all < np.inf
         # not searched where no pair can be beyond it (the bound fails at the swarm's extent), searched otherwise
-        assert _pair_radius(w, L, aH, cert._prm, predicted, cert.D + (R_all - cert.D) / 1.5) == np.inf
-        assert _pair_radius(w, L, aH, cert._prm, predicted, 2 * R_all) == R_all
+        assert _pair_radius(w, cert._prm, cert.D + (R_all - cert.D) / 1.5) == np.inf
+        assert _pair_radius(w, cert._prm, 2 * R_all) == R_all
         radii.append(R)
         n = rng.normal(size=3)
         n /= np.linalg.norm(n)
