@@ -1,24 +1,134 @@
-"""The decorators of every compiled kernel, and numba when it is installed.
+"""The decorators of every compiled kernel; numba is imported the first time one is needed.
 
 ``njit`` compiles with the cache, no fast-math and numpy's error model; ``njit_inline`` the same,
 inlined into its callers; ``njit_with(**options)`` with the options given (numba's own defaults
 for the rest); ``prange`` is numba's parallel range.  Kernel modules take these from here and
-never import numba themselves."""
+never import numba themselves.
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency, but keep the plain path usable
-    numba = None
+A decorated function is a :class:`Kernel`: its Python definition and its options.  Importing a
+kernel module therefore does not import numba (some 0.2 s of every process).  The first call or
+inspection of any kernel's dispatcher (:func:`load`) imports numba, makes the dispatcher of every
+kernel defined so far, and puts each in place of its :class:`Kernel` in the globals of every loaded
+module, where numba's compiler looks its callees up; kernels defined after that are dispatchers
+from the start.  A run whose entry points :mod:`saar_mj.aot` built ahead of time has them call that code
+(:meth:`Kernel.use`), without numba.
+"""
 
-AVAILABLE = numba is not None
+from __future__ import annotations
+
+import importlib.util
+import sys
+
+AVAILABLE = importlib.util.find_spec("numba") is not None
+
+numba = None  # the module, once :func:`load` imported it
+_kernels: list["Kernel"] = []  # every kernel defined before numba was imported
+_on_load: list = []  # callbacks of :func:`when_loaded`
+
+
+class Kernel:
+    """A compiled function before numba is imported: its definition ``py_func`` and numba
+    ``options``.  Calls go to the function built ahead of time where one was chosen
+    (:meth:`use`), else to numba's dispatcher; any other attribute is the dispatcher's."""
+
+    def __init__(self, py_func, options: dict):
+        self.py_func, self.options, self.dispatcher = py_func, options, None
+        self.__name__, self.__qualname__ = py_func.__name__, py_func.__qualname__
+        self.__module__, self.__doc__, self.__wrapped__ = py_func.__module__, py_func.__doc__, py_func
+        self._target = None
+
+    def __call__(self, *args):
+        target = self._target
+        if target is None:
+            target = self._target = self.jit()
+        return target(*args)
+
+    def use(self, function) -> None:
+        """Calls go to ``function`` from now on (the same definition, built ahead of time)."""
+        self._target = function
+
+    def jit(self):
+        """numba's dispatcher of this kernel (:func:`load` on first use)."""
+        if self.dispatcher is None:
+            load()
+        return self.dispatcher
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name in ("dispatcher", "py_func", "options", "_target"):
+            raise AttributeError(name)
+        return getattr(self.jit(), name)
+
+    def __repr__(self) -> str:
+        return f"<kernel {self.__module__}.{self.__qualname__}>"
 
 
 def njit_with(**options):
-    """numba's ``njit`` with exactly ``options``."""
-    return numba.njit(**options)
+    """numba's ``njit`` with exactly ``options``: a :class:`Kernel` until numba is imported, numba's
+    dispatcher after."""
+
+    def decorate(py_func):
+        if numba is not None:
+            return numba.njit(**options)(py_func)
+        kernel = Kernel(py_func, options)
+        _kernels.append(kernel)
+        return kernel
+
+    return decorate
+
+
+class _ParallelRange:
+    """``prange`` before numba is imported (:func:`load` puts ``numba.prange`` in its place)."""
+
+
+prange = _ParallelRange()
+
+
+def load():
+    """Import numba, make every kernel's dispatcher and put the dispatchers, and ``numba.prange``,
+    in place of the kernels in the globals of every loaded module; returns numba."""
+    global numba
+    if numba is not None:
+        return numba
+    import numba as module
+
+    for kernel in _kernels:
+        kernel.dispatcher = module.njit(**kernel.options)(kernel.py_func)
+    numba = module
+    for loaded in list(sys.modules.values()):
+        names = getattr(loaded, "__dict__", None)
+        if not isinstance(names, dict):
+            continue
+        for name, value in list(names.items()):
+            if isinstance(value, Kernel):
+                names[name] = value.dispatcher
+            elif isinstance(value, _ParallelRange):
+                names[name] = module.prange
+    _kernels.clear()
+    for callback in _on_load:
+        callback(module)
+    _on_load.clear()
+    return module
+
+
+def loaded() -> bool:
+    """Whether numba has been imported (by :func:`load`, or by anything else)."""
+    return numba is not None or "numba" in sys.modules
+
+
+def when_loaded(callback) -> None:
+    """``callback(numba)`` now where :func:`load` has run, else when it runs."""
+    if numba is not None:
+        callback(numba)
+    else:
+        _on_load.append(callback)
+
+
+def forget(callback) -> None:
+    """No call of ``callback`` by :func:`load` (one :func:`when_loaded` registered)."""
+    if callback in _on_load:
+        _on_load.remove(callback)
 
 
 if AVAILABLE:
     njit = njit_with(cache=True, fastmath=False, error_model="numpy")
     njit_inline = njit_with(cache=True, fastmath=False, error_model="numpy", inline="always")
-    prange = numba.prange

@@ -27,6 +27,7 @@ from ..scenario import FIXED_STEP_METHODS, Scenario
 from .attacks import EXP_CAP, Attacks
 from .barrier import QPFailure, SafetyFilter, neighbour_pairs
 from .compensator import compensation
+from .jit import AVAILABLE, forget, when_loaded
 from .observer import containment_information, observer_rates
 
 CONTROLLERS = ("saar", "standard")
@@ -378,10 +379,12 @@ class _CompileClock:
 
     def __init__(self):
         self.seconds, self._depth, self._since = 0.0, 0, 0.0
-        try:
-            from numba.core import event
-        except ImportError:
-            return
+        if AVAILABLE:
+            when_loaded(self._listen)  # numba is imported by the first kernel that compiles, if any
+
+    def _listen(self, numba) -> None:
+        from numba.core import event
+
         clock = self
 
         class _Listener(event.Listener):
@@ -399,6 +402,7 @@ class _CompileClock:
         event.register("numba:compile", self._listener)
 
     def close(self) -> None:
+        forget(self._listen)
         if hasattr(self, "_listener"):
             self._event.unregister("numba:compile", self._listener)
             del self._listener

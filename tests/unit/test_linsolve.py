@@ -49,10 +49,11 @@ def test_a_literal_size_compiles_no_second_solve():
     """numba compiles a callee once per argument type, and a count that starts at a literal
     (``m = 0``) is typed Literal[int] before it is typed int64: a plain compiled callee gets a
     variant for each.  solve_pivoted passes the size on as an int64, so its solve has one."""
-    import numba
     from numba import types
 
-    from saar_mj.saar import linsolve
+    from saar_mj.saar import jit, linsolve
+
+    numba = jit.load()  # the kernels' dispatchers in place, for this test's own compiled functions to call
 
     @numba.njit
     def probe(n):

@@ -43,10 +43,15 @@ except SystemExit:
 
 def test_a_run_loads_what_it_needs_only():
     """The reference layer needs neither MuJoCo nor scipy.signal; bodies need MuJoCo but not scipy.signal,
-    and the fixed-grid integrators run without scipy.integrate and scipy.optimize."""
+    and the fixed-grid integrators run without scipy.integrate and scipy.optimize.  Importing the
+    kernel modules does not import numba (saar_mj.saar.jit defers it to a kernel's first use)."""
     loaded = _loaded_after("import saar_mj.runner, saar_mj.saar.stepper")
-    assert "saar_mj.saar.kernel" in loaded and "numba" in loaded
-    assert not {"mujoco", "scipy.signal", "scipy.integrate", "scipy.optimize", "OpenGL"} & loaded
+    assert "saar_mj.saar.kernel" in loaded and "saar_mj.metrics" in loaded
+    assert not {"numba", "mujoco", "scipy.signal", "scipy.integrate", "scipy.optimize", "OpenGL"} & loaded
+    loaded = _loaded_after("import saar_mj.sim.control_step, saar_mj.sim.closed_loop")
+    assert "saar_mj.sim.certificate" in loaded and "numba" not in loaded
+    loaded = _loaded_after("import saar_mj.saar.kernel as k; k.closed_loop_batch.overloads")
+    assert "numba" in loaded  # inspecting a kernel's dispatcher imports it
     loaded = _loaded_after("import saar_mj.runner, saar_mj.sim.physics")
     assert "mujoco" in loaded and "scipy.signal" not in loaded
 
@@ -381,6 +386,8 @@ def test_cached_kernels_load_without_the_compiler_setup(tmp_path):
     proc = _python(f"""
 import numpy as np
 from numba.core import base
+from saar_mj.saar import jit
+jit.load()  # numba's dispatchers, not the code built ahead of time
 calls = []
 refresh = base.BaseContext.refresh
 base.BaseContext.refresh = lambda self: (calls.append(1), refresh(self))[1]
