@@ -15,7 +15,9 @@ paper scene's ``pointmass``/``quadrotor`` cases against their ``+off`` twins (bo
 off) the ratio of their in-process wall times and of whole ``saar-mj run`` processes.
 
 In-process runs write their outputs, as ``saar-mj run`` does.  The whole-process table times
-``saar-mj`` commands from outside (warm and empty numba cache), and the start-up table below it
+``saar-mj`` commands from outside: warm (the install's kernel cache folder), cold (an empty one:
+no compiled code at all, so the run builds its code ahead of time first) and with a new folder
+that holds the modules built ahead of time only (no numba cache); the start-up table below it
 times each phase a fresh run process goes through before its run (``bench_startup.py``).
 """
 
@@ -330,14 +332,22 @@ def _saar_mj_command() -> list[str]:
     return [str(script)] if script.is_file() else [sys.executable, "-m", "saar_mj"]
 
 
-def time_process(args, runs: int, cache_dir: Path | None = None, out: Path | None = None) -> list[float]:
+def time_process(args, runs: int, cache_dir: Path | None = None, out: Path | None = None,
+                 seed: list[Path] = ()) -> list[float]:
     """Wall times of ``runs`` whole ``saar-mj ARGS`` processes (start-up, kernel loading, run and
-    outputs); with ``cache_dir`` each run gets an empty numba cache of its own under it."""
+    outputs); with ``cache_dir`` each run gets a new kernel cache folder of its own under it,
+    empty but for copies of the files ``seed``."""
+    import shutil
+
     times = []
     for k in range(runs):
         env = dict(os.environ)
         if cache_dir is not None:
-            env["NUMBA_CACHE_DIR"] = str(cache_dir / f"empty-{k}")
+            folder = cache_dir / f"fresh-{k}"
+            folder.mkdir(parents=True)
+            for path in seed:
+                shutil.copy(path, folder / path.name)
+            env["NUMBA_CACHE_DIR"] = str(folder)
         cmd = _saar_mj_command() + list(args) + ([] if out is None or args[0] != "run" else
                                                  ["--out", str(out), "--quiet"])
         t0 = time.perf_counter()
@@ -346,6 +356,18 @@ def time_process(args, runs: int, cache_dir: Path | None = None, out: Path | Non
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
     return times
+
+
+def _built_modules() -> list[Path]:
+    """The files of the modules built ahead of time for the current sources, with their stamps
+    (:mod:`saar_mj.aot`)."""
+    from . import aot
+
+    place = compiled.aot_place()
+    if place is None:
+        return []
+    modules = [aot.module_path(place[0], part, place[1]) for part in aot.PARTS]
+    return [path for module in modules for path in (module, aot.stamp(module)) if path.is_file()]
 
 
 def startup_table(body: str, runs: int = 3) -> tuple[dict[str, float], float]:
@@ -368,8 +390,8 @@ def startup_table(body: str, runs: int = 3) -> tuple[dict[str, float], float]:
 
 def floor_time(body: str, runs: int) -> float:
     """The least wall time of ``runs`` floor processes (:func:`saar_mj.bench_startup.floor`) for a
-    paper-scene run with bodies ``body``: interpreter, numpy, numba, MuJoCo with bodies, the run's
-    kernels loaded from the cache."""
+    paper-scene run with bodies ``body``: interpreter, numpy, MuJoCo with bodies, the run's code
+    built ahead of time (else numba and the run's kernels loaded from its cache)."""
     sc = resolve_scene(None)
     kernels = compiled.run_kernels(build_reference(sc, design(sc), ControllerOptions()), sc, body)
     cmd = [sys.executable, "-m", "saar_mj.bench_startup", "--floor"] + (["--mujoco"] if body != "none" else []) \
@@ -396,20 +418,25 @@ def help_modules() -> list[str]:
 
 
 def whole_process_table(in_process: dict[str, float], warm_runs: int = 5, cold_runs: int = 2):
-    """Each command of WHOLE_PROCESS timed as whole processes, warm (the install's numba cache)
-    and cold (an empty NUMBA_CACHE_DIR each run), against the in-process wall time of its case;
+    """Each command of WHOLE_PROCESS timed as whole processes, warm (the install's kernel cache
+    folder), cold (an empty folder each run: no compiled code) and with only the modules built
+    ahead of time in a new folder (no numba cache), against the in-process wall time of its case;
     yields one row per command."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name, args, case in WHOLE_PROCESS:
             time_process(args, 1, out=tmp / "run")  # the install's cache holds this command's kernels
             warm = time_process(args, warm_runs, out=tmp / "run")
-            cold = time_process(args, cold_runs, cache_dir=tmp / name.replace(" ", "_"), out=tmp / "run") \
-                if case is not None and cold_runs > 0 else []
+            cold = modules = []
+            if case is not None and cold_runs > 0:
+                cold = time_process(args, cold_runs, cache_dir=tmp / "cold" / name.replace(" ", "_"), out=tmp / "run")
+                modules = time_process(args, cold_runs, cache_dir=tmp / "modules" / name.replace(" ", "_"),
+                                       out=tmp / "run", seed=_built_modules())
             inner = in_process.get(case) if case else None
             least = floor_time(_body_of(case), warm_runs) if inner else None
             yield dict(command=name, case=case, warm_min=min(warm), warm_median=statistics.median(warm),
                        cold_min=min(cold) if cold else None, cold_median=statistics.median(cold) if cold else None,
+                       modules_min=min(modules) if modules else None,
                        in_process=inner, whole_over_in=min(warm) / inner if inner else None,
                        cold_over_warm=min(cold) / min(warm) if cold else None, floor=least,
                        floor_over_in=(inner + least) / inner if inner else None)
@@ -622,17 +649,18 @@ def print_whole_process(duration: float | None, warm_runs: int, cold_runs: int) 
                 in_process[case] = r["run_wall_s"]
     if duration is not None:
         print(f"\n(the whole-process runs take the scene's own duration, not --duration {duration:g})")
-    print(f"\n## Whole process, timed from outside ({warm_runs} runs warm: the install's numba cache; "
-          f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each; paper scene, outputs written; in-process: "
-          f"the minimum of {warm_runs} runs in one process after a warm-up; floor: the least of {warm_runs} processes "
-          f"that only import numpy, numba and MuJoCo with bodies and load the run's kernels from the cache, and "
-          f"floor/in = (in-process + floor) / in-process, the whole/in no run process can beat)")
-    print(f"{'command':<29} {'warm min s':>10} {'median':>7} {'cold min s':>10} {'median':>7} "
+    print(f"\n## Whole process, timed from outside ({warm_runs} runs warm: the install's kernel cache folder; "
+          f"{cold_runs} cold: an empty NUMBA_CACHE_DIR each, no compiled code, the run builds its code ahead of time; "
+          f"modules: a new NUMBA_CACHE_DIR holding the modules built ahead of time only, minimum of {cold_runs}; "
+          f"paper scene, outputs written; in-process: the minimum of {warm_runs} runs in one process after a warm-up; "
+          f"floor: the least of {warm_runs} processes that only import numpy (MuJoCo with bodies) and the run's code "
+          f"built ahead of time, and floor/in = (in-process + floor) / in-process, the whole/in no run process can beat)")
+    print(f"{'command':<29} {'warm min s':>10} {'median':>7} {'cold min s':>10} {'median':>7} {'modules s':>9} "
           f"{'in-process s':>12} {'whole/in':>8} {'cold/warm':>9} {'floor s':>7} {'floor/in':>8}")
     beyond = {}  # body -> warm whole process minus in-process run
     for r in whole_process_table(in_process, warm_runs, cold_runs):
         print(f"{r['command']:<29} {r['warm_min']:10.2f} {r['warm_median']:7.2f} {_fmt(r['cold_min'], '10.2f'):>10} "
-              f"{_fmt(r['cold_median'], '7.2f'):>7} {_fmt(r['in_process'], '12.2f'):>12} "
+              f"{_fmt(r['cold_median'], '7.2f'):>7} {_fmt(r['modules_min'], '9.2f'):>9} {_fmt(r['in_process'], '12.2f'):>12} "
               f"{_fmt(r['whole_over_in'], '8.2f'):>8} {_fmt(r['cold_over_warm'], '9.2f'):>9} "
               f"{_fmt(r['floor'], '7.2f'):>7} {_fmt(r['floor_over_in'], '8.2f'):>8}", flush=True)
         if r["in_process"]:

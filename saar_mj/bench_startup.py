@@ -6,10 +6,10 @@ fresh processes and prints where a whole process spends its time before the run 
 module imports nothing heavy itself, so each phase is charged what it imports first.
 
 ``python -m saar_mj.bench_startup --floor [--mujoco] MODULE:NAME ...`` is the least a run process
-can do: start the interpreter, import numpy, numba (and MuJoCo), the modules that define the
-run's kernels (these three, like the start-up phases, with the cycle collector paused as a run
-pauses it), load those kernels from numba's cache, and end.  ``saar-mj bench`` times it from
-outside: no run can start and end in less.
+can do: start the interpreter, import numpy (and MuJoCo), the modules that define the run's
+kernels (with the cycle collector paused, as a run pauses it), import the run's code built ahead
+of time (:mod:`saar_mj.aot`; where it is not built: import numba and load the kernels from its
+cache), and end.  ``saar-mj bench`` times it from outside: no run can start and end in less.
 """
 
 from __future__ import annotations
@@ -46,7 +46,6 @@ def startup_phases(body: str) -> dict:
             from .sim import certificate, physics, tracking  # noqa: F401
 
     with _collector_paused():  # as `saar-mj run` imports them
-        timed("import numba", lambda: importlib.import_module("numba"))
         if body != "none":
             import os
 
@@ -63,27 +62,44 @@ def startup_phases(body: str) -> dict:
     system = build_reference(sc, design(sc), ControllerOptions())
     setup_s = time.perf_counter() - t0
     kernels = compiled.run_kernels(system, sc, body)
-    timed(f"index checks: are the run's {len(kernels)} kernels cached", lambda: all(map(compiled.is_cached, kernels)))
-    steps: dict[str, float] = {}
-    loaded = compiled.load_cached(kernels, steps)  # the runtime's start, then each kernel's load
-    phases.update(steps)
+    loaded = _load_kernels(kernels, timed, phases)
     timed("import the Radau solver (saar_mj.saar.radau)", lambda: importlib.import_module("saar_mj.saar.radau"))
     return {"phases": phases, "variants": loaded, "setup_s": setup_s}
 
 
+def _load_kernels(kernels, timed, phases: dict) -> int:
+    """The run's kernels made ready as a run does: its modules built ahead of time imported, or
+    (where they are not built) numba imported and each kernel loaded from its cache, phase by
+    phase; returns how many modules or numba variants it loaded."""
+    from . import aot, compiled
+
+    if timed("import the run's code built ahead of time", lambda: compiled.ahead_of_time(kernels, build_missing=False)):
+        return len(aot.parts_for(kernels))
+    del phases["import the run's code built ahead of time"]
+    from .cli import _collector_paused
+
+    with _collector_paused():
+        timed("import numba", lambda: __import__("numba"))
+    timed(f"index checks: are the run's {len(kernels)} kernels cached", lambda: all(map(compiled.is_cached, kernels)))
+    steps: dict[str, float] = {}
+    loaded = compiled.load_cached(kernels, steps)  # the runtime's start, then each kernel's load
+    phases.update(steps)
+    return loaded
+
+
 def floor(kernels: list[str], mujoco: bool) -> int:
-    """Import numpy, numba (and mujoco), then load each of ``kernels`` (``module:name`` of a
-    compiled function) from numba's cache; returns how many variants it loaded."""
+    """Import numpy (and mujoco), then make each of ``kernels`` (``module:name`` of a compiled
+    function) ready: its code built ahead of time imported, else numba imported and the kernels
+    loaded from its cache; returns how many modules or variants it loaded.  SystemExit where
+    neither is there (run saar-mj compile)."""
     import importlib
 
     import numpy  # noqa: F401
 
-    from . import compiled
+    from . import aot, compiled
     from .cli import _collector_paused
 
     with _collector_paused():  # as `saar-mj run` imports them
-        import numba  # noqa: F401
-
         if mujoco:
             import os
 
@@ -93,8 +109,10 @@ def floor(kernels: list[str], mujoco: bool) -> int:
         for entry in kernels:
             module, name = entry.split(":")
             dispatchers.append(getattr(importlib.import_module(module), name))
+    if compiled.ahead_of_time(dispatchers, build_missing=False):
+        return len(aot.parts_for(dispatchers))
     if not all(compiled.is_cached(d) for d in dispatchers):
-        raise SystemExit(f"not all of {kernels} are in numba's cache: run saar-mj compile first")
+        raise SystemExit(f"not all of {kernels} are built or in numba's cache: run saar-mj compile first")
     return compiled.load_cached(dispatchers)
 
 

@@ -132,7 +132,8 @@ def _add_compile_parser(sub) -> None:
                        description="Compile, or load from numba's cache, every kernel a run can use: the reference "
                                    "layer (Radau with each CBF scheme and the fixed-grid integrators), both body "
                                    "types' tracking laws and SAAR in the loop; each kind of run in a worker "
-                                   "process, as many at once as there are cores.")
+                                   "process, as many at once as there are cores; then build the runs' entry "
+                                   "points ahead of time (extension modules, numba.pycc), a worker per part.")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="K",
                    help="worker processes at once (default: the cores this process may use; 1 compiles in "
                         "this process)")
@@ -293,7 +294,7 @@ def cmd_compile(args) -> int:
 
     runs = compile_runs()
     workers = worker_count(runs, args.workers)
-    print(f"saar-mj compile: the kernels of {len(runs)} kinds of run, "
+    print(f"saar-mj compile: the kernels of {len(runs)} kinds of run and the code built ahead of time, "
           + (f"in {workers} worker processes at once" if workers > 1 else "one after the other")
           + f" (minutes on a small machine the first time, a moment once cached in {cache_location()})",
           file=sys.stderr, flush=True)

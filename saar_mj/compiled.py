@@ -17,6 +17,11 @@ so that the first run after an install is not silent.  ``saar-mj compile`` (run 
 empty cache compiles its bodies' control period in a second process (:func:`start_body_compile`)
 while it compiles its reference layer itself.
 
+A run whose entry points all have code built ahead of time (:mod:`saar_mj.aot`) uses that code
+and never imports numba (:func:`ahead_of_time`, tried first by :func:`prepare_run`); a run that
+finds its parts missing builds them (one line, then a few seconds per part, in parallel).  Else,
+and where nothing can be built, numba's path below.
+
 When every kernel of a run is cached, :func:`prepare_run` loads them without numba's compiler
 set-up (:func:`load_cached`): before a cache load numba installs the implementations of every
 function its compiler knows (some 250 registries, and scipy.linalg for its BLAS bindings), which a
@@ -93,6 +98,17 @@ def kernel_digest(root: Path | None = None) -> str:
     return digest.hexdigest()[:16]
 
 
+_digest: str | None = None
+
+
+def current_digest() -> str:
+    """:func:`kernel_digest` of the installed package, computed once per process."""
+    global _digest
+    if _digest is None:
+        _digest = kernel_digest()
+    return _digest
+
+
 def _cache_parents() -> list[Path]:
     import tempfile
 
@@ -108,7 +124,7 @@ def configure_cache() -> str | None:
     the user, or no folder could be written)."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return None
-    name = f"numba-{kernel_digest()}"
+    name = f"numba-{current_digest()}"
     for parent in _cache_parents():
         folder = parent / name
         if _writable(folder):
@@ -205,12 +221,15 @@ def run_kernels(system, sc, body: str) -> list:
 
 
 def prepare_run(system, sc, body: str, helper: bool = False):
-    """Before a run: load its kernels (:func:`run_kernels`) when numba's cache holds them all, else
-    print the compile notice (:func:`announce_compile`).  With ``helper``, where the compile to come
+    """Before a run: have its kernels (:func:`run_kernels`) call the code built ahead of time
+    (:func:`ahead_of_time`) where it can; else load them when numba's cache holds them all, or print
+    the compile notice (:func:`announce_compile`).  With ``helper``, where the compile to come
     includes the bodies' control period of a reference-loop run, the helper that compiles it
     meanwhile is started (:func:`start_body_compile`) and returned: the caller waits for it before
     the bodies' first period.  Returns None otherwise."""
     kernels = run_kernels(system, sc, body)
+    if ahead_of_time(kernels):
+        return None
     if not announce_compile(kernels):
         load_cached(kernels)
         return None
@@ -218,6 +237,47 @@ def prepare_run(system, sc, body: str, helper: bool = False):
     if helper and body != "none" and sc.physics.loop == "reference" and not is_cached(period):
         return start_body_compile(sc, body)
     return None
+
+
+def aot_place() -> tuple[Path, str] | None:
+    """Where the code built ahead of time lives and the digest it is built for: the kernel cache
+    folder (NUMBA_CACHE_DIR) and :func:`current_digest`; None without a cache folder."""
+    folder = os.environ.get("NUMBA_CACHE_DIR")
+    return (Path(folder), current_digest()) if folder else None
+
+
+def ahead_of_time(kernels, build_missing: bool = True) -> bool:
+    """Have ``kernels`` call their code built ahead of time (:mod:`saar_mj.aot`, in the cache
+    folder, for the current sources): the parts that hold them are imported, those missing built
+    first (one line on stderr, then in parallel processes).  False, with nothing changed, where a
+    kernel has no such code (numba compiles it), numba is imported already, no cache folder is
+    set, or (``build_missing`` false) a part is missing; False with one line on stderr where the build
+    cannot be done or fails."""
+    from .aot import bind, build, cannot_build, load, parts_for
+    from .saar import jit
+
+    place, parts = aot_place(), parts_for(kernels)
+    if place is None or parts is None or not all(isinstance(k, jit.Kernel) for k in kernels):
+        return False
+    folder, digest = place
+    missing = [part for part in parts if load(folder, part, digest) is None]
+    if missing and not build_missing:
+        return False
+    if missing:
+        reason = cannot_build()
+        if reason is None:
+            print(f"saar-mj: building the compiled code of this run ({', '.join(missing)}; seconds, with numba.pycc). "
+                  f"This happens once: it is kept in {folder}", file=sys.stderr, flush=True)
+            failed = build(folder, digest, missing, usable_cores())
+            reason = "; ".join(f"{part}: {line}" for part, line in failed.items()) or None
+        modules = [load(folder, part, digest) for part in parts]
+        if reason is None and None in modules:
+            reason = "a module built did not import"
+        if reason is not None:
+            print(f"saar-mj: no code built ahead of time ({reason}); numba compiles the run's kernels instead",
+                  file=sys.stderr, flush=True)
+            return False
+    return bind({part: load(folder, part, digest) for part in parts})
 
 
 def usable_cores() -> int:

@@ -16,6 +16,10 @@ certificate's (one per body type), and every kind with bodies is in one group
 (``tests/unit/test_precompile.py`` reads the cache's index files for it).  A kind that its worker
 still left uncached is compiled again in this process.
 
+Each part of the code built ahead of time (:mod:`saar_mj.aot`) not built yet for these sources
+is built by one more worker (``python -m saar_mj.aot``), queued after the kinds' groups so that it
+takes a core the longest group leaves free.
+
 ``python -m saar_mj.precompile run K ...`` is a worker (kinds K, ...), ``python -m
 saar_mj.precompile bodies BODY [SCENE]`` the helper.
 """
@@ -52,36 +56,57 @@ def worker_count(runs: list, workers: int | None = None) -> int:
 
 def compile_all(workers: int | None = None) -> list[str]:
     """Compile the kernels of every kind of run of :func:`saar_mj.runner.compile_runs`, a group of
-    kinds per worker process, ``workers`` at a time (default: :func:`saar_mj.compiled.usable_cores`),
-    one line on stderr as each kind ends; returns the kinds compiled again in this process because
-    their worker left them uncached.  RuntimeError where a worker fails."""
+    kinds per worker process, and build every part of :mod:`saar_mj.aot` not built yet, a part per
+    worker process, ``workers`` at a time (default: :func:`saar_mj.compiled.usable_cores`), one line
+    on stderr as each kind or part ends; returns the kinds compiled again in this process because
+    their worker left them uncached.  RuntimeError where a kind's worker fails; a part that fails
+    to build is said on stderr (its runs take numba's path)."""
     from .runner import compile_runs
 
     runs = compile_runs()
     workers = worker_count(runs, workers)
+    builds = _ahead_of_time_jobs()
     if workers <= 1:
         compile_kinds(list(range(len(runs))))
+        _pool([], 1, builds)
         return []
-    _pool(compile_groups(runs), workers)
+    _pool(compile_groups(runs), workers, builds)
     again = [k for k, (sc, body) in enumerate(runs) if not _kind_cached(sc, body)]
     compile_kinds(again, " (again, in this process: its worker left it uncached)")
     return [_describe(*runs[k]) for k in again]
 
 
-def _pool(groups: list[list[int]], workers: int) -> None:
-    """Each group of kinds in a worker process, ``workers`` at a time, in order (the workers print
-    their own lines); RuntimeError where one fails."""
-    waiting = list(groups)
-    running: list[tuple[subprocess.Popen, list[int]]] = []
+def _ahead_of_time_jobs() -> list[list[str]]:
+    """The command of each :mod:`saar_mj.aot` part not built yet for these sources, or none (with
+    a line on stderr) where nothing can be built here."""
+    from . import aot
+    from .compiled import aot_place
+
+    place = aot_place()
+    reason = "no kernel cache folder" if place is None else aot.cannot_build()
+    if reason is not None:
+        print(f"saar-mj compile: nothing built ahead of time ({reason}); runs load numba's kernels", file=sys.stderr)
+        return []
+    folder, digest = place
+    return [[sys.executable, "-m", aot.__name__, str(folder), digest, part]
+            for part in aot.PARTS if aot.load(folder, part, digest) is None]
+
+
+def _pool(groups: list[list[int]], workers: int, builds: list[list[str]] = ()) -> None:
+    """Each group of kinds in a worker process, then each command of ``builds``, ``workers`` at a
+    time, in order (the workers print their own lines); RuntimeError where a kinds' worker fails
+    (a build that fails says so itself, and its runs take numba's path)."""
+    waiting = [([sys.executable, "-m", __name__, "run", *map(str, kinds)], kinds) for kinds in groups]
+    waiting += [(argv, None) for argv in builds]
+    running: list[tuple[subprocess.Popen, list[int] | None]] = []
     while waiting or running:
         while waiting and len(running) < workers:
-            kinds = waiting.pop(0)
-            argv = [sys.executable, "-m", __name__, "run", *map(str, kinds)]
+            argv, kinds = waiting.pop(0)
             running.append((subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL), kinds))
         ended = [entry for entry in running if entry[0].poll() is not None]
         for proc, kinds in ended:
             running.remove((proc, kinds))
-            if proc.returncode != 0:
+            if proc.returncode != 0 and kinds is not None:
                 for other, _ in running:
                     other.kill()
                 raise RuntimeError(f"the worker compiling kinds {', '.join(str(k + 1) for k in kinds)} failed "
@@ -94,8 +119,10 @@ def compile_kinds(kinds: list[int], note: str = "") -> None:
     compiles what it calls; a line on stderr as each ends."""
     from .compiled import say_no_more
     from .runner import compile_runs, run_scene
+    from .saar import jit
 
     say_no_more()  # saar-mj compile's own lines say what compiles
+    jit.load()  # numba's dispatchers: these runs fill numba's cache, not the code built ahead of time
     runs = compile_runs()
     for k in kinds:
         sc, body = runs[k]

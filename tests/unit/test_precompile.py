@@ -127,6 +127,7 @@ def test_a_first_run_starts_the_helper_where_it_helps(monkeypatch, body, loop, c
     sc = sc.with_(physics=replace(sc.physics, loop=loop))
     system = build_reference(sc, design(sc), ControllerOptions())
     period = {"pointmass": control_step._pointmass_period, "quadrotor": control_step._quadrotor_period}.get(body)
+    monkeypatch.setattr(compiled, "ahead_of_time", lambda kernels: False)  # numba's path
     monkeypatch.setattr(compiled, "is_cached", lambda fn: cached and fn is period)
     monkeypatch.setattr(compiled, "say_no_more", lambda: None)
     monkeypatch.setattr(compiled, "_announced", True)  # no notice printed by this test

@@ -270,30 +270,44 @@ def test_bench_times_whole_processes_and_sees_help_imports():
 
 
 def test_bench_floor_process_loads_the_run_kernels_only(monkeypatch):
-    """The floor process imports numpy and numba (MuJoCo with bodies) and loads the named kernels
-    from the cache, nothing of the run; it refuses kernels that are not cached."""
+    """The floor process imports numpy (MuJoCo with bodies) and the named kernels' code built ahead
+    of time, nothing of the run; where that is not built it imports numba and loads them from its
+    cache; it refuses kernels that are neither."""
     from saar_mj.bench import floor_time
     from saar_mj.bench_startup import floor
 
     assert floor_time("none", 1) > 0
-    loaded = _loaded_after("from saar_mj.bench_startup import floor\n"
-                           "assert floor(['saar_mj.saar.kernel:closed_loop_batch', 'saar_mj.metrics:_min_distance2'], False) >= 2")
-    assert {"numba", "saar_mj.saar.kernel"} <= loaded
-    assert not {"mujoco", "scipy.linalg", "saar_mj.runner", "saar_mj.design"} & loaded
+    kernels = "['saar_mj.saar.kernel:closed_loop_batch', 'saar_mj.metrics:_min_distance2']"
+    loaded = _loaded_after(f"from saar_mj.bench_startup import floor\nassert floor({kernels}, False) == 1")
+    assert "saar_mj.saar.kernel" in loaded and f"saar_mj_aot_sequential_{c_digest()}" in loaded
+    assert not {"numba", "mujoco", "scipy.linalg", "saar_mj.runner", "saar_mj.design"} & loaded
+    loaded = _loaded_after(f"from saar_mj.bench_startup import floor\nfrom saar_mj import compiled\n"
+                           f"compiled.ahead_of_time = lambda *a, **k: False\nassert floor({kernels}, False) >= 2")
+    assert "numba" in loaded
     import saar_mj.compiled as c
 
+    monkeypatch.setattr(c, "ahead_of_time", lambda *args, **kwargs: False)
     monkeypatch.setattr(c, "is_cached", lambda dispatcher: False)
     with pytest.raises(SystemExit, match="saar-mj compile"):
         floor(["saar_mj.saar.kernel:closed_loop_batch"], False)
 
 
+def c_digest() -> str:
+    from saar_mj import compiled
+
+    return compiled.current_digest()
+
+
 def test_compile_command_leaves_every_kernel_cached(capsys):
     """After `saar-mj compile` a fresh process finds in numba's cache every kernel that a run of
-    each configuration it warms calls from Python (compiled.run_kernels)."""
-    from saar_mj import cli
+    each configuration it warms calls from Python (compiled.run_kernels), and every part of the
+    code built ahead of time is there for these sources."""
+    from saar_mj import aot, cli, compiled
 
     assert cli.main(["compile"]) == 0
     assert "kernels ready" in capsys.readouterr().out
+    folder, digest = compiled.aot_place()
+    assert all(aot.load(folder, part, digest) is not None for part in aot.PARTS)
     proc = _python("""
 from saar_mj import compiled
 from saar_mj.design import design
@@ -312,10 +326,12 @@ print(len(fns), sorted(name for name, fn in fns.items() if not compiled.is_cache
 
 
 def test_a_run_loads_only_the_kernels_it_lists(tmp_path):
-    """A reference-layer run loads one compiled library for its reference layer (closed_loop_batch,
-    also its right-hand side), not closed_loop beside it, and the distance metric's;
-    compiled.run_kernels names what it loads."""
+    """On numba's path, a reference-layer run loads one compiled library for its reference layer
+    (closed_loop_batch, also its right-hand side), not closed_loop beside it, and the distance
+    metric's; compiled.run_kernels names what it loads."""
     proc = _python(f"""
+from saar_mj.saar import jit
+jit.load()  # numba's dispatchers, not the code built ahead of time
 from saar_mj import compiled
 from saar_mj.runner import run_scene, resolve_scene
 from saar_mj.saar import kernel
@@ -363,15 +379,16 @@ print(sum(numba and not physics for numba, physics in seen), sum(physics for _, 
 
 
 def test_bench_startup_phases_add_up():
-    """The bench's start-up table: every phase of a fresh run process is timed, the run's kernels
-    are loaded from the cache, and what is left (interpreter start, exit) is small and positive."""
+    """The bench's start-up table: every phase of a fresh run process is timed, the run's code
+    built ahead of time is imported (numba is not), and what is left (interpreter start, exit) is
+    small and positive."""
     from saar_mj.bench import startup_table
 
     phases, outside = startup_table("none", runs=1)
-    assert {"import numpy", "import numba", "import the Radau solver (saar_mj.saar.radau)"} <= set(phases)
+    assert {"import numpy", "import the run's code built ahead of time",
+            "import the Radau solver (saar_mj.saar.radau)"} <= set(phases)
     assert all(v > 0 for v in phases.values())
-    assert {"numba runtime start", "load closed_loop_batch", "load _min_distance2"} <= set(phases)
-    assert any(name.startswith("index checks") for name in phases)
+    assert "import numba" not in phases and not any(name.startswith("index checks") for name in phases)
     assert 0 < outside < sum(phases.values())
 
 
