@@ -553,27 +553,24 @@ def _tol(b):
 
 
 @njit_with(cache=True)
-def _project(a0, G, b, K, x):
+def _project(a0, G, b, K, x, work):
     """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3 (unit row normals); False when the set
     is empty; the answer in x.  The dual active-set method of Goldfarb and Idnani (Math. Programming 27,
     1983) with the identity Hessian: start at a0, add the most violated row, take primal and dual steps
-    (dropping rows whose multiplier reaches zero) until it holds; at most three rows are active in R^3."""
+    (dropping rows whose multiplier reaches zero) until it holds; at most three rows are active in R^3.
+    ``work`` (:func:`_qp_work`) holds its small arrays, so that a call allocates none."""
     for k in range(3):  # loops, not slice copies: each of those compiles a formatted shape-mismatch message
         x[k] = a0[k]
-    act = np.empty(3, dtype=np.int64)
-    u = np.zeros(3)
+    mats, vecs, act = work
+    M, W = mats[0], mats[1]  # the active rows' Gram matrix, the solve's scratch
+    u, rhs, r, z = vecs[0], vecs[1], vecs[2], vecs[3]
+    for k in range(3):
+        u[k] = rhs[k] = r[k] = 0.0
+        for q in range(3):
+            M[k, q] = 0.0
     m = 0
-    M, W = np.zeros((3, 3)), np.empty((3, 3))  # the active rows' Gram matrix, the solve's scratch
-    rhs = np.zeros(3)
-    r = np.zeros(3)
-    z = np.empty(3)
     for _ in range(4 * K + 16):
-        # the most violated row (slack b - g . x < 0); none: x is the answer
-        p, worst = -1, 0.0
-        for k in range(K):
-            e = G[k, 0] * x[0] + G[k, 1] * x[1] + G[k, 2] * x[2] - b[k]
-            if e > _tol(b[k]) and e > worst:
-                worst, p = e, k
+        p = _most_violated(G, b, K, x)  # none: x is the answer
         if p < 0:
             return True
         for w in range(m):
@@ -625,6 +622,48 @@ def _project(a0, G, b, K, x):
     return False
 
 
+
+
+@njit_with(cache=True)
+def _most_violated(G, b, K, x):
+    """The first of the rows violated most at x (largest g . x - b beyond its tolerance), -1 where none is.
+    Four rows at a time, each of the four with its own running maximum (one chain of comparisons would
+    wait on each), then the largest of the four, the first row among equal ones: the row a scan in order
+    would find."""
+    x0, x1, x2 = x[0], x[1], x[2]
+    w0 = w1 = w2 = w3 = 0.0
+    p0 = p1 = p2 = p3 = -1
+    k = 0
+    while k + 4 <= K:
+        w0, p0 = _keep_worse(G, b, k, x0, x1, x2, w0, p0)
+        w1, p1 = _keep_worse(G, b, k + 1, x0, x1, x2, w1, p1)
+        w2, p2 = _keep_worse(G, b, k + 2, x0, x1, x2, w2, p2)
+        w3, p3 = _keep_worse(G, b, k + 3, x0, x1, x2, w3, p3)
+        k += 4
+    while k < K:
+        w0, p0 = _keep_worse(G, b, k, x0, x1, x2, w0, p0)
+        k += 1
+    best, p = w0, p0
+    for w, q in ((w1, p1), (w2, p2), (w3, p3)):
+        if q >= 0 and (p < 0 or w > best or (w == best and q < p)):
+            best, p = w, q
+    return p
+
+
+@njit_with(cache=True, inline="always")
+def _keep_worse(G, b, k, x0, x1, x2, worst, p):
+    """Row k against a running maximum (worst, p) of the violations beyond tolerance (a later equal one
+    does not replace it)."""
+    e = G[k, 0] * x0 + G[k, 1] * x1 + G[k, 2] * x2 - b[k]
+    up = e > _tol(b[k]) and e > worst
+    return (e if up else worst), (k if up else p)
+
+
+@njit_with(cache=True)
+def _qp_work():
+    """The scratch of :func:`_project`: the Gram matrix and the solve's [2, 3, 3], u, rhs, r, z [4, 3], the
+    active rows [3]."""
+    return np.empty((2, 3, 3)), np.empty((4, 3)), np.empty(3, dtype=np.int64)
 
 
 @njit_with(cache=True)
@@ -849,7 +888,8 @@ def _add_row(G, b, J, nrow, i, g0, g1, g2, rhs, partner):
 _D0, _W0, _AH0, _LI0, _LJ0 = 0, 3, 6, 9, 12  # d = p_i - p_j, dv = v_i - v_j, a_end,i - a_end,j, c_last,i, c_last,j
 _R2, _R, _N0, _NV = 15, 16, 17, 20  # ||d||^2, r, n (3 rows), n . dv
 _SI, _SJ, _E0, _H, _C, _ROOT, _BI, _BJ, _Q0, _QN = 21, 22, 23, 26, 27, 28, 29, 30, 31, 34  # ... and what the rows need
-_FIELDS = 35
+_A, _SHI, _SHJ, _T1, _T2, _T3 = 35, 36, 37, 38, 39, 40  # A, the shares s_i / A and s_j / A, terms in the making
+_FIELDS = 41
 _BLOCK = 128  # pairs per block: S stays in the first-level cache
 _FEW = 16  # pairs below which each pair scans the vertices itself
 
@@ -998,25 +1038,80 @@ def _supports_4(V, k, n0, n1, n2, si, sj, ki, kj, m):
 @njit_with(cache=True, error_model="numpy")
 def _barriers(prm, predicted, S, m):
     """The right-hand sides b_i, b_j of a block's m pairs' rows and, with the prediction, their normal q (not
-    yet normalised) and |q| (module docstring; without it the normal is n); h, for the count."""
+    yet normalised) and |q| (module docstring; without it the normal is n); h, for the count.  Each term is
+    its own loop over a few rows of S (a loop that reads and writes many rows is left scalar by the
+    compiler), the pair's formulas operation by operation in their order, so the numbers are theirs."""
     D, gamma = prm[1], prm[3]
-    for t in range(m):
-        r, n0, n1, n2, nv = S[_R, t], S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t], S[_NV, t]
-        w0, w1, w2 = S[_W0, t], S[_W0 + 1, t], S[_W0 + 2, t]
-        e0, e1, e2 = S[_E0, t], S[_E0 + 1, t], S[_E0 + 2, t]
-        si, sj = S[_SI, t], S[_SJ, t]
-        A = si + sj
-        root = math.sqrt(2 * A * (r - D))
-        h = root + nv
-        # A' = (w_i(n) - w_j(-n)) . n' with n' = (dv - (n . dv) n) / r
-        t0, t1, t2 = (w0 - nv * n0) / r, (w1 - nv * n1) / r, (w2 - nv * n2) / r
-        c = (gamma * h**3 + (w0 * w0 + w1 * w1 + w2 * w2 - nv * nv) / r + A * nv / root
-             + (e0 * t0 + e1 * t1 + e2 * t2) * root / (2 * A))
-        S[_H, t], S[_C, t], S[_ROOT, t] = h, c, root
-        S[_BI, t], S[_BJ, t] = si / A * c, sj / A * c
-        S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t] = t0, t1, t2
+    _braking_root(D, S, m)
+    for ax in range(3):  # n' = (dv - (n . dv) n) / r, kept in q's rows
+        _turn_rate(S, ax, m)
+    _curvature(gamma, S, m)  # c = gamma h^3 + (||dv||^2 - (n . dv)^2) / r
+    _add_closing(S, m)  # + A (n . dv) / root
+    _dot_rows(S, _E0, _Q0, _T1, m)  # A' r / root: (w_i(n) - w_j(-n)) . n'
+    _add_rotation(S, m)  # + (w_i - w_j) . n' root / (2 A); the shares s_i / A, s_j / A
     if predicted:
         _predicted_rows(prm, S, m)
+    else:
+        _shared_rows(S, m)
+
+
+@njit_with(cache=True, error_model="numpy")
+def _braking_root(D, S, m):
+    """A = s_i(n) + s_j(-n), root = sqrt(2 A (r - D)) and h = root + n . dv of a block's m pairs."""
+    si, sj, r, nv, A_, root_, h_ = S[_SI], S[_SJ], S[_R], S[_NV], S[_A], S[_ROOT], S[_H]
+    for t in range(m):
+        A = si[t] + sj[t]
+        root = math.sqrt(2 * A * (r[t] - D))
+        A_[t], root_[t], h_[t] = A, root, root + nv[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _turn_rate(S, ax, m):
+    """Axis ax of n' = (dv - (n . dv) n) / r."""
+    w, nv, n, r, out = S[_W0 + ax], S[_NV], S[_N0 + ax], S[_R], S[_Q0 + ax]
+    for t in range(m):
+        out[t] = (w[t] - nv[t] * n[t]) / r[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _curvature(gamma, S, m):
+    """c's first two terms: gamma h^3 + (||dv||^2 - (n . dv)^2) / r."""
+    h, w0, w1, w2, nv, r, c = S[_H], S[_W0], S[_W0 + 1], S[_W0 + 2], S[_NV], S[_R], S[_C]
+    for t in range(m):
+        c[t] = gamma * h[t]**3 + (w0[t] * w0[t] + w1[t] * w1[t] + w2[t] * w2[t] - nv[t] * nv[t]) / r[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _add_closing(S, m):
+    """c += A (n . dv) / root."""
+    c, A, nv, root = S[_C], S[_A], S[_NV], S[_ROOT]
+    for t in range(m):
+        c[t] = c[t] + A[t] * nv[t] / root[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _dot_rows(S, f, g, out, m):
+    """Row out = the dot product of the three rows from f with the three rows from g, per pair."""
+    f0, f1, f2, g0, g1, g2, o = S[f], S[f + 1], S[f + 2], S[g], S[g + 1], S[g + 2], S[out]
+    for t in range(m):
+        o[t] = f0[t] * g0[t] + f1[t] * g1[t] + f2[t] * g2[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _add_rotation(S, m):
+    """c += ((w_i - w_j) . n') root / (2 A), the rotation of A with n; the shares s_i / A and s_j / A."""
+    c, en, root, A, si, sj, shi, shj = S[_C], S[_T1], S[_ROOT], S[_A], S[_SI], S[_SJ], S[_SHI], S[_SHJ]
+    for t in range(m):
+        c[t] = c[t] + en[t] * root[t] / (2 * A[t])
+        shi[t], shj[t] = si[t] / A[t], sj[t] / A[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _shared_rows(S, m):
+    """Without the prediction: b_i = s_i / A c and b_j = s_j / A c."""
+    c, shi, shj, bi, bj = S[_C], S[_SHI], S[_SHJ], S[_BI], S[_BJ]
+    for t in range(m):
+        bi[t], bj[t] = shi[t] * c[t], shj[t] * c[t]
 
 
 @njit_with(cache=True, error_model="numpy")
@@ -1024,25 +1119,47 @@ def _predicted_rows(prm, S, m):
     """With the prediction: (p^, v^) flows with the acceleration at the lag's end, and a change of the
     command shifts it at once (Y, Yv): h' = grad h . (v^, a_end) + (Y g_p + Yv n) . (change) / dt, with g_p
     the gradient of h in dp (the root's, n.dv's and A's terms); the rows' normal q and right-hand sides."""
-    dt = prm[4]
-    Y0, Y1, Y2, Yv0, Yv1, Yv2 = prm[10], prm[11], prm[12], prm[13], prm[14], prm[15]
+    _dot_rows(S, _E0, _N0, _T1, m)  # (w_i - w_j) . n
+    _gain_terms(S, m)
+    for ax in range(3):  # q = (Y g_p + Yv n) / dt, per axis, where n' was
+        _command_gain(prm[10 + ax], prm[13 + ax], prm[4], S, ax, m)
+    _dot_rows(S, _Q0, _Q0, _QN, m)
+    _dot_rows(S, _Q0, _LI0, _T1, m)  # q . c_last,i
+    _dot_rows(S, _Q0, _LJ0, _T2, m)  # q . c_last,j
+    _flow_rows(S, m)
+
+
+@njit_with(cache=True, error_model="numpy")
+def _gain_terms(S, m):
+    """The parts of g_p shared by the axes: f = root / (2 A r) (A's term) and A / root (the root's)."""
+    root, A, r, f, ar = S[_ROOT], S[_A], S[_R], S[_T2], S[_T3]
     for t in range(m):
-        r, n0, n1, n2 = S[_R, t], S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t]
-        e0, e1, e2 = S[_E0, t], S[_E0 + 1, t], S[_E0 + 2, t]
-        t0, t1, t2 = S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t]  # n' of _barriers
-        si, sj, root, c = S[_SI, t], S[_SJ, t], S[_ROOT, t], S[_C, t]
-        A = si + sj
-        en = e0 * n0 + e1 * n1 + e2 * n2
-        f = root / (2 * A * r)
-        g0 = A / root * n0 + t0 + f * (e0 - en * n0)
-        g1 = A / root * n1 + t1 + f * (e1 - en * n1)
-        g2 = A / root * n2 + t2 + f * (e2 - en * n2)
-        q0, q1, q2 = (Y0 * g0 + Yv0 * n0) / dt, (Y1 * g1 + Yv1 * n1) / dt, (Y2 * g2 + Yv2 * n2) / dt
-        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        C = c + n0 * S[_AH0, t] + n1 * S[_AH0 + 1, t] + n2 * S[_AH0 + 2, t]
-        S[_BI, t] = (si / A * C - (q0 * S[_LI0, t] + q1 * S[_LI0 + 1, t] + q2 * S[_LI0 + 2, t])) / qn
-        S[_BJ, t] = (sj / A * C + (q0 * S[_LJ0, t] + q1 * S[_LJ0 + 1, t] + q2 * S[_LJ0 + 2, t])) / qn
-        S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t], S[_QN, t] = q0, q1, q2, qn
+        f[t] = root[t] / (2 * A[t] * r[t])
+        ar[t] = A[t] / root[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _command_gain(Y, Yv, dt, S, ax, m):
+    """Axis ax of g_p = A / root n + n' + f ((w_i - w_j) - ((w_i - w_j) . n) n), then q = (Y g_p + Yv n) / dt
+    in place of n'."""
+    ar, n, q, f, e, en = S[_T3], S[_N0 + ax], S[_Q0 + ax], S[_T2], S[_E0 + ax], S[_T1]
+    for t in range(m):
+        g = ar[t] * n[t] + q[t] + f[t] * (e[t] - en[t] * n[t])
+        q[t] = (Y * g + Yv * n[t]) / dt
+
+
+@njit_with(cache=True, error_model="numpy")
+def _flow_rows(S, m):
+    """|q|, C = c + n . (a_end,i - a_end,j) in c's place and the rows' right-hand sides
+    (s_i / A C - q . c_last,i) / |q| and (s_j / A C + q . c_last,j) / |q|."""
+    qn, c, n0, n1, n2, h0, h1, h2 = S[_QN], S[_C], S[_N0], S[_N0 + 1], S[_N0 + 2], S[_AH0], S[_AH0 + 1], S[_AH0 + 2]
+    for t in range(m):
+        qn[t] = math.sqrt(qn[t])
+        c[t] = c[t] + n0[t] * h0[t] + n1[t] * h1[t] + n2[t] * h2[t]
+    C, shi, shj, li, lj, bi, bj = S[_C], S[_SHI], S[_SHJ], S[_T1], S[_T2], S[_BI], S[_BJ]
+    for t in range(m):
+        bi[t] = (shi[t] * C[t] - li[t]) / qn[t]
+        bj[t] = (shj[t] * C[t] + lj[t]) / qn[t]
 
 
 @njit_with(cache=True, error_model="numpy")
@@ -1116,6 +1233,7 @@ def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, c
     answer brakes, with the partners of its failing rows (violated at a_nom, or asking to part)."""
     M, slew = int(prm[5]), prm[9]
     KU = Ub.shape[0]
+    work = _qp_work()
     for i in range(a_nom.shape[0]):
         for ax in range(3):
             acc[i, ax] = a_nom[i, ax]
@@ -1147,7 +1265,7 @@ def _agent_qps(a_nom, UG, Ub, prm, last, G, b, J, nrow, bad, brake, push, acc, c
                     b[i, k] = sgn * last[i, ax] + slew
                     J[i, k] = -3
                     k += 1
-        if _project(a_nom[i], G[i], b[i], k, acc[i]):
+        if _project(a_nom[i], G[i], b[i], k, acc[i], work):
             code[i] = 2 if bad[i] else 1
             continue
         brake[i] = True
@@ -1171,7 +1289,7 @@ def _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, count
     t_brake, s_max = max(prm[4], prm[0]), prm[7]
     KU = Ub.shape[0]
     bits = 0
-    want = np.empty(3)
+    want, work = np.empty(3), _qp_work()
     for i in range(v.shape[0]):
         if brake[i]:
             counts[1] += 1
@@ -1181,7 +1299,7 @@ def _backup(v, a_nom, UG, Ub, prm, brake, push, acc, code, rows, override, count
             for ax in range(3):
                 u_ax = push[i, ax] / un if un > 0 else 0.0
                 want[ax] = -(v[i, ax] - vu * u_ax) / t_brake + 4 * s_max * u_ax
-            if not _project(want, UG, Ub, KU, acc[i]):
+            if not _project(want, UG, Ub, KU, acc[i], work):
                 _into(want, UG, Ub)
                 for ax in range(3):
                     acc[i, ax] = want[ax]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from saar_mj.scenario import PAPER_SCENE, load_scene
-from saar_mj.sim.certificate import BodyBounds, BodyCertificate, _project, body_bounds
+from saar_mj.sim.certificate import BodyBounds, BodyCertificate, _most_violated, _project, _qp_work, body_bounds
 from saar_mj.sim.scene import build_model
 from saar_mj.sim.tracking import make_tracker
 
@@ -102,8 +102,11 @@ def test_projection_is_exact():
         centre = rng.normal(size=3)
         b = G @ centre + rng.uniform(0.0, 1.0, size=K)  # centre is inside
         a0 = centre + 3 * rng.normal(size=3)
-        out = np.empty(3)
-        assert _project(a0, G, b, K, out)
+        out, again, work = np.empty(3), np.empty(3), _qp_work()
+        assert _project(a0, G, b, K, out, work)
+        for a in work:
+            a.fill(-1 if a.dtype.kind == "i" else np.nan)  # what an earlier call left there does not count
+        assert _project(a0, G, b, K, again, work) and np.array_equal(out, again)
         assert (G @ out <= b + 1e-8).all()
         y = centre + rng.normal(size=(2000, 3))
         y = y[(y @ G.T <= b).all(axis=1)]
@@ -112,7 +115,32 @@ def test_projection_is_exact():
     assert checked > 10000
     # an empty set is reported, not answered
     G = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
-    assert not _project(np.zeros(3), G, np.array([-1.0, -1.0]), 2, np.empty(3))
+    assert not _project(np.zeros(3), G, np.array([-1.0, -1.0]), 2, np.empty(3), _qp_work())
+
+
+def test_the_most_violated_row_is_the_one_a_scan_in_order_finds():
+    """_most_violated keeps four running maxima; its row is the first of the most violated ones, as one scan
+    in order finds it, with rows repeated (equal violations), rows within their tolerance and none violated."""
+    from saar_mj.sim.certificate import _tol
+
+    rng = np.random.default_rng(5)
+    found = 0
+    for _ in range(2000):
+        K = int(rng.integers(1, 41))
+        G = rng.normal(size=(K, 3))
+        G /= np.linalg.norm(G, axis=1, keepdims=True)
+        b = rng.uniform(-1.0, 3.0, size=K)
+        into, reps = rng.integers(0, K, size=K // 2), rng.integers(0, K, size=K // 2)
+        G[into], b[into] = G[reps], b[reps]  # rows repeated: equal violations
+        x = rng.normal(size=3) * rng.choice([0.0, 1.0, 3.0])
+        p, worst = -1, 0.0
+        for k in range(K):
+            e = G[k, 0] * x[0] + G[k, 1] * x[1] + G[k, 2] * x[2] - b[k]
+            if e > _tol.py_func(b[k]) and e > worst:
+                worst, p = e, k
+        assert _most_violated(G, b, K, x) == p
+        found += p >= 0
+    assert 500 < found < 2000  # both outcomes met
 
 
 @pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
