@@ -9,10 +9,12 @@ is printed.  It also sizes and times the rerun recording at N = 4, 30 and 100
 (``RERUN_CASES``), times the safety filter alone on single integrators and prints the reference
 layer's convergence table.
 
-For the cases with bodies it prints the body certificate's cost per control step (its wall time
-inside the run over the control periods) beside one MuJoCo step of the same scene, and for the
-paper scene's ``pointmass``/``quadrotor`` cases against their ``+off`` twins (body certificate
-off) the ratio of their in-process wall times and of whole ``saar-mj run`` processes.
+For the cases with bodies it prints the body certificate's cost per control step: the wall time it
+adds (:func:`certificate_cost_us`: the case's compiled control periods less those of the same scene
+run again without it, in the same process) against MuJoCo's step in the same run, as
+``scripts/certificate_cost.py`` measures it; and for the paper scene's ``pointmass``/``quadrotor``
+cases against their ``+off`` twins (body certificate off) the ratio of their in-process wall times
+and of whole ``saar-mj run`` processes.
 
 In-process runs write their outputs, as ``saar-mj run`` does.  The whole-process table times
 ``saar-mj`` commands from outside (warm and empty numba cache), and the start-up table below it
@@ -149,6 +151,31 @@ def mj_step_us(sc, body: str, steps: int = 500) -> float:
     return (time.perf_counter() - t0) / steps * 1e6
 
 
+def certificate_cost_us(on, off) -> dict:
+    """The body certificate's cost per control step, us: the wall time it adds (the compiled control periods
+    of run ``on`` with it less those of run ``off`` of the same scene without it; the tracking law and the
+    actuator commands are in both) and MuJoCo's step in run ``on`` (mj_step1 and mj_step2, every physics
+    step of a period), which it is set against; as medians over the periods (``added``, ``step``: a period
+    in which another process held the core is left out) and as means (``added_mean``, ``step_mean``: every
+    period, waits included)."""
+    c_on, c_off, m_on = on.bodies.control_wall_s, off.bodies.control_wall_s, on.bodies.mujoco_wall_s
+    return {"added": (np.median(c_on) - np.median(c_off)) * 1e6, "step": float(np.median(m_on)) * 1e6,
+            "added_mean": (c_on.mean() - c_off.mean()) * 1e6, "step_mean": float(m_on.mean()) * 1e6}
+
+
+def _body_figures(result, body: str) -> dict:
+    """A body case's certificate figures: with it on, what it adds per control step (the same scene run again
+    without it, in this process) against mj_step in the run; mj_step timed alone; its activity."""
+    s, sc = result.summary, result.scenario
+    if s["body_filter"]:
+        cost = certificate_cost_us(result, run_scene(sc, body=body, progress=False, body_filter=False))
+    else:
+        cost = {"added": None, "step": float(np.median(result.bodies.mujoco_wall_s)) * 1e6}
+    return dict(filter_us=cost["added"], mj_step_us=cost["step"], mj_step_alone_us=mj_step_us(sc, body),
+                substeps=round(sc.physics.control_period / sc.physics.timestep), body_filter=s["body_filter"],
+                contacts_floor=s["contacts_floor"], body_filter_active_s=s["body_filter_active_s"])
+
+
 def run_case(case: str, duration: float | None = None) -> dict:
     """Run one benchmark case in this process and return its figures ("+closed": SAAR in the
     loop, timed only: its accuracy is the closed-loop study's, scripts/closed_loop_study.py;
@@ -200,11 +227,7 @@ def run_case(case: str, duration: float | None = None) -> dict:
     dmin_tight = min_pair_distance(ref.x)
     total = run_wall + sum(v for k, v in extra.items() if k.endswith("_s"))
     if body != "none":
-        periods = max(1, round(s["simulated_s"] / result.scenario.physics.control_period))
-        extra.update(filter_us=s["body_filter_wall_s"] / periods * 1e6, mj_step_us=mj_step_us(result.scenario, body),
-                     substeps=round(result.scenario.physics.control_period / result.scenario.physics.timestep),
-                     body_filter=s["body_filter"], contacts_floor=s["contacts_floor"],
-                     body_filter_active_s=s["body_filter_active_s"])
+        extra.update(_body_figures(result, body))
     return {
         "case": case, "N": result.scenario.N, "body": body, "status": s["status"], "simulated_s": s["simulated_s"],
         "tight_status": ref.status,
@@ -571,15 +594,18 @@ def print_body_certificate(results: list[dict]) -> None:
     paper scene's wall times with it on and off (in-process, and whole ``saar-mj run`` processes)."""
     body_rows = [r for r in results if "filter_us" in r]
     if body_rows:
-        print("\n## Body certificate per control step (in-process, after warm-up; mj_step timed alone on the case's "
-              "scene)")
-        print(f"{'case':<17} {'N':>4} {'filter':>6} {'filter us':>10} {'mj_step us':>11} {'filter/step':>12} "
-              f"{'active s':>9} {'contacts':>9}")
+        print("\n## Body certificate per control step (in-process, after warm-up): the wall time it adds (medians over "
+              "the periods: compiled control periods with it less without, the same scene run again without it) "
+              "against mj_step in the run (every physics step of the period), and mj_step timed alone on the case's "
+              "scene")
+        print(f"{'case':<17} {'N':>4} {'filter':>6} {'added us':>9} {'mj_step us':>11} {'added/step':>11} "
+              f"{'alone us':>9} {'active s':>9} {'contacts':>9}")
         for r in body_rows:
-            per_step = r["mj_step_us"] * r["substeps"]
-            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {r['filter_us']:10.1f} "
-                  f"{per_step:11.1f} {r['filter_us'] / per_step:12.2f} {r['body_filter_active_s']:9.3f} "
-                  f"{r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
+            added = "-" if r["filter_us"] is None else f"{r['filter_us']:.1f}"
+            ratio = "-" if r["filter_us"] is None else f"{r['filter_us'] / r['mj_step_us']:.2f}"
+            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {added:>9} "
+                  f"{r['mj_step_us']:11.1f} {ratio:>11} {r['mj_step_alone_us'] * r['substeps']:9.1f} "
+                  f"{r['body_filter_active_s']:9.3f} {r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
         by_case = {r["case"]: r for r in body_rows}
         for body in ("pointmass", "quadrotor"):
             if body in by_case and f"{body}+off" in by_case:

@@ -116,6 +116,8 @@ class BodyRun:
     max_accel_error: float = 0.0  # m/s^2, largest ||realised - commanded acceleration|| over control periods
     max_accel_change_lag: float | None = None  # m/s^2, largest change of the realised acceleration within one lag
     body_filter_wall_s: float = 0.0  # s of wall time in the compiled control periods with the certificate (law and commands included)
+    control_wall_s: np.ndarray | None = None  # [periods] s of wall time in each compiled control period, certificate on or off
+    mujoco_wall_s: np.ndarray | None = None  # [periods] s in mj_step1 and mj_step2 of each (the certificate is set against it)
     body_filter_projected_s: float = 0.0  # s of control periods in which it only brought commands into U
     body_filter_start_outside: int | None = None  # pairs and floors outside the safe set at the first period
     body_filter_prediction_error: float | None = None  # m, largest ||p(t + lag) - p^|| (None: no lag or off)
@@ -268,6 +270,8 @@ class BodyLoop:
         self.changed = np.zeros(N, dtype=bool)  # followers whose command the certificate changed in the last act
         self.predicted = np.full((T, N, 3), np.nan) if self.cert is not None and self.cert.M > 0 else None
         self.cert_wall = 0.0  # s in the compiled control periods that ran the certificate
+        self.control_wall = np.zeros(T)  # s in the compiled control period k, with the certificate or without
+        self.mujoco_wall = np.zeros(T)  # s in MuJoCo's mj_step1 and mj_step2 of period k
         self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
         self.a_real = np.zeros((T, N, 3))  # realised: the true velocity change over that period / dt
         self.a_last = np.zeros((N, 3))  # the realised acceleration of the last period
@@ -307,10 +311,12 @@ class BodyLoop:
             data.xfrc_applied[self.gust_bodies, :3] = self.gust_force if self.blowing else 0.0
         self.k = k
         data.mocap_pos[self.scene.leader_mocap] = leaders
+        step0 = time.perf_counter()
         try:
             mujoco.mj_step1(model, data)
         except mujoco.FatalError as err:  # e.g. MuJoCo's stack ran out of arena memory
             self._fault(err)
+        self.mujoco_wall[k] = time.perf_counter() - step0
         if self._warnings.tobytes() != self._no_warnings:
             self._fault()
         data.qpos.take(self.pos_idx, out=self.body_pos[k])
@@ -331,10 +337,12 @@ class BodyLoop:
         wall0 = time.perf_counter()
         model, data, k = self.model, self.data, self.k
         cut, applied = control_period(self.tracker, self.cert, data, x, v, a)
+        spent = time.perf_counter() - wall0
+        self.control_wall[k] = spent
         self.saturated += cut
         self.a_cmd[k] = applied
         if self.cert is not None:
-            self.cert_wall += time.perf_counter() - wall0
+            self.cert_wall += spent
             safe, flags = self.cert._out, self.cert.flags
             if flags:
                 self.override[k] = safe.override
@@ -345,16 +353,20 @@ class BodyLoop:
             if self.predicted is not None:
                 self.predicted[k] = self.cert._p
         data.qvel.take(self._vel_idx, out=self._vel0)
+        step0 = time.perf_counter()
         try:
             mujoco.mj_step2(model, data)
             for _ in range(self.substeps - 1):
                 mujoco.mj_step1(model, data)
                 if self._warnings.tobytes() != self._no_warnings:
                     self._fault()
+                self.mujoco_wall[k] += time.perf_counter() - step0
                 self.log.push(data)
+                step0 = time.perf_counter()
                 mujoco.mj_step2(model, data)
         except mujoco.FatalError as err:
             self._fault(err)
+        self.mujoco_wall[k] += time.perf_counter() - step0
         self.a_last = self.a_real[k]
         data.qvel.take(self._vel_idx, out=self.a_last)
         self.a_last -= self._vel0
@@ -428,7 +440,9 @@ class BodyLoop:
             body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),
             body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
             max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
-            body_filter_wall_s=self.cert_wall, body_filter_projected_s=self.projected * dt,
+            body_filter_wall_s=self.cert_wall, control_wall_s=self.control_wall[:periods].copy(),
+            mujoco_wall_s=self.mujoco_wall[:periods].copy(),
+            body_filter_projected_s=self.projected * dt,
             body_filter_start_outside=None if self.cert is None else self.cert.start_outside,
             body_filter_prediction_error=prediction_error, body_filter_lag_error=lag_error,
             body_filter_condition_held=None if lag_error is None else bool(prediction_error <= lag_error),
