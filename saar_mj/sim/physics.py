@@ -57,6 +57,7 @@ condition held over the run.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -343,6 +344,8 @@ class BodyLoop:
         self.a_cmd[k] = applied
         if self.cert is not None:
             self.cert_wall += spent
+            if k == 0 and self.cert.start_outside:
+                warn_start_outside(self.cert.start_outside)
             safe, flags = self.cert._out, self.cert.flags
             if flags:
                 self.override[k] = safe.override
@@ -447,6 +450,14 @@ class BodyLoop:
             body_filter_prediction_error=prediction_error, body_filter_lag_error=lag_error,
             body_filter_condition_held=None if lag_error is None else bool(prediction_error <= lag_error),
         )
+
+
+def warn_start_outside(count: int) -> None:
+    """The one line a run prints at its first control period when ``count`` pairs and bodies above the floor
+    start outside the body certificate's safe set (the run's ``body_filter_start_outside``)."""
+    print(f"saar-mj: warning: at t = 0 {count} pair(s) or floor barrier(s) start outside the body certificate's "
+          f"safe set (h < 0); its guarantee does not cover this run (physics.start = \"safe\" or \"hover\" "
+          f"starts inside it)", file=sys.stderr, flush=True)
 
 
 def safe_start_factor(bounds, d_s: float, x: np.ndarray, v: np.ndarray) -> float:
