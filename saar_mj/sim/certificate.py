@@ -1047,7 +1047,7 @@ def _barriers(prm, predicted, S, m):
         _turn_rate(S, ax, m)
     _curvature(gamma, S, m)  # c = gamma h^3 + (||dv||^2 - (n . dv)^2) / r
     _add_closing(S, m)  # + A (n . dv) / root
-    _dot_rows(S, _E0, _Q0, _T1, m)  # A' r / root: (w_i(n) - w_j(-n)) . n'
+    _dot_rows(S, _E0, _Q0, _T1, m)  # A' = (w_i(n) - w_j(-n)) . n'
     _add_rotation(S, m)  # + (w_i - w_j) . n' root / (2 A); the shares s_i / A, s_j / A
     if predicted:
         _predicted_rows(prm, S, m)
