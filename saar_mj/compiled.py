@@ -266,7 +266,8 @@ def ahead_of_time(kernels, build_missing: bool = True) -> bool:
     if missing:
         reason = cannot_build()
         if reason is None:
-            print(f"saar-mj: building the compiled code of this run ({', '.join(missing)}; seconds, with numba.pycc). "
+            print(f"saar-mj: building the compiled code of this run ({', '.join(missing)}, with numba.pycc; "
+                  f"up to a minute). "
                   f"This happens once: it is kept in {folder}", file=sys.stderr, flush=True)
             failed = build(folder, digest, missing, usable_cores())
             reason = "; ".join(f"{part}: {line}" for part, line in failed.items()) or None
