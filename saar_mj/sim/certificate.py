@@ -529,7 +529,7 @@ class BodyCertificate:
 
 from ..saar.jit import njit_with  # noqa: E402
 
-from .tracking import _se3_body  # noqa: E402
+from .tracking import _se3_attitude, _se3_desired  # noqa: E402
 
 
 @njit_with(cache=True)
@@ -849,9 +849,10 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
             hd[k] = Rs[k, 0]
             p_out[i, k] = p_meas[i, k]
             v_out[i, k] = v_meas[i, k]
+        F[0], F[1], F[2] = mass * c[i, 0], mass * c[i, 1], mass * (c[i, 2] + g)
+        _, Rd = _se3_desired(F, hd, prm)  # the command and the heading are held: one desired attitude
         for _ in range(steps):
-            F[0], F[1], F[2] = mass * c[i, 0], mass * c[i, 1], mass * (c[i, 2] + g)
-            _se3_body(F, Rs, W, hd, prm, mix, mix_t, u)
+            _se3_attitude(F, Rd, Rs, W, prm, mix, mix_t, u)
             for m in range(4):
                 am[m] = u[m] + (a4[m] - u[m]) * mean  # the motor states' mean over the substep
                 a4[m] = u[m] + (a4[m] - u[m]) * decay
@@ -998,8 +999,9 @@ _D0, _W0, _AH0, _LI0, _LJ0 = 0, 3, 6, 9, 12  # d = p_i - p_j, dv = v_i - v_j, a_
 _R2, _R, _N0, _NV = 15, 16, 17, 20  # ||d||^2, r, n (3 rows), n . dv
 _SI, _SJ, _E0, _H, _C, _ROOT, _BI, _BJ, _Q0, _QN = 21, 22, 23, 26, 27, 28, 29, 30, 31, 34  # ... and what the rows need
 _A, _SHI, _SHJ, _T1, _T2, _T3 = 35, 36, 37, 38, 39, 40  # A, the shares s_i / A and s_j / A, terms in the making
-_RAMP = 41  # the pair's ramp time (the slewed barrier)
-_FIELDS = 42
+_RAMP = 41  # the pair's ramp time (the slewed barrier) ...
+_CR0, _A0, _EN, _P0, _K0, _TS, _HA = 42, 45, 46, 47, 50, 53, 54  # ... c = c_last,i - c_last,j, a0, en, dv_perp, c_perp, t*, h_a
+_FIELDS = 55
 _BLOCK = 128  # pairs per block: S stays in the first-level cache
 _FEW = 16  # pairs below which each pair scans the vertices itself
 
@@ -1154,6 +1156,9 @@ def _barriers(prm, predicted, S, m):
     its own loop over a few rows of S (a loop that reads and writes many rows is left scalar by the
     compiler), the pair's formulas operation by operation in their order, so the numbers are theirs."""
     D, gamma = prm[1], prm[3]
+    if predicted:  # the slewed barrier needs none of the plain barrier's terms
+        _predicted_rows(prm, S, m)
+        return
     _braking_root(D, S, m)
     for ax in range(3):  # n' = (dv - (n . dv) n) / r, kept in q's rows
         _turn_rate(S, ax, m)
@@ -1161,10 +1166,7 @@ def _barriers(prm, predicted, S, m):
     _add_closing(S, m)  # + A (n . dv) / root
     _dot_rows(S, _E0, _Q0, _T1, m)  # A' = (w_i(n) - w_j(-n)) . n'
     _add_rotation(S, m)  # + (w_i - w_j) . n' root / (2 A); the shares s_i / A, s_j / A
-    if predicted:
-        _predicted_rows(prm, S, m)
-    else:
-        _shared_rows(S, m)
+    _shared_rows(S, m)
 
 
 @njit_with(cache=True, error_model="numpy")
@@ -1234,29 +1236,98 @@ def _predicted_rows(prm, S, m):
     with the flow d/dt h_s = nv + t* (n . (a_end,i - a_end,j) + |dv_perp|^2 / r) + h_a n' . c and q = h_a n
     + Y o (n + (t* dv_perp + h_a c_perp) / r) + t* Yv o n (a change of the command moves a0, and p^ and v^ by
     Y and Yv); the pair's condition q . (Delta_i - Delta_j) >= -B, B = dt (flow + h_s / lag), split by the
-    braking shares: -q . a_i <= s_i / A B - q . c_last,i, q . a_j <= s_j / A B + q . c_last,j (normalised)."""
-    D, dt, lag = prm[1], prm[4], prm[0]
-    Y0, Y1, Y2, Yv0, Yv1, Yv2 = prm[10], prm[11], prm[12], prm[13], prm[14], prm[15]
+    braking shares: -q . a_i <= s_i / A B - q . c_last,i, q . a_j <= s_j / A B + q . c_last,j (normalised).
+    Step by step over the block, as :func:`_barriers`: each pair's operations in their order."""
+    _ramp_start(S, m)
+    _ramp_stops(prm[1], S, m)
+    for ax in range(3):
+        _across(S, ax, m)
+    _slewed_flow(prm, S, m)
+    for ax in range(3):
+        _slewed_normal(prm, S, ax, m)
+    _slewed_rows(S, m)
+
+
+@njit_with(cache=True, error_model="numpy")
+def _ramp_start(S, m):
+    """A = s_i + s_j, c = c_last,i - c_last,j, the ramp's start a0 = n . c and en = n . (a_end,i - a_end,j)."""
+    si, sj, A, a0, en = S[_SI], S[_SJ], S[_A], S[_A0], S[_EN]
+    n0, n1, n2, l0, l1, l2 = S[_N0], S[_N0 + 1], S[_N0 + 2], S[_LI0], S[_LI0 + 1], S[_LI0 + 2]
+    j0, j1, j2, c0, c1, c2 = S[_LJ0], S[_LJ0 + 1], S[_LJ0 + 2], S[_CR0], S[_CR0 + 1], S[_CR0 + 2]
+    e0, e1, e2 = S[_AH0], S[_AH0 + 1], S[_AH0 + 2]
     for t in range(m):
-        r, n0, n1, n2, nv = S[_R, t], S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t], S[_NV, t]
-        w0, w1, w2 = S[_W0, t], S[_W0 + 1, t], S[_W0 + 2, t]
-        si, sj = S[_SI, t], S[_SJ, t]
-        A = si + sj
-        c0, c1, c2 = S[_LI0, t] - S[_LJ0, t], S[_LI0 + 1, t] - S[_LJ0 + 1, t], S[_LI0 + 2, t] - S[_LJ0 + 2, t]
-        a0 = n0 * c0 + n1 * c1 + n2 * c2
-        hs, ts, ha = _ramp_stop(r - D, nv, a0, A, S[_RAMP, t])
-        en = n0 * S[_AH0, t] + n1 * S[_AH0 + 1, t] + n2 * S[_AH0 + 2, t]
-        p0, p1, p2 = w0 - nv * n0, w1 - nv * n1, w2 - nv * n2  # dv across n
-        k0, k1, k2 = c0 - a0 * n0, c1 - a0 * n1, c2 - a0 * n2  # c across n
-        flow = nv + ts * (en + (p0 * w0 + p1 * w1 + p2 * w2) / r) + ha * (p0 * c0 + p1 * c1 + p2 * c2) / r
-        B = dt * (flow + hs / lag)
-        q0 = ha * n0 + Y0 * (n0 + (ts * p0 + ha * k0) / r) + ts * Yv0 * n0
-        q1 = ha * n1 + Y1 * (n1 + (ts * p1 + ha * k1) / r) + ts * Yv1 * n1
-        q2 = ha * n2 + Y2 * (n2 + (ts * p2 + ha * k2) / r) + ts * Yv2 * n2
-        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        S[_BI, t] = (si / A * B - (q0 * S[_LI0, t] + q1 * S[_LI0 + 1, t] + q2 * S[_LI0 + 2, t])) / qn
-        S[_BJ, t] = (sj / A * B + (q0 * S[_LJ0, t] + q1 * S[_LJ0 + 1, t] + q2 * S[_LJ0 + 2, t])) / qn
-        S[_Q0, t], S[_Q0 + 1, t], S[_Q0 + 2, t], S[_QN, t], S[_H, t] = q0, q1, q2, qn, hs
+        A[t] = si[t] + sj[t]
+        c0[t], c1[t], c2[t] = l0[t] - j0[t], l1[t] - j1[t], l2[t] - j2[t]
+        a0[t] = n0[t] * c0[t] + n1[t] * c1[t] + n2[t] * c2[t]
+        en[t] = n0[t] * e0[t] + n1[t] * e1[t] + n2[t] * e2[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _ramp_stops(D, S, m):
+    """:func:`_ramp_stop` of a block's m pairs (h_s, t*, h_a) without branches: both of its cases are computed
+    (the one not taken may be inf or nan) and the taken one selected, the same numbers as its own."""
+    r, nv_, a0_, A_, T_, hs, ts, ha = S[_R], S[_NV], S[_A0], S[_A], S[_RAMP], S[_H], S[_TS], S[_HA]
+    for t in range(m):
+        x, nv, a0, A, T = r[t] - D, nv_[t], a0_[t], A_[t], T_[t]
+        kap = (A - a0) / T if A > a0 else 0.0
+        nvT = nv + a0 * T + 0.5 * kap * T * T
+        # still closing at the ramp's end: then braking at A
+        X1 = -(nv * T + 0.5 * a0 * T * T + kap * (T * T * T) / 6) + nvT * nvT / (2 * A)
+        ts1, ha1 = T - nvT / A, T * T / 3 - nvT * T / (2 * A)
+        # stops within the ramp, at the last root of nv + a0 t + kap t^2 / 2 (tp <= 0: never closes)
+        disc = a0 * a0 - 2 * kap * nv
+        tq, tl = (-a0 + math.sqrt(disc)) / kap, -nv / a0
+        tp = (tq if disc >= 0 else -1.0) if kap > 1e-12 else (tl if a0 > 0 else -1.0)
+        X2 = -(nv * tp + 0.5 * a0 * tp * tp + kap * (tp * tp * tp) / 6)
+        ha2 = 0.5 * tp * tp - (tp * tp * tp) / (6 * T)
+        closing = nvT < 0
+        X = X1 if closing else X2
+        keep = (closing | (tp > 0)) & (X > 0)
+        hs[t] = x - X if keep else x
+        ts[t] = (ts1 if closing else tp) if keep else 0.0
+        ha[t] = (ha1 if closing else ha2) if keep else 0.0
+
+
+@njit_with(cache=True, error_model="numpy")
+def _across(S, ax, m):
+    """Axis ax of dv and of c across n: dv_perp = dv - (n . dv) n, c_perp = c - a0 n."""
+    w, nv, n, c, a0, p, k = S[_W0 + ax], S[_NV], S[_N0 + ax], S[_CR0 + ax], S[_A0], S[_P0 + ax], S[_K0 + ax]
+    for t in range(m):
+        p[t], k[t] = w[t] - nv[t] * n[t], c[t] - a0[t] * n[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _slewed_flow(prm, S, m):
+    """B = dt (flow + h_s / lag) (kept in the row of c), flow = nv + t* (en + dv_perp . dv / r) + h_a dv_perp . c / r."""
+    dt, lag = prm[4], prm[0]
+    r, nv, en, ts, ha, hs, B = S[_R], S[_NV], S[_EN], S[_TS], S[_HA], S[_H], S[_C]
+    p0, p1, p2, w0, w1, w2 = S[_P0], S[_P0 + 1], S[_P0 + 2], S[_W0], S[_W0 + 1], S[_W0 + 2]
+    c0, c1, c2 = S[_CR0], S[_CR0 + 1], S[_CR0 + 2]
+    for t in range(m):
+        flow = (nv[t] + ts[t] * (en[t] + (p0[t] * w0[t] + p1[t] * w1[t] + p2[t] * w2[t]) / r[t])
+                + ha[t] * (p0[t] * c0[t] + p1[t] * c1[t] + p2[t] * c2[t]) / r[t])
+        B[t] = dt * (flow + hs[t] / lag)
+
+
+@njit_with(cache=True, error_model="numpy")
+def _slewed_normal(prm, S, ax, m):
+    """Axis ax of q = h_a n + Y o (n + (t* dv_perp + h_a c_perp) / r) + t* Yv o n."""
+    Y, Yv = prm[10 + ax], prm[13 + ax]
+    n, p, k, r, ts, ha, q = S[_N0 + ax], S[_P0 + ax], S[_K0 + ax], S[_R], S[_TS], S[_HA], S[_Q0 + ax]
+    for t in range(m):
+        q[t] = ha[t] * n[t] + Y * (n[t] + (ts[t] * p[t] + ha[t] * k[t]) / r[t]) + ts[t] * Yv * n[t]
+
+
+@njit_with(cache=True, error_model="numpy")
+def _slewed_rows(S, m):
+    """|q| and the split rows b_i = (s_i / A B - q . c_last,i) / |q|, b_j = (s_j / A B + q . c_last,j) / |q|."""
+    q0, q1, q2, qn, si, sj, A, B = S[_Q0], S[_Q0 + 1], S[_Q0 + 2], S[_QN], S[_SI], S[_SJ], S[_A], S[_C]
+    l0, l1, l2, j0, j1, j2, bi, bj = S[_LI0], S[_LI0 + 1], S[_LI0 + 2], S[_LJ0], S[_LJ0 + 1], S[_LJ0 + 2], S[_BI], S[_BJ]
+    for t in range(m):
+        n = math.sqrt(q0[t] * q0[t] + q1[t] * q1[t] + q2[t] * q2[t])
+        qn[t] = n
+        bi[t] = (si[t] / A[t] * B[t] - (q0[t] * l0[t] + q1[t] * l1[t] + q2[t] * l2[t])) / n
+        bj[t] = (sj[t] / A[t] * B[t] + (q0[t] * j0[t] + q1[t] * j1[t] + q2[t] * j2[t])) / n
 
 
 @njit_with(cache=True, error_model="numpy")

@@ -588,7 +588,14 @@ if AVAILABLE:
         """QuadrotorTracker.apply_numpy's control law for one follower: desired force F [3] (limited in
         place), attitude R [3, 3], body rates W [3], heading [3]; motor controls into u [4].  Returns
         cut.  No arrays are allocated (the body certificate's prediction runs it many times a period)."""
-        lift_min, cap, cap2, tan2, sec2, u_max, f_floor = prm[4], prm[5], prm[6], prm[7], prm[8], prm[9], prm[19]
+        cut, Rd = _se3_desired(F, heading, prm)
+        return _se3_attitude(F, Rd, R, W, prm, mix, mix_t, u) or cut
+
+    @njit_with(cache=True)
+    def _se3_desired(F, heading, prm):
+        """The law's first half: the desired force F [3] limited in place and the desired attitude Rd = [b1 b2 b3]
+        (b3 along F, b1 the heading across it); returns (cut, Rd as the tuple b1, b2, b3)."""
+        lift_min, cap, cap2, tan2, sec2 = prm[4], prm[5], prm[6], prm[7], prm[8]
         cut = False
         F2 = F[0] ** 2 + F[1] ** 2 + F[2] ** 2
         if F[2] < lift_min or F2 > min(cap2, F[2] ** 2 * sec2):  # _limit_force: weight first, then tilt and cap
@@ -608,6 +615,15 @@ if AVAILABLE:
         nb = np.sqrt(b10**2 + b11**2 + b12**2)
         b10, b11, b12 = b10 / nb, b11 / nb, b12 / nb
         b20, b21, b22 = b31 * b12 - b32 * b11, b32 * b10 - b30 * b12, b30 * b11 - b31 * b10
+        return cut, (b10, b11, b12, b20, b21, b22, b30, b31, b32)
+
+    @njit_with(cache=True)
+    def _se3_attitude(F, Rd, R, W, prm, mix, mix_t, u):
+        """The law's second half: motor controls into u [4] from the limited force F [3], the desired attitude Rd
+        (:func:`_se3_desired`), the attitude R [3, 3] and body rates W [3]; returns cut (desaturated)."""
+        u_max, f_floor = prm[9], prm[19]
+        b10, b11, b12, b20, b21, b22, b30, b31, b32 = Rd
+        cut = False
         # E = Rd^T R with Rd = [b1 b2 b3]; e_R = vee(E - E^T) / 2
         E21 = b30 * R[0, 1] + b31 * R[1, 1] + b32 * R[2, 1]
         E02 = b10 * R[0, 2] + b11 * R[1, 2] + b12 * R[2, 2]

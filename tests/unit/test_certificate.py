@@ -500,6 +500,39 @@ def test_the_slewed_barrier_is_the_closing_distance_of_the_ramp():
     assert _ramp_stop(1.0, -5.0, 0.0, 20.0, 0.15)[0] < _ramp_stop(1.0, -5.0, 0.0, 20.0, 1e-6)[0] - 0.3
 
 
+def test_the_block_ramp_stops_are_ramp_stop_bit_for_bit():
+    """_ramp_stops, the slewed barrier of a block of pairs without branches, gives _ramp_stop's (h_s, t*, h_a) of
+    each pair bit for bit (compiled and in plain Python), in every one of its cases: closing at the ramp's end,
+    stopping within it, never closing (a0 at or above A: kap = 0; no real root), a closing distance that
+    is not positive, and a ramp too flat to count (kap <= 1e-12)."""
+    from saar_mj.sim.certificate import _A, _A0, _FIELDS, _HA, _NV, _R, _RAMP, _TS, _H, _ramp_stop, _ramp_stops
+
+    rng = np.random.default_rng(5)
+    D, m = 0.47, 700
+    S = np.full((_FIELDS, m + 9), np.nan)  # columns past m untouched
+    A = rng.uniform(10.0, 42.0, m)
+    cols = {_R: D + rng.uniform(1e-4, 3.0, m), _NV: rng.uniform(-15.0, 6.0, m), _A: A,
+            _A0: rng.uniform(-1.2, 1.2, m) * A, _RAMP: rng.uniform(2e-3, 0.3, m)}
+    cols[_A0][:40] = A[:40]  # kap = 0, a0 > 0
+    cols[_NV][60:80] = 0.0  # at rest along n
+    cols[_A0][80:100] = A[80:100] * (1 - 1e-16)  # a ramp too flat to count
+    cols[_RAMP][80:100] = 0.3  # (A - a0) / T below 1e-12
+    for k, x in cols.items():
+        S[k, :m] = x
+    _ramp_stops(D, S, m)
+    assert np.isnan(S[[_H, _TS, _HA], m:]).all()
+    cases = set()
+    for t in range(m):
+        args = (S[_R, t] - D, S[_NV, t], S[_A0, t], S[_A, t], S[_RAMP, t])
+        want = _ramp_stop(*args)
+        assert want == _ramp_stop.py_func(*args)
+        got = (S[_H, t], S[_TS, t], S[_HA, t])
+        assert got == want, (t, args, got, want)
+        cases.add("kept" if want[1] > 0 else "whole gap")
+        cases.add("after the ramp" if want[1] > args[4] else "within the ramp" if want[1] > 0 else "open")
+    assert cases == {"kept", "whole gap", "after the ramp", "within the ramp", "open"}
+
+
 def test_every_answer_keeps_the_slew_box_in_the_qps_and_the_backup(sc):
     """Quadrotors: every command the certificate returns lies within sigma_k of the last one along each axis
     b_k of the body's attitude, in the barrier QPs, the projections into U and the backup alike, while the
