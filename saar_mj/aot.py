@@ -166,8 +166,78 @@ def bind(modules: dict) -> bool:
                 return False
             targets.append((kernel, getattr(module, key)))
     for kernel, function in targets:
-        kernel.use(function)
+        kernel.use(_FirstCallChecked(kernel, function))
     return True
+
+
+_DTYPES = {"f8": "float64", "i8": "int64", "b1": "bool"}
+
+
+def _scalar_fits(arg, code: str) -> bool:
+    """Whether the scalar ``arg`` converts to ``code`` as numba's own dispatch would take it."""
+    import numpy as np
+
+    if isinstance(arg, (bool, np.bool_)):
+        return code == "b1"
+    if code == "i8":
+        return isinstance(arg, (int, np.integer))
+    return code == "f8" and isinstance(arg, (int, float, np.integer, np.floating))
+
+
+def argument_types(signature: str) -> list[tuple[str, int]]:
+    """(type code, ndim) of each argument of a :data:`ENTRY_POINTS` signature; ndim 0 for a scalar
+    (every array of the table is C-contiguous)."""
+    depth, start = 0, len(signature) - 1
+    for k in range(len(signature) - 1, -1, -1):  # the last parenthesised group holds the arguments
+        depth += {")": 1, "(": -1}.get(signature[k], 0)
+        if depth == 0:
+            start = k
+            break
+    args, depth, token = [], 0, ""
+    for ch in signature[start + 1:-1] + ",":
+        depth += {"[": 1, "]": -1}.get(ch, 0)
+        if ch == "," and depth == 0:
+            token = token.strip()
+            args.append((token[:2], token.count(":") - token.count("::")))
+            token = ""
+        else:
+            token += ch
+    return args
+
+
+def type_mismatch(key: str, args) -> str | None:
+    """What of ``args`` differs from the types the code of ``key`` was built for (its compiled
+    wrapper does not check them: a wrong one can crash the process), or None."""
+    types = argument_types(ENTRY_POINTS[key][1])
+    if len(args) != len(types):
+        return f"{len(args)} arguments where it takes {len(types)}"
+    for k, (arg, (code, ndim)) in enumerate(zip(args, types)):
+        if ndim == 0:
+            if not _scalar_fits(arg, code):
+                return f"argument {k + 1} is {type(arg).__name__} where it takes {code}"
+        elif (getattr(arg, "ndim", None) != ndim or str(getattr(arg, "dtype", "")) != _DTYPES[code]
+              or not arg.flags.c_contiguous):
+            return f"argument {k + 1} is not a C-contiguous {ndim}-d {_DTYPES[code]} array"
+    return None
+
+
+class _FirstCallChecked:
+    """An entry point's first call: its arguments checked against the table (a run passes the same
+    buffers at every call), then the module's function from the next call on; where they differ,
+    one line on stderr and numba's dispatcher instead."""
+
+    def __init__(self, kernel, function):
+        self.kernel, self.function = kernel, function
+
+    def __call__(self, *args):
+        wrong = type_mismatch(self.kernel.__name__, args)
+        if wrong is None:
+            self.kernel.use(self.function)
+            return self.function(*args)
+        print(f"saar-mj: {self.kernel.__name__} called with {wrong}; numba compiles it instead of the code "
+              f"built ahead of time", file=sys.stderr, flush=True)
+        self.kernel.use(self.kernel.jit())
+        return self.kernel.jit()(*args)
 
 
 def build(folder: Path, digest: str, parts: list[str], workers: int) -> dict[str, str]:

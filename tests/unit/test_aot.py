@@ -103,7 +103,7 @@ def test_a_warm_run_imports_no_numba(built, tmp_path, body, mujoco):
            f"'--out', {str(tmp_path / 'out')!r}]) == 0\nimport sys\nprint('numba' in sys.modules, 'mujoco' in sys.modules)")
     proc = _python(run)
     assert proc.stdout.split()[-2:] == ["False", str(mujoco)]
-    assert "building" not in proc.stderr and "compiling" not in proc.stderr
+    assert "saar-mj:" not in proc.stderr  # nothing built, compiled or sent to numba
     forced = _python("from saar_mj.saar import jit\njit.load()\n" + run)
     assert forced.stdout.split()[-2] == "True"
 
@@ -163,3 +163,29 @@ def test_without_a_compiler_or_on_a_failed_build_a_run_takes_numbas_path(tmp_pat
     assert proc.stdout.split()[-2:] == ["False", "False"]
     lines = [line for line in proc.stderr.splitlines() if line.startswith("saar-mj:")]
     assert len([line for line in lines if "no code built ahead of time" in line]) == 1 and says in proc.stderr
+
+
+def test_a_call_with_other_types_goes_to_numba_not_to_the_module(built, tmp_path):
+    """The modules' wrappers do not check their arguments (a float32 array can crash the process),
+    so an entry point's first call is checked against the table: the types a run passes are taken,
+    any other dtype, layout, rank or scalar kind is named, and that call goes to numba instead."""
+    x = np.arange(24.0).reshape(2, 4, 3)
+    assert aot.type_mismatch("_min_distance2", (x,)) is None
+    assert "not a C-contiguous 3-d float64" in aot.type_mismatch("_min_distance2", (x.astype(np.float32),))
+    assert "not a C-contiguous" in aot.type_mismatch("_min_distance2", (x[:, ::2, :],))
+    assert "not a C-contiguous" in aot.type_mismatch("_min_distance2", (x[0],))
+    assert "2 arguments" in aot.type_mismatch("_min_distance2", (x, x))
+    ints = np.zeros((1, 3), dtype=np.int64)
+    period = [np.zeros(3)] * 3 + [ints] * 3 + [np.zeros((1, 3))] * 5 + [np.zeros(3)] + [np.zeros((1, 3))] * 4 \
+        + [np.zeros(3), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=bool), 0, True]
+    assert aot.type_mismatch("_pointmass_period", tuple(period)) is None
+    assert "argument 21 is int" in aot.type_mismatch("_pointmass_period", tuple(period[:20] + [1]))
+    assert "argument 20 is bool" in aot.type_mismatch("_pointmass_period", tuple(period[:19] + [True, True]))
+    proc = _python(f"""
+import numpy as np
+from saar_mj import compiled
+from saar_mj.metrics import _min_distance2
+assert compiled.ahead_of_time([_min_distance2], build_missing=False)
+x = np.random.default_rng(0).random((3, 4, 3))
+print(_min_distance2(x.astype(np.float32)), _min_distance2(x))""")
+    assert "numba compiles it instead" in proc.stderr and len(proc.stdout.split()) == 2
