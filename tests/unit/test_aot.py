@@ -168,7 +168,8 @@ def test_without_a_compiler_or_on_a_failed_build_a_run_takes_numbas_path(tmp_pat
 def test_a_call_with_other_types_goes_to_numba_not_to_the_module(built, tmp_path):
     """The modules' wrappers do not check their arguments (a float32 array can crash the process),
     so an entry point's first call is checked against the table: the types a run passes are taken,
-    any other dtype, layout, rank or scalar kind is named, and that call goes to numba instead."""
+    any other dtype, layout, rank or scalar kind is named, and that call goes to numba instead (in a
+    cache folder of its own: the install's keeps the run's variants only)."""
     x = np.arange(24.0).reshape(2, 4, 3)
     assert aot.type_mismatch("_min_distance2", (x,)) is None
     assert "not a C-contiguous 3-d float64" in aot.type_mismatch("_min_distance2", (x.astype(np.float32),))
@@ -181,11 +182,13 @@ def test_a_call_with_other_types_goes_to_numba_not_to_the_module(built, tmp_path
     assert aot.type_mismatch("_pointmass_period", tuple(period)) is None
     assert "argument 21 is int" in aot.type_mismatch("_pointmass_period", tuple(period[:20] + [1]))
     assert "argument 20 is bool" in aot.type_mismatch("_pointmass_period", tuple(period[:19] + [True, True]))
+    folder, digest = built
+    _copy(aot.module_path(folder, "sequential", digest), aot.module_path(tmp_path, "sequential", digest))
     proc = _python(f"""
 import numpy as np
 from saar_mj import compiled
 from saar_mj.metrics import _min_distance2
 assert compiled.ahead_of_time([_min_distance2], build_missing=False)
 x = np.random.default_rng(0).random((3, 4, 3))
-print(_min_distance2(x.astype(np.float32)), _min_distance2(x))""")
+print(_min_distance2(x.astype(np.float32)), _min_distance2(x))""", env={"NUMBA_CACHE_DIR": str(tmp_path)})
     assert "numba compiles it instead" in proc.stderr and len(proc.stdout.split()) == 2
