@@ -215,7 +215,9 @@ class PhysicsSettings:
     :mod:`saar_mj.sim.closed_loop`).
 
     ``start``: "reference" (the bodies start on the reference: its position, velocity and
-    acceleration) or "hover" (at the reference's initial positions, at rest and level).
+    acceleration), "hover" (at the reference's initial positions, at rest and level) or "safe" (at
+    those positions, level, moving along the reference's initial velocity scaled by the largest factor
+    at which the whole swarm can still brake to rest apart, :func:`saar_mj.sim.physics.safe_start_factor`).
     """
 
     timestep: float = 0.001  # s
