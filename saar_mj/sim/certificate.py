@@ -1459,9 +1459,31 @@ def _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, ov
     """The braking agents' commands (part as hard as U allows along the sum u of their failing pairs'
     normals, stop the motion across u within t_brake = max(dt, lag), projected onto U and the slew box);
     then each agent's report (rows changed, override) and the period's bits."""
+    bits = 0
+    for i in range(v.shape[0]):
+        if brake[i]:  # the braking commands' scratch only where some agent brakes
+            _brake(v, UG, Ub, prm, last, frame, brake, push, acc, code, counts)
+            break
+    for i in range(v.shape[0]):
+        rows[i] = code[i] > 0
+        if code[i] >= 2:
+            bits |= BARRIER
+        if code[i] == 3:
+            bits |= BACKUP
+        if rows[i]:
+            bits |= CHANGED
+            override[i] = math.sqrt((acc[i, 0] - a_nom[i, 0]) ** 2 + (acc[i, 1] - a_nom[i, 1]) ** 2
+                                    + (acc[i, 2] - a_nom[i, 2]) ** 2)
+        else:
+            override[i] = 0.0
+    return bits
+
+
+@njit_with(cache=True)
+def _brake(v, UG, Ub, prm, last, frame, brake, push, acc, code, counts):
+    """The braking agents' commands of :func:`_backup` (code 3, counted in counts[1])."""
     t_brake, s_max = max(prm[4], prm[0]), prm[7]
     KU = Ub.shape[0]
-    bits = 0
     want, work = np.empty(3), _qp_work()
     GU, bU, JU = np.empty((KU + 6, 3)), np.empty(KU + 6), np.empty(KU + 6, dtype=np.int64)
     for i in range(v.shape[0]):
@@ -1478,15 +1500,3 @@ def _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, ov
                 _into(want, UG, Ub)
                 for ax in range(3):
                     acc[i, ax] = want[ax]
-        rows[i] = code[i] > 0
-        if code[i] >= 2:
-            bits |= BARRIER
-        if code[i] == 3:
-            bits |= BACKUP
-        if rows[i]:
-            bits |= CHANGED
-            override[i] = math.sqrt((acc[i, 0] - a_nom[i, 0]) ** 2 + (acc[i, 1] - a_nom[i, 1]) ** 2
-                                    + (acc[i, 2] - a_nom[i, 2]) ** 2)
-        else:
-            override[i] = 0.0
-    return bits
