@@ -100,8 +100,32 @@ swarm's bounding box, which no pair exceeds): then no pair lies beyond the radiu
 The rows are formed for blocks of pairs, step by step (the pairs' directions, supports, right-hand sides),
 each step one loop over the block's arrays without branches that the compiler runs on several pairs at
 once, and then appended pair by pair: the same operations on the same numbers as pair by pair.
-The pair radius bounds the rows of the plain barrier (point masses, the delay model); with the slewed one
-(quadrotors) every pair is formed, and only the rows that cannot bind are left out.
+That radius is the plain barrier's (point masses, the delay model).
+
+With a lag the QP also keeps ``a`` in the slew box, ``a = c_last + sum_k delta_k b_k``, ``|delta_k| <= sigma_k``, so a
+row ``g . a <= beta`` can bind only where ``beta < g . c_last + sum_k sigma_k |g . b_k|``, its largest value over the box;
+a row at or above it is left out too, and the QP's feasible set, hence its answer, is the same (up to rounding: the
+active-set path may differ).  Code 2 (a barrier acted) counts only the rows kept: an ``a_nom`` that violates a row
+left out lies outside the box, and its projection onto the box is code 1.  Nor is a pair's row that cannot bind
+one of the failing rows of a backup (below): every command in the box, the backup's too, meets it, so it gives
+no partner a reason to brake.  For the slewed barrier the two rows
+``-q^ . a_i <= (s_i / A B - q . c_last,i) / |q|`` and ``q^ . a_j <= (s_j / A B + q . c_last,j) / |q|`` (``q^ = q / |q|``)
+reach that value where ``(s_i / A) B >= sum_k sigma_k |q . b_k|``: the last commands cancel, and since the ``b_k``
+are orthonormal both rows are redundant once ``sh B >= ||sigma|| |q|`` (``sh`` the smallest share, as above).
+This call's bounds give that for every pair beyond one radius: with ``w = 2 max ||v^||``, ``e = 2 max ||a_end||``, the
+longest ramp ``T_m`` (every ``T <= T_m``), ``|c| <= c_d = min(diam U, 2 max ||c_last||)`` and ``A >= A_lo``, the chord
+of any pair lies above the one from ``-c_d`` to ``A_lo`` over ``T_m`` at every time, so its normal speed does too and
+``X* <= X_m``, ``t* <= t_m`` (:func:`_ramp_stop` of that chord at ``nv = -w``); in either of its cases
+``h_a <= T_m^2 / 3 + (w + T_m c_d / 2) T_m / (2 A_lo)``.  So ``h_s >= r - D - X_m``,
+
+    B >= dt (-w - t_m e - h_a w c_d / r + (r - D - X_m) / lag),   |q| <= h_a + Y_m (1 + (t_m w + h_a c_d) / r) + t_m Yv_m
+
+(``Y_m``, ``Yv_m`` the largest gains), and ``r (sh B - ||sigma|| |q|) >= 0`` is a quadratic ``a r^2 + b r + c`` with
+``a > 0 >= c``: every pair beyond its positive root (:func:`_slewed_radius`, in closed form) has only rows that cannot
+bind, ``h_s > 0`` (it is not counted) and ``r > D`` (it does not brake), so it is not formed.  The bound is crude
+where the swarm moves: on the generated N = 100 swarm it exceeds the swarm's extent in every period (12.6 m at
+rest against an extent of 11.1 m, 47 to 209 m once it moves; the per-pair test of the box, below, keeps 4100 of
+4950 pairs at 1 s), so there it forms every pair and the box's test does the work.
 
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
@@ -215,6 +239,7 @@ from ..saar.linsolve import solve_pivoted
 
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
 CHANGED, BARRIER, BACKUP = 1, 2, 4  # the bits of BodyCertificate.flags: any command changed, a barrier or backup acted, a backup
+EVERY_ROW = 9  # the kernel parameter that, set to 1, forms every pair and keeps every row (the screens' comparison)
 SIDES = 12  # facets of the pyramids that approximate the quadrotor's tilt cone and thrust cap from inside
 MODEL_ERROR = 0.025  # m, e_model: the allowance for what the prediction misses with the held command (measured at
 # most 0.021 m by scripts/prediction_error.py on the generated N = 100 swarm started at rest)
@@ -602,6 +627,38 @@ def _redundant_beyond(u, w, prm):
     return sigma * C >= s_max
 
 @njit_with(cache=True)
+def _slewed_radius(v, ahold, last, Tv, prm):
+    """Centre distance beyond which both rows of every pair of the slewed barrier are redundant inside the
+    slew box (module docstring, "Rows that cannot bind, and the pair radius"), from this call's bounds: w = 2
+    max ||v^||, e = 2 max ||a_end||, the longest ramp T, |c| <= c_d = min(diam U, 2 max ||c_last||); the
+    positive root of the quadratic that the condition sh B >= ||sigma|| |q| becomes, times r."""
+    D, dt, lag, s_min, s_max = prm[1], prm[4], prm[0], prm[6], prm[7]
+    w = e = c_d = T = 0.0
+    for i in range(v.shape[0]):
+        w = max(w, math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2))
+        e = max(e, math.sqrt(ahold[i, 0] ** 2 + ahold[i, 1] ** 2 + ahold[i, 2] ** 2))
+        c_d = max(c_d, math.sqrt(last[i, 0] ** 2 + last[i, 1] ** 2 + last[i, 2] ** 2))
+        for q in range(Tv.shape[1]):
+            T = max(T, Tv[i, q])
+    w, e, c_d = 2 * w, 2 * e, min(prm[8], 2 * c_d)
+    A_lo, share = 2 * s_min, s_min / (s_min + s_max)  # A >= 2 s_min; the smallest share s_i / A
+    Y = max(abs(prm[10]), abs(prm[11]), abs(prm[12]))
+    Yv = max(abs(prm[13]), abs(prm[14]), abs(prm[15]))
+    sig = math.sqrt(prm[16] ** 2 + prm[17] ** 2 + prm[18] ** 2)
+    h, t_max, _ = _ramp_stop(0.0, -w, -c_d, A_lo, T)  # the slowest ramp of the fastest closing: X* <= -h
+    X = -h
+    h_a = T * T / 3 + (w + T * c_d / 2) * T / (2 * A_lo)  # h_a of either case of _ramp_stop, at most
+    # r (sh B - ||sigma|| |q|) >= 0 with B >= dt (-w - t* e - h_a w c_d / r + (r - D - X*) / lag),
+    # |q| <= h_a + Y (1 + (t* w + h_a c_d) / r) + t* Yv: a r^2 + b r + c >= 0, a > 0 >= c
+    qa = share * dt / lag
+    qb = share * dt * (-w - t_max * e - (D + X) / lag) - sig * (h_a + Y + t_max * Yv)
+    qc = -share * dt * h_a * w * c_d - sig * Y * (t_max * w + h_a * c_d)
+    root = math.sqrt(qb * qb - 4 * qa * qc)
+    r = -2 * qc / (qb + root) if qb > 0 else (root - qb) / (2 * qa)
+    return max(r, D + X) * (1 + 1e-9)
+
+
+@njit_with(cache=True)
 def _tol(b):
     """Feasibility tolerance of a row with right-hand side b (m/s^2; the rows' normals are unit vectors)."""
     return 1e-9 * (1.0 + abs(b))
@@ -891,8 +948,8 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
              push, flags, counts, predicted, ahold, frame):
     """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
-    ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U, -, Y [3], Yv [3], sigma [3], e_lag, slewed
-    barrier); the barriers are posed on the state one lag ahead in ``pv`` (positions, velocities: the attitude
+    ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U, every row, Y [3], Yv [3], sigma [3], e_lag,
+    slewed barrier; "every row" 1 forms every pair and keeps every row, 0 screens and drops); the barriers are posed on the state one lag ahead in ``pv`` (positions, velocities: the attitude
     prediction's when ``predicted``, else the delay model's, written here); the slew box lies along the axes
     of ``frame`` [N, 3, 3] (columns: the bodies' attitudes, or the world axes); the answer is appended to
     ``pending`` (ring buffer, oldest at ``head[0]``)."""
@@ -908,12 +965,14 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     nrow = np.zeros(p.shape[0], dtype=np.int64)
     bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
     Tv = np.ones((p.shape[0], UV.shape[0]))
-    if prm[20] > 0:  # the slewed barrier: its ramp times, and every pair formed (the pair radius bounds the plain one)
+    if prm[20] > 0:  # the slewed barrier: its ramp times and its own pair radius
         _ramp_times(UV, prm, last, frame, Tv)
-        R = np.inf
+        R = _slewed_radius(v, ahold, last, Tv, prm)
     else:
         R = _pair_radius(_screen_bounds(v), prm, _extent(p))
-    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, G, b, J, nrow, bad, brake, push, counts)
+    if prm[EVERY_ROW] > 0:  # every pair formed and every row kept: what the screens are compared with
+        R = np.inf
+    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts)
     _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code)
     bits = _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, override, counts)
@@ -1007,9 +1066,10 @@ _FEW = 16  # pairs below which each pair scans the vertices itself
 
 
 @njit_with(cache=True, error_model="numpy")
-def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, G, b, J, nrow, bad, brake, push, counts):
+def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts):
     """Every pair's braking barrier (pairs closer than R, the pair radius) split into its agents' rows, those
-    that can bind; pairs already inside D are marked to brake apart, and pairs with h < 0 counted.  The
+    that can bind (over U, and inside the slew box along the axes of ``frame``); pairs already inside D are
+    marked to brake apart, and pairs with h < 0 counted.  The
     pairs go in blocks in the order (i, j > i); each step is one pass over a block's arrays (a loop
     without branches, which the compiler runs several pairs at a time), then the rows are appended pair by
     pair in that order."""
@@ -1027,7 +1087,7 @@ def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, G, b, J, nro
         for t in range(m):  # the pair's ramp time: the longer of its agents' to their braking vertices
             S[_RAMP, t] = max(Tv[K[0, t], K[2, t]], Tv[K[1, t], K[3, t]])
         _barriers(prm, predicted, S, m)
-        _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts)
+        _append_rows(a_nom, prm, predicted, S, K, m, frame, G, b, J, nrow, bad, brake, push, counts)
 
 
 @njit_with(cache=True)
@@ -1331,11 +1391,12 @@ def _slewed_rows(S, m):
 
 
 @njit_with(cache=True, error_model="numpy")
-def _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push, counts):
-    """A block's m pairs' rows, pair by pair: a pair inside D brakes both apart; a row with b >= s_max holds
-    for every a in U (|a| <= s_max) and is left out; agent i: -q . a_i <= b_i, agent j: q . a_j <= b_j (q the
-    unit normal)."""
-    D, s_max = prm[1], prm[7]
+def _append_rows(a_nom, prm, predicted, S, K, m, frame, G, b, J, nrow, bad, brake, push, counts):
+    """A block's m pairs' rows, pair by pair: a pair inside D brakes both apart; agent i: -q . a_i <= b_i, agent j:
+    q . a_j <= b_j (q the unit normal), each left out where it cannot bind (module docstring, "Rows that cannot
+    bind"): b >= s_max (it holds over U), or with a lag b at least the row's largest value over the slew box
+    (:func:`_box_support`); only rows kept mark their agent's a_nom as violating a barrier."""
+    D, s_max, every = prm[1], prm[7], prm[EVERY_ROW] > 0
     for t in range(m):
         i, j, r = K[0, t], K[1, t], S[_R, t]
         if r <= D:  # already inside the certified distance: no barrier value, both brake apart
@@ -1349,21 +1410,36 @@ def _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push
         if S[_H, t] < 0:
             counts[0] += 1
         bi, bj = S[_BI, t], S[_BJ, t]
-        if not (bi < s_max or bj < s_max):
+        if not (bi < s_max or bj < s_max or every):
             continue
         if predicted:
             qn = S[_QN, t]
             q0, q1, q2 = S[_Q0, t] / qn, S[_Q0 + 1, t] / qn, S[_Q0 + 2, t] / qn
         else:
             q0, q1, q2 = S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t]
-        if bi < s_max:
+        if every or _can_bind(frame[i], -q0, -q1, -q2, bi, S[_LI0, t], S[_LI0 + 1, t], S[_LI0 + 2, t], prm):
             _add_row(G, b, J, nrow, i, -q0, -q1, -q2, bi, j)
             if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > bi:
                 bad[i] = True
-        if bj < s_max:
+        if every or _can_bind(frame[j], q0, q1, q2, bj, S[_LJ0, t], S[_LJ0 + 1, t], S[_LJ0 + 2, t], prm):
             _add_row(G, b, J, nrow, j, q0, q1, q2, bj, i)
             if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > bj:
                 bad[j] = True
+
+
+@njit_with(cache=True)
+def _can_bind(E, g0, g1, g2, beta, c0, c1, c2, prm):
+    """Whether the row ``g . a <= beta`` can bind: beta < s_max (else it holds over U) and, with a lag, beta below its
+    largest value over the slew box ``|e_k . (a - c_last)| <= sigma_k`` (e_k the columns of E, c_last = (c0, c1, c2)),
+    ``g . c_last + sum_k sigma_k |g . e_k|``."""
+    if beta >= prm[7]:
+        return False
+    if int(prm[5]) == 0:
+        return True
+    top = g0 * c0 + g1 * c1 + g2 * c2
+    for k in range(3):
+        top += prm[16 + k] * abs(g0 * E[0, k] + g1 * E[1, k] + g2 * E[2, k])
+    return beta < top
 
 
 @njit_with(cache=True)
@@ -1423,10 +1499,10 @@ def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push,
             code[i] = 2 if bad[i] else 1
             continue
         brake[i] = True
-        for q in range(nrow[i]):  # the rows that fail: violated at a_nom or asking to part
-            g = G[i, q]
-            if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] or b[i, q] < 0:
-                j = J[i, q]
+        for q in range(nrow[i]):  # the rows that fail: violated at a_nom or asking to part (pairs': and can bind)
+            g, j = G[i, q], J[i, q]
+            if (g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] or b[i, q] < 0) and (
+                    j < 0 or _can_bind(frame[i], g[0], g[1], g[2], b[i, q], last[i, 0], last[i, 1], last[i, 2], prm)):
                 for ax in range(3):
                     push[i, ax] -= g[ax]  # agent i parts along -g (n for its pair rows, e_z for the floor)
                 if j >= 0:

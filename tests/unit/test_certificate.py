@@ -324,7 +324,7 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
             nrow = np.zeros(N, dtype=np.int64)
             flags, push, counts = np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
             _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, np.inf, np.ones((N, len(bounds.V))),
-                       cert._G, cert._b, cert._j, nrow, flags[0], flags[1], push, counts)
+                       np.tile(np.eye(3), (N, 1, 1)), cert._G, cert._b, cert._j, nrow, flags[0], flags[1], push, counts)
             if near:
                 formed_near += nrow[:2].sum() > 0
             else:
@@ -333,11 +333,12 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
     print(f"{body}: pair radius {min(radii):.2f} to {max(radii):.2f} m")
 
 
-def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, K):
+def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, K):
     """The rows of every pair as the formulas of the module docstring, one pair after another in plain Python
     (the kernel's own operations in its order, so its numbers are these bit for bit; the slewed barrier's
-    closing distance from ``_ramp_stop``'s Python form, tested on its own); returns (G, b, J, nrow, bad,
-    brake, push, counts)."""
+    closing distance from ``_ramp_stop``'s Python form, tested on its own), a row left out where it holds over U
+    or, with a lag, over the slew box along the columns of ``frame``; returns (G, b, J, nrow, bad, brake, push,
+    counts)."""
     from saar_mj.sim.certificate import _ramp_stop
 
     N = len(p)
@@ -349,6 +350,16 @@ def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, K):
     def add(i, g, rhs, j):
         G[i, nrow[i]], b[i, nrow[i]], J[i, nrow[i]] = g, rhs, j
         nrow[i] += 1
+
+    def binds(i, g, rhs):  # below s_max, and with a lag below the row's largest value over the slew box
+        if rhs >= s_max:
+            return False
+        if prm[5] == 0:
+            return True
+        top = g[0] * last[i, 0] + g[1] * last[i, 1] + g[2] * last[i, 2]
+        for k in range(3):
+            top += prm[16 + k] * abs(g[0] * frame[i, 0, k] + g[1] * frame[i, 1, k] + g[2] * frame[i, 2, k])
+        return rhs < top
 
     for i in range(N):
         for j in range(i + 1, N):
@@ -398,10 +409,10 @@ def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, K):
                 q = [x / qn for x in q]
             counts[0] += h < 0
             qa = [q[0] * a_nom[k, 0] + q[1] * a_nom[k, 1] + q[2] * a_nom[k, 2] for k in (i, j)]
-            if bi < s_max:
+            if binds(i, [-x for x in q], bi):
                 add(i, [-x for x in q], bi, j)
                 bad[i] |= -qa[0] > bi
-            if bj < s_max:
+            if binds(j, q, bj):
                 add(j, q, bj, i)
                 bad[j] |= qa[1] > bj
     return G, b, J, nrow, bad, brake, push, counts
@@ -431,11 +442,12 @@ def test_the_rows_formed_in_blocks_are_those_of_each_pair_bit_for_bit(sc, body):
         last, a_nom = weights @ bounds.V, weights[::-1] @ bounds.V
         ahold = rng.uniform(-15.0, 15.0, size=(N, 3))
         Tv = rng.uniform(2e-3, 0.3, size=(N, len(bounds.V)))  # ramp times per agent and vertex
-        want = _pair_rows_per_pair(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, K)
+        frame = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(N)])  # the slew boxes' axes
+        want = _pair_rows_per_pair(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, frame, K)
         G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
         nrow, flags = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool)
         push, counts = np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
-        _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, G, b, J, nrow, flags[0],
+        _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, flags[0],
                    flags[1], push, counts)
         for name, x, y in zip(("G", "b", "J", "nrow", "bad", "brake", "push", "counts"), want,
                               (G, b, J, nrow, flags[0], flags[1], push, counts)):
@@ -559,3 +571,140 @@ def test_every_answer_keeps_the_slew_box_in_the_qps_and_the_backup(sc):
         p, v = p + 1e-3 * v, v + 1e-3 * out.acc
     assert {1, 2, 3} <= codes  # projected, barrier QPs and backups all met
     assert jumps > 100 * bounds.slew.max()
+
+
+def _swarm_certificate(sc, body, N):
+    """A certificate for N bodies of the scene's type (quadrotors: the scene's attitude plant, its motor states
+    laid out N times over)."""
+    from dataclasses import replace
+
+    bounds = body_bounds(make_tracker(build_model(sc, body)), sc.physics.control_period)
+    if bounds.plant is not None:
+        bounds = replace(bounds, plant=replace(bounds.plant, act=np.arange(4 * N, dtype=np.int64).reshape(N, 4)))
+    return BodyCertificate(bounds, sc.d_s, N)
+
+
+def _twin(cert, p, v, a_nom):
+    """From one state: the certificate's answer with every pair formed and every row kept, then (the state
+    restored) with its screens, each as (acc, rows, backup, pairs and floors with h < 0); the predicted state and
+    the last commands of the call."""
+    from saar_mj.sim.certificate import EVERY_ROW
+
+    saved = [x.copy() for x in cert.buffers]
+    last = cert.pending[(cert._head[0] + cert.M - 1) % cert.M].copy() if cert.M else None
+    frame = cert.trimmed()[0] if cert.plant is not None else None
+    cert._prm[EVERY_ROW] = 1.0
+    out = cert(p, v, a_nom)
+    every = out.acc.copy(), out.rows.copy(), out.backup, int(cert._counts[0])
+    for x, y in zip(cert.buffers, saved):
+        x[:] = y
+    out = cert(p, v, a_nom)
+    return every, (out.acc, out.rows, out.backup, int(cert._counts[0])), (cert._p.copy(), cert._v.copy(), last, frame)
+
+
+def _states(cert, rng, N):
+    """Swarms of N bodies: random ones sparse and slow (the radius screens pairs out), dense and fast (the box
+    leaves rows out), and the states of a run of the certificate on double integrators drawn to one point."""
+    V = cert.bounds.V
+    for spread, speed in ((60.0, 0.3), (40.0, 1.0), (6.0, 4.0), (3.0, 8.0)):
+        p = rng.uniform(0.0, spread, size=(N, 3)) + [0.0, 0.0, 5.0]
+        v = rng.uniform(-speed, speed, size=(N, 3))
+        cert.reset(0.5 * rng.dirichlet(np.ones(len(V)), size=N) @ V)  # last commands inside U
+        yield p, v, rng.dirichlet(np.ones(len(V)), size=N) @ V * 1.5  # nominal commands partly outside U
+    g = np.arange(N)
+    p = 1.5 * np.c_[g % 4, (g // 4) % 4, g // 16] + [0.0, 0.0, 5.0]
+    v = np.zeros((N, 3))
+    cert.reset()
+    centre = p.mean(axis=0)
+    for k in range(400):
+        a_nom = 8.0 * (centre - p) - 1.0 * v
+        yield p, v, a_nom
+        p, v = p + 1e-3 * v + 0.5e-6 * cert._acc, v + 1e-3 * cert._acc
+
+
+@pytest.mark.parametrize("body, N", [("quadrotor", 30), ("quadrotor", 100), ("pointmass", 30)])
+def test_the_screens_leave_every_answer_as_with_every_pair_and_row(sc, body, N):
+    """The pair radius and the rows left out (over U, and over the slew box) change no answer: from the same
+    state, the certificate that forms every pair and keeps every row gives the same accelerations (up to the
+    QP's rounding), the same agents changed, the same backup and the same count of h < 0, on random swarms and
+    along a run; and the radius screened pairs out and the box rows (so the comparison is not empty)."""
+    from saar_mj.sim.certificate import _extent, _pair_radius, _screen_bounds, _slewed_radius
+
+    cert = _swarm_certificate(sc, body, N)
+    rng = np.random.default_rng(12)
+    screened = compared = 0
+    for k, (p, v, a_nom) in enumerate(_states(cert, rng, N)):
+        if k >= 4 and k % 20:
+            cert(p, v, a_nom)  # the run goes on; every 20th of its states is compared
+            continue
+        every, screens, (ph, vh, last, frame) = _twin(cert, p, v, a_nom)
+        np.testing.assert_allclose(screens[0], every[0], rtol=0, atol=1e-9)
+        assert np.array_equal(screens[1], every[1]) and screens[2:] == every[2:]
+        compared += 1
+        if cert.plant is None:
+            R = _pair_radius(_screen_bounds(vh), cert._prm, _extent(ph))
+        else:
+            from saar_mj.sim.certificate import _ramp_times
+
+            Tv = np.ones((N, len(cert.UV)))
+            _ramp_times(cert.UV, cert._prm, last, frame, Tv)
+            R = _slewed_radius(vh, cert._a_end, last, Tv, cert._prm)
+        d = np.linalg.norm(ph[:, None] - ph[None], axis=2)[np.triu_indices(N, 1)]
+        screened += int((d >= R).sum())
+    print(f"{body} N = {N}: {compared} states compared, {screened} pairs beyond the radius")
+    assert compared >= 20 and screened > 0
+
+
+def _qp_answers(cert, p, v, a_nom, last, frame, R, prm_rows):
+    """The agents' QP answers (acc, braking agents) with the pairs closer than R formed by the rows' parameters
+    ``prm_rows`` (the QPs and the floor take the certificate's own), on the predicted state of the last call."""
+    from saar_mj.sim.certificate import _agent_qps, _floor_rows, _pair_rows, _ramp_times
+
+    N, prm, UV = len(p), cert._prm, cert.UV
+    Tv = np.ones((N, len(UV)))
+    _ramp_times(UV, prm, last, frame, Tv)
+    K = cert._G.shape[1]
+    G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
+    nrow, flags, push, counts = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
+    ph, vh, ah = cert._p.copy(), cert._v.copy(), cert._a_end.copy()
+    _pair_rows(ph, vh, a_nom, UV, prm_rows, last, ah, True, R, Tv, frame, G, b, J, nrow, flags[0], flags[1], push, counts)
+    _floor_rows(ph, vh, a_nom, UV, prm, last, ah, True, Tv, G, b, J, nrow, flags[0], flags[1], push, counts)
+    acc, code = np.zeros((N, 3)), np.zeros(N, dtype=np.int64)
+    _agent_qps(a_nom, cert.UG, cert.Ub, prm, last, frame, G, b, J, nrow, flags[0], flags[1], push, acc, code)
+    return acc, flags[1].copy()
+
+
+def test_a_radius_too_small_or_a_box_too_small_changes_the_answers(sc):
+    """The comparison of the screens can fail: along the same run of 30 quadrotors, the QPs' answers with the
+    pairs beyond D + 0.5 m left out, or with rows left out by a box a tenth of the QPs' own, differ from those
+    with every pair and row, while those with the certificate's own radius and box do not."""
+    from saar_mj.sim.certificate import EVERY_ROW, _slewed_radius
+
+    N = 30
+    cert = _swarm_certificate(sc, "quadrotor", N)
+    every_prm, small_box = cert._prm.copy(), cert._prm.copy()
+    every_prm[EVERY_ROW] = 1.0
+    small_box[16:19] /= 10
+    rng = np.random.default_rng(12)
+    differ = {"radius": 0, "box": 0}
+    for k, (p, v, a_nom) in enumerate(_states(cert, rng, N)):
+        if k < 4 or k % 20:
+            cert(p, v, a_nom)
+            continue
+        last = cert.pending[(cert._head[0] + cert.M - 1) % cert.M].copy()
+        frame = cert.trimmed()[0]
+        cert(p, v, a_nom)
+        ref = _qp_answers(cert, p, v, a_nom, last, frame, np.inf, every_prm)
+        Tv = np.ones((N, len(cert.UV)))
+        from saar_mj.sim.certificate import _ramp_times
+
+        _ramp_times(cert.UV, cert._prm, last, frame, Tv)
+        own = _qp_answers(cert, p, v, a_nom, last, frame, _slewed_radius(cert._v, cert._a_end, last, Tv, cert._prm),
+                          cert._prm)
+        np.testing.assert_allclose(own[0], ref[0], rtol=0, atol=1e-9)
+        for name, R, prm in (("radius", cert.D + 0.5, cert._prm), ("box", np.inf, small_box)):
+            acc, brake = _qp_answers(cert, p, v, a_nom, last, frame, R, prm)
+            free = ~(brake | ref[1])
+            differ[name] += int((np.abs(acc - ref[0])[free] > 1e-6).any())
+    print(f"states whose answers the too small radius / box changed: {differ}")
+    assert differ["radius"] >= 3 and differ["box"] >= 3
