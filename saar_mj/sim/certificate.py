@@ -123,9 +123,10 @@ of any pair lies above the one from ``-c_d`` to ``A_lo`` over ``T_m`` at every t
 (``Y_m``, ``Yv_m`` the largest gains), and ``r (sh B - ||sigma|| |q|) >= 0`` is a quadratic ``a r^2 + b r + c`` with
 ``a > 0 >= c``: every pair beyond its positive root (:func:`_slewed_radius`, in closed form) has only rows that cannot
 bind, ``h_s > 0`` (it is not counted) and ``r > D`` (it does not brake), so it is not formed.  The bound is crude
-where the swarm moves: on the generated N = 100 swarm it exceeds the swarm's extent in every period (12.6 m at
-rest against an extent of 11.1 m, 47 to 209 m once it moves; the per-pair test of the box, below, keeps 4100 of
-4950 pairs at 1 s), so there it forms every pair and the box's test does the work.
+once a swarm moves.  Replayed on the states of the generated N = 100 swarm (``scripts/certificate_check.py``'s
+N100 case, 2 s from hover, every 8th period): 3.5 m at rest, where pairs lie up to 11.1 m apart, then 47 to 209 m,
+so that 0.9 % of the pairs over the run lie beyond it; the box's test keeps a median of 30 (mean 38) of the 99
+rows of each agent's pairs.
 
 **Never a silent slack.**  Where an agent's QP has no answer, or a pair is already inside ``D``,
 that agent and the partners of its failing rows brake: each parts along ``u``, the unit sum of the
