@@ -628,11 +628,12 @@ def _redundant_beyond(u, w, prm):
     return sigma * C >= s_max
 
 @njit_with(cache=True)
-def _slewed_radius(v, ahold, last, Tv, prm):
+def _slewed_radius(v, ahold, last, Tv, prm, extent):
     """Centre distance beyond which both rows of every pair of the slewed barrier are redundant inside the
     slew box (module docstring, "Rows that cannot bind, and the pair radius"), from this call's bounds: w = 2
     max ||v^||, e = 2 max ||a_end||, the longest ramp T, |c| <= c_d = min(diam U, 2 max ||c_last||); the
-    positive root of the quadratic that the condition sh B >= ||sigma|| |q| becomes, times r."""
+    positive root of the quadratic that the condition sh B >= ||sigma|| |q| becomes, times r; inf where no pair is
+    farther apart than ``extent`` is beyond it."""
     D, dt, lag, s_min, s_max = prm[1], prm[4], prm[0], prm[6], prm[7]
     w = e = c_d = T = 0.0
     for i in range(v.shape[0]):
@@ -656,7 +657,8 @@ def _slewed_radius(v, ahold, last, Tv, prm):
     qc = -share * dt * h_a * w * c_d - sig * Y * (t_max * w + h_a * c_d)
     root = math.sqrt(qb * qb - 4 * qa * qc)
     r = -2 * qc / (qb + root) if qb > 0 else (root - qb) / (2 * qa)
-    return max(r, D + X) * (1 + 1e-9)
+    r = max(r, D + X) * (1 + 1e-9)
+    return r if r < extent else np.inf
 
 
 @njit_with(cache=True)
@@ -968,7 +970,7 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     Tv = np.ones((p.shape[0], UV.shape[0]))
     if prm[20] > 0:  # the slewed barrier: its ramp times and its own pair radius
         _ramp_times(UV, prm, last, frame, Tv)
-        R = _slewed_radius(v, ahold, last, Tv, prm)
+        R = _slewed_radius(v, ahold, last, Tv, prm, _extent(p))
     else:
         R = _pair_radius(_screen_bounds(v), prm, _extent(p))
     if prm[EVERY_ROW] > 0:  # every pair formed and every row kept: what the screens are compared with
@@ -1107,25 +1109,39 @@ def _first_within(p, R2):
 def _gather_pairs(p, v, last, ahold, R2, i, j, S, K):
     """From pair (i, j) on, the next pairs closer than the pair radius (squared: R2) as the columns of S (d,
     dv, the difference of the accelerations at the lag's end and the agents' last commands) and K; returns
-    their count and the pair to start the next block from."""
+    their count and the pair to start the next block from.  With no radius (R2 = inf) the rest of agent i's
+    pairs, as many as the block holds, in one loop without a test."""
     N, m = p.shape[0], 0
     while i < N - 1 and m < S.shape[1]:
-        d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
-        r2 = d0 * d0 + d1 * d1 + d2 * d2
-        if r2 < R2:
-            S[_R2, m], S[_D0, m], S[_D0 + 1, m], S[_D0 + 2, m] = r2, d0, d1, d2
-            for ax in range(3):
-                S[_W0 + ax, m] = v[i, ax] - v[j, ax]
-                S[_AH0 + ax, m] = ahold[i, ax] - ahold[j, ax]
-                S[_LI0 + ax, m] = last[i, ax]
-                S[_LJ0 + ax, m] = last[j, ax]
-            K[0, m], K[1, m] = i, j
-            m += 1
-        j += 1
+        if R2 == np.inf:
+            n = min(N - j, S.shape[1] - m)
+            for k in range(n):
+                _gather_one(p, v, last, ahold, i, j + k, S, K, m + k)
+            m += n
+            j += n
+        else:
+            d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 < R2:
+                _gather_one(p, v, last, ahold, i, j, S, K, m)
+                m += 1
+            j += 1
         if j == N:
             i += 1
             j = i + 1
     return m, i, j
+
+
+@njit_with(cache=True, error_model="numpy", inline="always")
+def _gather_one(p, v, last, ahold, i, j, S, K, m):
+    """Pair (i, j) into column m of S and K."""
+    d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
+    S[_R2, m], S[_D0, m], S[_D0 + 1, m], S[_D0 + 2, m] = d0 * d0 + d1 * d1 + d2 * d2, d0, d1, d2
+    for ax in range(3):
+        S[_W0 + ax, m] = v[i, ax] - v[j, ax]
+        S[_AH0 + ax, m] = ahold[i, ax] - ahold[j, ax]
+        S[_LI0 + ax, m] = last[i, ax]
+        S[_LJ0 + ax, m] = last[j, ax]
+    K[0, m], K[1, m] = i, j
 
 
 @njit_with(cache=True, error_model="numpy")

@@ -648,7 +648,7 @@ def test_the_screens_leave_every_answer_as_with_every_pair_and_row(sc, body, N):
 
             Tv = np.ones((N, len(cert.UV)))
             _ramp_times(cert.UV, cert._prm, last, frame, Tv)
-            R = _slewed_radius(vh, cert._a_end, last, Tv, cert._prm)
+            R = _slewed_radius(vh, cert._a_end, last, Tv, cert._prm, np.inf)
         d = np.linalg.norm(ph[:, None] - ph[None], axis=2)[np.triu_indices(N, 1)]
         screened += int((d >= R).sum())
     print(f"{body} N = {N}: {compared} states compared, {screened} pairs beyond the radius")
@@ -699,7 +699,7 @@ def test_a_radius_too_small_or_a_box_too_small_changes_the_answers(sc):
         from saar_mj.sim.certificate import _ramp_times
 
         _ramp_times(cert.UV, cert._prm, last, frame, Tv)
-        own = _qp_answers(cert, p, v, a_nom, last, frame, _slewed_radius(cert._v, cert._a_end, last, Tv, cert._prm),
+        own = _qp_answers(cert, p, v, a_nom, last, frame, _slewed_radius(cert._v, cert._a_end, last, Tv, cert._prm, np.inf),
                           cert._prm)
         np.testing.assert_allclose(own[0], ref[0], rtol=0, atol=1e-9)
         for name, R, prm in (("radius", cert.D + 0.5, cert._prm), ("box", np.inf, small_box)):
