@@ -670,10 +670,19 @@ def _tol(b):
 @njit_with(cache=True)
 def _project(a0, G, b, K, x, work):
     """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3 (unit row normals); False when the set
-    is empty; the answer in x.  The dual active-set method of Goldfarb and Idnani (Math. Programming 27,
-    1983) with the identity Hessian: start at a0, add the most violated row, take primal and dual steps
-    (dropping rows whose multiplier reaches zero) until it holds; at most three rows are active in R^3.
-    ``work`` (:func:`_qp_work`) holds its small arrays, so that a call allocates none."""
+    is empty; the answer in x (:func:`_project_first` taking every row alike)."""
+    return _project_first(a0, G, b, K, 0, x, work)
+
+
+@njit_with(cache=True)
+def _project_first(a0, G, b, K, first, x, work):
+    """:func:`_project`, the rows from ``first`` on taken first.  The dual active-set method of Goldfarb and
+    Idnani (Math. Programming 27, 1983) with the identity Hessian: start at a0, add the most violated row,
+    take primal and dual steps (dropping rows whose multiplier reaches zero) until it holds; at most three
+    rows are active in R^3.  Any violated row may be the next one added, the answer is the same: here the
+    most violated of the rows from ``first`` on while one of them is, then of all (a QP's facets of U and
+    slew box first, where its answer mostly lies: fewer passes over its barrier rows).  ``work``
+    (:func:`_qp_work`) holds its small arrays, so that a call allocates none."""
     for k in range(3):  # loops, not slice copies: each of those compiles a formatted shape-mismatch message
         x[k] = a0[k]
     mats, vecs, act = work
@@ -685,7 +694,7 @@ def _project(a0, G, b, K, x, work):
             M[k, q] = 0.0
     m = 0
     for _ in range(4 * K + 16):
-        p = _most_violated(G, b, K, x)  # none: x is the answer
+        p, first = _next_row(G, b, K, first, x)  # none: x is the answer
         if p < 0:
             return True
         for w in range(m):
@@ -737,6 +746,17 @@ def _project(a0, G, b, K, x, work):
     return False
 
 
+
+
+@njit_with(cache=True)
+def _next_row(G, b, K, first, x):
+    """The row :func:`_project_first` adds next, -1 where none is violated, and the ``first`` to go on with: the
+    most violated of the rows from ``first`` on while one of them is (then 0: every row)."""
+    if first > 0:
+        p = _most_violated(G[first:], b[first:], K - first, x)
+        if p >= 0:
+            return p + first, first
+    return _most_violated(G, b, K, x), 0
 
 
 @njit_with(cache=True)
@@ -1512,7 +1532,7 @@ def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push,
                     break
             if inside:
                 continue
-        if _project(a_nom[i], G[i], b[i], k, acc[i], work):
+        if _project_first(a_nom[i], G[i], b[i], k, nrow[i], acc[i], work):  # U's facets and the box first
             code[i] = 2 if bad[i] else 1
             continue
         brake[i] = True

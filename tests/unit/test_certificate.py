@@ -118,6 +118,31 @@ def test_projection_is_exact():
     assert not _project(np.zeros(3), G, np.array([-1.0, -1.0]), 2, np.empty(3), _qp_work())
 
 
+def test_taking_some_rows_first_gives_the_same_projection():
+    """_project_first with any rows taken first gives _project's answer (up to rounding) and its verdict on an
+    empty set, on polytopes of up to 40 rows; with the rows after the first few taken first it often reaches it
+    by another path (answers not bit-identical), so the comparison is not of one computation with itself."""
+    from saar_mj.sim.certificate import _project_first
+
+    rng = np.random.default_rng(3)
+    other = 0
+    for _ in range(400):
+        K = int(rng.integers(2, 41))
+        G = rng.normal(size=(K, 3))
+        G /= np.linalg.norm(G, axis=1, keepdims=True)
+        centre = rng.normal(size=3)
+        b = G @ centre + rng.uniform(-0.3, 1.0, size=K)  # sometimes empty
+        a0 = centre + 3 * rng.normal(size=3)
+        want, out = np.empty(3), np.empty(3)
+        ok = _project(a0, G, b, K, want, _qp_work())
+        for first in (1, K // 2, K - 1):
+            assert _project_first(a0, G, b, K, first, out, _qp_work()) == ok
+            if ok:
+                np.testing.assert_allclose(out, want, rtol=0, atol=1e-12)
+                other += not np.array_equal(out, want)
+    assert other > 20
+
+
 def test_the_most_violated_row_is_the_one_a_scan_in_order_finds():
     """_most_violated keeps four running maxima; its row is the first of the most violated ones, as one scan
     in order finds it, with rows repeated (equal violations), rows within their tolerance and none violated."""
