@@ -200,7 +200,11 @@ Interface: ``cert = BodyCertificate(bounds, d_s, N)``, then every control period
 ``(R, qv, mjData.act)``, see :meth:`BodyCertificate.__call__`) returns a :class:`Certified`: the safe
 accelerations, the rows it changed, ``||a - a_nom||`` per agent, per agent what it did
 (``code``: 0 kept, 1 brought into U, 2 barrier QP, 3 backup) and whether a backup was used.  The
-buffer of issued commands is the certificate's own: each call appends its answer.  It holds no
+buffer of issued commands is the certificate's own: each call appends its answer.  It also keeps the
+record a run reports, in the same buffers: with ``periods = T`` the ``p^`` and override of its first T
+calls (``log_p``, ``log_override``), and since :meth:`~BodyCertificate.reset` the bits of the last call
+(``flags``), the pairs and floors outside the safe set at the first (``start_outside``) and the calls in
+which it acted (``acted``), so that a compiled caller leaves no bookkeeping to Python.  It holds no
 reference to MuJoCo, so any loop (the physics layer, a closed loop on measured states) can call it.
 """
 
@@ -373,7 +377,8 @@ class AttitudePlant:
             if ax < 3:
                 c[0, ax] = step
             p, v, a = np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3))
-            _predict_attitude(np.zeros((1, 3)), np.zeros((1, 3)), R, np.zeros((1, 6)), act, self.act[:1], c, prm, p, v, a)
+            _predict_attitude(np.zeros((1, 3)), np.zeros((1, 3)), R, np.zeros((1, 6)), act, self.act[:1], c, prm, p, v, a,
+                              *_prediction_scratch())
             out[ax] = p[0]
         return np.diag(out[:3] - out[3]) / step
 
@@ -394,14 +399,19 @@ class Certified:
     acc: np.ndarray  # [N, 3] safe accelerations, m/s^2
     rows: np.ndarray  # [N] bool: agents whose acceleration was changed (brought into U, QP or backup)
     override: np.ndarray  # [N] ||acc - a_nom||, m/s^2
-    backup: bool  # any agent braked on the backup in this period
-    code: np.ndarray | None = None  # [N] 0 kept, 1 brought into U (or slowed), 2 barrier QP, 3 backup
+    code: np.ndarray  # [N] 0 kept, 1 brought into U (or slowed), 2 barrier QP, 3 backup
+    tally: np.ndarray  # the certificate's tally (see _views): tally[2] holds the period's bits
+
+    @property
+    def backup(self) -> bool:
+        """Whether any agent braked on the backup in this period."""
+        return bool(self.tally[2] & BACKUP)
 
 
 class BodyCertificate:
     """The braking-distance filter of the module docstring for N bodies of one type."""
 
-    def __init__(self, bounds: BodyBounds, d_s: float, N: int, gamma: float = GAMMA):
+    def __init__(self, bounds: BodyBounds, d_s: float, N: int, gamma: float = GAMMA, periods: int = 0):
         self.bounds, self.d_s, self.N, self.gamma = bounds, d_s, N, gamma
         self.D = bounds.distance(d_s)
         self.D_floor = bounds.floor_z + bounds.floor_distance(d_s)
@@ -414,16 +424,19 @@ class BodyCertificate:
         m = np.arange(1, self.M + 1)
         # the slew box sigma per body axis and period (module docstring); none without a lag
         self.slew = bounds.slew if self.M > 0 and bounds.slew is not None else np.full(3, np.inf)
-        # Every array the kernel reads or writes lives in three flat buffers (one float, one integer, one
-        # boolean), so that a call passes six arrays: numba's dispatch costs about a microsecond per argument.
-        dims = np.array([N, self.M, K, len(self.Ub), len(self.UV)], dtype=np.int64)
+        # Every array the kernel reads or writes, its scratch included, lives in three flat buffers (one float,
+        # one integer, one boolean), so that a call passes six arrays (numba's dispatch costs per argument) and
+        # allocates none; the log keeps p^ and the override of the first ``periods`` calls.
+        dims = np.array([N, self.M, K, len(self.Ub), len(self.UV), periods], dtype=np.int64)
         nF, nI, nB = _sizes(dims)
         self._F, self._I, self._B = np.zeros(nF), np.zeros(nI, dtype=np.int64), np.zeros(nB, dtype=np.bool_)
-        self._I[:5] = dims
+        self._I[:6] = dims
+        self.buffers = self._F, self._I, self._B  # what a compiled caller passes to _certify_packed or _certify_attitude
         (self.pending, self._w, self._prm, UG, Ub, UV, self._pv, self._G, self._b, self._acc, self._override,
-         self._work, plant, self._a_end, self._head, self._j, act_i, self._code, self._counts, self._rows, self._flags) = \
-            _views.py_func(self._F, self._I, self._B)
+         self._work, plant, self._a_end, self._head, self._j, act_i, self._code, self._counts, self._rows, self._flags,
+         self._scratch, self._tally, log) = _views.py_func(self._F, self._I, self._B)
         UG[:], Ub[:], UV[:] = self.UG, self.Ub, self.UV
+        self._scratch[1][:] = 1.0  # Tv: ones where the slewed barrier's ramps do not set it
         self.plant, self._plant = (bounds.plant if self.M > 0 else None), plant
         if self.plant is not None:  # the prediction from the attitude loop's state (else: the delay model)
             plant[:] = self.plant.vector(self.M * bounds.dt)
@@ -435,17 +448,35 @@ class BodyCertificate:
         if self.plant is not None:
             self._prm[10:16] = self._jump_gains()
         self._p, self._v = self._pv[0], self._pv[1]
-        self.start_outside: int | None = None  # pairs and floors with h < 0 at the first call
-        self.flags = 0  # the last call's CHANGED | BARRIER | BACKUP bits
-        self._out = Certified(self._acc, self._rows, self._override, False, self._code)
-        # where a compiled caller finds the answer without forming every view (see _answer)
-        self.answer_at = (self._acc.ctypes.data - self._F.ctypes.data) // self._F.itemsize
-        assert self._rows.ctypes.data == self._B.ctypes.data
+        self.log_p = log[:periods * N * 3].reshape((periods, N, 3))  # p^ of call k (the first ``periods``)
+        self.log_override = log[periods * N * 3:].reshape((periods, N))  # ||a - a_nom|| of call k
+        self._out = Certified(self._acc, self._rows, self._override, self._code, self._tally)
+        self.reset()
+
+    @property
+    def flags(self) -> int:
+        """The last call's CHANGED | BARRIER | BACKUP bits."""
+        return int(self._tally[2])
+
+    @property
+    def start_outside(self) -> int | None:
+        """Pairs and floors with h < 0 at the first call since :meth:`reset` (None before it)."""
+        return int(self._tally[1]) if self._tally[0] > 0 else None
+
+    @property
+    def acted(self) -> tuple[int, int, int]:
+        """Calls since :meth:`reset` in which a barrier or backup acted, in which the only change was bringing
+        commands into U, and in which a backup braked."""
+        return int(self._tally[3]), int(self._tally[4]), int(self._tally[5])
 
     def reset(self, a: np.ndarray | None = None) -> None:
-        """Fill the buffer of issued commands with ``a`` [N, 3] (the bodies are trimmed for it; None: hover)."""
+        """Fill the buffer of issued commands with ``a`` [N, 3] (the bodies are trimmed for it; None: hover);
+        the tally and the log start again."""
         self.pending[:] = 0.0 if a is None else a
         self._head[0] = 0
+        self._tally[:] = 0
+        self.log_p[:] = np.nan
+        self.log_override[:] = 0.0
 
     def predict(self, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The delay model's state one lag ahead with the buffered commands (``p^, v^`` of the module
@@ -465,23 +496,11 @@ class BodyCertificate:
         the quadrotors' attitude, body rates (qv[:, 3:6]) and motor states, which the prediction starts
         from; without it a quadrotor is taken as trimmed for its last command (:meth:`trimmed`)."""
         if self.plant is None:
-            return self.took(_certify_packed(p, v, a_nom, self._F, self._I, self._B))
+            _certify_packed(p, v, a_nom, self._F, self._I, self._B)
+            return self._out
         if attitude is None:
             attitude = self.trimmed()
-        return self.took(_certify_attitude(p, v, a_nom, *attitude, self._F, self._I, self._B))
-
-    @property
-    def buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The float, integer and boolean buffers a compiled caller passes to :func:`_certify_packed` or
-        :func:`_certify_attitude` (then :meth:`took` with their answer)."""
-        return self._F, self._I, self._B
-
-    def took(self, flags: int) -> Certified:
-        """The answer of the call that returned ``flags`` (the bits CHANGED | BARRIER | BACKUP)."""
-        self.flags = flags
-        self._out.backup = bool(flags & BACKUP)
-        if self.start_outside is None:
-            self.start_outside = int(self._counts[0])
+        _certify_attitude(p, v, a_nom, *attitude, self._F, self._I, self._B)
         return self._out
 
     def _jump_gains(self, step: float = 0.1) -> np.ndarray:
@@ -496,7 +515,8 @@ class BodyCertificate:
             self.pending[:] = c
             R, qv, act = self._trim_for(np.zeros((N, 3)))
             p, v, a = np.zeros((N, 3)), np.zeros((N, 3)), np.zeros((N, 3))
-            _predict_attitude(np.zeros((N, 3)), np.zeros((N, 3)), R, qv, act, pl.act, c, self._plant, p, v, a)
+            _predict_attitude(np.zeros((N, 3)), np.zeros((N, 3)), R, qv, act, pl.act, c, self._plant, p, v, a,
+                              *_prediction_scratch())
             if ax == 3:
                 base = p[0], v[0]
             else:
@@ -616,8 +636,7 @@ def _project(a0, G, b, K, x, work):
     ``work`` (:func:`_qp_work`) holds its small arrays, so that a call allocates none."""
     for k in range(3):  # loops, not slice copies: each of those compiles a formatted shape-mismatch message
         x[k] = a0[k]
-    mats, vecs, act = work
-    M, W = mats[0], mats[1]  # the active rows' Gram matrix, the solve's scratch
+    M, W, vecs, act = work  # the active rows' Gram matrix, the solve's scratch, four vectors, the active rows
     u, rhs, r, z = vecs[0], vecs[1], vecs[2], vecs[3]
     for k in range(3):
         u[k] = rhs[k] = r[k] = 0.0
@@ -716,9 +735,9 @@ def _keep_worse(G, b, k, x0, x1, x2, worst, p):
 
 @njit_with(cache=True)
 def _qp_work():
-    """The scratch of :func:`_project`: the Gram matrix and the solve's [2, 3, 3], u, rhs, r, z [4, 3], the
-    active rows [3]."""
-    return np.empty((2, 3, 3)), np.empty((4, 3)), np.empty(3, dtype=np.int64)
+    """The scratch of :func:`_project` (the certificate's own lies in its buffers, see _views): the Gram matrix
+    and the solve's [3, 3] each, u, rhs, r, z [4, 3], the active rows [3]."""
+    return np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 3)), np.empty(3, dtype=np.int64)
 
 
 @njit_with(cache=True)
@@ -735,78 +754,108 @@ def _into(a, UG, Ub):
 
 PLANT = 77  # length of AttitudePlant.vector
 PRM = 21  # length of the kernel's parameters (see _certify)
+QP_ROWS, PREDICTION_ROWS = 10, 9  # rows of three of _project's scratch and of _predict_attitude's
 
 
 def _sizes(dims):
-    """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv)."""
-    N, M, K, KU, nv = dims
+    """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv, periods logged); the float
+    buffer starts with the arrays of rows of three (see _views)."""
+    N, M, K, KU, nv, T = dims
     Mb = max(M, 1)
-    nF = Mb * N * 3 + Mb + PRM + KU * 3 + KU + nv * 3 + 2 * N * 3 + N * K * 3 + N * K + N * 3 + N + N * 3 + PLANT + N * 3
-    return nF, 5 + 1 + N * K + N + 2 + N * 4, N + 2 * N
+    rows3 = Mb * N + KU + nv + 2 * N + N * K + 3 * N + QP_ROWS + PREDICTION_ROWS
+    flat = Mb + PRM + KU + N * K + N + PLANT + N * nv + 4 + T * N * 4
+    return 3 * rows3 + flat, 6 + 1 + N * K + N + 2 + N * 4 + N + 3 + 6, 3 * N
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _views(F, I, B):
-    """The kernel's arrays as views of the three buffers (the layout of :func:`_sizes`)."""
-    N, M, K, KU, nv = I[0], I[1], I[2], I[3], I[4]
+    """The kernel's arrays as views of the three buffers (the layout of :func:`_sizes`).  The arrays of rows of
+    three are slices of one [rows, 3] view of the float buffer's start, the flat ones slices of the buffer:
+    a slice costs no call, each reshape one (the multi-dimensional views below and the [rows, 3] view).
+    ``scratch`` = (nrow, Tv, _project's work, _predict_attitude's work), ``tally`` = (calls, pairs and floors outside at the first call, the last call's bits, calls with a
+    barrier or backup acting, with only commands brought into U, with a backup), ``log`` p^ [periods, N, 3]
+    then the override [periods, N] of the first calls."""
+    N, M, K, KU, nv, T = I[0], I[1], I[2], I[3], I[4], I[5]
     Mb = max(M, 1)
-    o = 0
-    pending = F[o:o + Mb * N * 3].reshape((Mb, N, 3))
-    o += Mb * N * 3
-    w = F[o:o + Mb]
-    o += Mb
-    prm = F[o:o + PRM]
-    o += PRM
-    UG = F[o:o + KU * 3].reshape((KU, 3))
-    o += KU * 3
-    Ub = F[o:o + KU]
-    o += KU
-    UV = F[o:o + nv * 3].reshape((nv, 3))
-    o += nv * 3
-    pv = F[o:o + 2 * N * 3].reshape((2, N, 3))
-    o += 2 * N * 3
-    G = F[o:o + N * K * 3].reshape((N, K, 3))
-    o += N * K * 3
-    b = F[o:o + N * K].reshape((N, K))
+    rows3 = Mb * N + KU + nv + 2 * N + N * K + 3 * N + QP_ROWS + PREDICTION_ROWS
+    F3 = F[:3 * rows3].reshape((rows3, 3))
+    pending = F3[:Mb * N].reshape((Mb, N, 3))
+    o = Mb * N
+    UG, UV = F3[o:o + KU], F3[o + KU:o + KU + nv]
+    o += KU + nv
+    pv = F3[o:o + N], F3[o + N:o + 2 * N]
+    o += 2 * N
+    G = F3[o:o + N * K].reshape((N, K, 3))
     o += N * K
-    acc = F[o:o + N * 3].reshape((N, 3))
-    o += N * 3
-    override = F[o:o + N]
-    o += N
-    push = F[o:o + N * 3].reshape((N, 3))
-    o += N * 3
-    plant = F[o:o + PLANT]
-    o += PLANT
-    ahold = F[o:o + N * 3].reshape((N, 3))
-    head = I[5:6]
-    J = I[6:6 + N * K].reshape((N, K))
-    code = I[6 + N * K:6 + N * K + N]
-    counts = I[6 + N * K + N:6 + N * K + N + 2]
-    act = I[8 + N * K + N:8 + N * K + N + N * 4].reshape((N, 4))
-    rows = B[:N]
-    flags = B[N:3 * N].reshape((2, N))
-    return pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows, flags
+    acc, push, ahold = F3[o:o + N], F3[o + N:o + 2 * N], F3[o + 2 * N:o + 3 * N]
+    o += 3 * N
+    qp = F3[o:o + 3], F3[o + 3:o + 6], F3[o + 6:o + 10]  # the Gram matrix, the solve's scratch, u, rhs, r, z
+    o += QP_ROWS
+    work3 = F3[o:o + PREDICTION_ROWS]
+    f = 3 * rows3
+    w, prm, Ub = F[f:f + Mb], F[f + Mb:f + Mb + PRM], F[f + Mb + PRM:f + Mb + PRM + KU]
+    f += Mb + PRM + KU
+    b = F[f:f + N * K].reshape((N, K))
+    f += N * K
+    override, plant = F[f:f + N], F[f + N:f + N + PLANT]
+    f += N + PLANT
+    Tv = F[f:f + N * nv].reshape((N, nv))
+    f += N * nv
+    u4, log = F[f:f + 4], F[f + 4:f + 4 + T * N * 4]
+    head = I[6:7]
+    g = 7
+    J = I[g:g + N * K].reshape((N, K))
+    g += N * K
+    code, counts, act = I[g:g + N], I[g + N:g + N + 2], I[g + N + 2:g + 5 * N + 2].reshape((N, 4))
+    g += 5 * N + 2
+    nrow, qact, tally = I[g:g + N], I[g + N:g + N + 3], I[g + N + 3:g + N + 9]
+    rows, flags = B[:N], (B[N:2 * N], B[2 * N:3 * N])
+    scratch = nrow, Tv, (qp[0], qp[1], qp[2], qact), (work3, u4)
+    return (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows,
+            flags, scratch, tally, log)
 
 
-@njit_with(cache=True)
-def _answer(F, B, at, N):
-    """The last call's safe accelerations [N, 3] and changed rows [N] as views of the buffers, the
-    accelerations from float ``at`` on (``BodyCertificate.answer_at``; two views instead of all of _views)."""
-    return F[at:at + N * 3].reshape((N, 3)), B[:N]
+@njit_with(cache=True, inline="always")
+def _log(bits, counts, p_hat, override, tally, log):
+    """The call's bits and its tally (module docstring, ``tally`` of _views), and while the log has room its p^
+    and override in row ``tally[0]`` (the calls before it)."""
+    k, N = tally[0], override.shape[0]
+    if k == 0:
+        tally[1] = counts[0]
+    tally[2] = bits
+    tally[3] += 1 if bits & BARRIER else 0
+    tally[4] += 1 if bits == CHANGED else 0
+    tally[5] += 1 if bits & BACKUP else 0
+    if (k + 1) * N * 4 <= log.shape[0]:
+        T = log.shape[0] // (N * 4)
+        for i in range(N):
+            for ax in range(3):
+                log[(k * N + i) * 3 + ax] = p_hat[i, ax]
+            log[T * N * 3 + k * N + i] = override[i]
+    tally[0] = k + 1
 
 
 @njit_with(cache=True)
 def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
     """:func:`_certify` on the arrays of the three buffers, for bodies without an attitude state (point
-    masses; the delay model): the measured positions, velocities and commanded accelerations [N, 3]."""
-    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows, \
-        flags = _views(F, I, B)
+    masses; the delay model): the measured positions, velocities and commanded accelerations [N, 3].
+    Returns the bits; the answer, the tally and the log are in the buffers."""
+    return _packed_answer(p_meas, v_meas, a_nom, F, I, B)[0]
+
+
+@njit_with(cache=True, inline="always")
+def _packed_answer(p_meas, v_meas, a_nom, F, I, B):
+    """:func:`_certify_packed` for a compiled caller: the bits and the answer's views (acc [N, 3], rows [N])."""
+    (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows,
+     flags, scratch, tally, log) = _views(F, I, B)
     frame = np.zeros((p_meas.shape[0], 3, 3))  # the slew box along the world axes
     for i in range(p_meas.shape[0]):
         for ax in range(3):
             frame[i, ax, ax] = 1.0
-    return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
-                    override, push, flags, counts, False, ahold, frame)
+    bits = _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
+                    override, push, flags, counts, False, ahold, frame, scratch)
+    _log(bits, counts, pv[0], override, tally, log)
+    return bits, acc, rows
 
 
 @njit_with(cache=True)
@@ -814,88 +863,126 @@ def _certify_attitude(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
     """:func:`_certify_packed` for quadrotors, the barriers posed on the state one lag ahead predicted from
     each body's attitude R [N, 3, 3], velocities qv [N, 6] (body rates in 3:6) and motor states (mjData.act).
     A separate entry, so that a point-mass run compiles none of the prediction."""
-    pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows, \
-        flags = _views(F, I, B)
+    return _attitude_answer(p_meas, v_meas, a_nom, R, qv, act, F, I, B)[0]
+
+
+@njit_with(cache=True, inline="always")
+def _attitude_answer(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
+    """:func:`_certify_attitude` for a compiled caller: the bits and the answer's views (acc [N, 3], rows [N])."""
+    (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows,
+     flags, scratch, tally, log) = _views(F, I, B)
     newest = (head[0] + int(prm[5]) - 1) % int(prm[5])
-    _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1], ahold)
-    return _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
-                    override, push, flags, counts, True, ahold, R)
+    work, u = scratch[3]
+    _predict_attitude(p_meas, v_meas, R, qv, act, act_i, pending[newest], plant, pv[0], pv[1], ahold, work, u)
+    bits = _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code,
+                    override, push, flags, counts, True, ahold, R, scratch)
+    _log(bits, counts, pv[0], override, tally, log)
+    return bits, acc, rows
 
 
-@njit_with(cache=True)
-def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_out):
+@njit_with(cache=True, error_model="numpy", inline="always")
+def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_out, work, u):
     """Each quadrotor's position and velocity one lag ahead (into p_out, v_out [N, 3]), simulated from its
     measured state: position and velocity, attitude R, body rates qv[:, 3:6], motor states act[act_i]
-    (a_out: the acceleration at the end of the lag), with its tracker's law (:func:`~saar_mj.sim.tracking._se3_body`) holding the last issued command c
-    [N, 3] throughout.  Substeps of pp[2] s: the motors exactly (constant control over a substep), the
-    body rates by Euler's equations, the attitude by the exponential of the mean rate, the thrust
-    along the mean of the body axes.  The heading is the body's own x axis (yaw is held)."""
+    (a_out: the acceleration at the end of the lag), with its tracker's law (:func:`~saar_mj.sim.tracking._se3_body`)
+    holding the last issued command c [N, 3] throughout.  Substeps of pp[2] s: the motors exactly (constant
+    control over a substep), the body rates by Euler's equations, the attitude by the exponential of the mean
+    rate, the thrust along the mean of the body axes.  The heading is the body's own x axis (yaw is held).
+    ``work`` [9, 3] (the attitude before and after a substep, the rates, the heading, the force) and ``u`` [4]
+    are its scratch.  No divisor here is zero (numpy's error model leaves out the checks)."""
     mass, g, h, decay, mean, steps = pp[0], pp[1], pp[2], pp[3], pp[4], int(pp[5])
-    J = pp[6:9]
+    J = (pp[6], pp[7], pp[8])
     prm = pp[9:29]
     mix = pp[29:45].reshape((4, 4))
     mix_t = pp[45:61].reshape((4, 4))
     alloc = pp[61:77].reshape((4, 4))
-    Rs, Rn = np.empty((3, 3)), np.empty((3, 3))
-    W, hd, F, u, a4, am, wr = np.empty(3), np.empty(3), np.empty(3), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
+    W, hd, F = work[6], work[7], work[8]
     for i in range(p_meas.shape[0]):
+        Rs, Rn = work[0:3], work[3:6]
         for k in range(3):  # copied by loops (see _project)
             W[k] = qv[i, 3 + k]
             for q in range(3):
                 Rs[k, q] = R[i, k, q]
-        for m in range(4):
-            a4[m] = act[act_i[i, m]]
-        for k in range(3):
             hd[k] = Rs[k, 0]
             p_out[i, k] = p_meas[i, k]
             v_out[i, k] = v_meas[i, k]
+        motors = (act[act_i[i, 0]], act[act_i[i, 1]], act[act_i[i, 2]], act[act_i[i, 3]])
         F[0], F[1], F[2] = mass * c[i, 0], mass * c[i, 1], mass * (c[i, 2] + g)
         _, Rd = _se3_desired(F, hd, prm)  # the command and the heading are held: one desired attitude
         for _ in range(steps):
             _se3_attitude(F, Rd, Rs, W, prm, mix, mix_t, u)
-            for m in range(4):
-                am[m] = u[m] + (a4[m] - u[m]) * mean  # the motor states' mean over the substep
-                a4[m] = u[m] + (a4[m] - u[m]) * decay
-            for r in range(4):
-                wr[r] = alloc[r, 0] * am[0] + alloc[r, 1] * am[1] + alloc[r, 2] * am[2] + alloc[r, 3] * am[3]
-            # Euler's equations J W' = M - W x J W (principal axes), then R <- R exp(h [W_mean]x)
-            d0 = (wr[1] - (W[1] * W[2] * (J[2] - J[1]))) / J[0]
-            d1 = (wr[2] - (W[2] * W[0] * (J[0] - J[2]))) / J[1]
-            d2 = (wr[3] - (W[0] * W[1] * (J[1] - J[0]))) / J[2]
-            x0, x1, x2 = h * (W[0] + 0.5 * h * d0), h * (W[1] + 0.5 * h * d1), h * (W[2] + 0.5 * h * d2)
-            W[0] += h * d0
-            W[1] += h * d1
-            W[2] += h * d2
-            th = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-            sa = math.sin(th) / th if th > 1e-12 else 1.0
-            ca = (1.0 - math.cos(th)) / (th * th) if th > 1e-12 else 0.5
-            # exp([x]x) = I + sa [x]x + ca [x]x^2 (Rodrigues)
-            E = ((1 - ca * (x1 * x1 + x2 * x2), -sa * x2 + ca * x0 * x1, sa * x1 + ca * x0 * x2),
-                 (sa * x2 + ca * x0 * x1, 1 - ca * (x0 * x0 + x2 * x2), -sa * x0 + ca * x1 * x2),
-                 (-sa * x1 + ca * x0 * x2, sa * x0 + ca * x1 * x2, 1 - ca * (x0 * x0 + x1 * x1)))
-            for r in range(3):
-                for q in range(3):
-                    Rn[r, q] = Rs[r, 0] * E[0][q] + Rs[r, 1] * E[1][q] + Rs[r, 2] * E[2][q]
+            motors, wr = _motors(u, motors, mean, decay, alloc)
+            x0, x1, x2 = _euler(W, wr, J, h)
+            _rotate(Rs, Rn, x0, x1, x2)
             f = wr[0] / mass
             for k in range(3):
                 a = 0.5 * f * (Rs[k, 2] + Rn[k, 2]) - (g if k == 2 else 0.0)
                 p_out[i, k] += h * v_out[i, k] + 0.5 * h * h * a
                 v_out[i, k] += h * a
                 a_out[i, k] = a
-            for r in range(3):
-                for q in range(3):
-                    Rs[r, q] = Rn[r, q]
+            Rs, Rn = Rn, Rs
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, error_model="numpy")
+def _motors(u, motors, mean, decay, alloc):
+    """One substep of the motors' lag towards the controls u [4] from ``motors`` (4 states): the states at its end
+    and the collective thrust and body moments ``alloc`` gives for their mean over it (4 each)."""
+    m0, m1, m2, m3 = (u[0] + (motors[0] - u[0]) * mean, u[1] + (motors[1] - u[1]) * mean,
+                      u[2] + (motors[2] - u[2]) * mean, u[3] + (motors[3] - u[3]) * mean)
+    end = (u[0] + (motors[0] - u[0]) * decay, u[1] + (motors[1] - u[1]) * decay,
+           u[2] + (motors[2] - u[2]) * decay, u[3] + (motors[3] - u[3]) * decay)
+    wr = (alloc[0, 0] * m0 + alloc[0, 1] * m1 + alloc[0, 2] * m2 + alloc[0, 3] * m3,
+          alloc[1, 0] * m0 + alloc[1, 1] * m1 + alloc[1, 2] * m2 + alloc[1, 3] * m3,
+          alloc[2, 0] * m0 + alloc[2, 1] * m1 + alloc[2, 2] * m2 + alloc[2, 3] * m3,
+          alloc[3, 0] * m0 + alloc[3, 1] * m1 + alloc[3, 2] * m2 + alloc[3, 3] * m3)
+    return end, wr
+
+
+@njit_with(cache=True, error_model="numpy")
+def _euler(W, wr, J, h):
+    """Euler's equations J W' = M - W x J W (principal axes J, moments wr[1:4]) over a substep h: W [3] in place;
+    returns the rotation vector h W_mean of the substep."""
+    d0 = (wr[1] - (W[1] * W[2] * (J[2] - J[1]))) / J[0]
+    d1 = (wr[2] - (W[2] * W[0] * (J[0] - J[2]))) / J[1]
+    d2 = (wr[3] - (W[0] * W[1] * (J[1] - J[0]))) / J[2]
+    x0, x1, x2 = h * (W[0] + 0.5 * h * d0), h * (W[1] + 0.5 * h * d1), h * (W[2] + 0.5 * h * d2)
+    W[0] += h * d0
+    W[1] += h * d1
+    W[2] += h * d2
+    return x0, x1, x2
+
+
+@njit_with(cache=True, error_model="numpy")
+def _rotate(Rs, Rn, x0, x1, x2):
+    """Rn = Rs exp([x]x) [3, 3], the exponential by Rodrigues' formula I + sa [x]x + ca [x]x^2."""
+    th = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    sa = math.sin(th) / th if th > 1e-12 else 1.0
+    ca = (1.0 - math.cos(th)) / (th * th) if th > 1e-12 else 0.5
+    e00, e01, e02 = 1 - ca * (x1 * x1 + x2 * x2), -sa * x2 + ca * x0 * x1, sa * x1 + ca * x0 * x2
+    e10, e11, e12 = sa * x2 + ca * x0 * x1, 1 - ca * (x0 * x0 + x2 * x2), -sa * x0 + ca * x1 * x2
+    e20, e21, e22 = -sa * x1 + ca * x0 * x2, sa * x0 + ca * x1 * x2, 1 - ca * (x0 * x0 + x1 * x1)
+    for r in range(3):
+        s0, s1, s2 = Rs[r, 0], Rs[r, 1], Rs[r, 2]
+        Rn[r, 0] = s0 * e00 + s1 * e10 + s2 * e20
+        Rn[r, 1] = s0 * e01 + s1 * e11 + s2 * e21
+        Rn[r, 2] = s0 * e02 + s1 * e12 + s2 * e22
+
+
+def _prediction_scratch() -> tuple[np.ndarray, np.ndarray]:
+    """Scratch for a call of :func:`_predict_attitude` from Python (``work``, ``u``)."""
+    return np.empty((PREDICTION_ROWS, 3)), np.empty(4)
+
+
+@njit_with(cache=True, inline="always")
 def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b, J, acc, rows, code, override,
-             push, flags, counts, predicted, ahold, frame):
+             push, flags, counts, predicted, ahold, frame, scratch):
     """The certificate's control period (see the module docstring); returns the bits CHANGED | BARRIER | BACKUP.
     ``prm`` = (lag, D, D_floor, gamma, dt, M, s_min, s_max, diam of U, -, Y [3], Yv [3], sigma [3], e_lag, slewed
     barrier); the barriers are posed on the state one lag ahead in ``pv`` (positions, velocities: the attitude
     prediction's when ``predicted``, else the delay model's, written here); the slew box lies along the axes
     of ``frame`` [N, 3, 3] (columns: the bodies' attitudes, or the world axes); the answer is appended to
-    ``pending`` (ring buffer, oldest at ``head[0]``)."""
+    ``pending`` (ring buffer, oldest at ``head[0]``); ``flags`` = (bad, brake) and ``scratch`` as :func:`_views`
+    returns them."""
     M = int(prm[5])
     h0 = head[0]
     last = pending[(h0 + M - 1) % M] if M > 0 else a_nom  # the last command issued
@@ -903,11 +990,12 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     if not predicted:
         _predict_delay(p_meas, v_meas, pending, h0, w, prm[0], prm[4], M, p, v)
     push[:] = 0.0
-    flags[:] = False
+    bad, brake = flags  # some row of the agent is violated at a_nom; the agent brakes
+    bad[:] = False
+    brake[:] = False
     counts[:] = 0
-    nrow = np.zeros(p.shape[0], dtype=np.int64)
-    bad, brake = flags[0], flags[1]  # some row of the agent is violated at a_nom; the agent brakes
-    Tv = np.ones((p.shape[0], UV.shape[0]))
+    nrow, Tv, work = scratch[0], scratch[1], scratch[2]  # Tv: ones unless the ramps set it
+    nrow[:] = 0
     if prm[20] > 0:  # the slewed barrier: its ramp times, and every pair formed (the pair radius bounds the plain one)
         _ramp_times(UV, prm, last, frame, Tv)
         R = np.inf
@@ -915,7 +1003,7 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
         R = _pair_radius(_screen_bounds(v), prm, _extent(p))
     _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, G, b, J, nrow, bad, brake, push, counts)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts)
-    _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code)
+    _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code, work)
     bits = _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, override, counts)
     if M > 0:
         for i in range(acc.shape[0]):
@@ -925,7 +1013,7 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     return bits
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _ramp_times(UV, prm, last, frame, Tv):
     """Tv[i, q]: an upper bound of the time agent i's command needs to slew in a straight line from its last
     command to vertex q of U inside the slew box, ``dt (1 + max_k |b_k . (V_q - c_last,i)| / sigma_k)`` (one period
@@ -1366,7 +1454,7 @@ def _append_rows(a_nom, prm, predicted, S, K, m, G, b, J, nrow, bad, brake, push
                 bad[j] = True
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts):
     """The floor's barrier for every body (upward support s(e_z); with the prediction the slewed one, as for the
     pairs, its command's vertical part ramping to the vertex of s(e_z)); bodies already below D_floor brake up."""
@@ -1397,12 +1485,11 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow,
                 bad[i] = True
 
 
-@njit_with(cache=True)
-def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code):
+@njit_with(cache=True, inline="always")
+def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code, work):
     """Each agent's QP: an a_nom inside U and the slew box whose rows hold is kept; else the projection onto
-    its rows, U's facets and the slew box.  An agent whose QP has no answer brakes, with the partners of its
-    failing rows (violated at a_nom, or asking to part)."""
-    work = _qp_work()
+    its rows, U's facets and the slew box (``work``: :func:`_project`'s scratch).  An agent whose QP has no
+    answer brakes, with the partners of its failing rows (violated at a_nom, or asking to part)."""
     for i in range(a_nom.shape[0]):
         for ax in range(3):
             acc[i, ax] = a_nom[i, ax]
@@ -1454,7 +1541,7 @@ def _slewed_set(UG, Ub, prm, last, E, G, b, J, k):
     return k
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, override, counts):
     """The braking agents' commands (part as hard as U allows along the sum u of their failing pairs'
     normals, stop the motion across u within t_brake = max(dt, lag), projected onto U and the slew box);

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from ..saar.jit import njit_with
-from .certificate import BodyCertificate, _answer, _certify_attitude, _certify_packed
+from .certificate import BodyCertificate, _attitude_answer, _packed_answer
 from .tracking import PointMassTracker, QuadrotorTracker, _point_mass_accel, _se3_commands, _se3_force
 
 _NO_CERT = (np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_))  # the buffers passed without it
@@ -28,7 +28,7 @@ def control_period(tracker, cert: BodyCertificate | None, data: mujoco.MjData, x
                    a: np.ndarray) -> tuple[bool, np.ndarray]:
     """Track references ``x, v, a`` [N, 3] (world) for one control period: measure (noise included, kept in
     ``tracker.pos`` and ``tracker.vel``), form the commanded accelerations (``tracker.acc``), filter them
-    through ``cert`` when given (its answer then read with ``cert.took``) and write the actuator commands
+    through ``cert`` when given (its bits, tally and log then in its buffers) and write the actuator commands
     to ``data.ctrl``.  Returns whether a request was cut and the accelerations the actuators were given."""
     if tracker.noise is not None:
         dp, dv = tracker._noise()
@@ -36,11 +36,10 @@ def control_period(tracker, cert: BodyCertificate | None, data: mujoco.MjData, x
         dp = dv = tracker._zero_noise
     on = cert is not None
     F, I, B = cert.buffers if on else _NO_CERT
-    at = cert.answer_at if on else 0
     if isinstance(tracker, PointMassTracker):
         bits = _pointmass_period(data.xpos.reshape(-1), data.qvel, data.ctrl, tracker._xpos, tracker._vel,
                                  tracker._ctrl, dp, dv, x, v, a, tracker._law, tracker.pos, tracker.vel,
-                                 tracker.acc, tracker.ctrl, F, I, B, at, on)
+                                 tracker.acc, tracker.ctrl, F, I, B, on)
     else:
         assert isinstance(tracker, QuadrotorTracker)
         tracker._R = tracker._R_buf
@@ -49,23 +48,19 @@ def control_period(tracker, cert: BodyCertificate | None, data: mujoco.MjData, x
                                  tracker._xpos, tracker._qvel, tracker._xmat, tracker._ctrl, dp, dv, x, v, a,
                                  tracker._params, tracker.gravity, tracker.mix, tracker._mix_t, tracker._heading, tracker._F,
                                  tracker.pos, tracker.vel, tracker.acc, tracker._qv, tracker._R, tracker.ctrl,
-                                 F, I, B, at, on)
-    if on:
-        safe = cert.took(bits & ~CUT)
-        return bool(bits & CUT), safe.acc
-    return bool(bits & CUT), tracker.acc
+                                 F, I, B, on)
+    return bool(bits & CUT), cert._acc if on else tracker.acc
 
 
 @njit_with(cache=True)
-def _pointmass_period(xpos, qvel, ctrl_out, ix, iv, ic, dp, dv, x, v, a, law, pos, vel, acc, ctrl, F, I, B, at, on):
+def _pointmass_period(xpos, qvel, ctrl_out, ix, iv, ic, dp, dv, x, v, a, law, pos, vel, acc, ctrl, F, I, B, on):
     """The point masses' period: law = (w^2, 2 zeta w, g, kg per unit of control [3], control range low [3],
     high [3]); returns the certificate's bits, with CUT where a control was cut to its range."""
     _point_mass_accel(xpos, qvel, ix, iv, dp, dv, x, v, a, law[0], law[1], pos, vel, acc)
     bits = 0
     safe = acc
     if on:
-        bits = _certify_packed(pos, vel, acc, F, I, B)
-        safe = _answer(F, B, at, acc.shape[0])[0]
+        bits, safe, _ = _packed_answer(pos, vel, acc, F, I, B)
     for i in range(acc.shape[0]):
         for k in range(3):
             u = safe[i, k] + law[2] if k == 2 else safe[i, k]
@@ -81,7 +76,7 @@ def _pointmass_period(xpos, qvel, ctrl_out, ix, iv, ic, dp, dv, x, v, a, law, po
 
 @njit_with(cache=True)
 def _quadrotor_period(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp, dv, x, v, a, prm, g, mix, mix_t,
-                      heading, F_des, pos, vel, acc, qv, R, ctrl, F, I, B, at, on):
+                      heading, F_des, pos, vel, acc, qv, R, ctrl, F, I, B, on):
     """The quadrotors' period (the measurement of QuadrotorTracker._measure, then command, the certificate
     and apply; g the gravity); returns the certificate's bits, with CUT where the mixer cut a request."""
     mass = prm[0]
@@ -102,8 +97,7 @@ def _quadrotor_period(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp
     bits = 0
     safe, rows = acc, np.zeros(pos.shape[0], dtype=np.bool_)
     if on:
-        bits = _certify_attitude(pos, vel, acc, R, qv, act, F, I, B)
-        safe, rows = _answer(F, B, at, pos.shape[0])  # the certificate's answer and the rows it changed
+        bits, safe, rows = _attitude_answer(pos, vel, acc, R, qv, act, F, I, B)  # the answer and the rows it changed
     if _se3_commands(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl):
         bits |= CUT
     for i in range(ctrl.shape[0]):

@@ -68,7 +68,7 @@ import numpy as np
 from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
-from .certificate import BACKUP, BARRIER, CHANGED, BodyCertificate, body_bounds
+from .certificate import BodyCertificate, body_bounds
 from .control_step import control_period
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
@@ -264,12 +264,10 @@ class BodyLoop:
         self.blowing = False
         self.body_filter = sc.physics.body_filter if body_filter is None else bool(body_filter)
         self.bounds = body_bounds(self.tracker, sc.physics.control_period)
-        self.cert = BodyCertificate(self.bounds, sc.d_s, N) if self.body_filter else None
-        self.override = np.zeros((T, N))  # ||a - a_nominal|| of the period from sample k
-        self.active = self.backups = 0  # control periods with a barrier binding or a backup, with a backup brake
-        self.projected = 0  # control periods in which the certificate only brought commands into U
-        self.changed = np.zeros(N, dtype=bool)  # followers whose command the certificate changed in the last act
-        self.predicted = np.full((T, N, 3), np.nan) if self.cert is not None and self.cert.M > 0 else None
+        # the certificate logs p^ and the override of each period and tallies the periods it acted in
+        self.cert = BodyCertificate(self.bounds, sc.d_s, N, periods=T) if self.body_filter else None
+        # followers whose command the certificate changed in the last act (its buffer)
+        self.changed = self.cert._rows if self.cert is not None else np.zeros(N, dtype=bool)
         self.cert_wall = 0.0  # s in the compiled control periods that ran the certificate
         self.control_wall = np.zeros(T)  # s in the compiled control period k, with the certificate or without
         self.mujoco_wall = np.zeros(T)  # s in MuJoCo's mj_step1 and mj_step2 of period k
@@ -346,15 +344,6 @@ class BodyLoop:
             self.cert_wall += spent
             if k == 0 and self.cert.start_outside:
                 warn_start_outside(self.cert.start_outside)
-            safe, flags = self.cert._out, self.cert.flags
-            if flags:
-                self.override[k] = safe.override
-                self.active += bool(flags & BARRIER)
-                self.projected += flags == CHANGED
-                self.backups += bool(flags & BACKUP)
-            self.changed = safe.rows  # the certificate's buffer, until its next call
-            if self.predicted is not None:
-                self.predicted[k] = self.cert._p
         data.qvel.take(self._vel_idx, out=self._vel0)
         step0 = time.perf_counter()
         try:
@@ -422,12 +411,14 @@ class BodyLoop:
         periods = max(kept - 1, 0)  # control periods simulated (the last sample has none)
         accel_err = self.a_real[:periods] - self.a_cmd[:periods]
         max_accel_error = float(np.sqrt(np.einsum("tni,tni->tn", accel_err, accel_err)).max()) if accel_err.size else 0.0
-        override, bounds, dt = self.override[:kept], self.bounds, self.sc.physics.control_period
+        bounds, dt, cert = self.bounds, self.sc.physics.control_period, self.cert
+        override = cert.log_override[:kept].copy() if cert is not None else np.zeros((kept, N))
+        active, projected, backups = cert.acted if cert is not None else (0, 0, 0)
         prediction_error = lag_error = None
-        if self.predicted is not None:
+        if cert is not None and cert.M > 0:
             lag_error = bounds.lag_error
-            M = self.cert.M
-            miss = body_pos[M:] - self.predicted[:max(kept - M, 0)]  # p(t_k + lag) - p^ of period k
+            M = cert.M
+            miss = body_pos[M:] - cert.log_p[:max(kept - M, 0)]  # p(t_k + lag) - p^ of period k
             prediction_error = float(np.sqrt(np.einsum("tni,tni->tn", miss, miss)).max()) if miss.size else 0.0
         return BodyRun(
             t=t[:kept].copy(), body_pos=body_pos, body_quat=body_quat, tracking_error=err,
@@ -438,14 +429,14 @@ class BodyLoop:
             max_tilt_deg=tilt,
             saturated_s=self.saturated * self.sc.physics.control_period, status=status, physics_wall_s=self.wall,
             physics_steps=log.steps, contact_check=scene.contact_check, stop_reason=stop_reason,
-            body_filter=self.body_filter, body_filter_override=override, body_filter_active_s=self.active * dt,
+            body_filter=self.body_filter, body_filter_override=override, body_filter_active_s=active * dt,
             body_filter_max_override=float(override.max()) if override.size else 0.0,
-            body_filter_backup_steps=int(self.backups), body_filter_distance=bounds.distance(self.sc.d_s),
+            body_filter_backup_steps=backups, body_filter_distance=bounds.distance(self.sc.d_s),
             body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
             max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
             body_filter_wall_s=self.cert_wall, control_wall_s=self.control_wall[:periods].copy(),
             mujoco_wall_s=self.mujoco_wall[:periods].copy(),
-            body_filter_projected_s=self.projected * dt,
+            body_filter_projected_s=projected * dt,
             body_filter_start_outside=None if self.cert is None else self.cert.start_outside,
             body_filter_prediction_error=prediction_error, body_filter_lag_error=lag_error,
             body_filter_condition_held=None if lag_error is None else bool(prediction_error <= lag_error),

@@ -178,10 +178,11 @@ def test_a_call_with_other_types_goes_to_numba_not_to_the_module(built, tmp_path
     assert "2 arguments" in aot.type_mismatch("_min_distance2", (x, x))
     ints = np.zeros((1, 3), dtype=np.int64)
     period = [np.zeros(3)] * 3 + [ints] * 3 + [np.zeros((1, 3))] * 5 + [np.zeros(3)] + [np.zeros((1, 3))] * 4 \
-        + [np.zeros(3), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=bool), 0, True]
+        + [np.zeros(3), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=bool), True]
     assert aot.type_mismatch("_pointmass_period", tuple(period)) is None
-    assert "argument 21 is int" in aot.type_mismatch("_pointmass_period", tuple(period[:20] + [1]))
-    assert "argument 20 is bool" in aot.type_mismatch("_pointmass_period", tuple(period[:19] + [True, True]))
+    assert "argument 20 is int" in aot.type_mismatch("_pointmass_period", tuple(period[:19] + [1]))
+    assert "argument 19 is not a C-contiguous 1-d bool" in aot.type_mismatch("_pointmass_period",
+                                                                            tuple(period[:18] + [True, True]))
     folder, digest = built
     _copy(aot.module_path(folder, "sequential", digest), aot.module_path(tmp_path, "sequential", digest))
     proc = _python(f"""
