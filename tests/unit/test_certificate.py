@@ -695,7 +695,8 @@ def _qp_answers(cert, p, v, a_nom, last, frame, R, prm_rows):
     _pair_rows(ph, vh, a_nom, UV, prm_rows, last, ah, True, R, Tv, frame, G, b, J, nrow, flags[0], flags[1], push, counts)
     _floor_rows(ph, vh, a_nom, UV, prm, last, ah, True, Tv, G, b, J, nrow, flags[0], flags[1], push, counts)
     acc, code = np.zeros((N, 3)), np.zeros(N, dtype=np.int64)
-    _agent_qps(a_nom, cert.UG, cert.Ub, prm, last, frame, G, b, J, nrow, flags[0], flags[1], push, acc, code)
+    _agent_qps(a_nom, cert.UG, cert.Ub, prm, last, frame, G, b, J, nrow, flags[0], flags[1], push, acc, code,
+               _qp_work())
     return acc, flags[1].copy()
 
 
