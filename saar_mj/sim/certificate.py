@@ -1615,7 +1615,7 @@ def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push,
                         push[j, ax] += g[ax]
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _slewed_set(UG, Ub, prm, last, E, G, b, J, k):
     """Append U's facets and, with a lag, the slew box ``|e_k . (a - last)| <= sigma_k`` along the columns e_k of
     the frame E [3, 3] to the rows ``G[:k], b[:k]`` (partners -2 and -3 in ``J``); returns the number of rows."""

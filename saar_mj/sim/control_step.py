@@ -94,10 +94,10 @@ def _quadrotor_period(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp
         for k in range(3):
             acc[i, k] = F_des[i, k] / mass
         acc[i, 2] -= g
-    bits = 0
-    safe, rows = acc, np.zeros(pos.shape[0], dtype=np.bool_)
     if on:
         bits, safe, rows = _attitude_answer(pos, vel, acc, R, qv, act, F, I, B)  # the answer and the rows it changed
+    else:
+        bits, safe, rows = 0, acc, np.zeros(pos.shape[0], dtype=np.bool_)
     if _se3_commands(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl):
         bits |= CUT
     for i in range(ctrl.shape[0]):

@@ -268,7 +268,6 @@ class BodyLoop:
         self.cert = BodyCertificate(self.bounds, sc.d_s, N, periods=T) if self.body_filter else None
         # followers whose command the certificate changed in the last act (its buffer)
         self.changed = self.cert._rows if self.cert is not None else np.zeros(N, dtype=bool)
-        self.cert_wall = 0.0  # s in the compiled control periods that ran the certificate
         self.control_wall = np.zeros(T)  # s in the compiled control period k, with the certificate or without
         self.mujoco_wall = np.zeros(T)  # s in MuJoCo's mj_step1 and mj_step2 of period k
         self.a_cmd = np.zeros((T, N, 3))  # commanded accelerations of the period from sample k
@@ -340,10 +339,8 @@ class BodyLoop:
         self.control_wall[k] = spent
         self.saturated += cut
         self.a_cmd[k] = applied
-        if self.cert is not None:
-            self.cert_wall += spent
-            if k == 0 and self.cert.start_outside:
-                warn_start_outside(self.cert.start_outside)
+        if k == 0 and self.cert is not None and self.cert.start_outside:
+            warn_start_outside(self.cert.start_outside)
         data.qvel.take(self._vel_idx, out=self._vel0)
         step0 = time.perf_counter()
         try:
@@ -434,7 +431,7 @@ class BodyLoop:
             body_filter_backup_steps=backups, body_filter_distance=bounds.distance(self.sc.d_s),
             body_filter_alpha=bounds.alpha, body_filter_lag=bounds.lag, max_accel_error=max_accel_error,
             max_accel_change_lag=max_change_within(self.a_real[:periods], bounds.lag, dt),
-            body_filter_wall_s=self.cert_wall, control_wall_s=self.control_wall[:periods].copy(),
+            body_filter_wall_s=float(self.control_wall.sum()) if cert is not None else 0.0, control_wall_s=self.control_wall[:periods].copy(),
             mujoco_wall_s=self.mujoco_wall[:periods].copy(),
             body_filter_projected_s=projected * dt,
             body_filter_start_outside=None if self.cert is None else self.cert.start_outside,

@@ -617,7 +617,7 @@ if AVAILABLE:
         b20, b21, b22 = b31 * b12 - b32 * b11, b32 * b10 - b30 * b12, b30 * b11 - b31 * b10
         return cut, (b10, b11, b12, b20, b21, b22, b30, b31, b32)
 
-    @njit_with(cache=True)
+    @njit_with(cache=True, inline="always")  # inlined: the prediction calls it six times per body and period
     def _se3_attitude(F, Rd, R, W, prm, mix, mix_t, u):
         """The law's second half: motor controls into u [4] from the limited force F [3], the desired attitude Rd
         (:func:`_se3_desired`), the attitude R [3, 3] and body rates W [3]; returns cut (desaturated)."""
