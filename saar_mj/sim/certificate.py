@@ -104,7 +104,8 @@ That radius is the plain barrier's (point masses, the delay model).
 
 With a lag the QP also keeps ``a`` in the slew box, ``a = c_last + sum_k delta_k b_k``, ``|delta_k| <= sigma_k``, so a
 row ``g . a <= beta`` can bind only where ``beta < g . c_last + sum_k sigma_k |g . b_k|``, its largest value over the box;
-a row at or above it is left out too, and the QP's feasible set, hence its answer, is the same (up to rounding: the
+a row at or above it is left out too, and so is a facet of U whose largest value over the box is at most its offset
+(the box lies inside it); the QP's feasible set, hence its answer, is the same (up to rounding: the
 active-set path may differ).  Code 2 (a barrier acted) counts only the rows kept: an ``a_nom`` that violates a row
 left out lies outside the box, and its projection onto the box is code 1.  Nor is a pair's row that cannot bind
 one of the failing rows of a backup (below): every command in the box, the backup's too, meets it, so it gives
@@ -1270,13 +1271,17 @@ def _directions(S, m):
 def _supports(V, S, K, m):
     """s_i(n) = max_k V_k . n and s_j(-n) = max_k -V_k . n of a block's m pairs, the first vertex k attaining
     each (K[2], K[3]), and the vertices' difference w_i(n) - w_j(-n); the vertices in order, in the outer
-    loop four at a time (for a few pairs each pair's own scan: the vector loops would not pay)."""
+    loop four at a time (for a few pairs each pair's own scan: the vector loops would not pay); for the
+    quadrotor's U from its structure (:func:`_supports_pyramid`), where a tie may give another vertex attaining it."""
     n0, n1, n2, si, sj = S[_N0], S[_N0 + 1], S[_N0 + 2], S[_SI], S[_SJ]
     ki, kj = K[2], K[3]
     for t in range(m):
         si[t] = sj[t] = -np.inf
         ki[t] = kj[t] = 0
     k = 0 if m >= _FEW else V.shape[0]
+    if m >= _FEW and V.shape[0] == 2 * SIDES + 1:  # the quadrotor's U: three candidates per support
+        _supports_pyramid(V, n0, n1, n2, si, sj, ki, kj, m)
+        k = V.shape[0]
     for t in range(m if m < _FEW else 0):
         hi, khi, lo, klo = -np.inf, 0, -np.inf, 0
         for q in range(V.shape[0]):
@@ -1295,6 +1300,38 @@ def _supports(V, S, K, m):
     for t in range(m):
         for ax in range(3):
             S[_E0 + ax, t] = V[ki[t], ax] - V[kj[t], ax]
+
+
+# the sector bounds of the first quadrant of azimuths, between the rings' vertices at 2 pi k / SIDES (SIDES % 4 == 0)
+_SECTOR_COS = tuple(math.cos((q + 0.5) * 2 * math.pi / SIDES) for q in range(SIDES // 4))
+_SECTOR_SIN = tuple(math.sin((q + 0.5) * 2 * math.pi / SIDES) for q in range(SIDES // 4))
+
+
+@njit_with(cache=True, error_model="numpy")
+def _supports_pyramid(V, n0, n1, n2, si, sj, ki, kj, m):
+    """The supports of :func:`_supports` for the quadrotor's U (:func:`realisable_set`: two rings of SIDES vertices
+    at the azimuths 2 pi k / SIDES, then the apex on the z axis).  On a ring of radius rho at height z,
+    ``V_k . n = rho (cos phi_k n_x + sin phi_k n_y) + z n_z`` is largest at the vertex nearest n's azimuth and
+    smallest at the opposite one, k + SIDES / 2, so each support is the largest of three vertices' values (the
+    same operations as the scan's).  The azimuth's sector: the sector bounds below it in the quadrant of
+    (|n_x|, |n_y|), then the quadrant by the signs.  Where two vertices tie, either may be taken."""
+    K, Q = SIDES, SIDES // 4
+    for t in range(m):
+        x0, x1, x2 = n0[t], n1[t], n2[t]
+        ax, ay = abs(x0), abs(x1)
+        k0 = 0
+        for q in range(Q):
+            k0 += 1 if ay * _SECTOR_COS[q] >= ax * _SECTOR_SIN[q] else 0
+        north = x1 >= 0
+        k = ((k0 if north else (K - k0) % K) if x0 >= 0 else (K // 2 - k0 if north else K // 2 + k0))
+        o = (k + K // 2) % K
+        top = V[2 * K, 0] * x0 + V[2 * K, 1] * x1 + V[2 * K, 2] * x2
+        a, b = V[k, 0] * x0 + V[k, 1] * x1 + V[k, 2] * x2, V[K + k, 0] * x0 + V[K + k, 1] * x1 + V[K + k, 2] * x2
+        hi, khi = _better(b, K + k, a, k)
+        si[t], ki[t] = _better(top, 2 * K, hi, khi)
+        a, b = V[o, 0] * x0 + V[o, 1] * x1 + V[o, 2] * x2, V[K + o, 0] * x0 + V[K + o, 1] * x1 + V[K + o, 2] * x2
+        lo, klo = _better(-b, K + o, -a, o)
+        sj[t], kj[t] = _better(-top, 2 * K, lo, klo)
 
 
 @njit_with(cache=True, error_model="numpy", inline="always")
@@ -1561,10 +1598,17 @@ def _can_bind(E, g0, g1, g2, beta, c0, c1, c2, prm):
         return False
     if int(prm[5]) == 0:
         return True
+    return beta < _box_top(E, g0, g1, g2, c0, c1, c2, prm)
+
+
+@njit_with(cache=True, inline="always")
+def _box_top(E, g0, g1, g2, c0, c1, c2, prm):
+    """The largest value of ``g . a`` over the slew box ``|e_k . (a - c_last)| <= sigma_k`` (e_k the columns of E,
+    c_last = (c0, c1, c2)): ``g . c_last + sum_k sigma_k |g . e_k|``."""
     top = g0 * c0 + g1 * c1 + g2 * c2
     for k in range(3):
         top += prm[16 + k] * abs(g0 * E[0, k] + g1 * E[1, k] + g2 * E[2, k])
-    return beta < top
+    return top
 
 
 @njit_with(cache=True, inline="always")
@@ -1638,8 +1682,13 @@ def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push,
 @njit_with(cache=True, inline="always")
 def _slewed_set(UG, Ub, prm, last, E, G, b, J, k):
     """Append U's facets and, with a lag, the slew box ``|e_k . (a - last)| <= sigma_k`` along the columns e_k of
-    the frame E [3, 3] to the rows ``G[:k], b[:k]`` (partners -2 and -3 in ``J``); returns the number of rows."""
+    the frame E [3, 3] to the rows ``G[:k], b[:k]`` (partners -2 and -3 in ``J``); returns the number of rows.
+    With the box a facet that holds over all of it (its largest value there at most its offset) is left out: the
+    box and the facets kept are the same set (every facet kept where ``prm[EVERY_ROW]`` is set)."""
+    boxed = int(prm[5]) > 0 and prm[EVERY_ROW] == 0
     for q in range(Ub.shape[0]):
+        if boxed and _box_top(E, UG[q, 0], UG[q, 1], UG[q, 2], last[0], last[1], last[2], prm) <= Ub[q]:
+            continue
         G[k, 0], G[k, 1], G[k, 2] = UG[q, 0], UG[q, 1], UG[q, 2]
         b[k] = Ub[q]
         J[k] = -2

@@ -483,6 +483,35 @@ def test_the_rows_formed_in_blocks_are_those_of_each_pair_bit_for_bit(sc, body):
     assert kept >= 5 and inside >= 2  # rows were formed and pairs inside D met
 
 
+def test_the_quadrotors_supports_from_U_s_structure_are_those_of_the_full_scan(sc):
+    """The supports s(n) and s(-n) of a block of pairs, taken for the quadrotor's U from the azimuth's sector
+    (three vertices each), equal the largest values of a scan of every vertex to 1e-12, and the vertices given
+    attain them, on random directions, on the sectors' bounds, on the rings' vertices and along the axes; a
+    direction put in the wrong sector would miss by at least the gap between neighbouring vertices."""
+    from saar_mj.sim.certificate import _BLOCK, _FIELDS, _N0, _SI, _SJ, SIDES, _supports
+
+    V = body_bounds(make_tracker(build_model(sc, "quadrotor")), sc.physics.control_period).V
+    assert len(V) == 2 * SIDES + 1
+    rng = np.random.default_rng(13)
+    n = [rng.normal(size=(4 * _BLOCK, 3))]
+    for phi in np.pi * np.arange(4 * SIDES) / (2 * SIDES):  # the vertices' azimuths and the sectors' bounds
+        n.append(np.c_[np.cos(phi) * np.array([1.0, 0.8, 0.1]), np.sin(phi) * np.array([1.0, 0.8, 0.1]), [0.0, 0.6, 1.0]])
+    n.append(np.vstack([np.eye(3), -np.eye(3)]))
+    n = np.vstack(n)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    s = n @ V.T
+    worst = 0.0
+    for start in range(0, len(n), _BLOCK):
+        m = min(_BLOCK, len(n) - start)
+        S, K = np.zeros((_FIELDS, _BLOCK)), np.zeros((4, _BLOCK), dtype=np.int64)
+        S[_N0:_N0 + 3, :m] = n[start:start + m].T
+        _supports(V, S, K, m)
+        block = s[start:start + m]
+        for got, want, k, sign in ((S[_SI, :m], block.max(axis=1), K[2, :m], 1), (S[_SJ, :m], -block.min(axis=1), K[3, :m], -1)):
+            worst = max(worst, np.abs(got - want).max(), np.abs(sign * block[np.arange(m), k] - want).max())
+    assert worst <= 1e-12, worst
+
+
 def test_the_safe_start_lets_every_body_brake_to_rest_apart():
     """physics.start = "safe": at the factor each body coasts one lag and brakes at alpha within half the gap
     to its nearest neighbour (exactly, for the body that sets it), bodies closer than D get 0, and a slow
