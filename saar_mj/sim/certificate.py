@@ -60,7 +60,7 @@ row ``-a_z <= gamma h_i^3 + s(e_z) v_z / sqrt(2 s(e_z) (z - D_floor))``.
 Each agent solves its own small QP, ``min ||a - a_nom,i||^2`` over its barrier rows, the facets
 of U and (with a lag) the slew box; an agent whose rows all hold at an ``a_nom`` inside U and the box
 keeps ``a_nom`` untouched.  The QP is
-solved exactly (:func:`_project`, the dual active-set method of Goldfarb and Idnani: the projection
+solved exactly (:func:`~saar_mj.sim.projection._project`, the dual active-set method of Goldfarb and Idnani: the projection
 onto a polytope in R^3 has at most three active rows).
 
 **The slew box and the slewed barrier.**  Where the body has a lag (the quadrotor), every QP and the backup
@@ -241,7 +241,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..saar.linsolve import solve_pivoted
 
 GAMMA = 1.0  # s/m^2: class-K function kappa(h) = GAMMA h^3 of the barrier condition h' >= -kappa(h)
 CHANGED, BARRIER, BACKUP = 1, 2, 4  # the bits of BodyCertificate.flags: any command changed, a barrier or backup acted, a backup
@@ -576,6 +575,7 @@ class BodyCertificate:
 
 from ..saar.jit import njit_with  # noqa: E402
 
+from .projection import _project, _project_first, _qp_work, _tol  # noqa: E402
 from .tracking import _se3_attitude, _se3_desired  # noqa: E402
 
 
@@ -680,145 +680,6 @@ def _slewed_radius(v, ahold, last, Tv, prm, extent):
     r = -2 * qc / (qb + root) if qb > 0 else (root - qb) / (2 * qa)
     r = max(r, D + X) * (1 + 1e-9)
     return r if r < extent else np.inf
-
-
-@njit_with(cache=True)
-def _tol(b):
-    """Feasibility tolerance of a row with right-hand side b (m/s^2; the rows' normals are unit vectors)."""
-    return 1e-9 * (1.0 + abs(b))
-
-
-@njit_with(cache=True)
-def _project(a0, G, b, K, x, work):
-    """Exact projection of a0 onto {a : G[:K] a <= b[:K]} in R^3 (unit row normals); False when the set
-    is empty; the answer in x (:func:`_project_first` taking every row alike)."""
-    return _project_first(a0, G, b, K, 0, x, work)
-
-
-@njit_with(cache=True)
-def _project_first(a0, G, b, K, first, x, work):
-    """:func:`_project`, the rows from ``first`` on taken first.  The dual active-set method of Goldfarb and
-    Idnani (Math. Programming 27, 1983) with the identity Hessian: start at a0, add the most violated row,
-    take primal and dual steps (dropping rows whose multiplier reaches zero) until it holds; at most three
-    rows are active in R^3.  Any violated row may be the next one added, the answer is the same: here the
-    most violated of the rows from ``first`` on while one of them is, then of all (a QP's facets of U and
-    slew box first, where its answer mostly lies: fewer passes over its barrier rows).  ``work``
-    (:func:`_qp_work`) holds its small arrays, so that a call allocates none."""
-    for k in range(3):  # loops, not slice copies: each of those compiles a formatted shape-mismatch message
-        x[k] = a0[k]
-    M, W, vecs, act = work  # the active rows' Gram matrix, the solve's scratch, four vectors, the active rows
-    u, rhs, r, z = vecs[0], vecs[1], vecs[2], vecs[3]
-    for k in range(3):
-        u[k] = rhs[k] = r[k] = 0.0
-        for q in range(3):
-            M[k, q] = 0.0
-    m = 0
-    for _ in range(4 * K + 16):
-        p, first = _next_row(G, b, K, first, x)  # none: x is the answer
-        if p < 0:
-            return True
-        for w in range(m):
-            if act[w] == p:
-                return False  # numerically stuck on an active row
-        up = 0.0
-        added = False
-        for _inner in range(16):
-            # with n = -g: r = (N^T N)^-1 N^T n_p, z = n_p - N r (n_p projected off the active normals)
-            for x1 in range(m):
-                rhs[x1] = G[act[x1], 0] * G[p, 0] + G[act[x1], 1] * G[p, 1] + G[act[x1], 2] * G[p, 2]
-                for y1 in range(m):
-                    M[x1, y1] = (G[act[x1], 0] * G[act[y1], 0] + G[act[x1], 1] * G[act[y1], 1]
-                                 + G[act[x1], 2] * G[act[y1], 2])
-            if m > 0 and solve_pivoted(M, rhs, m, r, W) < 1e-12:  # a (nearly) dependent active row
-                return False
-            for k in range(3):
-                z[k] = -G[p, k]
-                for w in range(m):
-                    z[k] += r[w] * G[act[w], k]
-            zz = z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
-            t1, kdrop = np.inf, -1  # dual step: the largest t keeping every multiplier >= 0
-            for w in range(m):
-                if r[w] > 0 and u[w] / r[w] < t1:
-                    t1, kdrop = u[w] / r[w], w
-            slack = b[p] - (G[p, 0] * x[0] + G[p, 1] * x[1] + G[p, 2] * x[2])  # < 0 while p is violated
-            t2 = -slack / zz if zz > 1e-14 else np.inf
-            t = min(t1, t2)
-            if t == np.inf:
-                return False  # the rows cannot all hold
-            if t2 < np.inf:
-                for k in range(3):
-                    x[k] += t * z[k]
-            for w in range(m):
-                u[w] -= t * r[w]
-            up += t
-            if t == t2:
-                if m == 3:
-                    return False
-                act[m], u[m] = p, up
-                m += 1
-                added = True
-                break
-            for w in range(kdrop, m - 1):  # drop the row whose multiplier reached zero
-                act[w], u[w] = act[w + 1], u[w + 1]
-            m -= 1
-        if not added:
-            return False
-    return False
-
-
-
-
-@njit_with(cache=True)
-def _next_row(G, b, K, first, x):
-    """The row :func:`_project_first` adds next, -1 where none is violated, and the ``first`` to go on with: the
-    most violated of the rows from ``first`` on while one of them is (then 0: every row)."""
-    if first > 0:
-        p = _most_violated(G[first:], b[first:], K - first, x)
-        if p >= 0:
-            return p + first, first
-    return _most_violated(G, b, K, x), 0
-
-
-@njit_with(cache=True)
-def _most_violated(G, b, K, x):
-    """The first of the rows violated most at x (largest g . x - b beyond its tolerance), -1 where none is.
-    Four rows at a time, each of the four with its own running maximum (one chain of comparisons would
-    wait on each), then the largest of the four, the first row among equal ones: the row a scan in order
-    would find."""
-    x0, x1, x2 = x[0], x[1], x[2]
-    w0 = w1 = w2 = w3 = 0.0
-    p0 = p1 = p2 = p3 = -1
-    k = 0
-    while k + 4 <= K:
-        w0, p0 = _keep_worse(G, b, k, x0, x1, x2, w0, p0)
-        w1, p1 = _keep_worse(G, b, k + 1, x0, x1, x2, w1, p1)
-        w2, p2 = _keep_worse(G, b, k + 2, x0, x1, x2, w2, p2)
-        w3, p3 = _keep_worse(G, b, k + 3, x0, x1, x2, w3, p3)
-        k += 4
-    while k < K:
-        w0, p0 = _keep_worse(G, b, k, x0, x1, x2, w0, p0)
-        k += 1
-    best, p = w0, p0
-    for w, q in ((w1, p1), (w2, p2), (w3, p3)):
-        if q >= 0 and (p < 0 or w > best or (w == best and q < p)):
-            best, p = w, q
-    return p
-
-
-@njit_with(cache=True, inline="always")
-def _keep_worse(G, b, k, x0, x1, x2, worst, p):
-    """Row k against a running maximum (worst, p) of the violations beyond tolerance (a later equal one
-    does not replace it)."""
-    e = G[k, 0] * x0 + G[k, 1] * x1 + G[k, 2] * x2 - b[k]
-    up = e > _tol(b[k]) and e > worst
-    return (e if up else worst), (k if up else p)
-
-
-@njit_with(cache=True)
-def _qp_work():
-    """The scratch of :func:`_project` (the certificate's own lies in its buffers, see _views): the Gram matrix
-    and the solve's [3, 3] each, u, rhs, r, z [4, 3], the active rows [3]."""
-    return np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 3)), np.empty(3, dtype=np.int64)
 
 
 @njit_with(cache=True)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from saar_mj.scenario import PAPER_SCENE, load_scene
-from saar_mj.sim.certificate import BodyBounds, BodyCertificate, _most_violated, _project, _qp_work, body_bounds
+from saar_mj.sim.certificate import BodyBounds, BodyCertificate, body_bounds
+from saar_mj.sim.projection import _most_violated, _project, _qp_work
 from saar_mj.sim.scene import build_model
 from saar_mj.sim.tracking import make_tracker
 
@@ -122,7 +123,7 @@ def test_taking_some_rows_first_gives_the_same_projection():
     """_project_first with any rows taken first gives _project's answer (up to rounding) and its verdict on an
     empty set, on polytopes of up to 40 rows; with the rows after the first few taken first it often reaches it
     by another path (answers not bit-identical), so the comparison is not of one computation with itself."""
-    from saar_mj.sim.certificate import _project_first
+    from saar_mj.sim.projection import _project_first
 
     rng = np.random.default_rng(3)
     other = 0
@@ -146,7 +147,7 @@ def test_taking_some_rows_first_gives_the_same_projection():
 def test_the_most_violated_row_is_the_one_a_scan_in_order_finds():
     """_most_violated keeps four running maxima; its row is the first of the most violated ones, as one scan
     in order finds it, with rows repeated (equal violations), rows within their tolerance and none violated."""
-    from saar_mj.sim.certificate import _tol
+    from saar_mj.sim.projection import _tol
 
     rng = np.random.default_rng(5)
     found = 0
