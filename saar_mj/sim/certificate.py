@@ -938,13 +938,14 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     counts[:] = 0
     nrow, Tv, work = scratch[0], scratch[1], scratch[2]  # Tv: ones unless the ramps set it
     nrow[:] = 0
-    if prm[20] > 0:  # the slewed barrier: its ramp times and its own pair radius
+    if prm[20] > 0:  # the slewed barrier's ramp times
         _ramp_times(UV, prm, last, frame, Tv)
+    if prm[EVERY_ROW] > 0:  # every pair formed and every row kept: what the screens are compared with
+        R = np.inf
+    elif prm[20] > 0:  # the slewed barrier's own pair radius
         R = _slewed_radius(v, ahold, last, Tv, prm, _extent(p))
     else:
         R = _pair_radius(_screen_bounds(v), prm, _extent(p))
-    if prm[EVERY_ROW] > 0:  # every pair formed and every row kept: what the screens are compared with
-        R = np.inf
     _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts)
     _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code, work)
@@ -1418,7 +1419,7 @@ def _append_rows(a_nom, prm, predicted, S, K, m, frame, G, b, J, nrow, bad, brak
     """A block's m pairs' rows, pair by pair: a pair inside D brakes both apart; agent i: -q . a_i <= b_i, agent j:
     q . a_j <= b_j (q the unit normal), each left out where it cannot bind (module docstring, "Rows that cannot
     bind"): b >= s_max (it holds over U), or with a lag b at least the row's largest value over the slew box
-    (:func:`_box_support`); only rows kept mark their agent's a_nom as violating a barrier."""
+    (:func:`_box_top`); only rows kept mark their agent's a_nom as violating a barrier."""
     D, s_max, every = prm[1], prm[7], prm[EVERY_ROW] > 0
     for t in range(m):
         i, j, r = K[0, t], K[1, t], S[_R, t]

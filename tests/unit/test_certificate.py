@@ -91,6 +91,12 @@ def test_every_command_is_brought_into_U_whether_or_not_a_barrier_binds():
     assert out.code.tolist() == [1, 1] and out.rows.all() and not out.backup
 
 
+def _unit_normals(rng, K):
+    """K random unit row normals [K, 3]."""
+    G = rng.normal(size=(K, 3))
+    return G / np.linalg.norm(G, axis=1, keepdims=True)
+
+
 def test_projection_is_exact():
     """_project against the characterisation of a projection onto a convex set: feasible, and
     (a0 - a) . (y - a) <= 0 for every feasible y (sampled)."""
@@ -98,8 +104,7 @@ def test_projection_is_exact():
     checked = 0
     for _ in range(300):
         K = rng.integers(1, 9)
-        G = rng.normal(size=(K, 3))
-        G /= np.linalg.norm(G, axis=1, keepdims=True)
+        G = _unit_normals(rng, K)
         centre = rng.normal(size=3)
         b = G @ centre + rng.uniform(0.0, 1.0, size=K)  # centre is inside
         a0 = centre + 3 * rng.normal(size=3)
@@ -129,8 +134,7 @@ def test_taking_some_rows_first_gives_the_same_projection():
     other = 0
     for _ in range(400):
         K = int(rng.integers(2, 41))
-        G = rng.normal(size=(K, 3))
-        G /= np.linalg.norm(G, axis=1, keepdims=True)
+        G = _unit_normals(rng, K)
         centre = rng.normal(size=3)
         b = G @ centre + rng.uniform(-0.3, 1.0, size=K)  # sometimes empty
         a0 = centre + 3 * rng.normal(size=3)
@@ -153,8 +157,7 @@ def test_the_most_violated_row_is_the_one_a_scan_in_order_finds():
     found = 0
     for _ in range(2000):
         K = int(rng.integers(1, 41))
-        G = rng.normal(size=(K, 3))
-        G /= np.linalg.norm(G, axis=1, keepdims=True)
+        G = _unit_normals(rng, K)
         b = rng.uniform(-1.0, 3.0, size=K)
         into, reps = rng.integers(0, K, size=K // 2), rng.integers(0, K, size=K // 2)
         G[into], b[into] = G[reps], b[reps]  # rows repeated: equal violations
