@@ -215,8 +215,11 @@ def run_kernels(system, sc, body: str) -> list:
             entries.append(fixed_grid_steps)
     if body != "none":  # one compiled control period per body type, with the certificate or without it
         from .sim import control_step
+        from .sim.certificate_threads import certificate_threads
 
-        entries.append(control_step._pointmass_period if body == "pointmass" else control_step._quadrotor_period)
+        threaded = sc.physics.body_filter and certificate_threads(sc.physics.certificate_threads, sc.N, body) > 1
+        entries.append(control_step._pointmass_period if body == "pointmass" else
+                       control_step._quadrotor_period_threads if threaded else control_step._quadrotor_period)
     return entries
 
 

@@ -228,6 +228,7 @@ class PhysicsSettings:
     contact_check: str = "auto"
     loop: str = "reference"
     body_filter: bool = True  # the body certificate (saar_mj.sim.certificate) in the physics loop
+    certificate_threads: int | str = "auto"  # its threads: "auto" or a number, 1 serial (saar_mj.sim.certificate_threads)
     wind: Wind = Wind()
     start: str = "reference"
 

@@ -94,7 +94,7 @@ def _read_physics(phys: TomlTable, integration: IntegrationSettings, names: list
     check, the loop, the bodies' start and the body certificate."""
     path = phys.path
     phys.check_keys({"timestep", "control_period", "margin", "noise", "weak_motor", "contact_check", "loop",
-                     "body_filter", "wind", "start"})
+                     "body_filter", "certificate_threads", "wind", "start"})
     pd = PhysicsSettings()
     timestep = phys.number("timestep", pd.timestep, positive=True)
     control_period = phys.number("control_period", pd.control_period, positive=True)
@@ -124,8 +124,19 @@ def _read_physics(phys: TomlTable, integration: IntegrationSettings, names: list
                            weak_motor=tuple(weak_motor),
                            contact_check=phys.string("contact_check", pd.contact_check, CONTACT_CHECKS),
                            loop=phys.string("loop", pd.loop, LOOPS),
-                           body_filter=phys.boolean("body_filter", pd.body_filter), wind=wind,
+                           body_filter=phys.boolean("body_filter", pd.body_filter),
+                           certificate_threads=_read_threads(phys, pd.certificate_threads), wind=wind,
                            start=phys.string("start", pd.start, STARTS))
+
+
+def _read_threads(phys: TomlTable, default: int | str) -> int | str:
+    """physics.certificate_threads: "auto" or a whole number of threads >= 1 (1: the serial kernel)."""
+    value = phys.raw("certificate_threads", default)
+    if value == "auto":
+        return value
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise phys.error("certificate_threads", f'must be "auto" or a whole number of threads >= 1, got {value!r}')
+    return value
 
 
 def _declared_names(data: dict) -> list[str] | None:

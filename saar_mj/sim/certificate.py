@@ -946,7 +946,8 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
         R = _slewed_radius(v, ahold, last, Tv, prm, _extent(p))
     else:
         R = _pair_radius(_screen_bounds(v), prm, _extent(p))
-    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts)
+    _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts,
+               0, p.shape[0] - 1)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts)
     _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code, work)
     bits = _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, override, counts)
@@ -1040,22 +1041,23 @@ _FEW = 16  # pairs below which each pair scans the vertices itself
 
 
 @njit_with(cache=True, error_model="numpy")
-def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts):
-    """Every pair's braking barrier (pairs closer than R, the pair radius) split into its agents' rows, those
-    that can bind (over U, and inside the slew box along the axes of ``frame``); pairs already inside D are
-    marked to brake apart, and pairs with h < 0 counted.  The
+def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts,
+               lo, hi):
+    """The braking barrier of every pair (i, j > i) with lo <= i < hi (pairs closer than R, the pair radius) split
+    into its agents' rows, those that can bind (over U, and inside the slew box along the axes of ``frame``); pairs
+    already inside D are marked to brake apart, and pairs with h < 0 counted.  The
     pairs go in blocks in the order (i, j > i); each step is one pass over a block's arrays (a loop
     without branches, which the compiler runs several pairs at a time), then the rows are appended pair by
     pair in that order."""
     N = p.shape[0]
-    i, j = _first_within(p, R * R)
-    if i == N - 1:  # no pair is closer than R
+    i, j = _first_within(p, R * R, lo, hi)
+    if i >= hi:  # no pair of the range is closer than R
         return
     size = min(_BLOCK, N * (N - 1) // 2)
     S = np.empty((_FIELDS, size))
     K = np.empty((4, size), dtype=np.int64)  # i, j, the vertices of s_i(n) and s_j(-n)
-    while i < N - 1:
-        m, i, j = _gather_pairs(p, v, last, ahold, R * R, i, j, S, K)
+    while i < hi:
+        m, i, j = _gather_pairs(p, v, last, ahold, R * R, i, j, hi, S, K)
         _directions(S, m)
         _supports(UV, S, K, m)
         for t in range(m):  # the pair's ramp time: the longer of its agents' to their braking vertices
@@ -1065,25 +1067,25 @@ def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b,
 
 
 @njit_with(cache=True)
-def _first_within(p, R2):
-    """The first pair (i, j > i) closer than the pair radius (squared: R2); (N - 1, N) where none is."""
+def _first_within(p, R2, lo, hi):
+    """The first pair (i, j > i), lo <= i < hi, closer than the pair radius (squared: R2); (hi, hi + 1) where none is."""
     N = p.shape[0]
-    for i in range(N - 1):
+    for i in range(lo, hi):
         for j in range(i + 1, N):
             d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
             if d0 * d0 + d1 * d1 + d2 * d2 < R2:
                 return i, j
-    return N - 1, N
+    return hi, hi + 1
 
 
 @njit_with(cache=True, error_model="numpy")
-def _gather_pairs(p, v, last, ahold, R2, i, j, S, K):
-    """From pair (i, j) on, the next pairs closer than the pair radius (squared: R2) as the columns of S (d,
-    dv, the difference of the accelerations at the lag's end and the agents' last commands) and K; returns
-    their count and the pair to start the next block from.  With no radius (R2 = inf) the rest of agent i's
-    pairs, as many as the block holds, in one loop without a test."""
+def _gather_pairs(p, v, last, ahold, R2, i, j, hi, S, K):
+    """From pair (i, j) on, the next pairs closer than the pair radius (squared: R2) whose first agent is below hi, as
+    the columns of S (d, dv, the difference of the accelerations at the lag's end and the agents' last commands) and
+    K; returns their count and the pair to start the next block from.  With no radius (R2 = inf) the rest of agent
+    i's pairs, as many as the block holds, in one loop without a test."""
     N, m = p.shape[0], 0
-    while i < N - 1 and m < S.shape[1]:
+    while i < hi and m < S.shape[1]:
         if R2 == np.inf:
             n = min(N - j, S.shape[1] - m)
             for k in range(n):
@@ -1506,39 +1508,54 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow,
 
 @njit_with(cache=True, inline="always")
 def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code, work):
-    """Each agent's QP: an a_nom inside U and the slew box whose rows hold is kept; else the projection onto
-    its rows, U's facets and the slew box (``work``: :func:`_project`'s scratch).  An agent whose QP has no
-    answer brakes, with the partners of its failing rows (violated at a_nom, or asking to part)."""
+    """Each agent's QP (:func:`_agent_qp`) in turn; an agent whose QP has no answer brakes, with the partners of its
+    failing rows (:func:`_part`), so that a later partner skips its own QP."""
     for i in range(a_nom.shape[0]):
-        for ax in range(3):
-            acc[i, ax] = a_nom[i, ax]
-        code[i] = 0
-        if brake[i]:
-            continue
-        k = _slewed_set(UG, Ub, prm, last[i], frame[i], G[i], b[i], J[i], nrow[i])
-        if not bad[i]:
-            inside = True
-            for q in range(nrow[i], k):
-                g = G[i, q]
-                if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] + _tol(b[i, q]):
-                    inside = False
-                    break
-            if inside:
-                continue
-        if _project_first(a_nom[i], G[i], b[i], k, nrow[i], acc[i], work):  # U's facets and the box first
-            code[i] = 2 if bad[i] else 1
-            continue
-        brake[i] = True
-        for q in range(nrow[i]):  # the rows that fail: violated at a_nom or asking to part (pairs': and can bind)
-            g, j = G[i, q], J[i, q]
-            if (g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] or b[i, q] < 0) and (
-                    j < 0 or _can_bind(frame[i], g[0], g[1], g[2], b[i, q], last[i, 0], last[i, 1], last[i, 2], prm)):
+        if not _agent_qp(i, a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, acc, code, work):
+            _part(i, a_nom, prm, last, frame, G, b, J, nrow, brake, push)
+
+
+@njit_with(cache=True, inline="always")
+def _agent_qp(i, a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, acc, code, work):
+    """Agent i's QP: an a_nom inside U and the slew box whose rows hold is kept; else the projection onto its rows,
+    U's facets and the slew box (``work``: :func:`_project`'s scratch).  False where it has no answer (an agent
+    marked to brake is left to the backup: True); it writes agent i's rows, acc and code only."""
+    for ax in range(3):
+        acc[i, ax] = a_nom[i, ax]
+    code[i] = 0
+    if brake[i]:
+        return True
+    k = _slewed_set(UG, Ub, prm, last[i], frame[i], G[i], b[i], J[i], nrow[i])
+    if not bad[i]:
+        inside = True
+        for q in range(nrow[i], k):
+            g = G[i, q]
+            if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] + _tol(b[i, q]):
+                inside = False
+                break
+        if inside:
+            return True
+    if _project_first(a_nom[i], G[i], b[i], k, nrow[i], acc[i], work):  # U's facets and the box first
+        code[i] = 2 if bad[i] else 1
+        return True
+    return False
+
+
+@njit_with(cache=True, inline="always")
+def _part(i, a_nom, prm, last, frame, G, b, J, nrow, brake, push):
+    """Agent i, whose QP has no answer, brakes, and so do the partners of its failing rows (violated at a_nom or
+    asking to part; a pair's: and can bind): each parts along its side of the row's normal."""
+    brake[i] = True
+    for q in range(nrow[i]):
+        g, j = G[i, q], J[i, q]
+        if (g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] or b[i, q] < 0) and (
+                j < 0 or _can_bind(frame[i], g[0], g[1], g[2], b[i, q], last[i, 0], last[i, 1], last[i, 2], prm)):
+            for ax in range(3):
+                push[i, ax] -= g[ax]  # agent i parts along -g (n for its pair rows, e_z for the floor)
+            if j >= 0:
+                brake[j] = True
                 for ax in range(3):
-                    push[i, ax] -= g[ax]  # agent i parts along -g (n for its pair rows, e_z for the floor)
-                if j >= 0:
-                    brake[j] = True
-                    for ax in range(3):
-                        push[j, ax] += g[ax]
+                    push[j, ax] += g[ax]
 
 
 @njit_with(cache=True, inline="always")

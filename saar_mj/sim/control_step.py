@@ -17,7 +17,8 @@ import mujoco
 import numpy as np
 
 from ..saar.jit import njit_with
-from .certificate import BodyCertificate, _attitude_answer, _packed_answer
+from .certificate import BodyCertificate, _attitude_answer, _packed_answer, _views
+from .certificate_threads import ThreadRows, _attitude_answer_threads
 from .tracking import PointMassTracker, QuadrotorTracker, _point_mass_accel, _se3_commands, _se3_force
 
 _NO_CERT = (np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_))  # the buffers passed without it
@@ -25,11 +26,12 @@ CUT = 8  # the bit of control_period's answer set when a tracker's request was c
 
 
 def control_period(tracker, cert: BodyCertificate | None, data: mujoco.MjData, x: np.ndarray, v: np.ndarray,
-                   a: np.ndarray) -> tuple[bool, np.ndarray]:
+                   a: np.ndarray, threads: ThreadRows | None = None) -> tuple[bool, np.ndarray]:
     """Track references ``x, v, a`` [N, 3] (world) for one control period: measure (noise included, kept in
     ``tracker.pos`` and ``tracker.vel``), form the commanded accelerations (``tracker.acc``), filter them
-    through ``cert`` when given (its bits, tally and log then in its buffers) and write the actuator commands
-    to ``data.ctrl``.  Returns whether a request was cut and the accelerations the actuators were given."""
+    through ``cert`` when given (its bits, tally and log then in its buffers; quadrotors: on the threads of
+    ``threads`` where given, :mod:`~saar_mj.sim.certificate_threads`) and write the actuator commands to
+    ``data.ctrl``.  Returns whether a request was cut and the accelerations the actuators were given."""
     if tracker.noise is not None:
         dp, dv = tracker._noise()
     else:
@@ -44,11 +46,12 @@ def control_period(tracker, cert: BodyCertificate | None, data: mujoco.MjData, x
         assert isinstance(tracker, QuadrotorTracker)
         tracker._R = tracker._R_buf
         tracker._qv = tracker._qv_buf
-        bits = _quadrotor_period(data.xpos.reshape(-1), data.qvel, data.xmat.reshape(-1), data.act, data.ctrl,
-                                 tracker._xpos, tracker._qvel, tracker._xmat, tracker._ctrl, dp, dv, x, v, a,
-                                 tracker._params, tracker.gravity, tracker.mix, tracker._mix_t, tracker._heading, tracker._F,
-                                 tracker.pos, tracker.vel, tracker.acc, tracker._qv, tracker._R, tracker.ctrl,
-                                 F, I, B, on)
+        period, extra = (_quadrotor_period, (on,)) if threads is None or not on else (
+            _quadrotor_period_threads, (*threads.buffers, threads.split))
+        bits = period(data.xpos.reshape(-1), data.qvel, data.xmat.reshape(-1), data.act, data.ctrl, tracker._xpos,
+                      tracker._qvel, tracker._xmat, tracker._ctrl, dp, dv, x, v, a, tracker._params, tracker.gravity,
+                      tracker.mix, tracker._mix_t, tracker._heading, tracker._F, tracker.pos, tracker.vel, tracker.acc,
+                      tracker._qv, tracker._R, tracker.ctrl, F, I, B, *extra)
     return bool(bits & CUT), cert._acc if on else tracker.acc
 
 
@@ -79,6 +82,28 @@ def _quadrotor_period(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp
                       heading, F_des, pos, vel, acc, qv, R, ctrl, F, I, B, on):
     """The quadrotors' period (the measurement of QuadrotorTracker._measure, then command, the certificate
     and apply; g the gravity); returns the certificate's bits, with CUT where the mixer cut a request."""
+    _quadrotor_command(xpos, qvel, xmat, ixpos, iqv, ixmat, dp, dv, x, v, a, prm, g, F_des, pos, vel, acc, qv, R)
+    if on:
+        bits, safe, rows = _attitude_answer(pos, vel, acc, R, qv, act, F, I, B)  # the answer and the rows it changed
+    else:
+        bits, safe, rows = 0, acc, np.zeros(pos.shape[0], dtype=np.bool_)
+    return bits | _quadrotor_apply(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl, ctrl_out, ic)
+
+
+@njit_with(cache=True)
+def _quadrotor_period_threads(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp, dv, x, v, a, prm, g, mix,
+                              mix_t, heading, F_des, pos, vel, acc, qv, R, ctrl, F, I, B, Fx, Ix, Bx, split):
+    """:func:`_quadrotor_period` with the certificate on the threads of a
+    :class:`~saar_mj.sim.certificate_threads.ThreadRows` (its buffers Fx, Ix, Bx and split)."""
+    _quadrotor_command(xpos, qvel, xmat, ixpos, iqv, ixmat, dp, dv, x, v, a, prm, g, F_des, pos, vel, acc, qv, R)
+    bits = _attitude_answer_threads(pos, vel, acc, R, qv, act, F, I, B, Fx, Ix, Bx, split)
+    views = _views(F, I, B)  # the answer (acc) and the rows it changed
+    return bits | _quadrotor_apply(F_des, views[9], views[19], qv, R, heading, prm, mix, mix_t, ctrl, ctrl_out, ic)
+
+
+@njit_with(cache=True, inline="always")
+def _quadrotor_command(xpos, qvel, xmat, ixpos, iqv, ixmat, dp, dv, x, v, a, prm, g, F_des, pos, vel, acc, qv, R):
+    """The measurement (positions, attitudes, velocities, noise added) and the tracking law's accelerations."""
     mass = prm[0]
     for i in range(pos.shape[0]):
         for k in range(3):
@@ -94,15 +119,14 @@ def _quadrotor_period(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat, ic, dp
         for k in range(3):
             acc[i, k] = F_des[i, k] / mass
         acc[i, 2] -= g
-    if on:
-        bits, safe, rows = _attitude_answer(pos, vel, acc, R, qv, act, F, I, B)  # the answer and the rows it changed
-    else:
-        bits, safe, rows = 0, acc, np.zeros(pos.shape[0], dtype=np.bool_)
-    if _se3_commands(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl):
-        bits |= CUT
+
+
+@njit_with(cache=True, inline="always")
+def _quadrotor_apply(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl, ctrl_out, ic):
+    """The rotor commands for the accelerations ``safe`` (the rows it changed: ``rows``) into ``data.ctrl``; CUT
+    where the mixer cut a request, else 0."""
+    bits = CUT if _se3_commands(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl) else 0
     for i in range(ctrl.shape[0]):
         for m in range(ctrl.shape[1]):
             ctrl_out[ic[i, m]] = ctrl[i, m]
     return bits
-
-

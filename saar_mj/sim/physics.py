@@ -69,6 +69,7 @@ from ..errors import InputError
 from ..saar.reference import ReferenceRun
 from ..scenario import Scenario
 from .certificate import BodyCertificate, body_bounds
+from .certificate_threads import ThreadRows, certificate_threads
 from .control_step import control_period
 from .scene import SceneModel, build_model, listed_contacts
 from .tracking import MeasurementNoise, filtered_acceleration, make_tracker
@@ -266,6 +267,8 @@ class BodyLoop:
         self.bounds = body_bounds(self.tracker, sc.physics.control_period)
         # the certificate logs p^ and the override of each period and tallies the periods it acted in
         self.cert = BodyCertificate(self.bounds, sc.d_s, N, periods=T) if self.body_filter else None
+        threads = certificate_threads(sc.physics.certificate_threads, N, body) if self.cert is not None else 1
+        self.threads = ThreadRows(N, threads) if threads > 1 else None  # the certificate's threads (None: serial)
         # followers whose command the certificate changed in the last act (its buffer)
         self.changed = self.cert._rows if self.cert is not None else np.zeros(N, dtype=bool)
         self.control_wall = np.zeros(T)  # s in the compiled control period k, with the certificate or without
@@ -334,7 +337,7 @@ class BodyLoop:
         become actuator commands."""
         wall0 = time.perf_counter()
         model, data, k = self.model, self.data, self.k
-        cut, applied = control_period(self.tracker, self.cert, data, x, v, a)
+        cut, applied = control_period(self.tracker, self.cert, data, x, v, a, self.threads)
         spent = time.perf_counter() - wall0
         self.control_wall[k] = spent
         self.saturated += cut

@@ -353,7 +353,8 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
             nrow = np.zeros(N, dtype=np.int64)
             flags, push, counts = np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
             _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, np.inf, np.ones((N, len(bounds.V))),
-                       np.tile(np.eye(3), (N, 1, 1)), cert._G, cert._b, cert._j, nrow, flags[0], flags[1], push, counts)
+                       np.tile(np.eye(3), (N, 1, 1)), cert._G, cert._b, cert._j, nrow, flags[0], flags[1], push, counts,
+                       0, N - 1)
             if near:
                 formed_near += nrow[:2].sum() > 0
             else:
@@ -477,7 +478,7 @@ def test_the_rows_formed_in_blocks_are_those_of_each_pair_bit_for_bit(sc, body):
         nrow, flags = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool)
         push, counts = np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
         _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, flags[0],
-                   flags[1], push, counts)
+                   flags[1], push, counts, 0, N - 1)
         for name, x, y in zip(("G", "b", "J", "nrow", "bad", "brake", "push", "counts"), want,
                               (G, b, J, nrow, flags[0], flags[1], push, counts)):
             assert np.array_equal(x, y), name
@@ -725,7 +726,8 @@ def _qp_answers(cert, p, v, a_nom, last, frame, R, prm_rows):
     G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
     nrow, flags, push, counts = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
     ph, vh, ah = cert._p.copy(), cert._v.copy(), cert._a_end.copy()
-    _pair_rows(ph, vh, a_nom, UV, prm_rows, last, ah, True, R, Tv, frame, G, b, J, nrow, flags[0], flags[1], push, counts)
+    _pair_rows(ph, vh, a_nom, UV, prm_rows, last, ah, True, R, Tv, frame, G, b, J, nrow, flags[0], flags[1], push, counts,
+               0, N - 1)
     _floor_rows(ph, vh, a_nom, UV, prm, last, ah, True, Tv, G, b, J, nrow, flags[0], flags[1], push, counts)
     acc, code = np.zeros((N, 3)), np.zeros(N, dtype=np.int64)
     _agent_qps(a_nom, cert.UG, cert.Ub, prm, last, frame, G, b, J, nrow, flags[0], flags[1], push, acc, code,
