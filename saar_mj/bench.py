@@ -173,8 +173,11 @@ def _body_figures(result, body: str) -> dict:
         cost = certificate_cost_us(result, run_scene(sc, body=body, progress=False, body_filter=False))
     else:
         cost = {"added": None, "step": float(np.median(result.bodies.mujoco_wall_s)) * 1e6}
+    from .sim.certificate_threads import certificate_threads
+
+    threads = certificate_threads(sc.physics.certificate_threads, sc.N, body) if s["body_filter"] else None
     return dict(filter_us=cost["added"], mj_step_us=cost["step"], mj_step_alone_us=mj_step_us(sc, body),
-                substeps=round(sc.physics.control_period / sc.physics.timestep), body_filter=s["body_filter"],
+                threads=threads, substeps=round(sc.physics.control_period / sc.physics.timestep), body_filter=s["body_filter"],
                 contacts_floor=s["contacts_floor"], body_filter_active_s=s["body_filter_active_s"])
 
 
@@ -624,13 +627,14 @@ def print_body_certificate(results: list[dict]) -> None:
         print("\n## Body certificate per control step (in-process, after warm-up): the wall time it adds (medians over "
               "the periods: compiled control periods with it less without, the same scene run again without it) "
               "against mj_step in the run (every physics step of the period), and mj_step timed alone on the case's "
-              "scene")
-        print(f"{'case':<17} {'N':>4} {'filter':>6} {'added us':>9} {'mj_step us':>11} {'added/step':>11} "
+              "scene; threads: the certificate's (physics.certificate_threads, 1 the serial kernel)")
+        print(f"{'case':<17} {'N':>4} {'filter':>6} {'threads':>7} {'added us':>9} {'mj_step us':>11} {'added/step':>11} "
               f"{'alone us':>9} {'active s':>9} {'contacts':>9}")
         for r in body_rows:
             added = "-" if r["filter_us"] is None else f"{r['filter_us']:.1f}"
             ratio = "-" if r["filter_us"] is None else f"{r['filter_us'] / r['mj_step_us']:.2f}"
-            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {added:>9} "
+            print(f"{r['case']:<17} {r['N']:>4} {'on' if r['body_filter'] else 'off':>6} {r.get('threads') or '-':>7} "
+                  f"{added:>9} "
                   f"{r['mj_step_us']:11.1f} {ratio:>11} {r['mj_step_alone_us'] * r['substeps']:9.1f} "
                   f"{r['body_filter_active_s']:9.3f} {r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
         by_case = {r["case"]: r for r in body_rows}

@@ -21,6 +21,12 @@ in time, never ahead of time: a paper scene keeps its serial code built ahead of
 
 So every agent's QP has the serial kernel's rows in the serial order, and the answers, codes, backups and counts
 are the serial ones; only a braking agent's parting direction is summed in another order (rounding).
+
+Between the three parallel steps of a period the threads wait for each other, and between periods (MuJoCo's
+step) the other threads have nothing to do: ``import saar_mj`` has them sleep then (``OMP_WAIT_POLICY=passive``
+unless the environment chose), and waking them costs each step some microseconds.  Where the other cores are
+busy with other processes the threads wait for one at every step, and the threaded period can be slower than the
+serial one: ``certificate_threads = 1`` keeps the serial kernel.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ from .certificate import (EVERY_ROW, PREDICTION_ROWS, _agent_qp, _backup, _exten
                           _predict_attitude, _ramp_times, _slewed_radius, _views)
 from .projection import _qp_work
 
-THREADS_FROM_N = 30  # auto: quadrotor swarms from this size on use every thread (the crossover, measured)
+THREADS_FROM_N = 30  # auto: quadrotor swarms from this size on use every thread (scripts/certificate_cost.py)
 
 
 def available_threads() -> int:
