@@ -85,7 +85,7 @@ def test_off_is_the_tracking_law_alone(sc, references, monkeypatch):
     off = simulate_bodies(sc, ref, "quadrotor", body_filter=False)
     calls = []
 
-    def ignored(tracker, cert, data, x, v, a):
+    def ignored(tracker, cert, data, x, v, a, threads=None):
         acc = tracker.command(data, x, v, a)
         calls.append(cert(tracker.pos, tracker.vel, acc, tracker.attitude(data)))
         return tracker.apply(data, acc), acc
