@@ -9,7 +9,7 @@ over the periods, and means, which keep the periods in which another process hel
 of whole ``run_scene`` calls on / off, their ratio and the ratios of the single pairs.  The paper scene (20
 s) with point masses and quadrotors always, then each CASE (``N<k>[+hover|+safe]:SECONDS`` as in
 ``certificate_check.py``, quadrotors), there with the certificate's serial kernel and its threaded one
-(``physics.certificate_threads`` 1 and "auto", :mod:`saar_mj.sim.certificate_threads`) in turn: besides the
+(``physics.certificate_threads`` 1 and the cores available, at least 2, :mod:`saar_mj.sim.certificate_threads`) in turn: besides the
 added wall time per control step, the added CPU time per control step (the process's, every thread of it, of
 whole run_scene calls on less off, over the control periods), so that what the second core costs shows; and
 whole ``saar-mj run`` processes of the case's scene (serial, threaded, off), which include the threaded run's
@@ -27,12 +27,12 @@ from pathlib import Path
 
 from saar_mj.bench import certificate_cost_us, mj_step_us
 from saar_mj.runner import resolve_scene, run_scene
-from saar_mj.sim.certificate_threads import certificate_threads
+from saar_mj.sim.certificate_threads import available_threads
 
 sys.path.insert(0, str(Path(__file__).parent))
 from certificate_check import scene  # noqa: E402
 
-KERNELS = {"serial": 1, "threaded": "auto"}  # physics.certificate_threads of the cases' two kernels
+KERNELS = {"serial": 1, "threaded": max(2, available_threads())}  # physics.certificate_threads of the two kernels
 
 
 def _timed(sc, body: str, on: bool):
@@ -126,8 +126,7 @@ def report(name: str, sc, body: str, repeats: int) -> None:
 
 def report_kernels(name: str, sc, body: str, repeats: int) -> None:
     """A case with the serial and the threaded kernel: added wall and CPU per control step, whole processes."""
-    threads = certificate_threads("auto", sc.N, body)
-    print(f"{name} {body} (N = {sc.N}; the threaded kernel on {threads} thread(s) here):", flush=True)
+    print(f"{name} {body} (N = {sc.N}; the threaded kernel on {KERNELS['threaded']} threads):", flush=True)
     for kernel, m in alternated(sc, body, repeats, KERNELS).items():
         k = m["cost"]
         print(f"  {kernel:>8}: per control step the certificate adds {k['added']:.1f} us of wall time (means "
