@@ -575,7 +575,7 @@ class BodyCertificate:
 
 from ..saar.jit import njit_with  # noqa: E402
 
-from .projection import _project, _project_first, _qp_work, _tol  # noqa: E402
+from .projection import _project_boxed, _project_first, _qp_work, _tol  # noqa: E402
 from .tracking import _se3_attitude, _se3_desired  # noqa: E402
 
 
@@ -1525,7 +1525,7 @@ def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push,
                     break
             if inside:
                 continue
-        if _project_first(a_nom[i], G[i], b[i], k, nrow[i], acc[i], work):  # U's facets and the box first
+        if _qp(a_nom[i], G[i], b[i], k, nrow[i], prm, acc[i], work):  # U's facets and the box first
             code[i] = 2 if bad[i] else 1
             continue
         brake[i] = True
@@ -1539,6 +1539,15 @@ def _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push,
                     brake[j] = True
                     for ax in range(3):
                         push[j, ax] += g[ax]
+
+
+@njit_with(cache=True, inline="always")
+def _qp(a0, G, b, k, first, prm, x, work):
+    """The projection of a0 onto the k rows of :func:`_slewed_set` (those from ``first`` on taken first); with a
+    lag started from the slew box's own projection, its last six rows (:func:`_project_boxed`)."""
+    if int(prm[5]) > 0:
+        return _project_boxed(a0, G, b, k, first, k - 6, x, work)
+    return _project_first(a0, G, b, k, first, x, work)
 
 
 @njit_with(cache=True, inline="always")
@@ -1607,7 +1616,7 @@ def _brake(v, UG, Ub, prm, last, frame, brake, push, acc, code, counts):
                 u_ax = push[i, ax] / un if un > 0 else 0.0
                 want[ax] = -(v[i, ax] - vu * u_ax) / t_brake + 4 * s_max * u_ax
             k = _slewed_set(UG, Ub, prm, last[i], frame[i], GU, bU, JU, 0)
-            if not _project(want, GU, bU, k, acc[i], work):
+            if not _qp(want, GU, bU, k, 0, prm, acc[i], work):
                 _into(want, UG, Ub)
                 for ax in range(3):
                     acc[i, ax] = want[ax]

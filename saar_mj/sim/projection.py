@@ -1,9 +1,10 @@
 """The exact projection onto a polytope in R^3 that the body certificate's QPs solve.
 
 ``min ||a - a0||^2`` over ``{a : G a <= b}`` with unit row normals, by the dual active-set method of Goldfarb and
-Idnani (Mathematical Programming 27, 1983) with the identity Hessian: start at ``a0``, add the most violated row,
-take primal and dual steps (dropping rows whose multiplier reaches zero) until every row holds.  In R^3 at most
-three rows are active.  The functions allocate nothing (their scratch comes from :func:`_qp_work` or from the
+Idnani (Mathematical Programming 27, 1983) with the identity Hessian: start at ``a0`` (or, where the rows include
+a box, at a0's projection onto the box, which is known in closed form), add the most violated row, take primal
+and dual steps (dropping rows whose multiplier reaches zero) until every row holds.  In R^3 at most three rows
+are active.  The functions allocate nothing (their scratch comes from :func:`_qp_work` or from the
 caller's buffers), so the certificate can call them every control period.
 """
 
@@ -30,22 +31,67 @@ def _project(a0, G, b, K, x, work):
 
 @njit_with(cache=True)
 def _project_first(a0, G, b, K, first, x, work):
-    """:func:`_project`, the rows from ``first`` on taken first.  The dual active-set method of Goldfarb and
-    Idnani (Math. Programming 27, 1983) with the identity Hessian: start at a0, add the most violated row,
-    take primal and dual steps (dropping rows whose multiplier reaches zero) until it holds; at most three
-    rows are active in R^3.  Any violated row may be the next one added, the answer is the same: here the
-    most violated of the rows from ``first`` on while one of them is, then of all (a QP's facets of U and
-    slew box first, where its answer mostly lies: fewer passes over its barrier rows).  ``work``
-    (:func:`_qp_work`) holds its small arrays, so that a call allocates none."""
+    """:func:`_project`, the rows from ``first`` on taken first (a cold start at a0, see :func:`_active_set`)."""
     for k in range(3):  # loops, not slice copies: each of those compiles a formatted shape-mismatch message
         x[k] = a0[k]
-    M, W, vecs, act = work  # the active rows' Gram matrix, the solve's scratch, four vectors, the active rows
-    u, rhs, r, z = vecs[0], vecs[1], vecs[2], vecs[3]
+    return _active_set(G, b, K, first, x, work, _clear(work))
+
+
+@njit_with(cache=True)
+def _project_boxed(a0, G, b, K, first, box, x, work):
+    """:func:`_project_first` where the rows ``box`` to ``box + 5`` are a box: rows ``box + 2k`` and ``box + 2k + 1``
+    are ``+e_k`` and ``-e_k`` (e_0, e_1, e_2 orthonormal).  It starts from the box's own projection (:func:`_box_start`), not from a0: the same answer, and the same verdict on an
+    empty set, without the active-set steps that would add the box's rows one by one."""
+    return _active_set(G, b, K, first, x, work, _box_start(a0, G, b, box, x, work))
+
+
+@njit_with(cache=True, inline="always")
+def _clear(work):
+    """Zero the active-set scratch (no row active): returns 0, the number of active rows."""
+    M, W, vecs, act = work
     for k in range(3):
-        u[k] = rhs[k] = r[k] = 0.0
+        vecs[0, k] = vecs[1, k] = vecs[2, k] = 0.0
         for q in range(3):
             M[k, q] = 0.0
-    m = 0
+    return 0
+
+
+@njit_with(cache=True, inline="always")
+def _box_start(a0, G, b, box, x, work):
+    """The projection x_b of a0 onto the box of :func:`_project_boxed` in closed form: each axis' violated row
+    (beyond its tolerance) moved onto, ``x_b = a0 - sum_w (g_w . a0 - b_w) g_w``, that is
+    ``c + sum_k e_k clip(e_k . (a0 - c), -sigma_k, sigma_k)`` for the box ``|e_k . (a - c)| <= sigma_k``.  Those
+    rows, active, with the multipliers ``u_w = g_w . a0 - b_w > 0`` (the rows are orthonormal, their Gram matrix
+    the identity) are a start of the dual active-set method: x_b is the projection of a0 onto them alone.
+    Returns the number of active rows (their indices and multipliers in ``work``)."""
+    for k in range(3):
+        x[k] = a0[k]
+    m = _clear(work)
+    u, act = work[2][0], work[3]
+    for ax in range(3):
+        for w in (box + 2 * ax, box + 2 * ax + 1):  # at most one of the two, even where the box is empty
+            over = G[w, 0] * a0[0] + G[w, 1] * a0[1] + G[w, 2] * a0[2] - b[w]
+            if over > _tol(b[w]):
+                for k in range(3):
+                    x[k] -= over * G[w, k]
+                act[m], u[m] = w, over
+                m += 1
+                break
+    return m
+
+
+@njit_with(cache=True)
+def _active_set(G, b, K, first, x, work, m):
+    """The dual active-set method of Goldfarb and Idnani (Math. Programming 27, 1983) with the identity Hessian,
+    from x with the m rows ``work[3][:m]`` active and multipliers ``work[2][0][:m] >= 0`` (x the projection of a0 onto
+    those rows alone: a0 itself with none): add the most violated row, take primal and dual steps (dropping
+    rows whose multiplier reaches zero) until it holds; at most three rows are active in R^3.  Any violated row
+    may be the next one added, the answer is the same: here the most violated of the rows from ``first`` on
+    while one of them is, then of all (a QP's facets of U and slew box first, where its answer mostly lies:
+    fewer passes over its barrier rows).  ``work`` (:func:`_qp_work`) holds its small arrays, so that a call
+    allocates none.  Returns False when the rows cannot all hold."""
+    M, W, vecs, act = work  # the active rows' Gram matrix, the solve's scratch, four vectors, the active rows
+    u, rhs, r, z = vecs[0], vecs[1], vecs[2], vecs[3]
     for _ in range(4 * K + 16):
         p, first = _next_row(G, b, K, first, x)  # none: x is the answer
         if p < 0:
