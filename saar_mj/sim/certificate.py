@@ -696,7 +696,7 @@ def _into(a, UG, Ub):
 
 PLANT = 77  # length of AttitudePlant.vector
 PRM = 21  # length of the kernel's parameters (see _certify)
-QP_ROWS, PREDICTION_ROWS = 10, 9  # rows of three of _project's scratch and of _predict_attitude's
+QP_ROWS, PREDICTION_ROWS = 3, 9  # rows of three of _project's scratch and of _predict_attitude's
 
 
 def _sizes(dims):
@@ -731,7 +731,7 @@ def _views(F, I, B):
     o += N * K
     acc, push, ahold = F3[o:o + N], F3[o + N:o + 2 * N], F3[o + 2 * N:o + 3 * N]
     o += 3 * N
-    qp = F3[o:o + 3], F3[o + 3:o + 6], F3[o + 6:o + 10]  # the Gram matrix, the solve's scratch, u, rhs, r, z
+    qp = F3[o:o + 3]  # u, r, z
     o += QP_ROWS
     work3 = F3[o:o + PREDICTION_ROWS]
     f = 3 * rows3
@@ -752,7 +752,7 @@ def _views(F, I, B):
     g += 5 * N + 2
     nrow, qact, tally = I[g:g + N], I[g + N:g + N + 3], I[g + N + 3:g + N + 9]
     rows, flags = B[:N], (B[N:2 * N], B[2 * N:3 * N])
-    scratch = nrow, Tv, (qp[0], qp[1], qp[2], qact), (work3, u4)
+    scratch = nrow, Tv, (qp, qact), (work3, u4)
     return (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows,
             flags, scratch, tally, log)
 
@@ -1555,10 +1555,15 @@ def _slewed_set(UG, Ub, prm, last, E, G, b, J, k):
     """Append U's facets and, with a lag, the slew box ``|e_k . (a - last)| <= sigma_k`` along the columns e_k of
     the frame E [3, 3] to the rows ``G[:k], b[:k]`` (partners -2 and -3 in ``J``); returns the number of rows.
     With the box a facet that holds over all of it (its largest value there at most its offset) is left out: the
-    box and the facets kept are the same set (every facet kept where ``prm[EVERY_ROW]`` is set)."""
+    box and the facets kept are the same set (every facet kept where ``prm[EVERY_ROW]`` is set).  Most facets are
+    left out by the bound ``g . last + ||sigma||`` of that value (Cauchy-Schwarz: unit g, orthonormal e_k), one dot
+    product each."""
     boxed = int(prm[5]) > 0 and prm[EVERY_ROW] == 0
+    reach = math.sqrt(prm[16] ** 2 + prm[17] ** 2 + prm[18] ** 2) * (1.0 + 1e-9)  # >= sum_k sigma_k |g . e_k|
     for q in range(Ub.shape[0]):
-        if boxed and _box_top(E, UG[q, 0], UG[q, 1], UG[q, 2], last[0], last[1], last[2], prm) <= Ub[q]:
+        g0, g1, g2 = UG[q, 0], UG[q, 1], UG[q, 2]
+        if boxed and (g0 * last[0] + g1 * last[1] + g2 * last[2] + reach <= Ub[q]
+                      or _box_top(E, g0, g1, g2, last[0], last[1], last[2], prm) <= Ub[q]):
             continue
         G[k, 0], G[k, 1], G[k, 2] = UG[q, 0], UG[q, 1], UG[q, 2]
         b[k] = Ub[q]

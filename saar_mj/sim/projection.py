@@ -13,10 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..saar.jit import njit_with
-from ..saar.linsolve import solve_pivoted
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _tol(b):
     """Feasibility tolerance of a row with right-hand side b (m/s^2; the rows' normals are unit vectors)."""
     return 1e-9 * (1.0 + abs(b))
@@ -40,19 +39,18 @@ def _project_first(a0, G, b, K, first, x, work):
 @njit_with(cache=True)
 def _project_boxed(a0, G, b, K, first, box, x, work):
     """:func:`_project_first` where the rows ``box`` to ``box + 5`` are a box: rows ``box + 2k`` and ``box + 2k + 1``
-    are ``+e_k`` and ``-e_k`` (e_0, e_1, e_2 orthonormal).  It starts from the box's own projection (:func:`_box_start`), not from a0: the same answer, and the same verdict on an
-    empty set, without the active-set steps that would add the box's rows one by one."""
+    are ``+e_k`` and ``-e_k`` (e_0, e_1, e_2 orthonormal).  It starts from the box's own projection
+    (:func:`_box_start`), not from a0: the same answer, and the same verdict on an empty set, without the
+    active-set steps that would add the box's rows one by one."""
     return _active_set(G, b, K, first, x, work, _box_start(a0, G, b, box, x, work))
 
 
 @njit_with(cache=True, inline="always")
 def _clear(work):
     """Zero the active-set scratch (no row active): returns 0, the number of active rows."""
-    M, W, vecs, act = work
+    vecs = work[0]
     for k in range(3):
         vecs[0, k] = vecs[1, k] = vecs[2, k] = 0.0
-        for q in range(3):
-            M[k, q] = 0.0
     return 0
 
 
@@ -67,7 +65,7 @@ def _box_start(a0, G, b, box, x, work):
     for k in range(3):
         x[k] = a0[k]
     m = _clear(work)
-    u, act = work[2][0], work[3]
+    u, act = work[0][0], work[1]
     for ax in range(3):
         for w in (box + 2 * ax, box + 2 * ax + 1):  # at most one of the two, even where the box is empty
             over = G[w, 0] * a0[0] + G[w, 1] * a0[1] + G[w, 2] * a0[2] - b[w]
@@ -80,18 +78,18 @@ def _box_start(a0, G, b, box, x, work):
     return m
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _active_set(G, b, K, first, x, work, m):
     """The dual active-set method of Goldfarb and Idnani (Math. Programming 27, 1983) with the identity Hessian,
-    from x with the m rows ``work[3][:m]`` active and multipliers ``work[2][0][:m] >= 0`` (x the projection of a0 onto
+    from x with the m rows ``work[1][:m]`` active and multipliers ``work[0][0][:m] >= 0`` (x the projection of a0 onto
     those rows alone: a0 itself with none): add the most violated row, take primal and dual steps (dropping
     rows whose multiplier reaches zero) until it holds; at most three rows are active in R^3.  Any violated row
     may be the next one added, the answer is the same: here the most violated of the rows from ``first`` on
     while one of them is, then of all (a QP's facets of U and slew box first, where its answer mostly lies:
     fewer passes over its barrier rows).  ``work`` (:func:`_qp_work`) holds its small arrays, so that a call
     allocates none.  Returns False when the rows cannot all hold."""
-    M, W, vecs, act = work  # the active rows' Gram matrix, the solve's scratch, four vectors, the active rows
-    u, rhs, r, z = vecs[0], vecs[1], vecs[2], vecs[3]
+    vecs, act = work  # the multipliers u, the step directions r and z; the active rows
+    u, r, z = vecs[0], vecs[1], vecs[2]
     for _ in range(4 * K + 16):
         p, first = _next_row(G, b, K, first, x)  # none: x is the answer
         if p < 0:
@@ -102,19 +100,9 @@ def _active_set(G, b, K, first, x, work, m):
         up = 0.0
         added = False
         for _inner in range(16):
-            # with n = -g: r = (N^T N)^-1 N^T n_p, z = n_p - N r (n_p projected off the active normals)
-            for x1 in range(m):
-                rhs[x1] = G[act[x1], 0] * G[p, 0] + G[act[x1], 1] * G[p, 1] + G[act[x1], 2] * G[p, 2]
-                for y1 in range(m):
-                    M[x1, y1] = (G[act[x1], 0] * G[act[y1], 0] + G[act[x1], 1] * G[act[y1], 1]
-                                 + G[act[x1], 2] * G[act[y1], 2])
-            if m > 0 and solve_pivoted(M, rhs, m, r, W) < 1e-12:  # a (nearly) dependent active row
+            zz = _directions(G, act, m, p, r, z)
+            if zz < 0:  # a (nearly) dependent active row
                 return False
-            for k in range(3):
-                z[k] = -G[p, k]
-                for w in range(m):
-                    z[k] += r[w] * G[act[w], k]
-            zz = z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
             t1, kdrop = np.inf, -1  # dual step: the largest t keeping every multiplier >= 0
             for w in range(m):
                 if r[w] > 0 and u[w] / r[w] < t1:
@@ -130,9 +118,7 @@ def _active_set(G, b, K, first, x, work, m):
             for w in range(m):
                 u[w] -= t * r[w]
             up += t
-            if t == t2:
-                if m == 3:
-                    return False
+            if t == t2:  # never with three rows active (then z = 0, t2 = inf)
                 act[m], u[m] = p, up
                 m += 1
                 added = True
@@ -145,7 +131,49 @@ def _active_set(G, b, K, first, x, work, m):
     return False
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
+def _directions(G, act, m, p, r, z):
+    """The directions of :func:`_active_set`'s steps for row p with the m rows ``act[:m]`` active, in closed form
+    (no Gram matrix to solve): ``r[:m]`` the coefficients of g_p's projection onto the active normals' span,
+    ``r = (N^T N)^-1 N^T g_p`` with N = [g_act] (N^-1 g_p from cross products where m = 3), and the primal step
+    ``z = N r - g_p``, minus g_p's part off that span (0 where m = 3).  Returns |z|^2, or -1 where the active
+    normals are (nearly) dependent: the last one's squared distance from the others' span below 1e-12."""
+    g0, g1, g2 = G[p, 0], G[p, 1], G[p, 2]
+    if m == 3:
+        a, c, e = G[act[0]], G[act[1]], G[act[2]]
+        ac0, ac1, ac2 = a[1] * c[2] - a[2] * c[1], a[2] * c[0] - a[0] * c[2], a[0] * c[1] - a[1] * c[0]
+        det = ac0 * e[0] + ac1 * e[1] + ac2 * e[2]  # a . (c x e)
+        if det * det < 1e-12 * (ac0 * ac0 + ac1 * ac1 + ac2 * ac2):
+            return -1.0
+        r[0] = (g0 * (c[1] * e[2] - c[2] * e[1]) + g1 * (c[2] * e[0] - c[0] * e[2])
+                + g2 * (c[0] * e[1] - c[1] * e[0])) / det  # g_p . (c x e) / det
+        r[1] = (g0 * (e[1] * a[2] - e[2] * a[1]) + g1 * (e[2] * a[0] - e[0] * a[2])
+                + g2 * (e[0] * a[1] - e[1] * a[0])) / det  # g_p . (e x a) / det
+        r[2] = (g0 * ac0 + g1 * ac1 + g2 * ac2) / det  # g_p . (a x c) / det
+        z[0] = z[1] = z[2] = 0.0
+        return 0.0
+    z[0], z[1], z[2] = -g0, -g1, -g2
+    if m == 1:
+        a = G[act[0]]
+        r[0] = (a[0] * g0 + a[1] * g1 + a[2] * g2) / (a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        for k in range(3):
+            z[k] += r[0] * a[k]
+    elif m == 2:
+        a, c = G[act[0]], G[act[1]]
+        aa = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+        ac = a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
+        cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+        det = aa * cc - ac * ac  # the Gram matrix's; r by Cramer's rule
+        if det < 1e-12 * aa:
+            return -1.0
+        ag, cg = a[0] * g0 + a[1] * g1 + a[2] * g2, c[0] * g0 + c[1] * g1 + c[2] * g2
+        r[0], r[1] = (cc * ag - ac * cg) / det, (aa * cg - ac * ag) / det
+        for k in range(3):
+            z[k] += r[0] * a[k] + r[1] * c[k]
+    return z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
+
+
+@njit_with(cache=True, inline="always")
 def _next_row(G, b, K, first, x):
     """The row :func:`_project_first` adds next, -1 where none is violated, and the ``first`` to go on with: the
     most violated of the rows from ``first`` on while one of them is (then 0: every row)."""
@@ -156,7 +184,7 @@ def _next_row(G, b, K, first, x):
     return _most_violated(G, b, K, x), 0
 
 
-@njit_with(cache=True)
+@njit_with(cache=True, inline="always")
 def _most_violated(G, b, K, x):
     """The first of the rows violated most at x (largest g . x - b beyond its tolerance), -1 where none is.
     Four rows at a time, each of the four with its own running maximum (one chain of comparisons would
@@ -193,6 +221,6 @@ def _keep_worse(G, b, k, x0, x1, x2, worst, p):
 
 @njit_with(cache=True)
 def _qp_work():
-    """The scratch of :func:`_project` (the certificate's own lies in its buffers, see _views): the Gram matrix
-    and the solve's [3, 3] each, u, rhs, r, z [4, 3], the active rows [3]."""
-    return np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 3)), np.empty(3, dtype=np.int64)
+    """The scratch of :func:`_project` (the certificate's own lies in its buffers, see _views): u, r, z [3, 3], the
+    active rows [3]."""
+    return np.empty((3, 3)), np.empty(3, dtype=np.int64)

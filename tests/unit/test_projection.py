@@ -61,7 +61,7 @@ def test_a_wrong_box_start_is_found_out():
 
     def turned(a0, G, b, K, first, box, x, work):
         m = _box_start(a0, G, b, box, x, work)
-        work[2][0][:m] *= -1.0
+        work[0][0][:m] *= -1.0
         return _active_set(G, b, K, first, x, work, m)
 
     def unchecked(a0, G, b, K, first, box, x, work):
