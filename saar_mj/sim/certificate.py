@@ -575,7 +575,7 @@ class BodyCertificate:
 
 from ..saar.jit import njit_with  # noqa: E402
 
-from .projection import _project, _project_first, _qp_work, _tol  # noqa: E402
+from .projection import _project_boxed, _project_first, _qp_work, _tol  # noqa: E402
 from .tracking import _se3_attitude, _se3_desired  # noqa: E402
 
 
@@ -696,7 +696,7 @@ def _into(a, UG, Ub):
 
 PLANT = 77  # length of AttitudePlant.vector
 PRM = 21  # length of the kernel's parameters (see _certify)
-QP_ROWS, PREDICTION_ROWS = 10, 9  # rows of three of _project's scratch and of _predict_attitude's
+QP_ROWS, PREDICTION_ROWS = 3, 9  # rows of three of _project's scratch and of _predict_attitude's
 
 
 def _sizes(dims):
@@ -731,7 +731,7 @@ def _views(F, I, B):
     o += N * K
     acc, push, ahold = F3[o:o + N], F3[o + N:o + 2 * N], F3[o + 2 * N:o + 3 * N]
     o += 3 * N
-    qp = F3[o:o + 3], F3[o + 3:o + 6], F3[o + 6:o + 10]  # the Gram matrix, the solve's scratch, u, rhs, r, z
+    qp = F3[o:o + 3]  # u, r, z
     o += QP_ROWS
     work3 = F3[o:o + PREDICTION_ROWS]
     f = 3 * rows3
@@ -752,7 +752,7 @@ def _views(F, I, B):
     g += 5 * N + 2
     nrow, qact, tally = I[g:g + N], I[g + N:g + N + 3], I[g + N + 3:g + N + 9]
     rows, flags = B[:N], (B[N:2 * N], B[2 * N:3 * N])
-    scratch = nrow, Tv, (qp[0], qp[1], qp[2], qact), (work3, u4)
+    scratch = nrow, Tv, (qp, qact), (work3, u4)
     return (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows,
             flags, scratch, tally, log)
 
@@ -1535,7 +1535,7 @@ def _agent_qp(i, a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, acc
                 break
         if inside:
             return True
-    if _project_first(a_nom[i], G[i], b[i], k, nrow[i], acc[i], work):  # U's facets and the box first
+    if _qp(a_nom[i], G[i], b[i], k, nrow[i], prm, acc[i], work):  # U's facets and the box first
         code[i] = 2 if bad[i] else 1
         return True
     return False
@@ -1559,14 +1559,28 @@ def _part(i, a_nom, prm, last, frame, G, b, J, nrow, brake, push):
 
 
 @njit_with(cache=True, inline="always")
+def _qp(a0, G, b, k, first, prm, x, work):
+    """The projection of a0 onto the k rows of :func:`_slewed_set` (those from ``first`` on taken first); with a
+    lag started from the slew box's own projection, its last six rows (:func:`_project_boxed`)."""
+    if int(prm[5]) > 0:
+        return _project_boxed(a0, G, b, k, first, k - 6, x, work)
+    return _project_first(a0, G, b, k, first, x, work)
+
+
+@njit_with(cache=True, inline="always")
 def _slewed_set(UG, Ub, prm, last, E, G, b, J, k):
     """Append U's facets and, with a lag, the slew box ``|e_k . (a - last)| <= sigma_k`` along the columns e_k of
     the frame E [3, 3] to the rows ``G[:k], b[:k]`` (partners -2 and -3 in ``J``); returns the number of rows.
     With the box a facet that holds over all of it (its largest value there at most its offset) is left out: the
-    box and the facets kept are the same set (every facet kept where ``prm[EVERY_ROW]`` is set)."""
+    box and the facets kept are the same set (every facet kept where ``prm[EVERY_ROW]`` is set).  Most facets are
+    left out by the bound ``g . last + ||sigma||`` of that value (Cauchy-Schwarz: unit g, orthonormal e_k), one dot
+    product each."""
     boxed = int(prm[5]) > 0 and prm[EVERY_ROW] == 0
+    reach = math.sqrt(prm[16] ** 2 + prm[17] ** 2 + prm[18] ** 2) * (1.0 + 1e-9)  # >= sum_k sigma_k |g . e_k|
     for q in range(Ub.shape[0]):
-        if boxed and _box_top(E, UG[q, 0], UG[q, 1], UG[q, 2], last[0], last[1], last[2], prm) <= Ub[q]:
+        g0, g1, g2 = UG[q, 0], UG[q, 1], UG[q, 2]
+        if boxed and (g0 * last[0] + g1 * last[1] + g2 * last[2] + reach <= Ub[q]
+                      or _box_top(E, g0, g1, g2, last[0], last[1], last[2], prm) <= Ub[q]):
             continue
         G[k, 0], G[k, 1], G[k, 2] = UG[q, 0], UG[q, 1], UG[q, 2]
         b[k] = Ub[q]
@@ -1624,7 +1638,7 @@ def _brake(v, UG, Ub, prm, last, frame, brake, push, acc, code, counts):
                 u_ax = push[i, ax] / un if un > 0 else 0.0
                 want[ax] = -(v[i, ax] - vu * u_ax) / t_brake + 4 * s_max * u_ax
             k = _slewed_set(UG, Ub, prm, last[i], frame[i], GU, bU, JU, 0)
-            if not _project(want, GU, bU, k, acc[i], work):
+            if not _qp(want, GU, bU, k, 0, prm, acc[i], work):
                 _into(want, UG, Ub)
                 for ax in range(3):
                     acc[i, ax] = want[ax]
