@@ -1,5 +1,6 @@
 """One compiled dense linear solve for the small systems inside the kernels: the Newton steps of the
-implicit integrators (n x n) and the active-set steps of the body certificate (at most 3 x 3).
+implicit integrators (n x n).  (The body certificate's active-set steps, at most 3 x 3, are solved in closed
+form in :mod:`saar_mj.sim.projection`.)
 
 Gaussian elimination with partial pivoting, written out so that it allocates nothing and runs
 inside other compiled functions; the caller judges singularity from the smallest pivot returned."""
