@@ -8,11 +8,12 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
-# numba's OpenMP threads (the fixed-grid stepper's, the threaded body certificate's) sleep when they have nothing
-# to do instead of spinning: between two control periods MuJoCo steps on one thread, and a spinning thread takes
-# the second of two cores from it or from another process.  Unless the caller chose (read when OpenMP starts).
-if "GOMP_SPINCOUNT" not in _os.environ:
-    _os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+# numba's OpenMP threads (the fixed-grid stepper's, the threaded body certificate's) spin only briefly when they
+# have nothing to do, then sleep: GNU OpenMP's default spin outlasts MuJoCo's step between two control periods,
+# and a spinning thread takes the second of two cores from it or from another process.  Unless the caller chose
+# (read when OpenMP starts; GNU OpenMP only).
+if "OMP_WAIT_POLICY" not in _os.environ:
+    _os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 
 from .compiled import configure_cache as _configure_cache
 

@@ -23,10 +23,10 @@ So every agent's QP has the serial kernel's rows in the serial order, and the an
 are the serial ones; only a braking agent's parting direction is summed in another order (rounding).
 
 Between the three parallel steps of a period the threads wait for each other, and between periods (MuJoCo's
-step) the other threads have nothing to do: ``import saar_mj`` has them sleep then (``OMP_WAIT_POLICY=passive``
-unless the environment chose), and waking them costs each step some microseconds.  Where the other cores are
-busy with other processes the threads wait for one at every step, and the threaded period can be slower than the
-serial one: ``certificate_threads = 1`` keeps the serial kernel.
+step) the other threads have nothing to do: ``import saar_mj`` has them spin briefly and then sleep
+(``GOMP_SPINCOUNT=30000`` unless the environment chose), so that the steps of one period find them awake and
+MuJoCo's step keeps its core.  Where other processes keep every core busy the threads wait for one at every step,
+and the threaded period is no faster than the serial one: ``certificate_threads = 1`` keeps the serial kernel.
 """
 
 from __future__ import annotations
