@@ -97,9 +97,10 @@ below by ``C_lo = gamma (sqrt(2 A_lo u) - w)^3 - w sqrt(A_hi / (2 u)) - w k`` (`
 ``D + u`` is redundant once ``sigma C_lo >= s_max``; the bound is monotone in ``u``, and :func:`_pair_radius` finds the smallest such
 ``u`` per call to within a factor 1 + 0.5 / 2^6, unless it fails at ``u = e - D`` (``e`` the diagonal of the
 swarm's bounding box, which no pair exceeds): then no pair lies beyond the radius, and it is not searched.
-The rows are formed for blocks of pairs, step by step (the pairs' directions, supports, right-hand sides),
-each step one loop over the block's arrays without branches that the compiler runs on several pairs at
-once, and then appended pair by pair: the same operations on the same numbers as pair by pair.
+The rows are formed for blocks of pairs, step by step (the pairs' directions, supports, right-hand sides,
+which rows can bind), each step one loop over the block's arrays without branches that the compiler runs on
+several pairs at once, and then the rows kept are appended, each agent's in the pairs' order: the same
+operations on the same numbers as pair by pair.
 That radius is the plain barrier's (point masses, the delay model).
 
 With a lag the QP also keeps ``a`` in the slew box, ``a = c_last + sum_k delta_k b_k``, ``|delta_k| <= sigma_k``, so a
@@ -703,10 +704,10 @@ def _sizes(dims):
     """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv, periods logged); the float
     buffer starts with the arrays of rows of three (see _views)."""
     N, M, K, KU, nv, T = dims
-    Mb = max(M, 1)
+    Mb, block = max(M, 1), max(1, min(_BLOCK, N * (N - 1) // 2))  # pairs per block: _BLOCK, or all there are
     rows3 = Mb * N + KU + nv + 2 * N + N * K + 3 * N + QP_ROWS + PREDICTION_ROWS
-    flat = Mb + PRM + KU + N * K + N + PLANT + N * nv + 4 + T * N * 4
-    return 3 * rows3 + flat, 6 + 1 + N * K + N + 2 + N * 4 + N + 3 + 6, 3 * N
+    flat = Mb + PRM + KU + N * K + N + PLANT + N * nv + 4 + T * N * 4 + _FIELDS * block
+    return 3 * rows3 + flat, 6 + 1 + N * K + N + 2 + N * 4 + N + 3 + 6 + (_KEEP + 2) * block, 3 * N
 
 
 @njit_with(cache=True, inline="always")
@@ -714,7 +715,7 @@ def _views(F, I, B):
     """The kernel's arrays as views of the three buffers (the layout of :func:`_sizes`).  The arrays of rows of
     three are slices of one [rows, 3] view of the float buffer's start, the flat ones slices of the buffer:
     a slice costs no call, each reshape one (the multi-dimensional views below and the [rows, 3] view).
-    ``scratch`` = (nrow, Tv, _project's work, _predict_attitude's work), ``tally`` = (calls, pairs and floors outside at the first call, the last call's bits, calls with a
+    ``scratch`` = (nrow, Tv, _project's work, _predict_attitude's work, the pair rows' S and K), ``tally`` = (calls, pairs and floors outside at the first call, the last call's bits, calls with a
     barrier or backup acting, with only commands brought into U, with a backup), ``log`` p^ [periods, N, 3]
     then the override [periods, N] of the first calls."""
     N, M, K, KU, nv, T = I[0], I[1], I[2], I[3], I[4], I[5]
@@ -744,6 +745,8 @@ def _views(F, I, B):
     Tv = F[f:f + N * nv].reshape((N, nv))
     f += N * nv
     u4, log = F[f:f + 4], F[f + 4:f + 4 + T * N * 4]
+    f += 4 + T * N * 4
+    S = F[f:].reshape((_FIELDS, (F.shape[0] - f) // _FIELDS))  # the pair rows' scratch: the rest of the buffers
     head = I[6:7]
     g = 7
     J = I[g:g + N * K].reshape((N, K))
@@ -751,8 +754,10 @@ def _views(F, I, B):
     code, counts, act = I[g:g + N], I[g + N:g + N + 2], I[g + N + 2:g + 5 * N + 2].reshape((N, 4))
     g += 5 * N + 2
     nrow, qact, tally = I[g:g + N], I[g + N:g + N + 3], I[g + N + 3:g + N + 9]
+    g += N + 9
+    K = I[g:].reshape((_KEEP + 2, (I.shape[0] - g) // (_KEEP + 2)))
     rows, flags = B[:N], (B[N:2 * N], B[2 * N:3 * N])
-    scratch = nrow, Tv, (qp, qact), (work3, u4)
+    scratch = nrow, Tv, (qp, qact), (work3, u4), (S, K)
     return (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows,
             flags, scratch, tally, log)
 
@@ -936,18 +941,18 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     bad[:] = False
     brake[:] = False
     counts[:] = 0
-    nrow, Tv, work = scratch[0], scratch[1], scratch[2]  # Tv: ones unless the ramps set it
+    nrow, Tv, work, (S, K) = scratch[0], scratch[1], scratch[2], scratch[4]  # Tv: ones unless the ramps set it
     nrow[:] = 0
     if prm[20] > 0:  # the slewed barrier's ramp times
         _ramp_times(UV, prm, last, frame, Tv)
-    if prm[EVERY_ROW] > 0:  # every pair formed and every row kept: what the screens are compared with
-        R = np.inf
+    if prm[EVERY_ROW] > 0 or p.shape[0] * (p.shape[0] - 1) < 2 * _FEW:
+        R = np.inf  # every pair formed: what the screens are compared with, and for a few pairs (cheaper than a radius)
     elif prm[20] > 0:  # the slewed barrier's own pair radius
         R = _slewed_radius(v, ahold, last, Tv, prm, _extent(p))
     else:
         R = _pair_radius(_screen_bounds(v), prm, _extent(p))
     _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts,
-               0, p.shape[0] - 1)
+               0, p.shape[0] - 1, S, K)
     _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow, bad, brake, push, counts)
     _agent_qps(a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, push, acc, code, work)
     bits = _backup(v, a_nom, UG, Ub, prm, last, frame, brake, push, acc, code, rows, override, counts)
@@ -959,20 +964,20 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     return bits
 
 
-@njit_with(cache=True, inline="always")
+@njit_with(cache=True, error_model="numpy")
 def _ramp_times(UV, prm, last, frame, Tv):
     """Tv[i, q]: an upper bound of the time agent i's command needs to slew in a straight line from its last
     command to vertex q of U inside the slew box, ``dt (1 + max_k |b_k . (V_q - c_last,i)| / sigma_k)`` (one period
     more: the box of this period's own change)."""
-    dt = prm[4]
+    dt, s0, s1, s2 = prm[4], 1.0 / prm[16], 1.0 / prm[17], 1.0 / prm[18]  # 1 / sigma_k
     for i in range(Tv.shape[0]):
+        f = frame[i]
         for q in range(UV.shape[0]):
-            worst = 0.0
-            for k in range(3):
-                e = (frame[i, 0, k] * (UV[q, 0] - last[i, 0]) + frame[i, 1, k] * (UV[q, 1] - last[i, 1])
-                     + frame[i, 2, k] * (UV[q, 2] - last[i, 2]))
-                worst = max(worst, abs(e) / prm[16 + k])
-            Tv[i, q] = dt * (1.0 + worst)
+            d0, d1, d2 = UV[q, 0] - last[i, 0], UV[q, 1] - last[i, 1], UV[q, 2] - last[i, 2]
+            e0 = f[0, 0] * d0 + f[1, 0] * d1 + f[2, 0] * d2
+            e1 = f[0, 1] * d0 + f[1, 1] * d1 + f[2, 1] * d2
+            e2 = f[0, 2] * d0 + f[1, 2] * d1 + f[2, 2] * d2
+            Tv[i, q] = dt * (1.0 + max(abs(e0) * s0, abs(e1) * s1, abs(e2) * s2))
 
 
 @njit_with(cache=True, error_model="numpy")
@@ -981,11 +986,12 @@ def _ramp_stop(x, nv, a0, A, T):
     x = r - D, normal speed nv (> 0 parting), separating acceleration a0 now, ramping linearly to A over T and
     held there.  Returns h_s = x - X* (X* the largest closing distance from now on, at least 0), the time t* at
     which it is reached and -dX*/da0 (T held); dX*/dnv = -t*."""
-    kap = (A - a0) / T if A > a0 else 0.0
+    iA, iT = 1.0 / A, 1.0 / T
+    kap = (A - a0) * iT if A > a0 else 0.0
     nvT = nv + a0 * T + 0.5 * kap * T * T
     if nvT < 0:  # still closing at the ramp's end: then braking at A
-        X = -(nv * T + 0.5 * a0 * T * T + kap * (T * T * T) / 6) + nvT * nvT / (2 * A)
-        ts, ha = T - nvT / A, T * T / 3 - nvT * T / (2 * A)
+        X = -(nv * T + 0.5 * a0 * T * T + kap * (T * T * T) * _SIXTH) + nvT * nvT * (0.5 * iA)
+        ts, ha = T - nvT * iA, T * T * _THIRD - nvT * T * (0.5 * iA)
     else:  # stops within the ramp, at the last root of nv + a0 t + kap t^2 / 2 (or never closes)
         tp = -1.0
         if kap > 1e-12:
@@ -996,8 +1002,8 @@ def _ramp_stop(x, nv, a0, A, T):
             tp = -nv / a0
         if tp <= 0:
             return x, 0.0, 0.0
-        X = -(nv * tp + 0.5 * a0 * tp * tp + kap * (tp * tp * tp) / 6)
-        ts, ha = tp, 0.5 * tp * tp - (tp * tp * tp) / (6 * T)
+        X = -(nv * tp + 0.5 * a0 * tp * tp + kap * (tp * tp * tp) * _SIXTH)
+        ts, ha = tp, 0.5 * tp * tp - (tp * tp * tp) * (_SIXTH * iT)
     if X <= 0:
         return x, 0.0, 0.0
     return x - X, ts, ha
@@ -1029,41 +1035,44 @@ def _add_row(G, b, J, nrow, i, g0, g1, g2, rhs, partner):
 
 
 # the pairs of one block, one per column of the scratch array S: what _gather_pairs writes ...
-_D0, _W0, _AH0, _LI0, _LJ0 = 0, 3, 6, 9, 12  # d = p_i - p_j, dv = v_i - v_j, a_end,i - a_end,j, c_last,i, c_last,j
-_R2, _R, _N0, _NV = 15, 16, 17, 20  # ||d||^2, r, n (3 rows), n . dv
-_SI, _SJ, _E0, _H, _C, _ROOT, _BI, _BJ, _Q0, _QN = 21, 22, 23, 26, 27, 28, 29, 30, 31, 34  # ... and what the rows need
-_A, _SHI, _SHJ, _T1, _T2, _T3 = 35, 36, 37, 38, 39, 40  # A, the shares s_i / A and s_j / A, terms in the making
-_RAMP = 41  # the pair's ramp time (the slewed barrier) ...
-_CR0, _A0, _EN, _P0, _K0, _TS, _HA = 42, 45, 46, 47, 50, 53, 54  # ... c = c_last,i - c_last,j, a0, en, dv_perp, c_perp, t*, h_a
-_FIELDS = 55
+_D0, _W0, _AH0, _CR0, _R2 = 0, 3, 6, 9, 12  # d = p_i - p_j, dv = v_i - v_j, a_end,i - a_end,j, c = c_last,i - c_last,j, ||d||^2
+_R, _N0, _NV = 13, 14, 17  # r, n (3 rows), n . dv
+_SI, _SJ, _E0, _H, _C, _ROOT, _BI, _BJ, _Q0, _QN = 18, 19, 20, 23, 24, 25, 26, 27, 28, 31  # ... and what the rows need
+# (_QN: 1 / |q|)
+_A, _SHI, _SHJ, _T1 = 32, 33, 34, 35  # A, the shares s_i / A and s_j / A, a term in the making
+_RAMP, _A0, _EN, _P0, _K0, _TS, _HA = 36, 37, 38, 39, 42, 45, 46  # the slewed barrier: ramp time, a0, en, dv_perp, c_perp, t*, h_a
+_U0, _IR = 47, 50  # its rows' unit normal q^ (the plain barrier's is n); 1 / r
+_FIELDS = 51
+_SIXTH, _THIRD = 1.0 / 6.0, 1.0 / 3.0  # a product costs less than a quotient (the rows' passes are bound by them)
+# ... and the rows of the integer scratch K: the pair's agents i and j, the vertices of s_i(n) and s_j(-n), then per
+# pair whether agent j's row and agent i's row are kept (:func:`_kept_rows`), made the kept pairs' indices in place
+_KEEP = 4
 _BLOCK = 128  # pairs per block: S stays in the first-level cache
 _FEW = 16  # pairs below which each pair scans the vertices itself
 
 
 @njit_with(cache=True, error_model="numpy")
 def _pair_rows(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, bad, brake, push, counts,
-               lo, hi):
+               lo, hi, S, K):
     """The braking barrier of every pair (i, j > i) with lo <= i < hi (pairs closer than R, the pair radius) split
     into its agents' rows, those that can bind (over U, and inside the slew box along the axes of ``frame``); pairs
-    already inside D are marked to brake apart, and pairs with h < 0 counted.  The
-    pairs go in blocks in the order (i, j > i); each step is one pass over a block's arrays (a loop
-    without branches, which the compiler runs several pairs at a time), then the rows are appended pair by
-    pair in that order."""
-    N = p.shape[0]
+    already inside D are marked to brake apart, and pairs with h < 0 counted.  The pairs go in blocks of as many as
+    S [_FIELDS, block] and K [_KEEP + 2, block] (the scratch) hold, in the order (i, j > i); each step is one pass
+    over a block's arrays (a loop without branches, which the compiler runs several pairs at a time), then the rows
+    kept are appended, each agent's in the pairs' order."""
     i, j = _first_within(p, R * R, lo, hi)
-    if i >= hi:  # no pair of the range is closer than R
-        return
-    size = min(_BLOCK, N * (N - 1) // 2)
-    S = np.empty((_FIELDS, size))
-    K = np.empty((4, size), dtype=np.int64)  # i, j, the vertices of s_i(n) and s_j(-n)
+    u = _U0 if predicted else _N0  # the rows' unit normal
     while i < hi:
         m, i, j = _gather_pairs(p, v, last, ahold, R * R, i, j, hi, S, K)
         _directions(S, m)
         _supports(UV, S, K, m)
-        for t in range(m):  # the pair's ramp time: the longer of its agents' to their braking vertices
-            S[_RAMP, t] = max(Tv[K[0, t], K[2, t]], Tv[K[1, t], K[3, t]])
-        _barriers(prm, predicted, S, m)
-        _append_rows(a_nom, prm, predicted, S, K, m, frame, G, b, J, nrow, bad, brake, push, counts)
+        if predicted:
+            _predicted_rows(prm, last, Tv, S, K, m)
+        else:
+            _barriers(prm, UV, S, K, m)
+        inside, counted = _kept_rows(prm, last, frame, S, K, u, m)
+        counts[0] += counted
+        _append_rows(a_nom, prm[1], S, K, u, m, inside, G, b, J, nrow, bad, brake, push)
 
 
 @njit_with(cache=True)
@@ -1081,9 +1090,9 @@ def _first_within(p, R2, lo, hi):
 @njit_with(cache=True, error_model="numpy")
 def _gather_pairs(p, v, last, ahold, R2, i, j, hi, S, K):
     """From pair (i, j) on, the next pairs closer than the pair radius (squared: R2) whose first agent is below hi, as
-    the columns of S (d, dv, the difference of the accelerations at the lag's end and the agents' last commands) and
-    K; returns their count and the pair to start the next block from.  With no radius (R2 = inf) the rest of agent
-    i's pairs, as many as the block holds, in one loop without a test."""
+    the columns of S (d, dv, the differences of the accelerations at the lag's end and of the agents' last commands)
+    and K; returns their count and the pair to start the next block from.  With no radius (R2 = inf) the rest of
+    agent i's pairs, as many as the block holds, in one loop without a test."""
     N, m = p.shape[0], 0
     while i < hi and m < S.shape[1]:
         if R2 == np.inf:
@@ -1112,40 +1121,37 @@ def _gather_one(p, v, last, ahold, i, j, S, K, m):
     for ax in range(3):
         S[_W0 + ax, m] = v[i, ax] - v[j, ax]
         S[_AH0 + ax, m] = ahold[i, ax] - ahold[j, ax]
-        S[_LI0 + ax, m] = last[i, ax]
-        S[_LJ0 + ax, m] = last[j, ax]
+        S[_CR0 + ax, m] = last[i, ax] - last[j, ax]
     K[0, m], K[1, m] = i, j
 
 
 @njit_with(cache=True, error_model="numpy")
 def _directions(S, m):
-    """r, the unit normal n = d / r and the normal speed n . dv of a block's m pairs (not finite where
+    """r, 1 / r, the unit normal n = d / r and the normal speed n . dv of a block's m pairs (not finite where
     r = 0: a pair inside D, which _append_rows handles without them)."""
     r2, d0, d1, d2, w0, w1, w2 = S[_R2], S[_D0], S[_D0 + 1], S[_D0 + 2], S[_W0], S[_W0 + 1], S[_W0 + 2]
-    rr, n0, n1, n2, nv = S[_R], S[_N0], S[_N0 + 1], S[_N0 + 2], S[_NV]
+    rr, ir, n0, n1, n2, nv = S[_R], S[_IR], S[_N0], S[_N0 + 1], S[_N0 + 2], S[_NV]
     for t in range(m):
         r = math.sqrt(r2[t])
         rr[t] = r
-        a0, a1, a2 = d0[t] / r, d1[t] / r, d2[t] / r
+        i = 1.0 / r
+        ir[t] = i
+        a0, a1, a2 = d0[t] * i, d1[t] * i, d2[t] * i
         n0[t], n1[t], n2[t] = a0, a1, a2
         nv[t] = a0 * w0[t] + a1 * w1[t] + a2 * w2[t]
 
 
 @njit_with(cache=True, error_model="numpy")
 def _supports(V, S, K, m):
-    """s_i(n) = max_k V_k . n and s_j(-n) = max_k -V_k . n of a block's m pairs, the first vertex k attaining
-    each (K[2], K[3]), and the vertices' difference w_i(n) - w_j(-n); the vertices in order, in the outer
-    loop four at a time (for a few pairs each pair's own scan: the vector loops would not pay); for the
-    quadrotor's U from its structure (:func:`_supports_pyramid`), where a tie may give another vertex attaining it."""
+    """s_i(n) = max_k V_k . n and s_j(-n) = max_k -V_k . n of a block's m pairs and a vertex k attaining each (K[2],
+    K[3]): for the quadrotor's U from its structure (:func:`_supports_pyramid`, where a tie may give another vertex
+    attaining it), for any other the first, the vertices in order, in the outer loop four at a time (for a few
+    pairs each pair's own scan: the vector loops would not pay)."""
     n0, n1, n2, si, sj = S[_N0], S[_N0 + 1], S[_N0 + 2], S[_SI], S[_SJ]
     ki, kj = K[2], K[3]
-    for t in range(m):
-        si[t] = sj[t] = -np.inf
-        ki[t] = kj[t] = 0
-    k = 0 if m >= _FEW else V.shape[0]
-    if m >= _FEW and V.shape[0] == 2 * SIDES + 1:  # the quadrotor's U: three candidates per support
+    if V.shape[0] == 2 * SIDES + 1:  # the quadrotor's U: three candidates per support
         _supports_pyramid(V, n0, n1, n2, si, sj, ki, kj, m)
-        k = V.shape[0]
+        return
     for t in range(m if m < _FEW else 0):
         hi, khi, lo, klo = -np.inf, 0, -np.inf, 0
         for q in range(V.shape[0]):
@@ -1153,6 +1159,10 @@ def _supports(V, S, K, m):
             hi, khi = _better(s, q, hi, khi)
             lo, klo = _better(-s, q, lo, klo)
         si[t], ki[t], sj[t], kj[t] = hi, khi, lo, klo
+    k = 0 if m >= _FEW else V.shape[0]
+    for t in range(m if m >= _FEW else 0):
+        si[t] = sj[t] = -np.inf
+        ki[t] = kj[t] = 0
     while k < V.shape[0]:
         step = min(4, V.shape[0] - k)
         if step == 4:
@@ -1161,9 +1171,6 @@ def _supports(V, S, K, m):
             _supports_1(V, k, n0, n1, n2, si, sj, ki, kj, m)
             step = 1
         k += step
-    for t in range(m):
-        for ax in range(3):
-            S[_E0 + ax, t] = V[ki[t], ax] - V[kj[t], ax]
 
 
 # the sector bounds of the first quadrant of azimuths, between the rings' vertices at 2 pi k / SIDES (SIDES % 4 == 0)
@@ -1236,15 +1243,17 @@ def _supports_4(V, k, n0, n1, n2, si, sj, ki, kj, m):
 
 
 @njit_with(cache=True, error_model="numpy")
-def _barriers(prm, predicted, S, m):
-    """The right-hand sides b_i, b_j of a block's m pairs' rows and, with the prediction, their normal q (not
-    yet normalised) and |q| (module docstring; without it the normal is n); h, for the count.  Each term is
-    its own loop over a few rows of S (a loop that reads and writes many rows is left scalar by the
-    compiler), the pair's formulas operation by operation in their order, so the numbers are theirs."""
+def _barriers(prm, V, S, K, m):
+    """The plain barrier's right-hand sides b_i, b_j of a block's m pairs' rows (normal n; module docstring) and
+    h, for the count.  Each term is its own loop over a few rows of S (a loop that reads and writes many rows is
+    left scalar by the compiler), the pair's formulas operation by operation in their order, so the numbers are
+    theirs."""
     D, gamma = prm[1], prm[3]
-    if predicted:  # the slewed barrier needs none of the plain barrier's terms
-        _predicted_rows(prm, S, m)
-        return
+    ki, kj = K[2], K[3]
+    for ax in range(3):  # the active vertices' difference w_i(n) - w_j(-n)
+        e = S[_E0 + ax]
+        for t in range(m):
+            e[t] = V[ki[t], ax] - V[kj[t], ax]
     _braking_root(D, S, m)
     for ax in range(3):  # n' = (dv - (n . dv) n) / r, kept in q's rows
         _turn_rate(S, ax, m)
@@ -1315,15 +1324,19 @@ def _shared_rows(S, m):
 
 
 @njit_with(cache=True, error_model="numpy")
-def _predicted_rows(prm, S, m):
+def _predicted_rows(prm, last, Tv, S, K, m):
     """With the prediction and the slew box, the slewed barrier h_s = r - D - X* of each pair (:func:`_ramp_stop`)
     on the predicted state, its commands ramping from the last ones, c = c_last,i - c_last,j, to the braking
     vertices over the pair's ramp time.  Its change over a period is dt (flow + h_s / lag) + q . (Delta_i - Delta_j)
     with the flow d/dt h_s = nv + t* (n . (a_end,i - a_end,j) + |dv_perp|^2 / r) + h_a n' . c and q = h_a n
     + Y o (n + (t* dv_perp + h_a c_perp) / r) + t* Yv o n (a change of the command moves a0, and p^ and v^ by
     Y and Yv); the pair's condition q . (Delta_i - Delta_j) >= -B, B = dt (flow + h_s / lag), split by the
-    braking shares: -q . a_i <= s_i / A B - q . c_last,i, q . a_j <= s_j / A B + q . c_last,j (normalised).
-    Step by step over the block, as :func:`_barriers`: each pair's operations in their order."""
+    braking shares: -q . a_i <= s_i / A B - q . c_last,i, q . a_j <= s_j / A B + q . c_last,j (normalised; q^ =
+    q / |q|).  The pair's ramp time is the longer of its agents' (Tv) to their braking vertices.  Step by step
+    over the block, as :func:`_barriers`: each pair's operations in their order."""
+    ramp, i, j, ki, kj = S[_RAMP], K[0], K[1], K[2], K[3]
+    for t in range(m):
+        ramp[t] = max(Tv[i[t], ki[t]], Tv[j[t], kj[t]])
     _ramp_start(S, m)
     _ramp_stops(prm[1], S, m)
     for ax in range(3):
@@ -1331,19 +1344,22 @@ def _predicted_rows(prm, S, m):
     _slewed_flow(prm, S, m)
     for ax in range(3):
         _slewed_normal(prm, S, ax, m)
-    _slewed_rows(S, m)
+    _slewed_rows(last, S, K, m)
+    iq = S[_QN]
+    for ax in range(3):
+        q, u = S[_Q0 + ax], S[_U0 + ax]
+        for t in range(m):
+            u[t] = q[t] * iq[t]
 
 
 @njit_with(cache=True, error_model="numpy")
 def _ramp_start(S, m):
-    """A = s_i + s_j, c = c_last,i - c_last,j, the ramp's start a0 = n . c and en = n . (a_end,i - a_end,j)."""
+    """A = s_i + s_j, the ramp's start a0 = n . c (c = c_last,i - c_last,j) and en = n . (a_end,i - a_end,j)."""
     si, sj, A, a0, en = S[_SI], S[_SJ], S[_A], S[_A0], S[_EN]
-    n0, n1, n2, l0, l1, l2 = S[_N0], S[_N0 + 1], S[_N0 + 2], S[_LI0], S[_LI0 + 1], S[_LI0 + 2]
-    j0, j1, j2, c0, c1, c2 = S[_LJ0], S[_LJ0 + 1], S[_LJ0 + 2], S[_CR0], S[_CR0 + 1], S[_CR0 + 2]
+    n0, n1, n2, c0, c1, c2 = S[_N0], S[_N0 + 1], S[_N0 + 2], S[_CR0], S[_CR0 + 1], S[_CR0 + 2]
     e0, e1, e2 = S[_AH0], S[_AH0 + 1], S[_AH0 + 2]
     for t in range(m):
         A[t] = si[t] + sj[t]
-        c0[t], c1[t], c2[t] = l0[t] - j0[t], l1[t] - j1[t], l2[t] - j2[t]
         a0[t] = n0[t] * c0[t] + n1[t] * c1[t] + n2[t] * c2[t]
         en[t] = n0[t] * e0[t] + n1[t] * e1[t] + n2[t] * e2[t]
 
@@ -1355,17 +1371,18 @@ def _ramp_stops(D, S, m):
     r, nv_, a0_, A_, T_, hs, ts, ha = S[_R], S[_NV], S[_A0], S[_A], S[_RAMP], S[_H], S[_TS], S[_HA]
     for t in range(m):
         x, nv, a0, A, T = r[t] - D, nv_[t], a0_[t], A_[t], T_[t]
-        kap = (A - a0) / T if A > a0 else 0.0
+        iA, iT = 1.0 / A, 1.0 / T
+        kap = (A - a0) * iT if A > a0 else 0.0
         nvT = nv + a0 * T + 0.5 * kap * T * T
         # still closing at the ramp's end: then braking at A
-        X1 = -(nv * T + 0.5 * a0 * T * T + kap * (T * T * T) / 6) + nvT * nvT / (2 * A)
-        ts1, ha1 = T - nvT / A, T * T / 3 - nvT * T / (2 * A)
+        X1 = -(nv * T + 0.5 * a0 * T * T + kap * (T * T * T) * _SIXTH) + nvT * nvT * (0.5 * iA)
+        ts1, ha1 = T - nvT * iA, T * T * _THIRD - nvT * T * (0.5 * iA)
         # stops within the ramp, at the last root of nv + a0 t + kap t^2 / 2 (tp <= 0: never closes)
         disc = a0 * a0 - 2 * kap * nv
         tq, tl = (-a0 + math.sqrt(disc)) / kap, -nv / a0
         tp = (tq if disc >= 0 else -1.0) if kap > 1e-12 else (tl if a0 > 0 else -1.0)
-        X2 = -(nv * tp + 0.5 * a0 * tp * tp + kap * (tp * tp * tp) / 6)
-        ha2 = 0.5 * tp * tp - (tp * tp * tp) / (6 * T)
+        X2 = -(nv * tp + 0.5 * a0 * tp * tp + kap * (tp * tp * tp) * _SIXTH)
+        ha2 = 0.5 * tp * tp - (tp * tp * tp) * (_SIXTH * iT)
         closing = nvT < 0
         X = X1 if closing else X2
         keep = (closing | (tp > 0)) & (X > 0)
@@ -1385,72 +1402,102 @@ def _across(S, ax, m):
 @njit_with(cache=True, error_model="numpy")
 def _slewed_flow(prm, S, m):
     """B = dt (flow + h_s / lag) (kept in the row of c), flow = nv + t* (en + dv_perp . dv / r) + h_a dv_perp . c / r."""
-    dt, lag = prm[4], prm[0]
-    r, nv, en, ts, ha, hs, B = S[_R], S[_NV], S[_EN], S[_TS], S[_HA], S[_H], S[_C]
+    dt, i_lag = prm[4], 1.0 / prm[0]
+    ir, nv, en, ts, ha, hs, B = S[_IR], S[_NV], S[_EN], S[_TS], S[_HA], S[_H], S[_C]
     p0, p1, p2, w0, w1, w2 = S[_P0], S[_P0 + 1], S[_P0 + 2], S[_W0], S[_W0 + 1], S[_W0 + 2]
     c0, c1, c2 = S[_CR0], S[_CR0 + 1], S[_CR0 + 2]
     for t in range(m):
-        flow = (nv[t] + ts[t] * (en[t] + (p0[t] * w0[t] + p1[t] * w1[t] + p2[t] * w2[t]) / r[t])
-                + ha[t] * (p0[t] * c0[t] + p1[t] * c1[t] + p2[t] * c2[t]) / r[t])
-        B[t] = dt * (flow + hs[t] / lag)
+        flow = (nv[t] + ts[t] * (en[t] + (p0[t] * w0[t] + p1[t] * w1[t] + p2[t] * w2[t]) * ir[t])
+                + ha[t] * (p0[t] * c0[t] + p1[t] * c1[t] + p2[t] * c2[t]) * ir[t])
+        B[t] = dt * (flow + hs[t] * i_lag)
 
 
 @njit_with(cache=True, error_model="numpy")
 def _slewed_normal(prm, S, ax, m):
     """Axis ax of q = h_a n + Y o (n + (t* dv_perp + h_a c_perp) / r) + t* Yv o n."""
     Y, Yv = prm[10 + ax], prm[13 + ax]
-    n, p, k, r, ts, ha, q = S[_N0 + ax], S[_P0 + ax], S[_K0 + ax], S[_R], S[_TS], S[_HA], S[_Q0 + ax]
+    n, p, k, ir, ts, ha, q = S[_N0 + ax], S[_P0 + ax], S[_K0 + ax], S[_IR], S[_TS], S[_HA], S[_Q0 + ax]
     for t in range(m):
-        q[t] = ha[t] * n[t] + Y * (n[t] + (ts[t] * p[t] + ha[t] * k[t]) / r[t]) + ts[t] * Yv * n[t]
+        q[t] = ha[t] * n[t] + Y * (n[t] + (ts[t] * p[t] + ha[t] * k[t]) * ir[t]) + ts[t] * Yv * n[t]
 
 
 @njit_with(cache=True, error_model="numpy")
-def _slewed_rows(S, m):
-    """|q| and the split rows b_i = (s_i / A B - q . c_last,i) / |q|, b_j = (s_j / A B + q . c_last,j) / |q|."""
+def _slewed_rows(last, S, K, m):
+    """1 / |q| and the split rows b_i = (s_i / A B - q . c_last,i) / |q|, b_j = (s_j / A B + q . c_last,j) / |q|."""
     q0, q1, q2, qn, si, sj, A, B = S[_Q0], S[_Q0 + 1], S[_Q0 + 2], S[_QN], S[_SI], S[_SJ], S[_A], S[_C]
-    l0, l1, l2, j0, j1, j2, bi, bj = S[_LI0], S[_LI0 + 1], S[_LI0 + 2], S[_LJ0], S[_LJ0 + 1], S[_LJ0 + 2], S[_BI], S[_BJ]
+    bi, bj, ii, jj = S[_BI], S[_BJ], K[0], K[1]
     for t in range(m):
-        n = math.sqrt(q0[t] * q0[t] + q1[t] * q1[t] + q2[t] * q2[t])
-        qn[t] = n
-        bi[t] = (si[t] / A[t] * B[t] - (q0[t] * l0[t] + q1[t] * l1[t] + q2[t] * l2[t])) / n
-        bj[t] = (sj[t] / A[t] * B[t] + (q0[t] * j0[t] + q1[t] * j1[t] + q2[t] * j2[t])) / n
+        iq, iA = 1.0 / math.sqrt(q0[t] * q0[t] + q1[t] * q1[t] + q2[t] * q2[t]), 1.0 / A[t]
+        qn[t] = iq
+        i, j = ii[t], jj[t]
+        bi[t] = (si[t] * iA * B[t] - (q0[t] * last[i, 0] + q1[t] * last[i, 1] + q2[t] * last[i, 2])) * iq
+        bj[t] = (sj[t] * iA * B[t] + (q0[t] * last[j, 0] + q1[t] * last[j, 1] + q2[t] * last[j, 2])) * iq
 
 
 @njit_with(cache=True, error_model="numpy")
-def _append_rows(a_nom, prm, predicted, S, K, m, frame, G, b, J, nrow, bad, brake, push, counts):
-    """A block's m pairs' rows, pair by pair: a pair inside D brakes both apart; agent i: -q . a_i <= b_i, agent j:
-    q . a_j <= b_j (q the unit normal), each left out where it cannot bind (module docstring, "Rows that cannot
-    bind"): b >= s_max (it holds over U), or with a lag b at least the row's largest value over the slew box
-    (:func:`_box_top`); only rows kept mark their agent's a_nom as violating a barrier."""
-    D, s_max, every = prm[1], prm[7], prm[EVERY_ROW] > 0
+def _kept_rows(prm, last, frame, S, K, u, m):
+    """Which rows of a block's m pairs can bind (module docstring, "Rows that cannot bind"), in one loop without
+    branches: agent i's row -q^ . a_i <= b_i and agent j's q^ . a_j <= b_j (q^ the rows S[u:u + 3]) are kept where
+    the right-hand side is below s_max (else the row holds over U) and, with a lag, below the row's largest value
+    over the agent's slew box, g . c_last + sum_k sigma_k |g . e_k| (:func:`_box_top`, e_k the columns of its
+    ``frame``); every row where prm[EVERY_ROW] is set; none of a pair inside D.  The flags go to K[_KEEP] (agent
+    j) and K[_KEEP + 1] (agent i); returns the pairs inside D and the barriers counted (inside D, or h < 0)."""
+    D, s_max, every, boxed = prm[1], prm[7], prm[EVERY_ROW] > 0, int(prm[5]) > 0
+    sg0, sg1, sg2 = prm[16], prm[17], prm[18]
+    r_, h_, bi_, bj_, u0, u1, u2 = S[_R], S[_H], S[_BI], S[_BJ], S[u], S[u + 1], S[u + 2]
+    ii, jj, keep_j, keep_i = K[0], K[1], K[_KEEP], K[_KEEP + 1]
+    inside = counted = 0
     for t in range(m):
-        i, j, r = K[0, t], K[1, t], S[_R, t]
-        if r <= D:  # already inside the certified distance: no barrier value, both brake apart
-            counts[0] += 1
-            brake[i] = brake[j] = True
-            if r > 0:
-                for ax in range(3):
-                    push[i, ax] += S[_D0 + ax, t] / r
-                    push[j, ax] -= S[_D0 + ax, t] / r
-            continue
-        if S[_H, t] < 0:
-            counts[0] += 1
-        bi, bj = S[_BI, t], S[_BJ, t]
-        if not (bi < s_max or bj < s_max or every):
-            continue
-        if predicted:
-            qn = S[_QN, t]
-            q0, q1, q2 = S[_Q0, t] / qn, S[_Q0 + 1, t] / qn, S[_Q0 + 2, t] / qn
-        else:
-            q0, q1, q2 = S[_N0, t], S[_N0 + 1, t], S[_N0 + 2, t]
-        if every or _can_bind(frame[i], -q0, -q1, -q2, bi, S[_LI0, t], S[_LI0 + 1, t], S[_LI0 + 2, t], prm):
-            _add_row(G, b, J, nrow, i, -q0, -q1, -q2, bi, j)
-            if -(q0 * a_nom[i, 0] + q1 * a_nom[i, 1] + q2 * a_nom[i, 2]) > bi:
-                bad[i] = True
-        if every or _can_bind(frame[j], q0, q1, q2, bj, S[_LJ0, t], S[_LJ0 + 1, t], S[_LJ0 + 2, t], prm):
-            _add_row(G, b, J, nrow, j, q0, q1, q2, bj, i)
-            if q0 * a_nom[j, 0] + q1 * a_nom[j, 1] + q2 * a_nom[j, 2] > bj:
-                bad[j] = True
+        i, j, q0, q1, q2, bi, bj = ii[t], jj[t], u0[t], u1[t], u2[t], bi_[t], bj_[t]
+        g0, g1, g2 = -q0, -q1, -q2  # agent i's row
+        top_i = g0 * last[i, 0] + g1 * last[i, 1] + g2 * last[i, 2]
+        top_i += sg0 * abs(g0 * frame[i, 0, 0] + g1 * frame[i, 1, 0] + g2 * frame[i, 2, 0])
+        top_i += sg1 * abs(g0 * frame[i, 0, 1] + g1 * frame[i, 1, 1] + g2 * frame[i, 2, 1])
+        top_i += sg2 * abs(g0 * frame[i, 0, 2] + g1 * frame[i, 1, 2] + g2 * frame[i, 2, 2])
+        top_j = q0 * last[j, 0] + q1 * last[j, 1] + q2 * last[j, 2]
+        top_j += sg0 * abs(q0 * frame[j, 0, 0] + q1 * frame[j, 1, 0] + q2 * frame[j, 2, 0])
+        top_j += sg1 * abs(q0 * frame[j, 0, 1] + q1 * frame[j, 1, 1] + q2 * frame[j, 2, 1])
+        top_j += sg2 * abs(q0 * frame[j, 0, 2] + q1 * frame[j, 1, 2] + q2 * frame[j, 2, 2])
+        out = r_[t] > D
+        some = (bi < s_max) | (bj < s_max)  # (as the rows' test in turn: not bi >= s_max, also where b is nan)
+        keep_i[t] = 1 if out & (every | (some & (not bi >= s_max) & ((not boxed) | (bi < top_i)))) else 0
+        keep_j[t] = 1 if out & (every | (some & (not bj >= s_max) & ((not boxed) | (bj < top_j)))) else 0
+        inside += 0 if out else 1
+        counted += 1 if (not out) | (h_[t] < 0) else 0
+    return inside, counted
+
+
+@njit_with(cache=True, error_model="numpy")
+def _append_rows(a_nom, D, S, K, u, m, inside, G, b, J, nrow, bad, brake, push):
+    """A block's m pairs' rows kept (:func:`_kept_rows`): agent j's q^ . a_j <= b_j, then agent i's -q^ . a_i <= b_i
+    (q^ the rows S[u:u + 3]), which keeps each agent's rows in the pairs' order (an agent's pairs with lower
+    partners all come before those with higher ones); a row violated at a_nom marks its agent.  Pairs inside D
+    (``inside`` of them) brake both apart, in the pairs' order."""
+    if inside > 0:  # already inside the certified distance: no barrier value, both brake apart
+        for t in range(m):
+            r = S[_R, t]
+            if r <= D:
+                i, j = K[0, t], K[1, t]
+                brake[i] = brake[j] = True
+                if r > 0:
+                    for ax in range(3):
+                        push[i, ax] += S[_D0 + ax, t] / r
+                        push[j, ax] -= S[_D0 + ax, t] / r
+    u0, u1, u2 = S[u], S[u + 1], S[u + 2]
+    for side in range(2):
+        keep = K[_KEEP + side]
+        n = 0
+        for t in range(m):  # the flags become the kept pairs' indices, in place (n <= t)
+            f = keep[t]
+            keep[n] = t
+            n += f
+        sgn, rhs = (1.0, S[_BJ]) if side == 0 else (-1.0, S[_BI])
+        own, other = (K[1], K[0]) if side == 0 else (K[0], K[1])
+        for x in range(n):
+            t = keep[x]
+            k, g0, g1, g2 = own[t], sgn * u0[t], sgn * u1[t], sgn * u2[t]
+            _add_row(G, b, J, nrow, k, g0, g1, g2, rhs[t], other[t])
+            bad[k] |= g0 * a_nom[k, 0] + g1 * a_nom[k, 1] + g2 * a_nom[k, 2] > rhs[t]
 
 
 @njit_with(cache=True)

@@ -119,16 +119,18 @@ def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix,
         _predicted(p_meas, v_meas, R, qv, act, act_i, last, plant, p, v, ahold, UV, prm, Tv, t * N // T,
                    (t + 1) * N // T)
     radius = np.inf if prm[EVERY_ROW] > 0 else _slewed_radius(v, ahold, last, Tv, prm, _extent(p))
+    S0, K0 = scratch[4]  # the pair rows' scratch of thread 0
     for t in prange(T):  # 2. the pair rows, by ranges of first agents
         if t == 0:
             _clear(nrow, bad, brake, push, counts[0:1])
             _pair_rows(p, v, a_nom, UV, prm, last, ahold, True, radius, Tv, R, G, b, J, nrow, bad, brake, push,
-                       counts, split[0], split[1])
+                       counts, split[0], split[1], S0, K0)
         else:
             s = t - 1
             _clear(nx[s], badx[s], brakex[s], px[s], cx[t])
+            S, K = np.empty_like(S0), np.empty_like(K0)  # the pair rows' scratch of its own
             _pair_rows(p, v, a_nom, UV, prm, last, ahold, True, radius, Tv, R, Gx[s], bx[s], Jx[s], nx[s], badx[s],
-                       brakex[s], px[s], cx[t], split[t], split[t + 1])
+                       brakex[s], px[s], cx[t], split[t], split[t + 1], S, K)
     for t in prange(T):  # 3. per agent: the rows merged in thread order, the floor row, the QP
         lo, hi = t * N // T, (t + 1) * N // T
         _merged(Gx, bx, px, Jx, nx, badx, brakex, G, b, J, nrow, bad, brake, push, lo, hi)

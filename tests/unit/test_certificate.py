@@ -354,13 +354,21 @@ def test_beyond_the_pair_radius_every_row_is_redundant(sc, body):
             flags, push, counts = np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
             _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, np.inf, np.ones((N, len(bounds.V))),
                        np.tile(np.eye(3), (N, 1, 1)), cert._G, cert._b, cert._j, nrow, flags[0], flags[1], push, counts,
-                       0, N - 1)
+                       0, N - 1, *_block_scratch())
             if near:
                 formed_near += nrow[:2].sum() > 0
             else:
                 assert nrow.sum() == 0
     assert formed_near >= 20
     print(f"{body}: pair radius {min(radii):.2f} to {max(radii):.2f} m")
+
+
+def _block_scratch(block=None):
+    """The pair rows' scratch S and K for blocks of ``block`` pairs (default: the kernel's)."""
+    from saar_mj.sim.certificate import _BLOCK, _FIELDS, _KEEP
+
+    block = block or _BLOCK
+    return np.empty((_FIELDS, block)), np.zeros((_KEEP + 2, block), dtype=np.int64)
 
 
 def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, frame, K):
@@ -406,7 +414,8 @@ def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, fra
                     push[j] -= [x / r for x in d]
                 continue
             w = [v[i, ax] - v[j, ax] for ax in range(3)]
-            n = [x / r for x in d]
+            ir = 1.0 / r
+            n = [x * ir for x in d]
             nv = n[0] * w[0] + n[1] * w[1] + n[2] * w[2]
             s = [UV[k, 0] * n[0] + UV[k, 1] * n[1] + UV[k, 2] * n[2] for k in range(len(UV))]
             ki, kj = int(np.argmax(s)), int(np.argmin(s))  # the first vertex of the largest, of the smallest
@@ -428,15 +437,15 @@ def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, fra
                     ahold[i, 2] - ahold[j, 2])
                 pp = [w[ax] - nv * n[ax] for ax in range(3)]
                 kk = [cr[ax] - a0 * n[ax] for ax in range(3)]
-                flow = (nv + ts * (en + (pp[0] * w[0] + pp[1] * w[1] + pp[2] * w[2]) / r)
-                        + ha * (pp[0] * cr[0] + pp[1] * cr[1] + pp[2] * cr[2]) / r)
-                B = dt * (flow + hs / prm[0])
-                q = [ha * n[ax] + Y[ax] * (n[ax] + (ts * pp[ax] + ha * kk[ax]) / r) + ts * Yv[ax] * n[ax]
+                flow = (nv + ts * (en + (pp[0] * w[0] + pp[1] * w[1] + pp[2] * w[2]) * ir)
+                        + ha * (pp[0] * cr[0] + pp[1] * cr[1] + pp[2] * cr[2]) * ir)
+                B = dt * (flow + hs * (1.0 / prm[0]))
+                q = [ha * n[ax] + Y[ax] * (n[ax] + (ts * pp[ax] + ha * kk[ax]) * ir) + ts * Yv[ax] * n[ax]
                      for ax in range(3)]
-                qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
-                bi = (si / A * B - (q[0] * last[i, 0] + q[1] * last[i, 1] + q[2] * last[i, 2])) / qn
-                bj = (sj / A * B + (q[0] * last[j, 0] + q[1] * last[j, 1] + q[2] * last[j, 2])) / qn
-                q = [x / qn for x in q]
+                iq, iA = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), 1.0 / A
+                bi = (si * iA * B - (q[0] * last[i, 0] + q[1] * last[i, 1] + q[2] * last[i, 2])) * iq
+                bj = (sj * iA * B + (q[0] * last[j, 0] + q[1] * last[j, 1] + q[2] * last[j, 2])) * iq
+                q = [x * iq for x in q]
             counts[0] += h < 0
             qa = [q[0] * a_nom[k, 0] + q[1] * a_nom[k, 1] + q[2] * a_nom[k, 2] for k in (i, j)]
             if binds(i, [-x for x in q], bi):
@@ -450,9 +459,10 @@ def _pair_rows_per_pair(p, v, a_nom, UV, prm, last, ahold, predicted, R, Tv, fra
 
 @pytest.mark.parametrize("body", ["pointmass", "quadrotor"])
 def test_the_rows_formed_in_blocks_are_those_of_each_pair_bit_for_bit(sc, body):
-    """The kernel forms the pairs' rows in blocks of pairs, step by step over arrays; its rows, flags, pushes
-    and counts equal those of the formulas applied pair by pair, bit for bit, for swarms of more than one
-    block, with pairs near D, inside D, on top of each other and beyond the pair radius."""
+    """The kernel forms the pairs' rows in blocks of pairs, step by step over arrays; its rows (each agent's in
+    the pairs' order), flags, pushes and counts equal those of the formulas applied pair by pair, bit for bit,
+    for swarms of more than one block (of the kernel's size, and of 7 pairs, so that blocks end inside an
+    agent's run of pairs), with pairs near D, inside D, on top of each other and beyond the pair radius."""
     from saar_mj.sim.certificate import _BLOCK, _pair_rows
 
     tracker = make_tracker(build_model(sc, body))
@@ -474,14 +484,16 @@ def test_the_rows_formed_in_blocks_are_those_of_each_pair_bit_for_bit(sc, body):
         Tv = rng.uniform(2e-3, 0.3, size=(N, len(bounds.V)))  # ramp times per agent and vertex
         frame = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(N)])  # the slew boxes' axes
         want = _pair_rows_per_pair(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, frame, K)
-        G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
-        nrow, flags = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool)
-        push, counts = np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
-        _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, flags[0],
-                   flags[1], push, counts, 0, N - 1)
-        for name, x, y in zip(("G", "b", "J", "nrow", "bad", "brake", "push", "counts"), want,
-                              (G, b, J, nrow, flags[0], flags[1], push, counts)):
-            assert np.array_equal(x, y), name
+        for block in (None, 7):
+            G, b, J = np.zeros((N, K, 3)), np.zeros((N, K)), np.zeros((N, K), dtype=np.int64)
+            nrow, flags = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool)
+            push, counts = np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
+            _pair_rows(p, v, a_nom, cert.UV, cert._prm, last, ahold, predicted, R, Tv, frame, G, b, J, nrow, flags[0],
+                       flags[1], push, counts, 0, N - 1,
+                       *_block_scratch(block))
+            for name, x, y in zip(("G", "b", "J", "nrow", "bad", "brake", "push", "counts"), want,
+                                  (G, b, J, nrow, flags[0], flags[1], push, counts)):
+                assert np.array_equal(x, y), (name, block)
         kept += int(nrow.sum())
         inside += int(flags[1].sum())
     print(f"{body}: {kept} rows kept, {inside} agents inside D")
@@ -727,7 +739,7 @@ def _qp_answers(cert, p, v, a_nom, last, frame, R, prm_rows):
     nrow, flags, push, counts = np.zeros(N, dtype=np.int64), np.zeros((2, N), dtype=bool), np.zeros((N, 3)), np.zeros(2, dtype=np.int64)
     ph, vh, ah = cert._p.copy(), cert._v.copy(), cert._a_end.copy()
     _pair_rows(ph, vh, a_nom, UV, prm_rows, last, ah, True, R, Tv, frame, G, b, J, nrow, flags[0], flags[1], push, counts,
-               0, N - 1)
+               0, N - 1, *_block_scratch())
     _floor_rows(ph, vh, a_nom, UV, prm, last, ah, True, Tv, G, b, J, nrow, flags[0], flags[1], push, counts)
     acc, code = np.zeros((N, 3)), np.zeros(N, dtype=np.int64)
     _agent_qps(a_nom, cert.UG, cert.Ub, prm, last, frame, G, b, J, nrow, flags[0], flags[1], push, acc, code,
