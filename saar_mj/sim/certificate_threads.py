@@ -40,7 +40,7 @@ from .certificate import (EVERY_ROW, PREDICTION_ROWS, _agent_qp, _backup, _exten
                           _predict_attitude, _ramp_times, _slewed_radius, _views)
 from .projection import _qp_work
 
-THREADS_FROM_N = 100  # auto: quadrotor swarms from this size on use every thread (where it was measured to pay)
+THREADS_FROM_N = 30  # auto: quadrotor swarms from this size on use every thread (measured to pay at 30 and 100)
 
 
 def available_threads() -> int:
