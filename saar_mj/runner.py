@@ -56,12 +56,15 @@ def resolve_scene(scene: str | Path | Scenario | None) -> Scenario:
 
 def compile_runs() -> list:
     """The (scenario, body) pairs `saar-mj compile` runs for a moment, so that every kernel a run of
-    the paper scene calls (each scheme, each integrator family, each body, both loops) is cached."""
+    the paper scene calls (each scheme, each integrator family, each body, both loops) is cached, and the
+    quadrotors' threaded certificate period that large swarms use (``physics.certificate_threads``)."""
     sc = resolve_scene(None)
     closed = sc.with_(physics=replace(sc.physics, loop="closed"))
+    threaded = sc.with_(physics=replace(sc.physics, certificate_threads=2))
     return [(sc, "none"), (sc.with_(safety=replace(sc.safety, scheme="joint")), "none"),
             (sc.with_(integration=replace(sc.integration, method="bdf2")), "none"),
-            (sc, "pointmass"), (sc, "quadrotor"), (closed, "pointmass"), (closed, "quadrotor")]
+            (sc, "pointmass"), (sc, "quadrotor"), (closed, "pointmass"), (closed, "quadrotor"),
+            (threaded, "quadrotor")]
 
 
 def run_scene(scene: str | Path | Scenario | None = None, options: ControllerOptions | None = None,
