@@ -945,8 +945,9 @@ def _certify(p_meas, v_meas, a_nom, pending, head, w, prm, UG, Ub, UV, pv, G, b,
     nrow[:] = 0
     if prm[20] > 0:  # the slewed barrier's ramp times
         _ramp_times(UV, prm, last, frame, Tv)
-    if prm[EVERY_ROW] > 0 or p.shape[0] * (p.shape[0] - 1) < 2 * _FEW:
-        R = np.inf  # every pair formed: what the screens are compared with, and for a few pairs (cheaper than a radius)
+    if prm[EVERY_ROW] > 0 or (prm[20] > 0 and p.shape[0] * (p.shape[0] - 1) < 2 * _FEW):
+        R = np.inf  # every pair formed: what the screens are compared with, and a few pairs' slewed barrier (whose
+        # radius is the larger: the paper scene's quadrotors are always within it; point masses' pairs mostly are not)
     elif prm[20] > 0:  # the slewed barrier's own pair radius
         R = _slewed_radius(v, ahold, last, Tv, prm, _extent(p))
     else:
