@@ -107,8 +107,8 @@ def _thread_views(Fx, Ix, Bx, N, T):
 
 @njit_with(cache=True, parallel=True)
 def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split):
-    """:func:`~saar_mj.sim.certificate._attitude_answer` on T = len(split) - 1 threads (module docstring): the bits;
-    the answer, the tally and the log are in the certificate's buffers."""
+    """:func:`~saar_mj.sim.certificate._attitude_answer` on T = len(split) - 1 threads (module docstring): the bits,
+    the answer and the rows it changed (views of the certificate's buffers, which also hold the tally and the log)."""
     (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows,
      flags, scratch, tally, log) = _views(F, I, B)
     N, T, M, h0 = p_meas.shape[0], split.shape[0] - 1, int(prm[5]), head[0]
@@ -148,7 +148,7 @@ def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix,
             pending[h0, i, ax] = acc[i, ax]
     head[0] = (h0 + 1) % M
     _log(bits, counts, p, override, tally, log)
-    return bits
+    return bits, acc, rows
 
 
 @njit_with(cache=True)
