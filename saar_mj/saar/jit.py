@@ -91,6 +91,7 @@ def load():
         return numba
     import numba as module
 
+    _compile_shaped()
     for kernel in _kernels:
         kernel.dispatcher = module.njit(**kernel.options)(kernel.py_func)
     numba = module
@@ -108,6 +109,46 @@ def load():
         callback(module)
     _on_load.clear()
     return module
+
+
+def shaped(a, shape):
+    """The first ``prod(shape)`` items of ``a`` (one-dimensional, C-ordered) as a C-ordered array of ``shape`` that
+    shares them: ``a[:prod(shape)].reshape(shape)``.  Compiled, the view is built in place, its strides those of C
+    order, with no call and no test: numba's ``reshape`` calls a C function (whether the view needs a copy) and
+    checks the size, some 0.1 us each.  The caller sees to it that ``a`` holds that many items."""
+    size = 1
+    for n in shape:
+        size *= n
+    return a[:size].reshape(shape)
+
+
+def _compile_shaped() -> None:
+    """numba's typing and code of :func:`shaped` (the same array type as ``reshape``'s)."""
+    from numba.core import cgutils, types
+    from numba.core.imputils import impl_ret_borrowed, lower_builtin
+    from numba.extending import type_callable
+    from numba.np.arrayobj import make_array, populate_array
+
+    @type_callable(shaped)
+    def _typed(context):
+        def typer(a, shape):
+            if (isinstance(a, types.Array) and a.ndim == 1 and a.layout == "C" and isinstance(shape, types.BaseTuple)
+                    and all(isinstance(n, types.Integer) for n in shape)):
+                return a.copy(ndim=len(shape), layout="C")
+        return typer
+
+    @lower_builtin(shaped, types.Array, types.BaseTuple)
+    def _built(context, builder, sig, args):
+        flat, out_type = make_array(sig.args[0])(context, builder, args[0]), sig.return_type
+        dims = [context.cast(builder, n, t, types.intp)
+                for n, t in zip(cgutils.unpack_tuple(builder, args[1]), sig.args[1])]
+        strides = [flat.itemsize]
+        for n in dims[:0:-1]:
+            strides.insert(0, builder.mul(strides[0], n))
+        out = make_array(out_type)(context, builder)
+        populate_array(out, data=flat.data, shape=dims, strides=strides, itemsize=flat.itemsize, meminfo=flat.meminfo,
+                       parent=flat.parent)
+        return impl_ret_borrowed(context, builder, out_type, out._getvalue())
 
 
 def loaded() -> bool:

@@ -574,7 +574,7 @@ class BodyCertificate:
 # ------------------------------------------------------------------------------------------------
 # compiled kernels (numba is a dependency; the definitions are plain loops)
 
-from ..saar.jit import njit_with  # noqa: E402
+from ..saar.jit import njit_with, shaped  # noqa: E402
 
 from .projection import _project_boxed, _project_first, _qp_work, _tol  # noqa: E402
 from .tracking import _se3_attitude, _se3_desired  # noqa: E402
@@ -700,11 +700,16 @@ PRM = 21  # length of the kernel's parameters (see _certify)
 QP_ROWS, PREDICTION_ROWS = 3, 9  # rows of three of _project's scratch and of _predict_attitude's
 
 
+def pair_block(N: int) -> int:
+    """Pairs per block of the pair rows' scratch for N agents: _BLOCK, or all there are."""
+    return max(1, min(_BLOCK, N * (N - 1) // 2))
+
+
 def _sizes(dims):
     """Lengths of the float, integer and boolean buffers for dims = (N, M, K, KU, nv, periods logged); the float
     buffer starts with the arrays of rows of three (see _views)."""
     N, M, K, KU, nv, T = dims
-    Mb, block = max(M, 1), max(1, min(_BLOCK, N * (N - 1) // 2))  # pairs per block: _BLOCK, or all there are
+    Mb, block = max(M, 1), pair_block(N)
     rows3 = Mb * N + KU + nv + 2 * N + N * K + 3 * N + QP_ROWS + PREDICTION_ROWS
     flat = Mb + PRM + KU + N * K + N + PLANT + N * nv + 4 + T * N * 4 + _FIELDS * block
     return 3 * rows3 + flat, 6 + 1 + N * K + N + 2 + N * 4 + N + 3 + 6 + (_KEEP + 2) * block, 3 * N
@@ -713,22 +718,22 @@ def _sizes(dims):
 @njit_with(cache=True, inline="always")
 def _views(F, I, B):
     """The kernel's arrays as views of the three buffers (the layout of :func:`_sizes`).  The arrays of rows of
-    three are slices of one [rows, 3] view of the float buffer's start, the flat ones slices of the buffer:
-    a slice costs no call, each reshape one (the multi-dimensional views below and the [rows, 3] view).
+    three are slices of one [rows, 3] view of the float buffer's start, the flat ones slices of the buffer, the
+    others :func:`~saar_mj.saar.jit.shaped` views (neither costs a call).
     ``scratch`` = (nrow, Tv, _project's work, _predict_attitude's work, the pair rows' S and K), ``tally`` = (calls, pairs and floors outside at the first call, the last call's bits, calls with a
     barrier or backup acting, with only commands brought into U, with a backup), ``log`` p^ [periods, N, 3]
     then the override [periods, N] of the first calls."""
     N, M, K, KU, nv, T = I[0], I[1], I[2], I[3], I[4], I[5]
     Mb = max(M, 1)
     rows3 = Mb * N + KU + nv + 2 * N + N * K + 3 * N + QP_ROWS + PREDICTION_ROWS
-    F3 = F[:3 * rows3].reshape((rows3, 3))
-    pending = F3[:Mb * N].reshape((Mb, N, 3))
+    F3 = shaped(F, (rows3, 3))
+    pending = shaped(F, (Mb, N, 3))
     o = Mb * N
     UG, UV = F3[o:o + KU], F3[o + KU:o + KU + nv]
     o += KU + nv
     pv = F3[o:o + N], F3[o + N:o + 2 * N]
     o += 2 * N
-    G = F3[o:o + N * K].reshape((N, K, 3))
+    G = shaped(F[3 * o:], (N, K, 3))
     o += N * K
     acc, push, ahold = F3[o:o + N], F3[o + N:o + 2 * N], F3[o + 2 * N:o + 3 * N]
     o += 3 * N
@@ -738,24 +743,24 @@ def _views(F, I, B):
     f = 3 * rows3
     w, prm, Ub = F[f:f + Mb], F[f + Mb:f + Mb + PRM], F[f + Mb + PRM:f + Mb + PRM + KU]
     f += Mb + PRM + KU
-    b = F[f:f + N * K].reshape((N, K))
+    b = shaped(F[f:], (N, K))
     f += N * K
     override, plant = F[f:f + N], F[f + N:f + N + PLANT]
     f += N + PLANT
-    Tv = F[f:f + N * nv].reshape((N, nv))
+    Tv = shaped(F[f:], (N, nv))
     f += N * nv
     u4, log = F[f:f + 4], F[f + 4:f + 4 + T * N * 4]
     f += 4 + T * N * 4
-    S = F[f:].reshape((_FIELDS, (F.shape[0] - f) // _FIELDS))  # the pair rows' scratch: the rest of the buffers
+    S = shaped(F[f:], (_FIELDS, (F.shape[0] - f) // _FIELDS))  # the pair rows' scratch: the rest of the buffers
     head = I[6:7]
     g = 7
-    J = I[g:g + N * K].reshape((N, K))
+    J = shaped(I[g:], (N, K))
     g += N * K
-    code, counts, act = I[g:g + N], I[g + N:g + N + 2], I[g + N + 2:g + 5 * N + 2].reshape((N, 4))
+    code, counts, act = I[g:g + N], I[g + N:g + N + 2], shaped(I[g + N + 2:], (N, 4))
     g += 5 * N + 2
     nrow, qact, tally = I[g:g + N], I[g + N:g + N + 3], I[g + N + 3:g + N + 9]
     g += N + 9
-    K = I[g:].reshape((_KEEP + 2, (I.shape[0] - g) // (_KEEP + 2)))
+    K = shaped(I[g:], (_KEEP + 2, (I.shape[0] - g) // (_KEEP + 2)))
     rows, flags = B[:N], (B[N:2 * N], B[2 * N:3 * N])
     scratch = nrow, Tv, (qp, qact), (work3, u4), (S, K)
     return (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act, code, counts, rows,
@@ -1048,7 +1053,8 @@ _SIXTH, _THIRD = 1.0 / 6.0, 1.0 / 3.0  # a product costs less than a quotient (t
 # ... and the rows of the integer scratch K: the pair's agents i and j, the vertices of s_i(n) and s_j(-n), then per
 # pair whether agent j's row and agent i's row are kept (:func:`_kept_rows`), made the kept pairs' indices in place
 _KEEP = 4
-_BLOCK = 128  # pairs per block: S stays in the first-level cache
+_BLOCK = 128  # pairs per block: each pass reads and writes a few of S's rows (1 KB each; all of S, 52 KB, fits
+# the second-level cache, not the first)
 _FEW = 16  # pairs below which each pair scans the vertices itself
 
 

@@ -35,9 +35,9 @@ import os
 
 import numpy as np
 
-from ..saar.jit import njit_with, prange
-from .certificate import (EVERY_ROW, PREDICTION_ROWS, _agent_qp, _backup, _extent, _floor_rows, _log, _pair_rows, _part,
-                          _predict_attitude, _ramp_times, _slewed_radius, _views)
+from ..saar.jit import njit_with, prange, shaped
+from .certificate import (_FIELDS, _KEEP, EVERY_ROW, PREDICTION_ROWS, _agent_qp, _backup, _extent, _floor_rows, _log,
+                          _pair_rows, _part, _predict_attitude, _ramp_times, _slewed_radius, _views, pair_block)
 from .projection import _qp_work
 
 THREADS_FROM_N = 30  # auto: quadrotor swarms from this size on use every thread (measured to pay at 30 and 100)
@@ -70,15 +70,17 @@ def pair_split(N: int, T: int) -> np.ndarray:
 
 
 class ThreadRows:
-    """The rows of threads 1 .. T - 1 (each thread's pair rows, before they are merged), for N agents: three flat
-    buffers (float: G [T - 1, N, N, 3], b [T - 1, N, N], push [T - 1, N, 3]; integer: partners [T - 1, N, N], rows
-    [T - 1, N], counts [T, 2]; boolean: bad, brake [T - 1, N], answered [N]) and the ranges of first agents."""
+    """The rows of threads 1 .. T - 1 (each thread's pair rows, before they are merged) and their scratch, for N
+    agents: three flat buffers (float: G [T - 1, N, N, 3], b [T - 1, N, N], push [T - 1, N, 3], the pair rows' S
+    [T - 1, _FIELDS, block]; integer: partners [T - 1, N, N], rows [T - 1, N], counts [T, 2], the pair rows' K
+    [T - 1, _KEEP + 2, block]; boolean: bad, brake [T - 1, N], answered [N]) and the ranges of first agents."""
 
     def __init__(self, N: int, T: int):
         self.N, self.T = N, T
         self.split = pair_split(N, T)
-        S = T - 1
-        self.buffers = (np.zeros(S * N * N * 4 + S * N * 3), np.zeros(S * N * N + S * N + 2 * T, dtype=np.int64),
+        S, block = T - 1, pair_block(N)
+        self.buffers = (np.zeros(S * N * N * 4 + S * N * 3 + S * _FIELDS * block),
+                        np.zeros(S * N * N + S * N + 2 * T + S * (_KEEP + 2) * block, dtype=np.int64),
                         np.zeros(2 * S * N + N, dtype=np.bool_))
 
 
@@ -93,16 +95,15 @@ def certify(cert, threads: ThreadRows, p: np.ndarray, v: np.ndarray, a_nom: np.n
 
 
 @njit_with(cache=True, inline="always")
-def _thread_views(Fx, Ix, Bx, N, T):
-    """The arrays of :class:`ThreadRows`' buffers."""
+def _thread_views(Fx, Ix, Bx, N, T, block):
+    """The arrays of :class:`ThreadRows`' buffers (``block`` pairs per block of the pair rows' scratch)."""
     S = T - 1
-    G = Fx[:S * N * N * 3].reshape((S, N, N, 3))
-    b = Fx[S * N * N * 3:S * N * N * 4].reshape((S, N, N))
-    push = Fx[S * N * N * 4:].reshape((S, N, 3))
-    J = Ix[:S * N * N].reshape((S, N, N))
-    nrow, counts = Ix[S * N * N:S * N * N + S * N].reshape((S, N)), Ix[S * N * N + S * N:].reshape((T, 2))
-    bad, brake, answered = Bx[:S * N].reshape((S, N)), Bx[S * N:2 * S * N].reshape((S, N)), Bx[2 * S * N:]
-    return G, b, push, J, nrow, counts, bad, brake, answered
+    f, g = S * N * N * 4 + S * N * 3, S * N * N + S * N + 2 * T  # the pair rows' scratch starts
+    G, b, push = shaped(Fx, (S, N, N, 3)), shaped(Fx[S * N * N * 3:], (S, N, N)), shaped(Fx[S * N * N * 4:], (S, N, 3))
+    J, nrow, counts = shaped(Ix, (S, N, N)), shaped(Ix[S * N * N:], (S, N)), shaped(Ix[S * N * N + S * N:], (T, 2))
+    SK = shaped(Fx[f:], (S, _FIELDS, block)), shaped(Ix[g:], (S, _KEEP + 2, block))
+    bad, brake, answered = shaped(Bx, (S, N)), shaped(Bx[S * N:], (S, N)), Bx[2 * S * N:]
+    return G, b, push, J, nrow, counts, bad, brake, answered, SK
 
 
 @njit_with(cache=True, parallel=True)
@@ -114,12 +115,12 @@ def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix,
     N, T, M, h0 = p_meas.shape[0], split.shape[0] - 1, int(prm[5]), head[0]
     last = pending[(h0 + M - 1) % M]
     p, v, (nrow, Tv), (bad, brake) = pv[0], pv[1], (scratch[0], scratch[1]), flags
-    Gx, bx, px, Jx, nx, cx, badx, brakex, answered = _thread_views(Fx, Ix, Bx, N, T)
+    S0, K0 = scratch[4]  # the pair rows' scratch of thread 0
+    Gx, bx, px, Jx, nx, cx, badx, brakex, answered, (Sx, Kx) = _thread_views(Fx, Ix, Bx, N, T, S0.shape[1])
     for t in prange(T):  # 1. the prediction and the ramp times, per agent
         _predicted(p_meas, v_meas, R, qv, act, act_i, last, plant, p, v, ahold, UV, prm, Tv, t * N // T,
                    (t + 1) * N // T)
     radius = np.inf if prm[EVERY_ROW] > 0 else _slewed_radius(v, ahold, last, Tv, prm, _extent(p))
-    S0, K0 = scratch[4]  # the pair rows' scratch of thread 0
     for t in prange(T):  # 2. the pair rows, by ranges of first agents
         if t == 0:
             _clear(nrow, bad, brake, push, counts[0:1])
@@ -128,9 +129,8 @@ def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix,
         else:
             s = t - 1
             _clear(nx[s], badx[s], brakex[s], px[s], cx[t])
-            S, K = np.empty_like(S0), np.empty_like(K0)  # the pair rows' scratch of its own
             _pair_rows(p, v, a_nom, UV, prm, last, ahold, True, radius, Tv, R, Gx[s], bx[s], Jx[s], nx[s], badx[s],
-                       brakex[s], px[s], cx[t], split[t], split[t + 1], S, K)
+                       brakex[s], px[s], cx[t], split[t], split[t + 1], Sx[s], Kx[s])  # its own scratch
     for t in prange(T):  # 3. per agent: the rows merged in thread order, the floor row, the QP
         lo, hi = t * N // T, (t + 1) * N // T
         _merged(Gx, bx, px, Jx, nx, badx, brakex, G, b, J, nrow, bad, brake, push, lo, hi)
