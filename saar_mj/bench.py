@@ -45,7 +45,7 @@ from .metrics import containment_error, ec_norm, min_pair_distance, tail_max
 from .runner import resolve_scene, run_scene
 from .saar.compiled_reference import build_reference
 from .saar.reference import ControllerOptions, integrate
-from .bench_cases import DEFAULT_CASES
+from .bench_cases import DEFAULT_CASES, check_cases
 from .scenario import FIXED_STEP_METHODS
 
 
@@ -66,7 +66,9 @@ SPACING = {100: 4.0}
 
 def _scene_for(case: str, duration: float | None):
     """``N<k>[@<spacing>][+nb][+joint]``: k generated followers (targets ``spacing`` d_s apart),
-    the neighbourhood filter, the joint QP (both: the joint QP over the neighbour list)."""
+    the neighbourhood filter, the joint QP (both: the joint QP over the neighbour list); else the paper scene
+    (:data:`~saar_mj.bench_cases.CASE`: a ValueError names a case that is none)."""
+    check_cases(case)
     if case.startswith("N"):
         from .generate import generate_scene
         from .scenario import parse_scene
@@ -163,6 +165,41 @@ def certificate_cost_us(on, off) -> dict:
     c_on, c_off, m_on = on.bodies.control_wall_s, off.bodies.control_wall_s, on.bodies.mujoco_wall_s
     return {"added": (np.median(c_on) - np.median(c_off)) * 1e6, "step": float(np.median(m_on)) * 1e6,
             "added_mean": (c_on.mean() - c_off.mean()) * 1e6, "step_mean": float(m_on.mean()) * 1e6}
+
+
+def _timed(sc, body: str, on: bool):
+    t0, c0 = time.perf_counter(), time.process_time()
+    run = run_scene(sc, body=body, body_filter=on, progress=False)
+    return run, time.perf_counter() - t0, time.process_time() - c0
+
+
+def alternated(sc, body: str, repeats: int, kernels: dict | None = None) -> dict:
+    """Medians over ``repeats`` alternated rounds of run_scene calls in this process (one per kernel of
+    ``kernels`` with the body certificate on, then one off), after a warm-up of each: wall and CPU time (the
+    process's, every thread), the certificate's cost per control step (:func:`certificate_cost_us`, with
+    ``cpu``: the added CPU time per control step, us) and the ratio on / off of each round (``single``), per
+    kernel (physics.certificate_threads); without ``kernels`` the scene's own, under the key ""."""
+    kernels = kernels or {"": sc.physics.certificate_threads}
+    scenes = {k: sc.with_(physics=replace(sc.physics, certificate_threads=t)) for k, t in kernels.items()}
+    for k in [*kernels, None]:  # warm-up
+        short = (scenes[k] if k is not None else sc).with_(duration=min(1.0, sc.duration))
+        run_scene(short, body=body, body_filter=k is not None, progress=False)
+    walls, cpus, costs = {k: [] for k in [*kernels, None]}, {k: [] for k in [*kernels, None]}, {k: [] for k in kernels}
+    for _ in range(repeats):
+        runs = {}
+        for k in [*kernels, None]:
+            runs[k], wall, cpu = _timed(scenes[k] if k is not None else sc, body, k is not None)
+            walls[k].append(wall)
+            cpus[k].append(cpu)
+        periods = len(runs[None].bodies.control_wall_s)
+        for k in kernels:
+            cost = certificate_cost_us(runs[k], runs[None])
+            cost["cpu"] = (cpus[k][-1] - cpus[None][-1]) / periods * 1e6
+            costs[k].append(cost)
+    return {k: {"wall": statistics.median(walls[k]), "off": statistics.median(walls[None]),
+                "cpu": statistics.median(cpus[k]), "cpu_off": statistics.median(cpus[None]),
+                "cost": {q: float(statistics.median(c[q] for c in costs[k])) for q in costs[k][0]},
+                "single": [a / b for a, b in zip(walls[k], walls[None])]} for k in kernels}
 
 
 def _body_figures(result, body: str) -> dict:
@@ -637,19 +674,34 @@ def print_body_certificate(results: list[dict]) -> None:
                   f"{added:>9} "
                   f"{r['mj_step_us']:11.1f} {ratio:>11} {r['mj_step_alone_us'] * r['substeps']:9.1f} "
                   f"{r['body_filter_active_s']:9.3f} {r['contacts_pairs']:>4}/{r['contacts_floor']:<4}", flush=True)
-        by_case = {r["case"]: r for r in body_rows}
-        for body in ("pointmass", "quadrotor"):
-            if body in by_case and f"{body}+off" in by_case:
-                on, off = by_case[body], by_case[f"{body}+off"]
-                print(f"paper scene, {body}: wall with the body certificate / without = "
-                      f"{on['run_wall_s'] / off['run_wall_s']:.3f} (in-process, whole run_scene)")
-        for body in ("pointmass", "quadrotor"):
-            if body in by_case and f"{body}+off" in by_case:
-                with tempfile.TemporaryDirectory() as tmp:
-                    walls = {f: min(time_process(("run", "--body", body, "--body-filter", f), 2,
-                                                 out=Path(tmp) / "run")) for f in ("on", "off")}
-                print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
-                      f"{walls['on']:.2f} s / {walls['off']:.2f} s = {walls['on'] / walls['off']:.3f}", flush=True)
+        print_paper_on_off({r["case"]: r for r in body_rows}, duration)
+
+
+def print_paper_on_off(by_case: dict, duration: float | None, repeats: int = 5, processes: int = 3) -> None:
+    """The paper scene's wall time with the body certificate against without it, per body whose case and its
+    ``+off`` twin are in ``by_case``: whole run_scene calls alternated in one process (:func:`alternated`, the
+    median of ``repeats`` rounds and the ratio of each round), and whole ``saar-mj run`` processes alternated
+    on / off (medians of ``processes`` each, after one of each)."""
+    bodies = [b for b in ("pointmass", "quadrotor") if b in by_case and f"{b}+off" in by_case]
+    for body in bodies:
+        r = _case_process(["--alternate", str(repeats), body] + ([] if duration is None else [str(duration)]))
+        if isinstance(r, str):
+            print(f"paper scene, {body}: the alternated runs failed: {r}")
+            continue
+        print(f"paper scene, {body}: run_scene wall with the body certificate / without = {r['wall'] / r['off']:.3f} "
+              f"(in-process, medians of {repeats} alternated runs {r['wall']:.2f} / {r['off']:.2f} s; single pairs "
+              f"{', '.join(f'{x:.3f}' for x in r['single'])})", flush=True)
+    for body in bodies:
+        with tempfile.TemporaryDirectory() as tmp:
+            walls = {"on": [], "off": []}
+            for k in range(processes + 1):
+                for f in walls:
+                    t = time_process(("run", "--body", body, "--body-filter", f), 1, out=Path(tmp) / "run")[0]
+                    if k > 0:  # the first of each warms the disk cache
+                        walls[f].append(t)
+        on, off = statistics.median(walls["on"]), statistics.median(walls["off"])
+        print(f"paper scene, {body}: whole process `saar-mj run --body {body} --body-filter on|off` "
+              f"{on:.2f} s / {off:.2f} s = {on / off:.3f} (medians of {processes}, alternated)", flush=True)
 
 
 def repeat_case(case: str, runs: int) -> dict:
@@ -726,10 +778,14 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m saar_mj.bench", description="run one benchmark case")
     p.add_argument("--record", action="store_true", help="time and size the rerun recording of the case")
     p.add_argument("--repeat", type=int, default=0, metavar="K", help="the fastest of K in-process runs only")
+    p.add_argument("--alternate", type=int, default=0, metavar="K",
+                   help="the case's body with the certificate on and off, K alternated runs in this process")
     p.add_argument("case")
     p.add_argument("duration", nargs="?", type=float, default=None)
     a = p.parse_args()
     if a.repeat:
         print(json.dumps(repeat_case(a.case, a.repeat)))
+    elif a.alternate:
+        print(json.dumps(alternated(_scene_for(a.case, a.duration), _body_of(a.case), a.alternate)[""]))
     else:
         print(json.dumps((record_case if a.record else run_case)(a.case, a.duration)))

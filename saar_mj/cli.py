@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import InputError, SaarError
-from .bench_cases import DEFAULT_CASES
+from .bench_cases import DEFAULT_CASES, check_cases
 from .scenario import BODY_TYPES, CBF_SCHEMES, FIXED_STEP_METHODS, LOOPS, PAPER_SCENE
 
 
@@ -105,10 +105,17 @@ def _add_figures_parser(sub) -> None:
                      help="reference or closed (see run --loop; default: the scene's physics.loop)")
 
 
+def _bench_cases(text: str) -> list[str]:
+    try:
+        return check_cases(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _add_bench_parser(sub) -> None:
     """``saar-mj bench``: speed, memory and accuracy per case."""
     bench = sub.add_parser("bench", help="speed, memory and accuracy per case (each in its own process)")
-    bench.add_argument("--cases", default=",".join(DEFAULT_CASES),
+    bench.add_argument("--cases", type=_bench_cases, default=list(DEFAULT_CASES),
                        help=f"comma-separated cases (default {','.join(DEFAULT_CASES)}; also N<k> for k "
                             "generated followers, N<k>@<s> with targets s d_s apart, +nb for the neighbourhood "
                             "filter, +joint for the joint QP, e.g. N100+nb, N30@2.2+joint; +quadrotor for "
@@ -279,7 +286,7 @@ def cmd_figures(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
-    run_bench(None, cases=[c for c in args.cases.split(",") if c], duration=args.duration,
+    run_bench(None, cases=args.cases, duration=args.duration,
               convergence=not args.no_convergence, whole_process=not args.no_whole_process,
               warm_runs=args.warm_runs, cold_runs=args.cold_runs, schemes=not args.no_schemes)
     return 0

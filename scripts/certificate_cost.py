@@ -1,5 +1,5 @@
 """The body certificate's cost, in one process after a warm-up, with the certificate on and off alternated
-REPEATS times each (default 7), medians.
+REPEATS times each (default 7), medians (:func:`saar_mj.bench.alternated`).
 
 For every case: the certificate's added wall time per control step against MuJoCo's step, measured as
 ``saar-mj bench`` measures it (:func:`saar_mj.bench.certificate_cost_us`: the compiled control periods of
@@ -22,51 +22,16 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from saar_mj.bench import certificate_cost_us, mj_step_us
-from saar_mj.runner import resolve_scene, run_scene
+from saar_mj.bench import alternated, mj_step_us
+from saar_mj.runner import resolve_scene
 from saar_mj.sim.certificate_threads import available_threads
 
 sys.path.insert(0, str(Path(__file__).parent))
 from certificate_check import scene  # noqa: E402
 
 KERNELS = {"serial": 1, "threaded": max(2, available_threads())}  # physics.certificate_threads of the two kernels
-
-
-def _timed(sc, body: str, on: bool):
-    t0, c0 = time.perf_counter(), time.process_time()
-    run = run_scene(sc, body=body, body_filter=on, progress=False)
-    return run, time.perf_counter() - t0, time.process_time() - c0
-
-
-def alternated(sc, body: str, repeats: int, kernels: dict | None = None) -> dict:
-    """Medians over ``repeats`` alternated rounds of runs (one per kernel of ``kernels`` with the certificate on,
-    then one off): run_scene wall and CPU time (the process's, less disturbed than the wall time by other work on
-    a shared machine), the certificate's added time and MuJoCo's step per control step (us), per kernel; without
-    ``kernels`` the scene's own."""
-    kernels = kernels or {"": sc.physics.certificate_threads}
-    scenes = {k: sc.with_(physics=replace(sc.physics, certificate_threads=t)) for k, t in kernels.items()}
-    for k in [*kernels, None]:  # warm-up
-        short = (scenes[k] if k is not None else sc).with_(duration=min(1.0, sc.duration))
-        run_scene(short, body=body, body_filter=k is not None, progress=False)
-    walls, cpus, costs = {k: [] for k in [*kernels, None]}, {k: [] for k in [*kernels, None]}, {k: [] for k in kernels}
-    for _ in range(repeats):
-        runs = {}
-        for k in [*kernels, None]:
-            runs[k], wall, cpu = _timed(scenes[k] if k is not None else sc, body, k is not None)
-            walls[k].append(wall)
-            cpus[k].append(cpu)
-        periods = len(runs[None].bodies.control_wall_s)
-        for k in kernels:
-            cost = certificate_cost_us(runs[k], runs[None])
-            cost["cpu"] = (cpus[k][-1] - cpus[None][-1]) / periods * 1e6
-            costs[k].append(cost)
-    return {k: {"wall": statistics.median(walls[k]), "off": statistics.median(walls[None]),
-                "cpu": statistics.median(cpus[k]), "cpu_off": statistics.median(cpus[None]),
-                "cost": {q: statistics.median(c[q] for c in costs[k]) for q in costs[k][0]},
-                "single": [a / b for a, b in zip(walls[k], walls[None])]} for k in kernels}
 
 
 def whole_processes(case: str, body: str, runs: int) -> dict:

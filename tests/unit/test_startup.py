@@ -269,6 +269,19 @@ def test_bench_times_whole_processes_and_sees_help_imports():
         time_process(("run", "no-such-scene.toml"), 1)
 
 
+def test_bench_alternates_the_certificate_on_and_off_in_one_process():
+    """The bench's in-process on / off figure: rounds of one run with the certificate and one without, in one
+    case process; medians and each round's ratio, the cost per control step beside them."""
+    from saar_mj.bench import _case_process
+
+    r = _case_process(["--alternate", "2", "pointmass", "0.1"])
+    assert isinstance(r, dict), r
+    assert len(r["single"]) == 2 and all(x > 0 for x in r["single"])
+    assert r["wall"] > 0 and r["off"] > 0 and r["cost"]["step"] > 0
+    assert set(r["cost"]) == {"added", "step", "added_mean", "step_mean", "cpu"}
+    assert "not a bench case" in _case_process(["--alternate", "2", "no-such-case"])  # said, not timed
+
+
 def test_bench_floor_process_loads_the_run_kernels_only(monkeypatch):
     """The floor process imports numpy (MuJoCo with bodies) and the named kernels' code built ahead
     of time, nothing of the run; where that is not built it imports numba and loads them from its
