@@ -12,6 +12,10 @@ kernel defined so far, and puts each in place of its :class:`Kernel` in the glob
 module, where numba's compiler looks its callees up; kernels defined after that are dispatchers
 from the start.  A run whose entry points :mod:`saar_mj.aot` built ahead of time has them call that code
 (:meth:`Kernel.use`), without numba.
+
+:func:`shaped` and :func:`borrowed` are the two array operations defined here, for kernels that take many views of
+buffers: a view that numba's ``reshape`` gives only after a run-time check in C, built in place, and an array whose
+views count no references.
 """
 
 from __future__ import annotations
@@ -91,7 +95,7 @@ def load():
         return numba
     import numba as module
 
-    _compile_shaped()
+    _compile_views()
     for kernel in _kernels:
         kernel.dispatcher = module.njit(**kernel.options)(kernel.py_func)
     numba = module
@@ -122,10 +126,18 @@ def shaped(a, shape):
     return a[:size].reshape(shape)
 
 
-def _compile_shaped() -> None:
-    """numba's typing and code of :func:`shaped` (the same array type as ``reshape``'s)."""
+def borrowed(a):
+    """``a`` itself.  Compiled, the same array without its owner: numba counts the references to an array's memory,
+    an atomic update of the count for every view taken and dropped (some 10 ns a pair), and counts none of a view
+    whose array has no owner.  So a kernel that takes many views of buffers its caller holds for the whole call
+    borrows them first; no view of a borrowed array may outlive the call or be returned to Python."""
+    return a
+
+
+def _compile_views() -> None:
+    """numba's typing and code of :func:`shaped` (the same array type as ``reshape``'s) and :func:`borrowed`."""
     from numba.core import cgutils, types
-    from numba.core.imputils import impl_ret_borrowed, lower_builtin
+    from numba.core.imputils import impl_ret_borrowed, impl_ret_untracked, lower_builtin
     from numba.extending import type_callable
     from numba.np.arrayobj import make_array, populate_array
 
@@ -149,6 +161,20 @@ def _compile_shaped() -> None:
         populate_array(out, data=flat.data, shape=dims, strides=strides, itemsize=flat.itemsize, meminfo=flat.meminfo,
                        parent=flat.parent)
         return impl_ret_borrowed(context, builder, out_type, out._getvalue())
+
+    @type_callable(borrowed)
+    def _typed_borrowed(context):
+        def typer(a):
+            if isinstance(a, types.Array):
+                return a
+        return typer
+
+    @lower_builtin(borrowed, types.Array)
+    def _built_borrowed(context, builder, sig, args):
+        owned, out = make_array(sig.args[0])(context, builder, args[0]), make_array(sig.return_type)(context, builder)
+        populate_array(out, data=owned.data, shape=owned.shape, strides=owned.strides, itemsize=owned.itemsize,
+                       meminfo=None, parent=None)
+        return impl_ret_untracked(context, builder, sig.return_type, out._getvalue())
 
 
 def loaded() -> bool:

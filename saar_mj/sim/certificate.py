@@ -574,21 +574,10 @@ class BodyCertificate:
 # ------------------------------------------------------------------------------------------------
 # compiled kernels (numba is a dependency; the definitions are plain loops)
 
-from ..saar.jit import njit_with, shaped  # noqa: E402
+from ..saar.jit import borrowed, njit_with, shaped  # noqa: E402
 
 from .projection import _project_boxed, _project_first, _qp_work, _tol  # noqa: E402
 from .tracking import _se3_attitude, _se3_desired  # noqa: E402
-
-
-@njit_with(cache=True)
-def _support(V, n0, n1, n2):
-    """``max_k V[k] . n`` and the index of the vertex attaining it."""
-    best, arg = -np.inf, 0
-    for k in range(V.shape[0]):
-        s = V[k, 0] * n0 + V[k, 1] * n1 + V[k, 2] * n2
-        if s > best:
-            best, arg = s, k
-    return best, arg
 
 
 @njit_with(cache=True)
@@ -722,7 +711,9 @@ def _views(F, I, B):
     others :func:`~saar_mj.saar.jit.shaped` views (neither costs a call).
     ``scratch`` = (nrow, Tv, _project's work, _predict_attitude's work, the pair rows' S and K), ``tally`` = (calls, pairs and floors outside at the first call, the last call's bits, calls with a
     barrier or backup acting, with only commands brought into U, with a backup), ``log`` p^ [periods, N, 3]
-    then the override [periods, N] of the first calls."""
+    then the override [periods, N] of the first calls.  The buffers are borrowed (:func:`~saar_mj.saar.jit.borrowed`):
+    the caller holds them, so no view of them counts references."""
+    F, I, B = borrowed(F), borrowed(I), borrowed(B)
     N, M, K, KU, nv, T = I[0], I[1], I[2], I[3], I[4], I[5]
     Mb = max(M, 1)
     rows3 = Mb * N + KU + nv + 2 * N + N * K + 3 * N + QP_ROWS + PREDICTION_ROWS
@@ -797,7 +788,9 @@ def _certify_packed(p_meas, v_meas, a_nom, F, I, B):
 
 @njit_with(cache=True, inline="always")
 def _packed_answer(p_meas, v_meas, a_nom, F, I, B):
-    """:func:`_certify_packed` for a compiled caller: the bits and the answer's views (acc [N, 3], rows [N])."""
+    """:func:`_certify_packed` for a compiled caller: the bits and the answer's views (acc [N, 3], rows [N]).  The
+    caller holds the arrays for the call: borrowed (:func:`~saar_mj.saar.jit.borrowed`), as the buffers are."""
+    p_meas, v_meas, a_nom = borrowed(p_meas), borrowed(v_meas), borrowed(a_nom)
     (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows,
      flags, scratch, tally, log) = _views(F, I, B)
     frame = np.zeros((p_meas.shape[0], 3, 3))  # the slew box along the world axes
@@ -820,7 +813,10 @@ def _certify_attitude(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
 
 @njit_with(cache=True, inline="always")
 def _attitude_answer(p_meas, v_meas, a_nom, R, qv, act, F, I, B):
-    """:func:`_certify_attitude` for a compiled caller: the bits and the answer's views (acc [N, 3], rows [N])."""
+    """:func:`_certify_attitude` for a compiled caller: the bits and the answer's views (acc [N, 3], rows [N]).  The
+    caller holds the arrays for the call: borrowed (:func:`~saar_mj.saar.jit.borrowed`), as the buffers are."""
+    p_meas, v_meas, a_nom = borrowed(p_meas), borrowed(v_meas), borrowed(a_nom)
+    R, qv, act = borrowed(R), borrowed(qv), borrowed(act)
     (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows,
      flags, scratch, tally, log) = _views(F, I, B)
     newest = (head[0] + int(prm[5]) - 1) % int(prm[5])
@@ -977,12 +973,16 @@ def _ramp_times(UV, prm, last, frame, Tv):
     more: the box of this period's own change)."""
     dt, s0, s1, s2 = prm[4], 1.0 / prm[16], 1.0 / prm[17], 1.0 / prm[18]  # 1 / sigma_k
     for i in range(Tv.shape[0]):
-        f = frame[i]
+        c0, c1, c2 = last[i, 0], last[i, 1], last[i, 2]  # read once: the compiler cannot tell the stores to Tv
+        # leave them and the frame unchanged
+        f00, f01, f02 = frame[i, 0, 0], frame[i, 0, 1], frame[i, 0, 2]
+        f10, f11, f12 = frame[i, 1, 0], frame[i, 1, 1], frame[i, 1, 2]
+        f20, f21, f22 = frame[i, 2, 0], frame[i, 2, 1], frame[i, 2, 2]
         for q in range(UV.shape[0]):
-            d0, d1, d2 = UV[q, 0] - last[i, 0], UV[q, 1] - last[i, 1], UV[q, 2] - last[i, 2]
-            e0 = f[0, 0] * d0 + f[1, 0] * d1 + f[2, 0] * d2
-            e1 = f[0, 1] * d0 + f[1, 1] * d1 + f[2, 1] * d2
-            e2 = f[0, 2] * d0 + f[1, 2] * d1 + f[2, 2] * d2
+            d0, d1, d2 = UV[q, 0] - c0, UV[q, 1] - c1, UV[q, 2] - c2
+            e0 = f00 * d0 + f10 * d1 + f20 * d2
+            e1 = f01 * d0 + f11 * d1 + f21 * d2
+            e2 = f02 * d0 + f12 * d1 + f22 * d2
             Tv[i, q] = dt * (1.0 + max(abs(e0) * s0, abs(e1) * s1, abs(e2) * s2))
 
 
@@ -1535,8 +1535,7 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow,
     pairs, its command's vertical part ramping to the vertex of s(e_z)); bodies already below D_floor brake up."""
     D_floor, gamma, dt = prm[2], prm[3], prm[4]
     Y, Yv = prm[10:13], prm[13:16]
-    up, k_up = _support(UV, 0.0, 0.0, 1.0)
-    down, _ = _support(UV, 0.0, 0.0, -1.0)  # the row -a_z <= rhs holds over U where rhs >= down
+    up, k_up, down = _vertical_supports(UV)  # the row -a_z <= rhs holds over U where rhs >= down
     for i in range(p.shape[0]):
         z = p[i, 2] - D_floor
         if z <= 0.0:
@@ -1558,6 +1557,21 @@ def _floor_rows(p, v, a_nom, UV, prm, last, ahold, predicted, Tv, G, b, J, nrow,
             _add_row(G, b, J, nrow, i, 0.0, 0.0, -1.0, rhs, -1)
             if -a_nom[i, 2] > rhs:
                 bad[i] = True
+
+
+@njit_with(cache=True, inline="always")
+def _vertical_supports(V):
+    """The supports along e_z and -e_z, ``s(e_z) = max_k V_k . e_z`` with the first vertex attaining it and
+    ``s(-e_z)``, in one pass over the vertices."""
+    up, k_up, down = -np.inf, 0, -np.inf
+    for k in range(V.shape[0]):
+        s = V[k, 0] * 0.0 + V[k, 1] * 0.0 + V[k, 2] * 1.0
+        if s > up:
+            up, k_up = s, k
+        s = V[k, 0] * 0.0 + V[k, 1] * 0.0 + V[k, 2] * -1.0
+        if s > down:
+            down = s
+    return up, k_up, down
 
 
 @njit_with(cache=True, inline="always")
@@ -1583,8 +1597,8 @@ def _agent_qp(i, a_nom, UG, Ub, prm, last, frame, G, b, J, nrow, bad, brake, acc
     if not bad[i]:
         inside = True
         for q in range(nrow[i], k):
-            g = G[i, q]
-            if g[0] * a_nom[i, 0] + g[1] * a_nom[i, 1] + g[2] * a_nom[i, 2] > b[i, q] + _tol(b[i, q]):
+            e = G[i, q, 0] * a_nom[i, 0] + G[i, q, 1] * a_nom[i, 1] + G[i, q, 2] * a_nom[i, 2]
+            if e > b[i, q] + _tol(b[i, q]):
                 inside = False
                 break
         if inside:

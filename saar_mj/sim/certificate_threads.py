@@ -35,7 +35,7 @@ import os
 
 import numpy as np
 
-from ..saar.jit import njit_with, prange, shaped
+from ..saar.jit import borrowed, njit_with, prange, shaped
 from .certificate import (_FIELDS, _KEEP, EVERY_ROW, PREDICTION_ROWS, _agent_qp, _backup, _extent, _floor_rows, _log,
                           _pair_rows, _part, _predict_attitude, _ramp_times, _slewed_radius, _views, pair_block)
 from .projection import _qp_work
@@ -90,14 +90,21 @@ def certify(cert, threads: ThreadRows, p: np.ndarray, v: np.ndarray, a_nom: np.n
     of ``threads``; the answer is the certificate's."""
     if attitude is None:
         attitude = cert.trimmed()
-    _attitude_answer_threads(p, v, a_nom, *attitude, *cert.buffers, *threads.buffers, threads.split)
+    _certify_threads(p, v, a_nom, *attitude, *cert.buffers, *threads.buffers, threads.split)
     return cert._out
+
+
+@njit_with(cache=True)
+def _certify_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split):
+    """:func:`_attitude_answer_threads` for a call from Python: the bits (its views of borrowed buffers stay here)."""
+    return _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split)[0]
 
 
 @njit_with(cache=True, inline="always")
 def _thread_views(Fx, Ix, Bx, N, T, block):
-    """The arrays of :class:`ThreadRows`' buffers (``block`` pairs per block of the pair rows' scratch)."""
-    S = T - 1
+    """The arrays of :class:`ThreadRows`' buffers (``block`` pairs per block of the pair rows' scratch), borrowed
+    (:func:`~saar_mj.saar.jit.borrowed`) as the certificate's are."""
+    Fx, Ix, Bx, S = borrowed(Fx), borrowed(Ix), borrowed(Bx), T - 1
     f, g = S * N * N * 4 + S * N * 3, S * N * N + S * N + 2 * T  # the pair rows' scratch starts
     G, b, push = shaped(Fx, (S, N, N, 3)), shaped(Fx[S * N * N * 3:], (S, N, N)), shaped(Fx[S * N * N * 4:], (S, N, 3))
     J, nrow, counts = shaped(Ix, (S, N, N)), shaped(Ix[S * N * N:], (S, N)), shaped(Ix[S * N * N + S * N:], (T, 2))
@@ -109,7 +116,10 @@ def _thread_views(Fx, Ix, Bx, N, T, block):
 @njit_with(cache=True, parallel=True)
 def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split):
     """:func:`~saar_mj.sim.certificate._attitude_answer` on T = len(split) - 1 threads (module docstring): the bits,
-    the answer and the rows it changed (views of the certificate's buffers, which also hold the tally and the log)."""
+    the answer and the rows it changed (views of the certificate's buffers, which also hold the tally and the log).
+    The arrays are borrowed as in the serial kernel."""
+    p_meas, v_meas, a_nom = borrowed(p_meas), borrowed(v_meas), borrowed(a_nom)
+    R, qv, act = borrowed(R), borrowed(qv), borrowed(act)
     (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows,
      flags, scratch, tally, log) = _views(F, I, B)
     N, T, M, h0 = p_meas.shape[0], split.shape[0] - 1, int(prm[5]), head[0]
