@@ -165,13 +165,14 @@ predicted pair distance at or above ``D``.
 *Quadrotors* (:class:`AttitudePlant`): ``(p^, v^)`` is the body run forward from what it is now,
 its measured position and velocity, its attitude, body rates and motor states, under its own
 tracker's law (:func:`saar_mj.sim.tracking._se3_body`) holding the last issued command for one
-lag (:func:`_predict_attitude`, substeps of at most 25 ms: the motors exactly, Euler's equations,
-the attitude by the exponential map).  That prediction knows where the attitude loop is, so the
-commands already issued cost nothing; what it cannot know is the commands still to come inside
-the window.  The slewed barrier's rows (:func:`_predicted_rows`) account for them: the predicted
+lag (:func:`_predict_attitude`, substeps of at most 50 ms, second order in their length: the law's
+control linear through its values at each substep's start and midpoint, the motors exactly, Euler's
+equations, the attitude by the exponential map, the acceleration by Simpson's rule).  That prediction
+knows where the attitude loop is, so the commands already issued cost nothing; what it cannot know is
+the commands still to come inside the window.  The slewed barrier's rows (:func:`_predicted_rows`) account for them: the predicted
 state flows with the acceleration at the window's end, ``a_end``, and a change ``Delta`` of the command
 moves ``(p^, v^)`` at once by ``(Y Delta, Yv Delta)``, the prediction's own step response over the lag per
-axis (from hover, :meth:`BodyCertificate._jump_gains`: 1.6e-3 s^2 and 0.040 s horizontally, 8.7e-3 s^2 and
+axis (from hover, :meth:`BodyCertificate._jump_gains`: 1.4e-3 s^2 and 0.034 s horizontally, 8.6e-3 s^2 and
 0.130 s vertically), besides moving the ramp's start ``a0``.  So a command moves towards a closing pair
 only as fast as the barrier allows, and away from it freely.
 
@@ -210,8 +211,8 @@ The distance ``D``, and what is guaranteed
     the held command (its substeps, the attitude loop away from hover, the mixer's saturation), measured
     by ``scripts/prediction_error.py`` with MuJoCo run forward under the held command, not derived.
 
-  For the Crazyflie-scale quadrotor ``sigma`` = (0.28, 0.28, 0.14) m/s^2 per period and ``S`` = (0.050,
-  0.050, 0.399) s^2: ``e_win`` = 0.059 m, ``e_lag`` = 0.084 m, D = 0.469 m.
+  For the Crazyflie-scale quadrotor ``sigma`` = (0.28, 0.28, 0.14) m/s^2 per period and ``S`` = (0.044,
+  0.044, 0.392) s^2: ``e_win`` = 0.058 m, ``e_lag`` = 0.083 m, D = 0.465 m.
 
 So for point masses the guarantee is exact up to the stated discretisation term: the command is
 what acts (it lies in the force box), so the body centres stay at least ``d_s`` apart and
@@ -376,8 +377,8 @@ class AttitudePlant:
     steps: int
     act: np.ndarray  # [N, 4] indices of the motors' states in mjData.act
 
-    SUBSTEP = 0.025  # s, at most: 6 substeps per lag put the position one lag ahead within 4 mm of MuJoCo's (unit test);
-    # 4 substeps (6 mm) cost the generated N = 30 swarm its zero contacts (44 contact steps)
+    SUBSTEP = 0.05  # s, at most: the paper scene's lag of 0.15 s in 3 substeps (_substep, second order); on recorded
+    # paper-scene states p^ within 2.6 mm of its limit of many substeps, where 6 first-order ones of 25 ms missed it by 10.6
 
     @classmethod
     def of(cls, tracker, lag: float) -> "AttitudePlant":
@@ -410,13 +411,27 @@ class AttitudePlant:
         return np.diag(out[:3] - out[3]) / step
 
     def vector(self, lag: float) -> np.ndarray:
-        """The flat parameters of :func:`_predict_attitude`: mass, g, substep, motor decay over it, its mean
-        factor, steps, J, then prm, mix, mix_t, alloc."""
+        """The flat parameters of :func:`_predict_attitude`: mass, g, substep h, the motors' decay over it and its
+        mean factor, steps, Euler's coefficients ((J_z - J_y) / J_x, (J_x - J_z) / J_y, (J_y - J_x) / J_z), prm,
+        mix, mix_t, alloc with its rows over (mass, J) (motors to thrust per mass and moments per inertia), the
+        mean factor and the decay over h / 2 and 2 tau / h."""
         h = lag / self.steps
-        decay = math.exp(-h / self.tau) if self.tau > 0 else 0.0
-        mean = self.tau / h * (1 - decay) if self.tau > 0 else 0.0  # mean of e^(-s / tau) over the substep
-        return np.concatenate([[self.mass, self.gravity, h, decay, mean, self.steps], self.J, self.prm,
-                               self.mix.ravel(), self.mix_t.ravel(), self.alloc.ravel()])
+        decay, mean = _lag_factors(h, self.tau)
+        decay_half, mean_half = _lag_factors(0.5 * h, self.tau)
+        J = self.J
+        euler = [(J[2] - J[1]) / J[0], (J[0] - J[2]) / J[1], (J[1] - J[0]) / J[2]]
+        scaled = self.alloc / np.array([self.mass, J[0], J[1], J[2]])[:, None]
+        return np.concatenate([[self.mass, self.gravity, h, decay, mean, self.steps], euler, self.prm,
+                               self.mix.ravel(), self.mix_t.ravel(), scaled.ravel(),
+                               [mean_half, decay_half, 2 * self.tau / h]])
+
+
+def _lag_factors(h: float, tau: float) -> tuple[float, float]:
+    """A first-order lag tau over h: the decay e^(-h / tau) and the mean of e^(-s / tau) over [0, h] (0, 0 at tau 0)."""
+    if tau <= 0:
+        return 0.0, 0.0
+    decay = math.exp(-h / tau)
+    return decay, tau / h * (1 - decay)
 
 
 @dataclass
@@ -695,9 +710,9 @@ def _into(a, UG, Ub):
         a[ax] *= t
 
 
-PLANT = 77  # length of AttitudePlant.vector
+PLANT = 80  # length of AttitudePlant.vector
 PRM = 21  # length of the kernel's parameters (see _certify)
-QP_ROWS, PREDICTION_ROWS = 3, 9  # rows of three of _project's scratch and of _predict_attitude's
+QP_ROWS, PREDICTION_ROWS = 3, 13  # rows of three of _project's scratch and of _predict_attitude's
 
 
 def pair_block(N: int) -> int:
@@ -837,18 +852,15 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
     """Each quadrotor's position and velocity one lag ahead (into p_out, v_out [N, 3]), simulated from its
     measured state: position and velocity, attitude R, body rates qv[:, 3:6], motor states act[act_i]
     (a_out: the acceleration at the end of the lag), with its tracker's law (:func:`~saar_mj.sim.tracking._se3_body`)
-    holding the last issued command c [N, 3] throughout.  Substeps of pp[2] s: the motors exactly (constant
-    control over a substep), the body rates by Euler's equations, the attitude by the exponential of the mean
-    rate, the thrust along the mean of the body axes.  The heading is the body's own x axis (yaw is held).
-    ``work`` [9, 3] (the attitude before and after a substep, the rates, the heading, the force) and ``u`` [4]
-    are its scratch.  No divisor here is zero (numpy's error model leaves out the checks)."""
-    mass, g, h, decay, mean, steps = pp[0], pp[1], pp[2], pp[3], pp[4], int(pp[5])
-    J = (pp[6], pp[7], pp[8])
-    prm = pp[9:29]
-    mix = pp[29:45].reshape((4, 4))
-    mix_t = pp[45:61].reshape((4, 4))
-    alloc = pp[61:77].reshape((4, 4))
-    W, hd, F = work[6], work[7], work[8]
+    holding the last issued command c [N, 3] throughout, in ``pp[5]`` substeps (:func:`_substep`).  The motors
+    are carried as what they give, thrust per mass and moments per inertia (``pp`` = :meth:`AttitudePlant.vector`).
+    The heading is the body's own x axis (yaw is held).  ``work`` [13, 3] (the attitude before and after a
+    substep and at its midpoint, the rates, the heading, the force, the midpoint's rates) and ``u`` [4] are its
+    scratch.  No divisor here is zero (numpy's error model leaves out the checks)."""
+    mass, g, steps = pp[0], pp[1], int(pp[5])
+    gyro, prm, mix, mix_t = pp[6:9], pp[9:29], shaped(pp[29:], (4, 4)), shaped(pp[45:], (4, 4))
+    A = shaped(pp[61:], (4, 4))
+    W, hd, F = work[9], work[10], work[11]
     for i in range(p_meas.shape[0]):
         Rs, Rn = work[0:3], work[3:6]
         for k in range(3):  # copied by loops (see _project)
@@ -858,58 +870,103 @@ def _predict_attitude(p_meas, v_meas, R, qv, act, act_i, c, pp, p_out, v_out, a_
             hd[k] = Rs[k, 0]
             p_out[i, k] = p_meas[i, k]
             v_out[i, k] = v_meas[i, k]
-        motors = (act[act_i[i, 0]], act[act_i[i, 1]], act[act_i[i, 2]], act[act_i[i, 3]])
+        s = _wrench(A, act[act_i[i, 0]], act[act_i[i, 1]], act[act_i[i, 2]], act[act_i[i, 3]])
         F[0], F[1], F[2] = mass * c[i, 0], mass * c[i, 1], mass * (c[i, 2] + g)
         _, Rd = _se3_desired(F, hd, prm)  # the command and the heading are held: one desired attitude
         for _ in range(steps):
-            _se3_attitude(F, Rd, Rs, W, prm, mix, mix_t, u)
-            motors, wr = _motors(u, motors, mean, decay, alloc)
-            x0, x1, x2 = _euler(W, wr, J, h)
-            _rotate(Rs, Rn, x0, x1, x2)
-            f = wr[0] / mass
-            for k in range(3):
-                a = 0.5 * f * (Rs[k, 2] + Rn[k, 2]) - (g if k == 2 else 0.0)
-                p_out[i, k] += h * v_out[i, k] + 0.5 * h * h * a
-                v_out[i, k] += h * a
-                a_out[i, k] = a
+            s = _substep(F, Rd, Rs, Rn, W, s, pp, gyro, prm, mix, mix_t, A, work, u, p_out[i], v_out[i], a_out[i])
             Rs, Rn = Rn, Rs
 
 
-@njit_with(cache=True, error_model="numpy")
-def _motors(u, motors, mean, decay, alloc):
-    """One substep of the motors' lag towards the controls u [4] from ``motors`` (4 states): the states at its end
-    and the collective thrust and body moments ``alloc`` gives for their mean over it (4 each)."""
-    m0, m1, m2, m3 = (u[0] + (motors[0] - u[0]) * mean, u[1] + (motors[1] - u[1]) * mean,
-                      u[2] + (motors[2] - u[2]) * mean, u[3] + (motors[3] - u[3]) * mean)
-    end = (u[0] + (motors[0] - u[0]) * decay, u[1] + (motors[1] - u[1]) * decay,
-           u[2] + (motors[2] - u[2]) * decay, u[3] + (motors[3] - u[3]) * decay)
-    wr = (alloc[0, 0] * m0 + alloc[0, 1] * m1 + alloc[0, 2] * m2 + alloc[0, 3] * m3,
-          alloc[1, 0] * m0 + alloc[1, 1] * m1 + alloc[1, 2] * m2 + alloc[1, 3] * m3,
-          alloc[2, 0] * m0 + alloc[2, 1] * m1 + alloc[2, 2] * m2 + alloc[2, 3] * m3,
-          alloc[3, 0] * m0 + alloc[3, 1] * m1 + alloc[3, 2] * m2 + alloc[3, 3] * m3)
-    return end, wr
+@njit_with(cache=True, error_model="numpy", inline="always")
+def _substep(F, Rd, Rs, Rn, W, s, pp, gyro, prm, mix, mix_t, A, work, u, p, v, a_end):
+    """One substep of h = pp[2] s from attitude Rs, rates W (in place) and the motors' s (4, as :func:`_wrench`):
+    the law's control (prm, mix, mix_t) taken linear in time through its values at the substep's start and at its
+    midpoint (the midpoint predicted by half a substep holding the first), second order in h; over it the motors
+    exactly, Euler's equations (``gyro``) with the midpoint's rates, the attitude by the exponential of the mean rate
+    (into Rn), the acceleration by Simpson's rule over the start, the midpoint and the end.  Advances p, v [3]
+    (a_end: the acceleration at the end); returns the motors' s at the end."""
+    g, h, decay, mean, mean_half, decay_half, slope = pp[1], pp[2], pp[3], pp[4], pp[77], pp[78], pp[79]
+    Rm, Wm = work[6:9], work[12]
+    _se3_attitude(F, Rd, Rs, W, prm, mix, mix_t, u)
+    a = _wrench(A, u[0], u[1], u[2], u[3])  # the control at the start
+    x0, x1, x2 = _euler(W, Wm, W, _mean_held(a, s, mean_half), gyro, 0.5 * h)
+    _rotate(Rs, Rm, x0, x1, x2)
+    _se3_attitude(F, Rd, Rm, Wm, prm, mix, mix_t, u)
+    b = _wrench(A, u[0], u[1], u[2], u[3])  # the control at the midpoint
+    f0, r0 = s[0], (b[0] - a[0]) * slope  # thrust per mass at the start, at the midpoint (as _motors) and the end
+    fm = b[0] - r0 + (s[0] - a[0] + r0) * decay_half
+    wm, s = _motors(a, b, s, slope, mean, decay)
+    x0, x1, x2 = _euler(W, W, Wm, wm, gyro, h)
+    _rotate(Rs, Rn, x0, x1, x2)
+    for q in range(3):
+        c0 = f0 * Rs[q, 2] - (g if q == 2 else 0.0)
+        cm = fm * Rm[q, 2] - (g if q == 2 else 0.0)
+        c1 = s[0] * Rn[q, 2] - (g if q == 2 else 0.0)
+        p[q] += h * v[q] + h * h / 6.0 * (c0 + 2.0 * cm)  # Simpson's rule for int_0^h (h - t) a(t) dt
+        v[q] += h / 6.0 * (c0 + 4.0 * cm + c1)
+        a_end[q] = c1
+    return s
 
 
-@njit_with(cache=True, error_model="numpy")
-def _euler(W, wr, J, h):
-    """Euler's equations J W' = M - W x J W (principal axes J, moments wr[1:4]) over a substep h: W [3] in place;
-    returns the rotation vector h W_mean of the substep."""
-    d0 = (wr[1] - (W[1] * W[2] * (J[2] - J[1]))) / J[0]
-    d1 = (wr[2] - (W[2] * W[0] * (J[0] - J[2]))) / J[1]
-    d2 = (wr[3] - (W[0] * W[1] * (J[1] - J[0]))) / J[2]
+@njit_with(cache=True, error_model="numpy", inline="always")
+def _wrench(A, m0, m1, m2, m3):
+    """What four motor values give through ``A`` (the allocation, rows over mass and inertia): thrust per mass
+    and the three moments per inertia."""
+    return (A[0, 0] * m0 + A[0, 1] * m1 + A[0, 2] * m2 + A[0, 3] * m3,
+            A[1, 0] * m0 + A[1, 1] * m1 + A[1, 2] * m2 + A[1, 3] * m3,
+            A[2, 0] * m0 + A[2, 1] * m1 + A[2, 2] * m2 + A[2, 3] * m3,
+            A[3, 0] * m0 + A[3, 1] * m1 + A[3, 2] * m2 + A[3, 3] * m3)
+
+
+@njit_with(cache=True, error_model="numpy", inline="always")
+def _mean_held(a, s, mean):
+    """The motors' mean (as :func:`_wrench`) from s with the control a held, ``mean`` the lag's mean factor."""
+    return (a[0] + (s[0] - a[0]) * mean, a[1] + (s[1] - a[1]) * mean, a[2] + (s[2] - a[2]) * mean,
+            a[3] + (s[3] - a[3]) * mean)
+
+
+@njit_with(cache=True, error_model="numpy", inline="always")
+def _motors(a, b, s, slope, mean, decay):
+    """The motors' lag tau over a substep h from s towards a control linear in time, a at the start and b at the
+    midpoint (4 each, as :func:`_wrench`): their mean over it and their end.  With r = (b - a) 2 tau / h
+    (``slope`` = 2 tau / h) the exact solution is s(t) = a(t) - r + (s - a + r) e^(-t / tau)."""
+    r = ((b[0] - a[0]) * slope, (b[1] - a[1]) * slope, (b[2] - a[2]) * slope, (b[3] - a[3]) * slope)
+    wm = (b[0] - r[0] + (s[0] - a[0] + r[0]) * mean, b[1] - r[1] + (s[1] - a[1] + r[1]) * mean,
+          b[2] - r[2] + (s[2] - a[2] + r[2]) * mean, b[3] - r[3] + (s[3] - a[3] + r[3]) * mean)
+    end = (2 * b[0] - a[0] - r[0] + (s[0] - a[0] + r[0]) * decay, 2 * b[1] - a[1] - r[1] + (s[1] - a[1] + r[1]) * decay,
+           2 * b[2] - a[2] - r[2] + (s[2] - a[2] + r[2]) * decay, 2 * b[3] - a[3] - r[3] + (s[3] - a[3] + r[3]) * decay)
+    return wm, end
+
+
+@njit_with(cache=True, error_model="numpy", inline="always")
+def _euler(W, W_out, Wg, wm, k, h):
+    """Euler's equations W' = J^-1 M - J^-1 (W x J W) over h: W_out [3] = W + h W' (W_out may be W), the moments
+    per inertia wm[1:4], the gyroscopic term at the rates Wg, ``k`` = ((J_z - J_y) / J_x, ...); returns the
+    rotation vector h W + h^2 W' / 2 (the mean rate times h)."""
+    d0 = wm[1] - Wg[1] * Wg[2] * k[0]
+    d1 = wm[2] - Wg[2] * Wg[0] * k[1]
+    d2 = wm[3] - Wg[0] * Wg[1] * k[2]
     x0, x1, x2 = h * (W[0] + 0.5 * h * d0), h * (W[1] + 0.5 * h * d1), h * (W[2] + 0.5 * h * d2)
-    W[0] += h * d0
-    W[1] += h * d1
-    W[2] += h * d2
+    W_out[0], W_out[1], W_out[2] = W[0] + h * d0, W[1] + h * d1, W[2] + h * d2
     return x0, x1, x2
 
 
-@njit_with(cache=True, error_model="numpy")
+SERIES = 0.0625  # th^2 below which Rodrigues' coefficients are their series to th^10: exact to rounding there
+SIN_C = (-1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800)  # sin(th) / th = 1 + sum SIN_C[n] th^(2n + 2)
+COS_C = (-1 / 24, 1 / 720, -1 / 40320, 1 / 3628800, -1 / 479001600)  # (1 - cos th) / th^2 = 1 / 2 + sum COS_C[n] ...
+
+
+@njit_with(cache=True, error_model="numpy", inline="always")
 def _rotate(Rs, Rn, x0, x1, x2):
     """Rn = Rs exp([x]x) [3, 3], the exponential by Rodrigues' formula I + sa [x]x + ca [x]x^2."""
-    th = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-    sa = math.sin(th) / th if th > 1e-12 else 1.0
-    ca = (1.0 - math.cos(th)) / (th * th) if th > 1e-12 else 0.5
+    t = x0 * x0 + x1 * x1 + x2 * x2
+    if t < SERIES:
+        sa = 1.0 + t * (SIN_C[0] + t * (SIN_C[1] + t * (SIN_C[2] + t * (SIN_C[3] + t * SIN_C[4]))))
+        ca = 0.5 + t * (COS_C[0] + t * (COS_C[1] + t * (COS_C[2] + t * (COS_C[3] + t * COS_C[4]))))
+    else:
+        th = math.sqrt(t)
+        sa, ca = math.sin(th) / th, (1.0 - math.cos(th)) / t
     e00, e01, e02 = 1 - ca * (x1 * x1 + x2 * x2), -sa * x2 + ca * x0 * x1, sa * x1 + ca * x0 * x2
     e10, e11, e12 = sa * x2 + ca * x0 * x1, 1 - ca * (x0 * x0 + x2 * x2), -sa * x0 + ca * x1 * x2
     e20, e21, e22 = -sa * x1 + ca * x0 * x2, sa * x0 + ca * x1 * x2, 1 - ca * (x0 * x0 + x1 * x1)

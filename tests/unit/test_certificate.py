@@ -292,11 +292,32 @@ def test_the_quadrotor_prediction_is_its_attitude_loop_run_ahead(sc, tilt_deg, r
     cert.reset(np.tile(c, (N, 1)))
     cert(p0, v0, np.tile(c, (N, 1)), attitude)
     miss = np.linalg.norm(cert._p - p1, axis=1).max()
-    assert miss < 0.01 and np.abs(cert._v - v1).max() < 0.1
+    # measured 1.2 to 1.4 mm and 16 to 19 mm/s; the first-order prediction of 6 substeps missed by 3.2 to 3.4 mm
+    # and 30 to 64 mm/s
+    assert miss < 0.0025 and np.abs(cert._v - v1).max() < 0.03
     delay = BodyCertificate(replace(bounds, plant=None), sc.d_s, N)
     delay.reset(np.tile(c, (N, 1)))
     delay(p0, v0, np.tile(c, (N, 1)))
     assert np.linalg.norm(delay._p - p1, axis=1).max() > 10 * max(miss, 1e-3)
+
+
+@pytest.mark.parametrize("angle", [1e-6, 0.01, 0.1, 0.2499, 0.2501, 0.6])
+def test_the_prediction_rotates_by_rodrigues_formula_on_both_sides_of_the_series(angle):
+    """_rotate's coefficients by their series below SERIES and by sine and cosine above it give the same
+    exponential of the rotation vector (to rounding), composed onto the attitude it starts from."""
+    from saar_mj.sim.certificate import SERIES, _rotate
+
+    assert (angle * angle < SERIES) == (angle < 0.25)
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=3)
+    x *= angle / np.linalg.norm(x)
+    n = x / angle
+    K = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
+    E = np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
+    Rs, Rn = np.linalg.qr(rng.normal(size=(3, 3)))[0], np.zeros((3, 3))
+    _rotate(Rs, Rn, *x)
+    np.testing.assert_allclose(Rn, Rs @ E, rtol=0, atol=4e-16)
+    np.testing.assert_allclose(Rn.T @ Rn, np.eye(3), rtol=0, atol=1e-15)
 
 
 def test_inside_D_or_squeezed_the_agents_brake_inside_U_and_it_is_counted():
