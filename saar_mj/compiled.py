@@ -231,6 +231,11 @@ def prepare_run(system, sc, body: str, helper: bool = False):
     meanwhile is started (:func:`start_body_compile`) and returned: the caller waits for it before
     the bodies' first period.  Returns None otherwise."""
     kernels = run_kernels(system, sc, body)
+    if body == "quadrotor":
+        from .sim import certificate_threads, control_step
+
+        if kernels[-1] is control_step._quadrotor_period_threads:  # before it is loaded (launch_threads)
+            certificate_threads.launch_threads()
     if ahead_of_time(kernels):
         return None
     if not announce_compile(kernels):

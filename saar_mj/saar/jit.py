@@ -145,7 +145,7 @@ def _compile_views() -> None:
     def _typed(context):
         def typer(a, shape):
             if (isinstance(a, types.Array) and a.ndim == 1 and a.layout == "C" and isinstance(shape, types.BaseTuple)
-                    and all(isinstance(n, types.Integer) for n in shape)):
+                    and len(shape) >= 1 and all(isinstance(n, types.Integer) for n in shape)):
                 return a.copy(ndim=len(shape), layout="C")
         return typer
 

@@ -476,7 +476,7 @@ class BodyCertificate:
         self.buffers = self._F, self._I, self._B  # what a compiled caller passes to _certify_packed or _certify_attitude
         (self.pending, self._w, self._prm, UG, Ub, UV, self._pv, self._G, self._b, self._acc, self._override,
          self._work, plant, self._a_end, self._head, self._j, act_i, self._code, self._counts, self._rows, self._flags,
-         self._scratch, self._tally, log) = _views.py_func(self._F, self._I, self._B)
+         self._scratch, self._tally, log) = _views.py_func(self._F, self._I, self._B)  # owned views
         UG[:], Ub[:], UV[:] = self.UG, self.Ub, self.UV
         self._scratch[1][:] = 1.0  # Tv: ones where the slewed barrier's ramps do not set it
         self.plant, self._plant = (bounds.plant if self.M > 0 else None), plant
@@ -538,12 +538,29 @@ class BodyCertificate:
         the quadrotors' attitude, body rates (qv[:, 3:6]) and motor states, which the prediction starts
         from; without it a quadrotor is taken as trimmed for its last command (:meth:`trimmed`)."""
         if self.plant is None:
+            self.check_shapes(p, v, a_nom)
             _certify_packed(p, v, a_nom, self._F, self._I, self._B)
             return self._out
         if attitude is None:
             attitude = self.trimmed()
+        self.check_shapes(p, v, a_nom, attitude)
         _certify_attitude(p, v, a_nom, *attitude, self._F, self._I, self._B)
         return self._out
+
+    def check_shapes(self, p: np.ndarray, v: np.ndarray, a_nom: np.ndarray, attitude=None) -> None:
+        """A ValueError unless ``p``, ``v`` and ``a_nom`` are [N, 3] and the ``attitude`` (R, qv, act) [N, 3, 3],
+        [N, 6] and long enough for the motors' indices, all float64 in C order: the compiled kernel reads them
+        without a bounds check."""
+        R, qv, act = attitude if attitude is not None else (None, None, None)
+        shapes = {"p": (p, (self.N, 3)), "v": (v, (self.N, 3)), "a_nom": (a_nom, (self.N, 3)),
+                  "R": (R, (self.N, 3, 3)), "qv": (qv, (self.N, 6))}
+        for name, (a, shape) in shapes.items():
+            if a is not None and (a.shape != shape or a.dtype != np.float64 or not a.flags.c_contiguous):
+                raise ValueError(f"certificate input {name}: expected a C-ordered float64 array of shape {shape}, "
+                                 f"got {a.dtype} {a.shape}")
+        if act is not None and self.plant is not None and act.shape[0] <= int(self.plant.act.max()):
+            raise ValueError(f"certificate input act: {act.shape[0]} motor states, the motors' indices reach "
+                             f"{int(self.plant.act.max())}")
 
     def _jump_gains(self, step: float = 0.1) -> np.ndarray:
         """Per axis, how far p^ and v^ move per unit change of the held command (s^2, s): the prediction

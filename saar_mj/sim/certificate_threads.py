@@ -35,6 +35,7 @@ import os
 
 import numpy as np
 
+from ..saar import jit
 from ..saar.jit import borrowed, njit_with, prange, shaped
 from .certificate import (_FIELDS, _KEEP, EVERY_ROW, PREDICTION_ROWS, _agent_qp, _backup, _extent, _floor_rows, _log,
                           _pair_rows, _part, _predict_attitude, _ramp_times, _slewed_radius, _views, pair_block)
@@ -69,6 +70,18 @@ def pair_split(N: int, T: int) -> np.ndarray:
     return np.array([0, *cuts, N - 1], dtype=np.int64)
 
 
+def launch_threads() -> None:
+    """numba's thread pool, before a threaded kernel is loaded or called.  numba starts it (and gives the compiled
+    code its scheduler's symbols) when it compiles a parallel function or loads one from its cache, but not when it
+    loads a serial function that calls one (the control period :func:`~saar_mj.sim.control_step._quadrotor_period_threads`,
+    :func:`_certify_threads`; numba issue 9938): its first call then crashes ("Symbol not found: allocate_sched", or a
+    segmentation fault).  Once per process; some 17 ms."""
+    jit.load()
+    from numba.np.ufunc.parallel import _launch_threads
+
+    _launch_threads()
+
+
 class ThreadRows:
     """The rows of threads 1 .. T - 1 (each thread's pair rows, before they are merged) and their scratch, for N
     agents: three flat buffers (float: G [T - 1, N, N, 3], b [T - 1, N, N], push [T - 1, N, 3], the pair rows' S
@@ -76,6 +89,7 @@ class ThreadRows:
     [T - 1, _KEEP + 2, block]; boolean: bad, brake [T - 1, N], answered [N]) and the ranges of first agents."""
 
     def __init__(self, N: int, T: int):
+        launch_threads()
         self.N, self.T = N, T
         self.split = pair_split(N, T)
         S, block = T - 1, pair_block(N)
@@ -88,16 +102,19 @@ def certify(cert, threads: ThreadRows, p: np.ndarray, v: np.ndarray, a_nom: np.n
             attitude: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
     """``cert(p, v, a_nom, attitude)`` (:meth:`~saar_mj.sim.certificate.BodyCertificate.__call__`) on the threads
     of ``threads``; the answer is the certificate's."""
+    if threads.N != cert.N:
+        raise ValueError(f"threads: rows for {threads.N} agents, the certificate has {cert.N}")
     if attitude is None:
         attitude = cert.trimmed()
+    cert.check_shapes(p, v, a_nom, attitude)
     _certify_threads(p, v, a_nom, *attitude, *cert.buffers, *threads.buffers, threads.split)
     return cert._out
 
 
 @njit_with(cache=True)
 def _certify_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split):
-    """:func:`_attitude_answer_threads` for a call from Python: the bits (its views of borrowed buffers stay here)."""
-    return _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split)[0]
+    """:func:`_attitude_answer_threads` for a call from Python: the bits."""
+    return _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split)
 
 
 @njit_with(cache=True, inline="always")
@@ -115,9 +132,9 @@ def _thread_views(Fx, Ix, Bx, N, T, block):
 
 @njit_with(cache=True, parallel=True)
 def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix, Bx, split):
-    """:func:`~saar_mj.sim.certificate._attitude_answer` on T = len(split) - 1 threads (module docstring): the bits,
-    the answer and the rows it changed (views of the certificate's buffers, which also hold the tally and the log).
-    The arrays are borrowed as in the serial kernel."""
+    """:func:`~saar_mj.sim.certificate._attitude_answer` on T = len(split) - 1 threads (module docstring): the bits
+    (the answer, the rows it changed, the tally and the log in the certificate's buffers).  The arrays are borrowed
+    as in the serial kernel, and, since this is a call of its own, no view of them is returned."""
     p_meas, v_meas, a_nom = borrowed(p_meas), borrowed(v_meas), borrowed(a_nom)
     R, qv, act = borrowed(R), borrowed(qv), borrowed(act)
     (pending, w, prm, UG, Ub, UV, pv, G, b, acc, override, push, plant, ahold, head, J, act_i, code, counts, rows,
@@ -158,7 +175,7 @@ def _attitude_answer_threads(p_meas, v_meas, a_nom, R, qv, act, F, I, B, Fx, Ix,
             pending[h0, i, ax] = acc[i, ax]
     head[0] = (h0 + 1) % M
     _log(bits, counts, p, override, tally, log)
-    return bits, acc, rows
+    return bits
 
 
 @njit_with(cache=True)

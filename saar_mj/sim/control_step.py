@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from ..saar.jit import njit_with
-from .certificate import BodyCertificate, _attitude_answer, _packed_answer
+from .certificate import BodyCertificate, _attitude_answer, _packed_answer, _views
 from .certificate_threads import ThreadRows, _attitude_answer_threads
 from .tracking import PointMassTracker, QuadrotorTracker, _point_mass_accel, _se3_commands, _se3_force
 
@@ -96,7 +96,9 @@ def _quadrotor_period_threads(xpos, qvel, xmat, act, ctrl_out, ixpos, iqv, ixmat
     """:func:`_quadrotor_period` with the certificate on the threads of a
     :class:`~saar_mj.sim.certificate_threads.ThreadRows` (its buffers Fx, Ix, Bx and split)."""
     _quadrotor_command(xpos, qvel, xmat, ixpos, iqv, ixmat, dp, dv, x, v, a, prm, g, F_des, pos, vel, acc, qv, R)
-    bits, safe, rows = _attitude_answer_threads(pos, vel, acc, R, qv, act, F, I, B, Fx, Ix, Bx, split)
+    bits = _attitude_answer_threads(pos, vel, acc, R, qv, act, F, I, B, Fx, Ix, Bx, split)
+    views = _views(F, I, B)
+    safe, rows = views[9], views[19]  # the answer and the rows it changed
     return bits | _quadrotor_apply(F_des, safe, rows, qv, R, heading, prm, mix, mix_t, ctrl, ctrl_out, ic)
 
 

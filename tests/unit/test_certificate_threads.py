@@ -179,3 +179,61 @@ def test_the_option_is_read(tmp_path):
     path = tmp_path / "two.toml"
     path.write_text(tomli_w.dumps(data))
     assert load_scene(path).physics.certificate_threads == 2
+
+
+def test_inputs_of_another_size_are_refused_before_the_kernel_reads_them(bounds):
+    """The compiled kernels read N rows of every input and the threads' buffers without a bounds check: a swarm,
+    a state or thread rows of another size is a ValueError that names the input, and the buffers are untouched."""
+    N = 30
+    cert = _certificate(bounds, N)
+    p = np.zeros((N, 3))
+    p[:, 0] = np.arange(N)
+    v, a_nom = np.zeros((N, 3)), np.zeros((N, 3))
+    saved = [x.copy() for x in cert.buffers]
+    with pytest.raises(ValueError, match="threads: rows for 31 agents, the certificate has 30"):
+        ct.certify(cert, ct.ThreadRows(N + 1, 2), p, v, a_nom)
+    with pytest.raises(ValueError, match=r"certificate input p: .*shape \(30, 3\), got float64 \(29, 3\)"):
+        ct.certify(cert, ct.ThreadRows(N, 2), p[:-1], v, a_nom)
+    with pytest.raises(ValueError, match="certificate input v: .*got float32"):
+        cert(p, v.astype(np.float32), a_nom)
+    R, qv, act = cert.trimmed()
+    with pytest.raises(ValueError, match="certificate input R"):
+        cert(p, v, a_nom, (R[:, :2], qv, act))
+    with pytest.raises(ValueError, match="certificate input act: 119 motor states"):
+        cert(p, v, a_nom, (R, qv, act[:-1]))
+    for x, y in zip(cert.buffers, saved):
+        np.testing.assert_array_equal(x, y)
+    ct.certify(cert, ct.ThreadRows(N, 2), p, v, a_nom)  # the right sizes pass
+
+
+_LOADED = """
+from dataclasses import replace
+import numpy as np
+from saar_mj.runner import resolve_scene, run_scene
+from saar_mj.sim import certificate_threads as ct
+from saar_mj.sim.certificate import BodyCertificate, body_bounds
+from saar_mj.sim.scene import build_model
+from saar_mj.sim.tracking import make_tracker
+sc = resolve_scene(None)
+b = body_bounds(make_tracker(build_model(sc, "quadrotor")), sc.physics.control_period)
+N = 30
+cert = BodyCertificate(replace(b, plant=replace(b.plant, act=np.arange(4 * N).reshape(N, 4))), sc.d_s, N)
+p = np.zeros((N, 3))
+p[:, 0] = np.arange(N)
+out = ct.certify(cert, ct.ThreadRows(N, 2), p, np.zeros((N, 3)), np.zeros((N, 3)))
+run = run_scene(sc.with_(duration=0.02, physics=replace(sc.physics, certificate_threads=2)), body="quadrotor",
+                progress=False)
+print(run.summary["contacts_pairs"], bool(np.isfinite(out.acc).all()))
+"""
+
+
+def test_the_threaded_kernels_run_when_loaded_from_the_cache():
+    """A new process loads _certify_threads (the tests above compiled it) and the threaded control period (compiled
+    by `saar-mj compile`) from numba's cache and calls them: this runs only with numba's thread pool started first
+    (launch_threads); without it the first call of _certify_threads crashes the process."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", _LOADED], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-1500:]
+    assert proc.stdout.split() == ["0", "True"]
