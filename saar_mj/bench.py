@@ -544,7 +544,7 @@ def run_bench(scene=None, cases=DEFAULT_CASES, duration: float | None = None, co
     if convergence:
         print_convergence(sc if duration is None else sc.with_(duration=duration))
     _, results = print_cases(cases, duration)
-    print_body_certificate(results)
+    print_body_certificate(results, duration)
     print_rerun(duration)
     print_loops(duration)
     if whole_process:
@@ -656,7 +656,7 @@ def print_schemes() -> None:
               f"{r['infeasible_max']:>11} {r['status']:>10}", flush=True)
 
 
-def print_body_certificate(results: list[dict]) -> None:
+def print_body_certificate(results: list[dict], duration: float | None = None) -> None:
     """The body certificate's table: its cost per control step beside one MuJoCo step, and the
     paper scene's wall times with it on and off (in-process, and whole ``saar-mj run`` processes)."""
     body_rows = [r for r in results if "filter_us" in r]
@@ -681,7 +681,7 @@ def print_paper_on_off(by_case: dict, duration: float | None, repeats: int = 5, 
     """The paper scene's wall time with the body certificate against without it, per body whose case and its
     ``+off`` twin are in ``by_case``: whole run_scene calls alternated in one process (:func:`alternated`, the
     median of ``repeats`` rounds and the ratio of each round), and whole ``saar-mj run`` processes alternated
-    on / off (medians of ``processes`` each, after one of each)."""
+    on / off (medians of ``processes`` each, after one of each); with ``duration``, runs of that many seconds."""
     bodies = [b for b in ("pointmass", "quadrotor") if b in by_case and f"{b}+off" in by_case]
     for body in bodies:
         r = _case_process(["--alternate", str(repeats), body] + ([] if duration is None else [str(duration)]))
@@ -696,7 +696,9 @@ def print_paper_on_off(by_case: dict, duration: float | None, repeats: int = 5, 
             walls = {"on": [], "off": []}
             for k in range(processes + 1):
                 for f in walls:
-                    t = time_process(("run", "--body", body, "--body-filter", f), 1, out=Path(tmp) / "run")[0]
+                    args = ("run", "--body", body, "--body-filter", f) + (() if duration is None else
+                                                                           ("--duration", str(duration)))
+                    t = time_process(args, 1, out=Path(tmp) / "run")[0]
                     if k > 0:  # the first of each warms the disk cache
                         walls[f].append(t)
         on, off = statistics.median(walls["on"]), statistics.median(walls["off"])

@@ -282,6 +282,18 @@ def test_bench_alternates_the_certificate_on_and_off_in_one_process():
     assert "not a bench case" in _case_process(["--alternate", "2", "no-such-case"])  # said, not timed
 
 
+def test_bench_prints_the_paper_scenes_on_off_ratios(capsys):
+    """The bench's on / off lines for a body whose case and ``+off`` twin ran: in-process alternated, and whole
+    processes alternated."""
+    from saar_mj.bench import print_paper_on_off
+
+    print_paper_on_off({"pointmass": {}, "pointmass+off": {}, "quadrotor": {}}, 0.1, repeats=1, processes=1)
+    out = capsys.readouterr().out
+    assert "paper scene, pointmass: run_scene wall with the body certificate / without = " in out
+    assert "paper scene, pointmass: whole process `saar-mj run --body pointmass --body-filter on|off`" in out
+    assert "quadrotor" not in out  # its +off twin did not run
+
+
 def test_bench_floor_process_loads_the_run_kernels_only(monkeypatch):
     """The floor process imports numpy (MuJoCo with bodies) and the named kernels' code built ahead
     of time, nothing of the run; where that is not built it imports numba and loads them from its
